@@ -1,0 +1,380 @@
+"""Kinematics and dynamics of the four-arm planar redundant parallel mechanism (paper Fig. 7, eqs. 1-5).
+
+Arm i turns about its base point B_i. Its driven proximal link (length l1, angle q1_i from +x) carries
+the elbow E_i = B_i + l1·u(q1_i); its passive distal link (length l2, absolute angle q2_i) closes on the
+tool point P = x:  f_i(s) = B_i + l1·u(q1_i) + l2·u(q2_i) - x = 0,  with u(θ) = (cos θ, sin θ).
+
+Physical coordinates s = (x, y, q1_1..q1_4, q2_1..q2_4) (10), constraints f = 0 (8), so the tool
+point x (2) is the independent coordinate.  The same code serves the controller (nominal geometry)
+and the plant (true geometry): it is written once, here, on the firmware side (DESIGN.md §5).
+
+The per-cycle paths (`inverse`, `r1`, `forward`, `reduced_dynamics`) use plain Python floats: on
+arrays of 2-10 elements numpy costs 5-30x more per operation.  The numpy matrix forms (`mass_matrix`,
+`constraint_jacobian`, `null_space_basis`, `accel_dae`) are the reference the tests hold them to.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+N_ARMS = 4
+
+
+class WorkspaceError(ValueError):
+    """A tool point the mechanism cannot reach, or reaches only close to a singularity."""
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Where the arms stand and how long their links are (m).  One entry per arm."""
+
+    base_points: tuple[tuple[float, float], ...]
+    proximal_lengths: tuple[float, ...]
+    distal_lengths: tuple[float, ...]
+    elbow: int = 1  # +1: q1 = direction(B->P) + elbow angle, the branch of DESIGN.md §2
+
+    def __post_init__(self) -> None:
+        if not (len(self.base_points) == len(self.proximal_lengths) == len(self.distal_lengths) == N_ARMS):
+            raise ValueError(f"geometry needs exactly {N_ARMS} arms")
+        if self.elbow not in (1, -1):
+            raise ValueError(f"elbow must be +1 or -1, got {self.elbow}")
+        for i, (l1, l2) in enumerate(zip(self.proximal_lengths, self.distal_lengths, strict=True)):
+            if not (l1 > 0 and l2 > 0):
+                raise ValueError(f"arm {i + 1}: link lengths must be positive, got l1={l1}, l2={l2}")
+
+
+@dataclass(frozen=True)
+class MassModel:
+    """Mass properties at the arm side (kg, m, kg·m²).  Inertias are about each link's centre of mass."""
+
+    proximal_mass: float
+    proximal_com: float
+    proximal_inertia: float
+    distal_mass: float
+    distal_com: float
+    distal_inertia: float
+    end_effector_mass: float
+    rotor_inertia_at_arm: float  # rotor inertia × gear ratio²
+
+    def arm_coefficients(self, l1: float) -> tuple[float, float, float]:
+        """(a, b, c) of one arm's 2×2 mass matrix [[a, b·cos(q1-q2)], [b·cos(q1-q2), c]]."""
+        a = (
+            self.proximal_mass * self.proximal_com**2
+            + self.proximal_inertia
+            + self.rotor_inertia_at_arm
+            + self.distal_mass * l1**2
+        )
+        b = self.distal_mass * l1 * self.distal_com
+        c = self.distal_mass * self.distal_com**2 + self.distal_inertia
+        return a, b, c
+
+
+@dataclass(frozen=True)
+class Pose:
+    """The configuration belonging to one tool point: drive angles q1, passive angles q2, and the
+    sines/cosines the Jacobians reuse.  `sin_elbow[i]` = sin(q2_i - q1_i) (0 at an arm singularity)."""
+
+    x: float
+    y: float
+    q1: tuple[float, ...]
+    q2: tuple[float, ...]
+    c1: tuple[float, ...]
+    s1: tuple[float, ...]
+    c2: tuple[float, ...]
+    s2: tuple[float, ...]
+    sin_elbow: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class ForwardResult:
+    """Tool point from the four drive angles by least squares; `residual[i]` (m) is how far arm i's
+    distal link misses the solution - zero for a consistent geometry, the inaccuracy otherwise."""
+
+    x: float
+    y: float
+    residual: tuple[float, ...]
+    iterations: int
+
+    @property
+    def residual_norm(self) -> float:
+        return math.sqrt(sum(r * r for r in self.residual))
+
+
+class Mechanism:
+    """Kinematics and dynamics of one geometry (nominal for the controller, true for the plant)."""
+
+    def __init__(self, geometry: Geometry, masses: MassModel | None = None, min_sin_elbow: float = 0.2):
+        self.geometry = geometry
+        self.masses = masses
+        self.min_sin_elbow = min_sin_elbow
+        self._arms = tuple(
+            (b[0], b[1], l1, l2)
+            for b, l1, l2 in zip(
+                geometry.base_points, geometry.proximal_lengths, geometry.distal_lengths, strict=True
+            )
+        )
+        self._coef = (
+            tuple(masses.arm_coefficients(l1) for l1 in geometry.proximal_lengths) if masses else None
+        )
+
+    # ------------------------------------------------------------------ kinematics
+    def inverse(self, x: float, y: float) -> Pose:
+        """Drive and passive angles for tool point (x, y) on the configured elbow branch.
+
+        Raises WorkspaceError naming the point, the arm and the margin if an arm cannot reach it or
+        would be closer to its stretched/folded singularity than `min_sin_elbow`."""
+        elbow = self.geometry.elbow
+        q1s, q2s, c1s, s1s, c2s, s2s, ses = [], [], [], [], [], [], []
+        for i, (bx, by, l1, l2) in enumerate(self._arms):
+            dx, dy = x - bx, y - by
+            r2 = dx * dx + dy * dy
+            r = math.sqrt(r2)
+            cos_alpha = (r2 + l1 * l1 - l2 * l2) / (2.0 * r * l1) if r > 0 else 2.0
+            if not -1.0 < cos_alpha < 1.0:
+                raise WorkspaceError(
+                    f"tool point ({x:.6f}, {y:.6f}) m is out of reach of arm {i + 1}: distance "
+                    f"{r:.6f} m to its base, reachable range ({abs(l1 - l2):.6f}, {l1 + l2:.6f}) m"
+                )
+            q1 = math.atan2(dy, dx) + elbow * math.acos(cos_alpha)
+            c1, s1 = math.cos(q1), math.sin(q1)
+            ex, ey = bx + l1 * c1, by + l1 * s1
+            q2 = math.atan2(y - ey, x - ex)
+            c2, s2 = math.cos(q2), math.sin(q2)
+            se = s2 * c1 - c2 * s1
+            if abs(se) < self.min_sin_elbow:
+                raise WorkspaceError(
+                    f"tool point ({x:.6f}, {y:.6f}) m is too close to a singularity of arm {i + 1}: "
+                    f"|sin(q2-q1)| = {abs(se):.3f}, the margin requires >= {self.min_sin_elbow:.3f}"
+                )
+            q1s.append(q1)
+            q2s.append(q2)
+            c1s.append(c1)
+            s1s.append(s1)
+            c2s.append(c2)
+            s2s.append(s2)
+            ses.append(se)
+        return Pose(x, y, tuple(q1s), tuple(q2s), tuple(c1s), tuple(s1s), tuple(c2s), tuple(s2s), tuple(ses))
+
+    def r1(self, pose: Pose) -> tuple[tuple[float, float], ...]:
+        """R1 = ∂q1/∂x (4×2, rad/m), eqs. (4)-(5): row i = u(q2_i) / (l1·sin(q2_i - q1_i))."""
+        return tuple(
+            (pose.c2[i] / (arm[2] * pose.sin_elbow[i]), pose.s2[i] / (arm[2] * pose.sin_elbow[i]))
+            for i, arm in enumerate(self._arms)
+        )
+
+    def r2(self, pose: Pose) -> tuple[tuple[float, float], ...]:
+        """R2 = ∂q2/∂x (4×2, rad/m): row i = -u(q1_i) / (l2·sin(q2_i - q1_i))."""
+        return tuple(
+            (-pose.c1[i] / (arm[3] * pose.sin_elbow[i]), -pose.s1[i] / (arm[3] * pose.sin_elbow[i]))
+            for i, arm in enumerate(self._arms)
+        )
+
+    def conditioning(self, pose: Pose) -> float:
+        """Smallest |sin(q2_i - q1_i)| over the arms: 1 for a right-angled elbow, 0 at a singularity."""
+        return min(abs(s) for s in pose.sin_elbow)
+
+    def check_workspace(self, x: float, y: float) -> float:
+        """Raise WorkspaceError unless (x, y) is reachable with margin; return the conditioning."""
+        return self.conditioning(self.inverse(x, y))
+
+    def forward(
+        self, q1: tuple[float, ...] | list[float], guess: tuple[float, float] = (0.0, 0.0),
+        tol: float = 1e-13, max_iter: int = 30,
+    ) -> ForwardResult:
+        """Tool point from the four drive angles: Gauss–Newton least squares over the redundant arms.
+
+        Each drive angle puts its elbow E_i; the tool point should lie at distance l2 from every
+        elbow.  Minimises Σ(|x - E_i| - l2_i)², started from `guess` (the last estimate in a loop)."""
+        elbows = [
+            (bx + l1 * math.cos(q), by + l1 * math.sin(q), l2)
+            for (bx, by, l1, l2), q in zip(self._arms, q1, strict=True)
+        ]
+        x, y = guess
+        it = 0
+        res: list[float] = []
+        for it in range(1, max_iter + 1):  # noqa: B007 - the count is reported
+            a11 = a12 = a22 = g1 = g2 = 0.0
+            res = []
+            for ex, ey, l2 in elbows:
+                dx, dy = x - ex, y - ey
+                d = math.sqrt(dx * dx + dy * dy)
+                ux, uy = dx / d, dy / d
+                r = d - l2
+                res.append(r)
+                a11 += ux * ux
+                a12 += ux * uy
+                a22 += uy * uy
+                g1 += ux * r
+                g2 += uy * r
+            det = a11 * a22 - a12 * a12
+            sx = (a22 * g1 - a12 * g2) / det
+            sy = (a11 * g2 - a12 * g1) / det
+            x -= sx
+            y -= sy
+            if sx * sx + sy * sy < tol * tol:
+                break
+        res = [math.hypot(x - ex, y - ey) - l2 for ex, ey, l2 in elbows]
+        return ForwardResult(x, y, tuple(res), it)
+
+    # ------------------------------------------------------------------ dynamics (per-cycle forms)
+    def joint_rates(self, pose: Pose, vx: float, vy: float) -> tuple[list[float], list[float]]:
+        """(q1', q2') from the tool velocity: ṡ = R·ẋ (eq. 3)."""
+        q1d, q2d = [], []
+        for i, (_bx, _by, l1, l2) in enumerate(self._arms):
+            se = pose.sin_elbow[i]
+            q1d.append((pose.c2[i] * vx + pose.s2[i] * vy) / (l1 * se))
+            q2d.append(-(pose.c1[i] * vx + pose.s1[i] * vy) / (l2 * se))
+        return q1d, q2d
+
+    def reduced_dynamics(
+        self, pose: Pose, vx: float, vy: float
+    ) -> tuple[tuple[float, float, float], tuple[float, float], list[float]]:
+        """ODE (2) in x:  Mr·ẍ + n = R1ᵀ·τ,  with Mr = RᵀMR, n = RᵀMṘẋ + Rᵀh (velocity terms).
+
+        Returns (Mr as (m11, m12, m22), n as (n1, n2), q1') - friction is the caller's (drive side)."""
+        if self._coef is None or self.masses is None:
+            raise ValueError("reduced_dynamics needs the mechanism's MassModel")
+        me = self.masses.end_effector_mass
+        m11, m12, m22, n1, n2 = me, 0.0, me, 0.0, 0.0
+        q1d_all = []
+        for i, (_bx, _by, l1, l2) in enumerate(self._arms):
+            c1, s1, c2, s2, se = pose.c1[i], pose.s1[i], pose.c2[i], pose.s2[i], pose.sin_elbow[i]
+            a, b, c = self._coef[i]
+            # R_i = J_i^-1 rows (q1 row, q2 row)
+            r11, r12 = c2 / (l1 * se), s2 / (l1 * se)
+            r21, r22 = -c1 / (l2 * se), -s1 / (l2 * se)
+            q1d = r11 * vx + r12 * vy
+            q2d = r21 * vx + r22 * vy
+            q1d_all.append(q1d)
+            cd = c1 * c2 + s1 * s2  # cos(q1 - q2)
+            sd = s1 * c2 - c1 * s2  # sin(q1 - q2)
+            bc = b * cd
+            # M_i R_i (2x2)
+            mr11, mr12 = a * r11 + bc * r21, a * r12 + bc * r22
+            mr21, mr22 = bc * r11 + c * r21, bc * r12 + c * r22
+            m11 += r11 * mr11 + r21 * mr21
+            m12 += r11 * mr12 + r21 * mr22
+            m22 += r12 * mr12 + r22 * mr22
+            # Ṙ_i ẋ = J_i^-1 (l1 u1 q1'^2 + l2 u2 q2'^2)
+            wx = l1 * c1 * q1d * q1d + l2 * c2 * q2d * q2d
+            wy = l1 * s1 * q1d * q1d + l2 * s2 * q2d * q2d
+            cq1 = r11 * wx + r12 * wy
+            cq2 = r21 * wx + r22 * wy
+            # M_i Ṙ_i ẋ + h_i, h = (b sin(q1-q2) q2'^2, -b sin(q1-q2) q1'^2)
+            f1 = a * cq1 + bc * cq2 + b * sd * q2d * q2d
+            f2 = bc * cq1 + c * cq2 - b * sd * q1d * q1d
+            n1 += r11 * f1 + r21 * f2
+            n2 += r12 * f1 + r22 * f2
+        return (m11, m12, m22), (n1, n2), q1d_all
+
+    def accel_ode(
+        self, x: float, y: float, vx: float, vy: float, tau: tuple[float, ...] | list[float]
+    ) -> tuple[float, float]:
+        """Tool acceleration under arm-side drive torques τ (N·m), ODE form (2)."""
+        pose = self.inverse(x, y)
+        (m11, m12, m22), (n1, n2), _ = self.reduced_dynamics(pose, vx, vy)
+        f1, f2 = -n1, -n2
+        for i, row in enumerate(self.r1(pose)):
+            f1 += row[0] * tau[i]
+            f2 += row[1] * tau[i]
+        det = m11 * m22 - m12 * m12
+        return (m22 * f1 - m12 * f2) / det, (m11 * f2 - m12 * f1) / det
+
+    # ------------------------------------------------------------------ reference matrix forms
+    def mass_matrix(self, pose: Pose) -> np.ndarray:
+        """M(s), 10×10, for s = (x, y, q1_1..4, q2_1..4)."""
+        if self._coef is None or self.masses is None:
+            raise ValueError("mass_matrix needs the mechanism's MassModel")
+        m = np.zeros((10, 10))
+        m[0, 0] = m[1, 1] = self.masses.end_effector_mass
+        for i in range(N_ARMS):
+            a, b, c = self._coef[i]
+            j1, j2 = 2 + i, 6 + i
+            m[j1, j1], m[j2, j2] = a, c
+            m[j1, j2] = m[j2, j1] = b * math.cos(pose.q1[i] - pose.q2[i])
+        return m
+
+    def velocity_forces(self, pose: Pose, sdot: np.ndarray) -> np.ndarray:
+        """h(s, ṡ), 10: the Coriolis/centrifugal terms of Lagrange's equations (moved to g in eq. 1)."""
+        h = np.zeros(10)
+        if self._coef is None:
+            raise ValueError("velocity_forces needs the mechanism's MassModel")
+        for i in range(N_ARMS):
+            b = self._coef[i][1]
+            sd = math.sin(pose.q1[i] - pose.q2[i])
+            h[2 + i] = b * sd * sdot[6 + i] ** 2
+            h[6 + i] = -b * sd * sdot[2 + i] ** 2
+        return h
+
+    def constraint_jacobian(self, pose: Pose) -> np.ndarray:
+        """Φ_s = ∂f/∂s, 8×10."""
+        phi = np.zeros((8, 10))
+        for i, (_bx, _by, l1, l2) in enumerate(self._arms):
+            rows = slice(2 * i, 2 * i + 2)
+            phi[rows, 0:2] = -np.eye(2)
+            phi[rows, 2 + i] = (-l1 * pose.s1[i], l1 * pose.c1[i])
+            phi[rows, 6 + i] = (-l2 * pose.s2[i], l2 * pose.c2[i])
+        return phi
+
+    def null_space_basis(self, pose: Pose) -> np.ndarray:
+        """R, 10×2, with Φ_s·R = 0 and R_x = I (eq. 3)."""
+        r = np.zeros((10, 2))
+        r[0:2] = np.eye(2)
+        r[2:6] = self.r1(pose)
+        r[6:10] = self.r2(pose)
+        return r
+
+    def r_dot_times_v(self, pose: Pose, vx: float, vy: float) -> np.ndarray:
+        """Ṙ·ẋ, 10 (the velocity product of eq. 3: s̈ = R·ẍ + Ṙ·ẋ)."""
+        q1d, q2d = self.joint_rates(pose, vx, vy)
+        out = np.zeros(10)
+        for i, (_bx, _by, l1, l2) in enumerate(self._arms):
+            wx = l1 * pose.c1[i] * q1d[i] ** 2 + l2 * pose.c2[i] * q2d[i] ** 2
+            wy = l1 * pose.s1[i] * q1d[i] ** 2 + l2 * pose.s2[i] * q2d[i] ** 2
+            se = pose.sin_elbow[i]
+            out[2 + i] = (pose.c2[i] * wx + pose.s2[i] * wy) / (l1 * se)
+            out[6 + i] = -(pose.c1[i] * wx + pose.s1[i] * wy) / (l2 * se)
+        return out
+
+    def accel_dae(
+        self, x: float, y: float, vx: float, vy: float, tau: tuple[float, ...] | list[float]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """DAE (1) solved for (s̈, λ):  M·s̈ - Φ_sᵀλ = g + T·u,  Φ_s·s̈ = -Φ̇_s·ṡ.  λ are the
+        constraint forces (N) that close each arm on the tool point."""
+        pose = self.inverse(x, y)
+        sdot = self.null_space_basis(pose) @ np.array([vx, vy])
+        m = self.mass_matrix(pose)
+        phi = self.constraint_jacobian(pose)
+        rhs_dyn = -self.velocity_forces(pose, sdot)
+        rhs_dyn[2:6] += np.asarray(tau, dtype=float)
+        rhs_con = np.zeros(8)
+        for i, (_bx, _by, l1, l2) in enumerate(self._arms):
+            q1d, q2d = sdot[2 + i], sdot[6 + i]
+            rhs_con[2 * i] = l1 * pose.c1[i] * q1d**2 + l2 * pose.c2[i] * q2d**2
+            rhs_con[2 * i + 1] = l1 * pose.s1[i] * q1d**2 + l2 * pose.s2[i] * q2d**2
+        kkt = np.block([[m, -phi.T], [phi, np.zeros((8, 8))]])
+        sol = np.linalg.solve(kkt, np.concatenate([rhs_dyn, rhs_con]))
+        return sol[:10], sol[10:]
+
+    def kinetic_energy(self, x: float, y: float, vx: float, vy: float) -> float:
+        """½ẋᵀ(RᵀMR)ẋ (J)."""
+        (m11, m12, m22), _, _ = self.reduced_dynamics(self.inverse(x, y), vx, vy)
+        return 0.5 * (m11 * vx * vx + 2 * m12 * vx * vy + m22 * vy * vy)
+
+
+def internal_torque(r1: tuple[tuple[float, float], ...], tau: tuple[float, ...] | list[float]) -> list[float]:
+    """The part of the drive torques in the null space of A = R1ᵀ (eq. 6): τ - R1(R1ᵀR1)⁻¹R1ᵀτ.
+
+    It moves nothing and only stresses the structure."""
+    a11 = sum(r[0] * r[0] for r in r1)
+    a12 = sum(r[0] * r[1] for r in r1)
+    a22 = sum(r[1] * r[1] for r in r1)
+    b1 = sum(r[0] * t for r, t in zip(r1, tau, strict=True))
+    b2 = sum(r[1] * t for r, t in zip(r1, tau, strict=True))
+    det = a11 * a22 - a12 * a12
+    f1 = (a22 * b1 - a12 * b2) / det
+    f2 = (a11 * b2 - a12 * b1) / det
+    return [t - (r[0] * f1 + r[1] * f2) for r, t in zip(r1, tau, strict=True)]

@@ -1,0 +1,364 @@
+"""Configuration as data: TOML files validated into typed, immutable objects.
+
+Every key is checked: unknown keys are refused with the list of valid ones, missing keys and wrong
+types are named with their full dotted path, and physically impossible values (a negative length, a
+base point from which no arm reaches the workspace) are refused with the valid range.
+"""
+
+from __future__ import annotations
+
+import random
+import tomllib
+from collections.abc import Iterator
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from firmware_model.mechanism import Geometry, MassModel, Mechanism, WorkspaceError
+from firmware_model.units import DriveScaling
+
+_MISSING: Any = object()
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot be used; the message names the key and what is valid."""
+
+
+class Table:
+    """A TOML table being read: typed getters that name the dotted key on error, and `finish()`
+    that refuses any key nobody asked for."""
+
+    def __init__(self, data: dict[str, Any], path: str, source: str):
+        self._data = data
+        self._path = path
+        self._source = source
+        self._seen: list[str] = []
+
+    def _key(self, key: str) -> str:
+        return f"{self._path}.{key}" if self._path else key
+
+    def error(self, key: str, message: str) -> ConfigError:
+        return ConfigError(f"{self._source}: {self._key(key)}: {message}")
+
+    def _get(self, key: str, default: Any) -> Any:
+        self._seen.append(key)
+        if key in self._data:
+            return self._data[key]
+        if default is _MISSING:
+            raise self.error(key, "missing (required)")
+        return default
+
+    def has(self, key: str) -> bool:
+        return key in self._data
+
+    def number(
+        self, key: str, default: Any = _MISSING, *, low: float | None = None, high: float | None = None,
+        low_open: bool = False, integer: bool = False,
+    ) -> Any:
+        """A float (or int with `integer`) within [low, high] ((low, high] with `low_open`)."""
+        value = self._get(key, default)
+        if integer:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise self.error(key, f"expected an integer, got {value!r}")
+        else:
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise self.error(key, f"expected a number, got {value!r}")
+            value = float(value)
+        below = low is not None and (value <= low if low_open else value < low)
+        above = high is not None and value > high
+        if below or above:
+            lo = "-inf" if low is None else f"{low:g}"
+            hi = "inf" if high is None else f"{high:g}"
+            bracket = "(" if low_open else "["
+            raise self.error(key, f"{value!r} is outside the valid range {bracket}{lo}, {hi}]")
+        return value
+
+    def boolean(self, key: str, default: Any = _MISSING) -> bool:
+        value = self._get(key, default)
+        if not isinstance(value, bool):
+            raise self.error(key, f"expected true or false, got {value!r}")
+        return value
+
+    def choice(self, key: str, choices: tuple[str, ...], default: Any = _MISSING) -> str:
+        value = self._get(key, default)
+        if value not in choices:
+            raise self.error(key, f"{value!r} is not one of {', '.join(map(repr, choices))}")
+        return value
+
+    def vector(self, key: str, length: int, default: Any = _MISSING) -> tuple[float, ...]:
+        value = self._get(key, default)
+        if (
+            not isinstance(value, list | tuple)
+            or len(value) != length
+            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+        ):
+            raise self.error(key, f"expected a list of {length} numbers, got {value!r}")
+        return tuple(float(v) for v in value)
+
+    def points(self, key: str, count: int, default: Any = _MISSING) -> tuple[tuple[float, float], ...]:
+        value = self._get(key, default)
+        ok = isinstance(value, list | tuple) and len(value) == count
+        if ok:
+            try:
+                pts = tuple((float(p[0]), float(p[1])) for p in value if len(p) == 2)
+            except (TypeError, ValueError):
+                pts = ()
+            ok = len(pts) == count
+        if not ok:
+            raise self.error(key, f"expected a list of {count} [x, y] pairs, got {value!r}")
+        return pts
+
+    def table(self, key: str, required: bool = True) -> Table:
+        value = self._get(key, _MISSING if required else {})
+        if not isinstance(value, dict):
+            raise self.error(key, f"expected a table [{self._key(key)}], got {value!r}")
+        return Table(value, self._key(key), self._source)
+
+    def finish(self) -> None:
+        unknown = sorted(set(self._data) - set(self._seen))
+        if unknown:
+            valid = ", ".join(sorted(set(self._seen)))
+            where = f"[{self._path}]" if self._path else "the top level"
+            raise ConfigError(
+                f"{self._source}: unknown key(s) {', '.join(map(repr, unknown))} in {where}; "
+                f"valid keys: {valid}"
+            )
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file; syntax errors and missing files become ConfigError with the file name."""
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such configuration file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def packaged_toml(name: str) -> dict[str, Any]:
+    """A TOML file shipped in redpar_hil/data."""
+    with resources.files("redpar_hil.data").joinpath(name).open("rb") as fh:
+        return tomllib.load(fh)
+
+
+def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """`override` on top of `base`, table by table (a user file names only what it changes)."""
+    out = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+# ---------------------------------------------------------------------------- the robot
+
+
+@dataclass(frozen=True)
+class Friction:
+    """Drive friction at the arm side (plant only: the controller does not know it)."""
+
+    viscous: float  # N·m·s/rad
+    coulomb: float  # N·m
+    velocity_band: float  # rad/s, tanh smoothing of sign(q')
+
+
+@dataclass(frozen=True)
+class Inaccuracy:
+    """How the true mechanism differs from the nominal one (m)."""
+
+    mode: str  # "random", "explicit" or "ideal"
+    tolerance: float = 0.0
+    seed: int = 0
+    base_point_deviation: tuple[tuple[float, float], ...] = ((0.0, 0.0),) * 4
+    proximal_length_deviation: tuple[float, ...] = (0.0,) * 4
+    distal_length_deviation: tuple[float, ...] = (0.0,) * 4
+
+    def deviations(self) -> Inaccuracy:
+        """The explicit deviations this inaccuracy stands for (random ones drawn from the seed)."""
+        if self.mode == "ideal":
+            return Inaccuracy("explicit")
+        if self.mode == "explicit":
+            return self
+        rng = random.Random(self.seed)
+        tol = self.tolerance
+
+        def draw() -> float:
+            return rng.uniform(-tol, tol)
+
+        base = tuple((draw(), draw()) for _ in range(4))
+        prox = tuple(draw() for _ in range(4))
+        dist = tuple(draw() for _ in range(4))
+        return Inaccuracy("explicit", tol, self.seed, base, prox, dist)
+
+    def apply(self, nominal: Geometry) -> Geometry:
+        d = self.deviations()
+        return Geometry(
+            base_points=tuple(
+                (b[0] + e[0], b[1] + e[1])
+                for b, e in zip(nominal.base_points, d.base_point_deviation, strict=True)
+            ),
+            proximal_lengths=tuple(
+                v + e for v, e in zip(nominal.proximal_lengths, d.proximal_length_deviation, strict=True)
+            ),
+            distal_lengths=tuple(
+                v + e for v, e in zip(nominal.distal_lengths, d.distal_length_deviation, strict=True)
+            ),
+            elbow=nominal.elbow,
+        )
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """The robot: nominal geometry, masses, drives, timing, workspace and inaccuracy."""
+
+    nominal: Geometry
+    masses: MassModel
+    drive: DriveScaling
+    friction: Friction
+    period: float
+    plant_substeps: int
+    workspace_half_width: float
+    min_sin_elbow: float
+    inaccuracy: Inaccuracy
+    source: str = field(default="", compare=False)
+
+    @property
+    def true_geometry(self) -> Geometry:
+        return self.inaccuracy.apply(self.nominal)
+
+    def nominal_mechanism(self) -> Mechanism:
+        return Mechanism(self.nominal, self.masses, self.min_sin_elbow)
+
+    def true_mechanism(self) -> Mechanism:
+        # the plant may move slightly closer to a singularity than the controller allows itself
+        return Mechanism(self.true_geometry, self.masses, 0.5 * self.min_sin_elbow)
+
+    def ideal(self) -> RobotConfig:
+        return replace(self, inaccuracy=Inaccuracy("ideal"))
+
+    def with_inaccuracy(self, tolerance: float, seed: int | None = None) -> RobotConfig:
+        seed = self.inaccuracy.seed if seed is None else seed
+        return replace(self, inaccuracy=Inaccuracy("random", tolerance, seed))
+
+    def workspace_corners(self) -> Iterator[tuple[float, float]]:
+        h = self.workspace_half_width
+        yield from ((0.0, 0.0), (h, h), (-h, h), (-h, -h), (h, -h))
+
+
+def robot_from_dict(data: dict[str, Any], source: str = "robot config") -> RobotConfig:
+    """Validate a robot table (the layout of redpar_hil/data/reference_robot.toml)."""
+    top = Table(data, "", source)
+
+    g = top.table("geometry")
+    base = g.points("base_points", 4)
+    l1 = g.number("proximal_length", low=0.0, low_open=True, high=10.0)
+    l2 = g.number("distal_length", low=0.0, low_open=True, high=10.0)
+    elbow = g.number("elbow", 1, integer=True, low=-1, high=1)
+    if elbow == 0:
+        raise g.error("elbow", "0 is not a branch; use +1 or -1")
+    g.finish()
+
+    def link(name: str) -> tuple[float, float, float]:
+        t = top.table(name)
+        length = l1 if name == "proximal" else l2
+        mass = t.number("mass", low=0.0, low_open=True)
+        com = t.number("com", low=0.0, high=length)
+        inertia = t.number("inertia", mass * length**2 / 12.0, low=0.0)
+        t.finish()
+        return mass, com, inertia
+
+    m1, c1, j1 = link("proximal")
+    m2, c2, j2 = link("distal")
+    ee = top.table("end_effector")
+    me = ee.number("mass", low=0.0, low_open=True)
+    ee.finish()
+
+    d = top.table("drive")
+    gear = d.number("gear_ratio", low=0.0, low_open=True)
+    rotor = d.number("rotor_inertia", low=0.0)
+    viscous = d.number("viscous_friction", low=0.0)
+    coulomb = d.number("coulomb_friction", low=0.0)
+    band = d.number("coulomb_velocity_band", 0.01, low=0.0, low_open=True)
+    rated = d.number("rated_torque", low=0.0, low_open=True)
+    limit = d.number("torque_limit", low=0.0, low_open=True)
+    if limit / rated * 1000 > 32767:
+        raise d.error("torque_limit", f"{limit} N·m is over 32.767 × rated torque: the int16 target "
+                      "torque (per-mille of rated) cannot carry it")
+    enc = d.number("encoder_increments", integer=True, low=4, high=1 << 24)
+    d.finish()
+
+    t = top.table("timing")
+    period = t.number("period", low=1e-4, high=0.1)
+    substeps = t.number("plant_substeps", 1, integer=True, low=1, high=100)
+    t.finish()
+
+    w = top.table("workspace")
+    half = w.number("half_width", low=0.0, low_open=True, high=1.0)
+    min_sin = w.number("min_sin_elbow", 0.2, low=0.0, low_open=True, high=0.99)
+    w.finish()
+
+    inac = _inaccuracy(top.table("inaccuracy", required=False))
+    top.finish()
+
+    robot = RobotConfig(
+        nominal=Geometry(base, (l1,) * 4, (l2,) * 4, elbow),
+        masses=MassModel(m1, c1, j1, m2, c2, j2, me, rotor * gear**2),
+        drive=DriveScaling(gear, enc, rated, limit),
+        friction=Friction(viscous, coulomb, band),
+        period=period,
+        plant_substeps=substeps,
+        workspace_half_width=half,
+        min_sin_elbow=min_sin,
+        inaccuracy=inac,
+        source=source,
+    )
+    _check_reach(robot, source)
+    return robot
+
+
+def _inaccuracy(t: Table) -> Inaccuracy:
+    mode = t.choice("mode", ("random", "explicit", "ideal"), "ideal")
+    tol = t.number("tolerance", 0.0, low=0.0, high=0.01)
+    seed = t.number("seed", 0, integer=True, low=0)
+    zero4 = (0.0,) * 4
+    if mode == "explicit":
+        base = t.points("base_point_deviation", 4, ((0.0, 0.0),) * 4)
+        prox = t.vector("proximal_length_deviation", 4, zero4)
+        dist = t.vector("distal_length_deviation", 4, zero4)
+        for key, values in (("base_point_deviation", [v for p in base for v in p]),
+                            ("proximal_length_deviation", prox), ("distal_length_deviation", dist)):
+            if any(abs(v) > 0.01 for v in values):
+                raise t.error(key, f"{values} has a deviation beyond ±0.01 m: that is a different robot")
+        t.finish()
+        return Inaccuracy(mode, tol, seed, base, prox, dist)
+    t.finish()
+    return Inaccuracy(mode, tol, seed)
+
+
+def _check_reach(robot: RobotConfig, source: str) -> None:
+    """Every arm, nominal and true, must reach the whole workspace square away from singularities."""
+    for label, mech in (("nominal", robot.nominal_mechanism()), ("true", robot.true_mechanism())):
+        for x, y in robot.workspace_corners():
+            try:
+                mech.inverse(x, y)
+            except WorkspaceError as exc:
+                raise ConfigError(
+                    f"{source}: the {label} geometry cannot serve the workspace "
+                    f"(workspace.half_width = {robot.workspace_half_width} m): {exc}. Check "
+                    f"geometry.base_points, the link lengths and workspace.half_width."
+                ) from None
+
+
+def load_robot(path: str | Path | None = None) -> RobotConfig:
+    """The reference robot, or a user TOML file laid over it (name only the keys you change)."""
+    data = packaged_toml("reference_robot.toml")
+    if path is None:
+        return robot_from_dict(data, "reference_robot.toml")
+    user = read_toml(path)
+    return robot_from_dict(deep_merge(data, user), str(path))

@@ -1,0 +1,115 @@
+"""The plant: the *true* (inaccurate) mechanism moved by four drive torques, at a fixed step.
+
+State is the independent coordinate x and its rate (the ODE form (2) keeps the arms closed on the
+tool point exactly, so nothing drifts).  Each control period the four arm-side torques are held
+(zero-order hold, as a drive applies its latched target) and the ODE is integrated with a fixed
+number of classical RK4 steps: deterministic, no adaptive step, no wall clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from firmware_model.mechanism import Mechanism, Pose, internal_torque
+
+from ..config import Friction, RobotConfig
+
+
+@dataclass
+class PlantState:
+    """What the plant integrates: tool point (m), tool velocity (m/s), simulated time (s)."""
+
+    x: float = 0.0
+    y: float = 0.0
+    vx: float = 0.0
+    vy: float = 0.0
+    t: float = 0.0
+
+
+class Plant:
+    """The true mechanism with its drive-side effects: gear (torques are arm side here), torque
+    saturation, viscous and Coulomb friction."""
+
+    def __init__(
+        self, mechanism: Mechanism, friction: Friction, arm_torque_limit: float, period: float,
+        substeps: int = 1, start: tuple[float, float] = (0.0, 0.0),
+    ):
+        self.mechanism = mechanism
+        self.friction = friction
+        self.arm_torque_limit = arm_torque_limit
+        self.period = period
+        self.substeps = substeps
+        self.state = PlantState(start[0], start[1])
+        self.applied = [0.0, 0.0, 0.0, 0.0]  # arm-side torques after saturation, N·m
+        self._pose = mechanism.inverse(*start)
+
+    @classmethod
+    def from_config(cls, robot: RobotConfig, start: tuple[float, float] = (0.0, 0.0)) -> Plant:
+        return cls(robot.true_mechanism(), robot.friction, robot.drive.arm_torque_limit, robot.period,
+                   robot.plant_substeps, start)
+
+    # ------------------------------------------------------------------ integration
+    def _accel(self, x: float, y: float, vx: float, vy: float) -> tuple[float, float]:
+        mech = self.mechanism
+        pose = mech.inverse(x, y)
+        (m11, m12, m22), (n1, n2), q1d = mech.reduced_dynamics(pose, vx, vy)
+        fr = self.friction
+        f1, f2 = -n1, -n2
+        for i, row in enumerate(mech.r1(pose)):
+            w = q1d[i]
+            tau = self.applied[i] - fr.viscous * w - fr.coulomb * math.tanh(w / fr.velocity_band)
+            f1 += row[0] * tau
+            f2 += row[1] * tau
+        det = m11 * m22 - m12 * m12
+        return (m22 * f1 - m12 * f2) / det, (m11 * f2 - m12 * f1) / det
+
+    def step(self, arm_torques: tuple[float, ...] | list[float]) -> None:
+        """Advance one control period holding the given arm-side torques (saturated here)."""
+        lim = self.arm_torque_limit
+        self.applied = [min(lim, max(-lim, float(t))) for t in arm_torques]
+        s = self.state
+        h = self.period / self.substeps
+        x, y, vx, vy = s.x, s.y, s.vx, s.vy
+        acc = self._accel
+        for _ in range(self.substeps):
+            a1x, a1y = acc(x, y, vx, vy)
+            v2x, v2y = vx + 0.5 * h * a1x, vy + 0.5 * h * a1y
+            a2x, a2y = acc(x + 0.5 * h * vx, y + 0.5 * h * vy, v2x, v2y)
+            v3x, v3y = vx + 0.5 * h * a2x, vy + 0.5 * h * a2y
+            a3x, a3y = acc(x + 0.5 * h * v2x, y + 0.5 * h * v2y, v3x, v3y)
+            v4x, v4y = vx + h * a3x, vy + h * a3y
+            a4x, a4y = acc(x + h * v3x, y + h * v3y, v4x, v4y)
+            x += h / 6.0 * (vx + 2 * v2x + 2 * v3x + v4x)
+            y += h / 6.0 * (vy + 2 * v2y + 2 * v3y + v4y)
+            vx += h / 6.0 * (a1x + 2 * a2x + 2 * a3x + a4x)
+            vy += h / 6.0 * (a1y + 2 * a2y + 2 * a3y + a4y)
+        s.x, s.y, s.vx, s.vy = x, y, vx, vy
+        s.t += self.period
+        self._pose = self.mechanism.inverse(x, y)
+
+    # ------------------------------------------------------------------ what the rig reads
+    @property
+    def pose(self) -> Pose:
+        return self._pose
+
+    def drive_angles(self) -> tuple[float, ...]:
+        """The four arm angles q1 (rad) - what the encoders read (before quantisation)."""
+        return self._pose.q1
+
+    def drive_rates(self) -> list[float]:
+        """The four arm rates q1' (rad/s)."""
+        return self.mechanism.joint_rates(self._pose, self.state.vx, self.state.vy)[0]
+
+    def internal_torque(self) -> list[float]:
+        """The part of the applied torques in the null space of A = R1ᵀ (true mechanism), N·m."""
+        return internal_torque(self.mechanism.r1(self._pose), self.applied)
+
+    def internal_torque_norm(self) -> float:
+        return math.sqrt(sum(t * t for t in self.internal_torque()))
+
+    def constraint_forces(self) -> list[float]:
+        """λ of the DAE (1) at the current state and applied torques (N), 8 values (x, y per arm)."""
+        s = self.state
+        _, lam = self.mechanism.accel_dae(s.x, s.y, s.vx, s.vy, self.applied)
+        return [float(v) for v in lam]
