@@ -364,17 +364,3 @@ class Mechanism:
         (m11, m12, m22), _, _ = self.reduced_dynamics(self.inverse(x, y), vx, vy)
         return 0.5 * (m11 * vx * vx + 2 * m12 * vx * vy + m22 * vy * vy)
 
-
-def internal_torque(r1: tuple[tuple[float, float], ...], tau: tuple[float, ...] | list[float]) -> list[float]:
-    """The part of the drive torques in the null space of A = R1ᵀ (eq. 6): τ - R1(R1ᵀR1)⁻¹R1ᵀτ.
-
-    It moves nothing and only stresses the structure."""
-    a11 = sum(r[0] * r[0] for r in r1)
-    a12 = sum(r[0] * r[1] for r in r1)
-    a22 = sum(r[1] * r[1] for r in r1)
-    b1 = sum(r[0] * t for r, t in zip(r1, tau, strict=True))
-    b2 = sum(r[1] * t for r, t in zip(r1, tau, strict=True))
-    det = a11 * a22 - a12 * a12
-    f1 = (a22 * b1 - a12 * b2) / det
-    f2 = (a11 * b2 - a12 * b1) / det
-    return [t - (r[0] * f1 + r[1] * f2) for r, t in zip(r1, tau, strict=True)]

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from firmware_model.mechanism import Mechanism, WorkspaceError, internal_torque
+from firmware_model.mechanism import Mechanism, WorkspaceError
+from firmware_model.projection import unproductive
 from redpar_hil.config import Inaccuracy, load_robot
 
 ROBOT = load_robot()
@@ -100,14 +101,14 @@ def test_null_space_torques_move_nothing_but_stress_the_structure() -> None:
     sdd, lam = TRUE.accel_dae(x, y, 0.0, 0.0, tau)
     assert np.abs(sdd).max() < 1e-10
     assert np.linalg.norm(lam) > 1.0
-    assert np.allclose(internal_torque(TRUE.r1(pose), tau), tau, atol=1e-12)
+    assert np.allclose(unproductive(TRUE.r1(pose), tau), tau, atol=1e-12)
 
 
 def test_internal_torque_is_the_orthogonal_null_space_part() -> None:
     pose = TRUE.inverse(-0.02, 0.05)
     r1 = np.array(TRUE.r1(pose))
     tau = np.array([3.0, -1.0, 2.0, 0.5])
-    tint = np.array(internal_torque(TRUE.r1(pose), tau))
+    tint = np.array(unproductive(TRUE.r1(pose), tau))
     assert np.allclose(r1.T @ tint, 0.0, atol=1e-12)
     assert abs(tint @ (tau - tint)) < 1e-10
 

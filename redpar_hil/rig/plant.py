@@ -11,7 +11,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from firmware_model.mechanism import Mechanism, Pose, internal_torque
+from firmware_model.mechanism import Mechanism, Pose
+from firmware_model.projection import unproductive
 
 from ..config import Friction, RobotConfig
 
@@ -103,7 +104,7 @@ class Plant:
 
     def internal_torque(self) -> list[float]:
         """The part of the applied torques in the null space of A = R1ᵀ (true mechanism), N·m."""
-        return internal_torque(self.mechanism.r1(self._pose), self.applied)
+        return unproductive(self.mechanism.r1(self._pose), self.applied)
 
     def internal_torque_norm(self) -> float:
         return math.sqrt(sum(t * t for t in self.internal_torque()))

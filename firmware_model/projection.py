@@ -1,0 +1,67 @@
+"""Redundancy handling with A = R1ᵀ: the projection of the S-channels (paper eq. 11) and the
+redistribution of Cartesian forces to the drives (eq. 18).
+
+Both solve the same 2×2 normal equations (R1ᵀR1)·f = b.  For the four-drive, two-DOF robot:
+
+- projection  u_red = Aᵀ(AAᵀ)⁻¹A·u = R1·(R1ᵀR1)⁻¹·R1ᵀ·u  keeps the productive part of u (what moves
+  the tool); u − u_red lies in the null space of A and is the *unproductive* part, which only
+  strains the mechanism (the I-channel windup of Figure 3);
+- redistribution  M = R1·(R1ᵀR1)⁻¹·F  is the minimum-norm drive torque vector with R1ᵀM = F
+  (virtual work, eqs. 15–17).
+
+`rnd` rounds every intermediate result: identity for the float64 reference, `to_float32` for the
+firmware's fixed mode (matrix work on an MCU with a single-precision FPU).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable, Sequence
+
+Rows = Sequence[tuple[float, float]]
+Rounding = Callable[[float], float]
+
+_F32 = struct.Struct("<f")
+
+
+def to_float32(value: float) -> float:
+    """Round a float64 to the nearest float32 (round-to-nearest-even, as an FPU stores it)."""
+    return _F32.unpack(_F32.pack(value))[0]
+
+
+def as_float64(value: float) -> float:
+    return value
+
+
+def _normal_solve(r1: Rows, b1: float, b2: float, rnd: Rounding) -> tuple[float, float]:
+    """(R1ᵀR1)⁻¹·(b1, b2) by Cramer's rule (R1ᵀR1 is 2×2 SPD away from singularities)."""
+    a11 = a12 = a22 = 0.0
+    for r in r1:
+        a11 = rnd(a11 + rnd(r[0] * r[0]))
+        a12 = rnd(a12 + rnd(r[0] * r[1]))
+        a22 = rnd(a22 + rnd(r[1] * r[1]))
+    det = rnd(rnd(a11 * a22) - rnd(a12 * a12))
+    f1 = rnd(rnd(rnd(a22 * b1) - rnd(a12 * b2)) / det)
+    f2 = rnd(rnd(rnd(a11 * b2) - rnd(a12 * b1)) / det)
+    return f1, f2
+
+
+def redistribute(r1: Rows, force: Sequence[float], rnd: Rounding = as_float64) -> list[float]:
+    """Eq. (18): drive torques M = R1(R1ᵀR1)⁻¹F for the Cartesian force F (N) - N·m, minimum norm."""
+    f1, f2 = _normal_solve(r1, force[0], force[1], rnd)
+    return [rnd(rnd(r[0] * f1) + rnd(r[1] * f2)) for r in r1]
+
+
+def project(r1: Rows, u: Sequence[float], rnd: Rounding = as_float64) -> list[float]:
+    """Eq. (11): the productive part Aᵀ(AAᵀ)⁻¹A·u of a drive vector u (same units as u)."""
+    b1 = b2 = 0.0
+    for r, v in zip(r1, u, strict=True):
+        b1 = rnd(b1 + rnd(r[0] * v))
+        b2 = rnd(b2 + rnd(r[1] * v))
+    f1, f2 = _normal_solve(r1, b1, b2, rnd)
+    return [rnd(rnd(r[0] * f1) + rnd(r[1] * f2)) for r in r1]
+
+
+def unproductive(r1: Rows, u: Sequence[float], rnd: Rounding = as_float64) -> list[float]:
+    """u − project(u): the part in the null space of A = R1ᵀ; it moves nothing."""
+    return [rnd(v - p) for v, p in zip(u, project(r1, u, rnd), strict=True)]
