@@ -87,9 +87,9 @@ def _ordinal(i: int) -> str:
     return f"{n}{suffix}"
 
 
-def _label(i: int) -> str:
-    """Segment label used in all messages: 0-based index and 1-based position."""
-    return f"segment[{i}] ({_ordinal(i)} segment)"
+def _label(i: int, kind: str | None = None) -> str:
+    """Segment label used in all messages: 0-based index, 1-based position, type if known."""
+    return f"segment[{i}] ({_ordinal(i)}{', ' + kind if kind else ''})"
 
 
 def _fmt(p: Sequence[float]) -> str:
@@ -304,16 +304,16 @@ class Path:
             gap = math.hypot(pb[0] - pa[0], pb[1] - pa[1])
             if gap >= JUNCTION_GAP_TOLERANCE:
                 raise TrajectoryError(
-                    f"junction {j}: {_label(j)} ({a.kind}) ends at {_fmt(pa)} m but {_label(j + 1)} "
-                    f"({b.kind}) starts at {_fmt(pb)} m, a gap of {gap:.3g} m "
+                    f"junction {j}: {_label(j, a.kind)} ends at {_fmt(pa)} m but {_label(j + 1, b.kind)} "
+                    f"starts at {_fmt(pb)} m, a gap of {gap:.3g} m "
                     f"(must be < {JUNCTION_GAP_TOLERANCE:g} m)"
                 )
             ta, tb = a.tangent(a.length), b.tangent(0.0)
             turn = abs(math.atan2(ta[0] * tb[1] - ta[1] * tb[0], ta[0] * tb[0] + ta[1] * tb[1]))
             if turn >= JUNCTION_ANGLE_TOLERANCE and j not in stops:
                 raise TrajectoryError(
-                    f"junction {j}: tangent breaks between {_label(j)} ({a.kind}, leaving along "
-                    f"{_fmt(ta)}) and {_label(j + 1)} ({b.kind}, starting along {_fmt(tb)}) at "
+                    f"junction {j}: tangent breaks between {_label(j, a.kind)}, leaving along "
+                    f"{_fmt(ta)}, and {_label(j + 1, b.kind)}, starting along {_fmt(tb)}, at "
                     f"{_fmt(pa)} m: the direction turns by {turn:.3g} rad ({math.degrees(turn):.3g}°), "
                     f"must be < {JUNCTION_ANGLE_TOLERANCE:g} rad; make the path tangent-continuous or "
                     f"mark the junction as a stop (stop_at_end = true on {_label(j)})"
@@ -403,7 +403,7 @@ class Path:
             if excess > 1e-12:
                 axis = "x" if abs(p[0]) >= abs(p[1]) else "y"
                 raise TrajectoryError(
-                    f"{_label(i)} ({seg.kind}) leaves the workspace |x|, |y| <= {w:g} m: its point "
+                    f"{_label(i, seg.kind)} leaves the workspace |x|, |y| <= {w:g} m: its point "
                     f"{_fmt(p)} m (at {sl:.6g} m along the segment, {self._starts[i] + sl:.6g} m along "
                     f"the path) has |{axis}| = {abs(p[0] if axis == 'x' else p[1]):.6g} m, "
                     f"{excess:.3g} m outside"
@@ -615,6 +615,13 @@ class Trajectory:
         t = np.arange(len(s)) * period
         return cls(period, t, s, sd, sdd, pos, vel, acc, hold_start, path, limits)
 
+    def __repr__(self) -> str:
+        name = f" {self.path.name!r}" if self.path is not None and self.path.name else ""
+        return (
+            f"<Trajectory{name}: {self._n} samples at {self.period:g} s, motion {self.motion_duration:.4g} s "
+            f"+ hold {self.duration - self.motion_duration:.4g} s>"
+        )
+
     # -- sizes -------------------------------------------------------------------------------
 
     @property
@@ -796,8 +803,8 @@ def load_path(
             seg, stop = _segment_from_table(table)
         except TrajectoryError as exc:
             kind = table.get("type")
-            typed = f" (type {kind!r})" if kind in _KEYS else ""
-            raise TrajectoryError(f"{where}: {_label(i)}{typed}: {exc}") from None
+            label = _label(i, kind if kind in _KEYS else None)
+            raise TrajectoryError(f"{where}: {label}: {exc}") from None
         segments.append(seg)
         if stop and i < len(tables) - 1:
             stops.append(i)

@@ -496,7 +496,7 @@ def test_error_bad_values():
 
 def test_error_zero_or_negative_radius_and_zero_length():
     msg = _errmsg({"segment": [_line((0, 0), (0.01, 0)), _arc((0.01, 0), (0.01, 0), 90)]})
-    assert "segment[1]" in msg and "'arc'" in msg and "radius" in msg and "> 0" in msg
+    assert "segment[1] (2nd, arc)" in msg and "radius" in msg and "> 0" in msg
     with pytest.raises(TrajectoryError, match=re.escape("radius must be > 0 m, got -0.01")):
         ArcSegment((0, 0), -0.01, 0.0, 1.0)
     with pytest.raises(TrajectoryError, match="radius"):
