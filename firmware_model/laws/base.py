@@ -1,0 +1,61 @@
+"""What every control law receives and returns each period, and the reference it follows.
+
+The firmware cycle (cycle.py) decodes the frames, estimates the tool state and hands a
+`LawInput` to the law; the law returns arm-side torques in N·m and the internals the dashboard and
+the recorder show (I/S-channels and their unproductive part).  The cycle quantises the torques
+to the wire's per-mille.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from ..mechanism import Pose
+
+
+class Reference(Protocol):
+    """The desired tool trajectory held by the firmware (the path planner's output)."""
+
+    def sample(self, k: int) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
+        """(x, ẋ, ẍ) desired at period k (m, m/s, m/s²)."""
+        ...
+
+    def preview(self, k: int, horizon: int) -> np.ndarray:
+        """Desired positions of periods k+1 .. k+horizon, shape (horizon, 2)."""
+        ...
+
+
+@dataclass(frozen=True, slots=True)
+class LawInput:
+    """One period's measurements, decoded and converted by the cycle."""
+
+    k: int  # reference index: periods since the cyclic phase began
+    q_inc: tuple[int, ...]  # the four encoder counts (increments, 655 360 per arm turn)
+    x_meas: tuple[float, float]  # tool point from the nominal forward kinematics (m)
+    pose: Pose  # nominal configuration at x_meas (R1 for the projection/redistribution)
+    x_est: tuple[float, float, float, float]  # model-based estimate (x, y, ẋ, ẏ)
+    u_next: tuple[float, ...]  # the torque that acts during this period (sent last period), N·m
+
+
+@dataclass(frozen=True, slots=True)
+class LawOutput:
+    """The law's command and the internals worth showing."""
+
+    torque: tuple[float, ...]  # arm-side N·m per drive (quantised by the cycle)
+    x_des: tuple[float, float]  # desired tool point this period (m)
+    i_channel: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)  # S-channel per drive, N·m arm side
+    i_unproductive: float = 0.0  # norm of the S-channel part in the null space of A = R1ᵀ (N·m)
+
+
+class ControlLaw(Protocol):
+    """A control law: explicit state, `reset()` apart, one `step` per period."""
+
+    name: str
+    n_tuning_parameters: int
+
+    def reset(self) -> None: ...
+
+    def step(self, inp: LawInput, reference: Reference) -> LawOutput: ...
