@@ -1,0 +1,177 @@
+"""python-can bus factory: resolve which interface/channel/bitrate to use and open it with one clear error.
+
+Precedence per setting: command line > project config file > python-can's own configuration (``can.rc``,
+environment ``CAN_INTERFACE`` / ``CAN_CHANNEL`` / ``CAN_BITRATE``, ``~/.canrc`` and friends) > defaults.
+Default: SocketCAN on ``vcan0`` when that network interface exists, else python-can's in-process
+``virtual`` bus on channel ``redpar-hil``.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import can.util
+from can.interfaces import VALID_INTERFACES
+
+__all__ = [
+    "DEFAULT_BITRATE",
+    "DEFAULT_SOCKETCAN_CHANNEL",
+    "DEFAULT_VIRTUAL_CHANNEL",
+    "BusOpenError",
+    "BusSettings",
+    "open_bus",
+    "python_can_settings",
+    "resolve_bus_settings",
+    "socketcan_available",
+]
+
+DEFAULT_BITRATE = 1_000_000
+DEFAULT_SOCKETCAN_CHANNEL = "vcan0"
+DEFAULT_VIRTUAL_CHANNEL = "redpar-hil"
+SYS_CLASS_NET = Path("/sys/class/net")
+
+# Interfaces whose bitrate is not set through python-can (SocketCAN: `ip link`; virtual: none).
+_NO_BITRATE = frozenset({"socketcan", "socketcand", "virtual", "udp_multicast"})
+
+_VCAN_HINT = (
+    "is {channel} up? `sudo modprobe vcan && sudo ip link add dev {channel} type vcan "
+    "&& sudo ip link set up {channel}`"
+)
+
+
+class BusOpenError(RuntimeError):
+    """A CAN bus could not be opened; the message is one line: what, why, and a hint."""
+
+
+@dataclass(frozen=True)
+class BusSettings:
+    """Which CAN bus to open, in python-can's own terms; ``None`` means "not given here"."""
+
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+
+    def __str__(self) -> str:
+        rate = f"{self.bitrate / 1000:g} kbit/s" if self.bitrate else "default bitrate"
+        return f"{self.interface or '?'}:{self.channel or '?'} @ {rate}"
+
+
+def _netdev_exists(channel: str) -> bool:
+    return (SYS_CLASS_NET / channel).exists()
+
+
+def _netdev_up(channel: str) -> bool:
+    try:
+        return bool(int((SYS_CLASS_NET / channel / "flags").read_text(), 16) & 0x1)  # IFF_UP
+    except (OSError, ValueError):
+        return False
+
+
+def python_can_settings(config_file: str | os.PathLike[str] | None = None) -> BusSettings:
+    """Interface, channel and bitrate from python-can's own configuration sources.
+
+    Same sources and order as ``can.util.load_config`` (``can.rc``, then the ``CAN_*`` environment
+    variables, then the config files, or ``config_file`` instead of them), but without its validation,
+    so a missing or misspelt interface surfaces later in :func:`open_bus` with the list of valid names.
+    """
+    sources: list[dict[str, Any]] = [
+        dict(can.rc),
+        can.util.load_environment_config(),
+        can.util.load_file_config(config_file),
+    ]
+    found: dict[str, Any] = {}
+    for source in sources:
+        if "interface" not in source and "bustype" in source:  # python-can's legacy key
+            source["interface"] = source["bustype"]
+        for key in ("interface", "channel", "bitrate"):
+            if source.get(key) not in (None, "") and key not in found:
+                found[key] = source[key]
+    bitrate = found.get("bitrate")
+    return BusSettings(
+        interface=str(found["interface"]) if "interface" in found else None,
+        channel=str(found["channel"]) if "channel" in found else None,
+        bitrate=int(bitrate) if bitrate is not None else None,
+    )
+
+
+def resolve_bus_settings(
+    cli: BusSettings,
+    config: BusSettings | None,
+    *,
+    can_config_file: str | os.PathLike[str] | None = None,
+) -> BusSettings:
+    """Complete settings: CLI over ``config`` over python-can's configuration over the defaults.
+
+    ``can_config_file`` replaces python-can's default config-file locations (``~/.canrc`` ...).
+    """
+    layers = [cli, config or BusSettings(), python_can_settings(can_config_file)]
+
+    def first(attr: str) -> Any:
+        return next((getattr(s, attr) for s in layers if getattr(s, attr) is not None), None)
+
+    interface, channel, bitrate = first("interface"), first("channel"), first("bitrate")
+    if interface is None:
+        candidate = channel or DEFAULT_SOCKETCAN_CHANNEL
+        if sys.platform.startswith("linux") and _netdev_exists(candidate):
+            interface, channel = "socketcan", candidate
+        else:
+            interface = "virtual"
+    if channel is None:
+        channel = DEFAULT_SOCKETCAN_CHANNEL if interface == "socketcan" else DEFAULT_VIRTUAL_CHANNEL
+    return BusSettings(interface=interface, channel=channel, bitrate=bitrate or DEFAULT_BITRATE)
+
+
+def _hint(settings: BusSettings) -> str:
+    if settings.interface == "socketcan":
+        return _VCAN_HINT.format(channel=settings.channel)
+    if settings.interface == "virtual":
+        return "the virtual interface needs no setup; this is unexpected"
+    return f"is the {settings.interface} driver installed and the adapter connected?"
+
+
+def open_bus(settings: BusSettings, *, receive_own_messages: bool = False) -> can.BusABC:
+    """Open the bus (resolving missing settings first); BusOpenError with one clear line on failure.
+
+    The result is a python-can bus: a context manager whose ``shutdown()`` is idempotent.
+    """
+    if settings.interface is None or settings.channel is None:
+        settings = resolve_bus_settings(settings, None)
+    where = f"CAN interface {settings.interface!r} channel {settings.channel!r}"
+    if settings.interface not in VALID_INTERFACES:
+        valid = ", ".join(sorted(VALID_INTERFACES))
+        raise BusOpenError(f"cannot open {where}: unknown interface; valid interfaces: {valid}")
+    kwargs: dict[str, Any] = {"receive_own_messages": receive_own_messages}
+    if settings.interface not in _NO_BITRATE and settings.bitrate is not None:
+        kwargs["bitrate"] = settings.bitrate
+    try:
+        return can.Bus(interface=settings.interface, channel=settings.channel, ignore_config=True, **kwargs)
+    except Exception as exc:  # drivers raise OSError, CanError, NameError, ... when hardware is absent
+        reason = " ".join(f"{type(exc).__name__}: {exc}".split())
+        raise BusOpenError(f"cannot open {where}: {reason}; hint: {_hint(settings)}") from exc
+
+
+def socketcan_available(channel: str = DEFAULT_SOCKETCAN_CHANNEL) -> tuple[bool, str]:
+    """Whether a raw CAN socket can be bound to ``channel``, and why not (for test skips)."""
+    if not sys.platform.startswith("linux") or not hasattr(socket, "AF_CAN"):
+        return False, f"SocketCAN needs Linux (this is {sys.platform})"
+    hint = _VCAN_HINT.format(channel=channel)
+    try:
+        sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as exc:
+        return False, f"this kernel has no SocketCAN support ({exc.strerror or exc}); `sudo modprobe vcan`"
+    with sock:
+        if not _netdev_exists(channel):
+            return False, f"no network interface {channel}; {hint}"
+        if not _netdev_up(channel):
+            return False, f"network interface {channel} is down; `sudo ip link set up {channel}`"
+        try:
+            sock.bind((channel,))
+        except OSError as exc:
+            return False, f"cannot bind a CAN socket to {channel} ({exc.strerror or exc}); {hint}"
+    return True, f"SocketCAN {channel} is available"

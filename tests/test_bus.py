@@ -1,0 +1,168 @@
+"""Bus factory: real python-can virtual buses, settings precedence, one-line open errors."""
+
+from __future__ import annotations
+
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+from can.interfaces import virtual
+
+from redpar_hil.wire.bus import (
+    DEFAULT_BITRATE,
+    DEFAULT_SOCKETCAN_CHANNEL,
+    DEFAULT_VIRTUAL_CHANNEL,
+    SYS_CLASS_NET,
+    BusOpenError,
+    BusSettings,
+    open_bus,
+    python_can_settings,
+    resolve_bus_settings,
+    socketcan_available,
+)
+
+CAN_ENV = ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG")
+
+
+@pytest.fixture
+def channel() -> str:
+    """A virtual channel name no other test uses."""
+    return f"test-{uuid.uuid4().hex[:8]}"
+
+
+@pytest.fixture
+def no_can_config(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
+    """Clear python-can's environment and in-process config; return an empty config file to use instead
+    of ~/.canrc."""
+    for var in CAN_ENV:
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setattr(can, "rc", {})
+    empty = tmp_path / "empty.canrc"
+    empty.write_text("")
+    return empty
+
+
+def test_virtual_bus_exchanges_a_frame(channel: str) -> None:
+    settings = BusSettings(interface="virtual", channel=channel)
+    with open_bus(settings) as a, open_bus(settings) as b:
+        assert len(virtual.channels[channel]) == 2
+        a.send(can.Message(arbitration_id=0x181, data=bytes.fromhex("3706feffffff"), is_extended_id=False))
+        msg = b.recv(timeout=1.0)
+        assert msg is not None
+        assert (msg.arbitration_id, bytes(msg.data), msg.is_extended_id) == (
+            0x181,
+            bytes.fromhex("3706feffffff"),
+            False,
+        )
+        assert a.recv(timeout=0.0) is None  # no echo without receive_own_messages
+    assert channel not in virtual.channels  # both handles shut down by the context managers
+
+
+def test_receive_own_messages(channel: str) -> None:
+    with open_bus(BusSettings("virtual", channel), receive_own_messages=True) as bus:
+        bus.send(can.Message(arbitration_id=0x080, data=b"\x01", is_extended_id=False))
+        echo = bus.recv(timeout=1.0)
+        assert echo is not None and echo.arbitration_id == 0x080
+
+
+def test_shutdown_is_idempotent(channel: str) -> None:
+    bus = open_bus(BusSettings("virtual", channel))
+    bus.shutdown()
+    bus.shutdown()
+    assert channel not in virtual.channels
+
+
+def test_unknown_interface_names_the_valid_ones() -> None:
+    with pytest.raises(BusOpenError) as info:
+        open_bus(BusSettings(interface="vitrual", channel="x"))
+    text = str(info.value)
+    assert "\n" not in text
+    assert "'vitrual'" in text and "'x'" in text
+    assert "virtual" in text.split("valid interfaces:")[1] and "socketcan" in text
+
+
+def test_socketcan_failure_is_one_line_with_a_hint() -> None:
+    missing = "vcanmissing9"
+    assert not (SYS_CLASS_NET / missing).exists()
+    with pytest.raises(BusOpenError) as info:
+        open_bus(BusSettings(interface="socketcan", channel=missing))
+    text = str(info.value)
+    assert "\n" not in text
+    assert text.startswith(f"cannot open CAN interface 'socketcan' channel '{missing}': ")
+    assert f"sudo ip link add dev {missing} type vcan" in text
+    assert isinstance(info.value.__cause__, Exception)
+
+
+def test_precedence_cli_over_config_over_python_can(
+    monkeypatch: pytest.MonkeyPatch, no_can_config: Path
+) -> None:
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", "from-env")
+    monkeypatch.setenv("CAN_BITRATE", "500000")
+    env_only = resolve_bus_settings(BusSettings(), None, can_config_file=no_can_config)
+    assert env_only == BusSettings("virtual", "from-env", 500_000)
+
+    config = BusSettings(channel="from-config", bitrate=250_000)
+    assert resolve_bus_settings(BusSettings(), config, can_config_file=no_can_config) == BusSettings(
+        "virtual", "from-config", 250_000
+    )
+    cli = BusSettings(interface="pcan", bitrate=125_000)
+    assert resolve_bus_settings(cli, config, can_config_file=no_can_config) == BusSettings(
+        "pcan", "from-config", 125_000
+    )
+
+
+def test_python_can_config_file_and_env(
+    monkeypatch: pytest.MonkeyPatch, no_can_config: Path, tmp_path: Path
+) -> None:
+    canrc = tmp_path / "canrc"
+    canrc.write_text("[default]\nbustype = virtual\nchannel = from-file\nbitrate = 250000\n")
+    assert python_can_settings(canrc) == BusSettings("virtual", "from-file", 250_000)
+    monkeypatch.setenv("CAN_CHANNEL", "from-env")  # python-can: environment beats the file
+    assert python_can_settings(canrc) == BusSettings("virtual", "from-env", 250_000)
+    config = BusSettings(interface="socketcan")
+    assert resolve_bus_settings(BusSettings(), config, can_config_file=canrc) == BusSettings(
+        "socketcan", "from-env", 250_000
+    )
+
+
+def test_defaults_without_any_configuration(no_can_config: Path) -> None:
+    got = resolve_bus_settings(BusSettings(), None, can_config_file=no_can_config)
+    if (SYS_CLASS_NET / DEFAULT_SOCKETCAN_CHANNEL).exists():
+        assert got == BusSettings("socketcan", DEFAULT_SOCKETCAN_CHANNEL, DEFAULT_BITRATE)
+    else:
+        assert got == BusSettings("virtual", DEFAULT_VIRTUAL_CHANNEL, DEFAULT_BITRATE)
+    assert DEFAULT_BITRATE == 1_000_000
+    # an explicit virtual interface gets the project's channel, not vcan0
+    assert resolve_bus_settings(BusSettings("virtual"), None, can_config_file=no_can_config).channel == (
+        DEFAULT_VIRTUAL_CHANNEL
+    )
+
+
+def test_open_bus_resolves_missing_settings(
+    monkeypatch: pytest.MonkeyPatch, no_can_config: Path, channel: str
+) -> None:
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    with open_bus(BusSettings(channel=channel)) as bus:
+        assert isinstance(bus, virtual.VirtualBus)
+        assert bus.channel_id == channel
+
+
+def test_socketcan_available_explains_itself() -> None:
+    ok, reason = socketcan_available("vcanmissing9")
+    assert ok is False
+    assert "vcanmissing9" in reason or "SocketCAN" in reason
+
+
+@pytest.mark.socketcan
+def test_socketcan_vcan0_exchange() -> None:
+    ok, reason = socketcan_available(DEFAULT_SOCKETCAN_CHANNEL)
+    if not ok:
+        pytest.skip(reason)
+    settings = BusSettings("socketcan", DEFAULT_SOCKETCAN_CHANNEL)
+    with open_bus(settings) as a, open_bus(settings) as b:
+        a.send(can.Message(arbitration_id=0x201, data=bytes.fromhex("0f0018fc"), is_extended_id=False))
+        msg = b.recv(timeout=1.0)
+        assert msg is not None
+        assert (msg.arbitration_id, bytes(msg.data)) == (0x201, bytes.fromhex("0f0018fc"))
