@@ -52,6 +52,15 @@ class Table:
     def has(self, key: str) -> bool:
         return key in self._data
 
+    def value(self, key: str, default: Any = _MISSING) -> Any:
+        """The raw value of a key (for values validated elsewhere)."""
+        return self._get(key, default)
+
+    def take_all(self) -> dict[str, Any]:
+        """The whole table, every key counted as read (a sub-validator checks it)."""
+        self._seen.extend(self._data)
+        return self._data
+
     def number(
         self, key: str, default: Any = _MISSING, *, low: float | None = None, high: float | None = None,
         low_open: bool = False, integer: bool = False,

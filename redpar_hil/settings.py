@@ -1,0 +1,177 @@
+"""The run configuration: robot, controller, firmware, rig and bus, from one TOML file.
+
+A user file names only what it changes; everything else comes from the shipped defaults
+(`data/reference_robot.toml` under `[robot]`, `data/controllers.toml` for the rest).  Layout:
+
+    [robot]            any table of reference_robot.toml, e.g. [robot.inaccuracy]
+    [controller]       law, arithmetic, and [controller.decentralized|centralized|gpc]
+    [firmware]         cycle parameters
+    [rig]              simulated drive parameters
+    [bus]              interface / channel / bitrate, as python-can names them
+    [trajectory]       path = "my_path.toml" (line/arc segments), peak_speed, peak_acceleration, hold
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from firmware_model.cycle import FirmwareSettings
+from firmware_model.laws.centralized import AxisGains, CentralizedSettings
+from firmware_model.laws.decentralized import DecentralizedSettings
+
+from .config import ConfigError, RobotConfig, Table, deep_merge, packaged_toml, read_toml, robot_from_dict
+
+LAWS = ("decentralized", "centralized", "gpc")
+ARITHMETICS = ("fixed", "float")
+
+
+@dataclass(frozen=True)
+class GPCConfig:
+    horizon: int = 20
+    penalization: float = 1e-11
+    constrained: bool = False
+    anti_backlash_preload: float = 0.0
+
+
+@dataclass(frozen=True)
+class RigSettings:
+    tpdo2_divider: int = 20
+    telemetry_divider: int = 20
+    rpdo_timeout: int = 5
+    sync_timeout: int = 5
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int = 1_000_000
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    path: str | None = None  # user path TOML; None = the reference path
+    peak_speed: float = 0.2
+    peak_acceleration: float = 2.0
+    hold: float = 1.0
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything one run needs, validated."""
+
+    robot: RobotConfig
+    law: str
+    arithmetic: str
+    decentralized: DecentralizedSettings
+    centralized: CentralizedSettings
+    gpc: GPCConfig
+    firmware: FirmwareSettings
+    rig: RigSettings
+    bus: BusConfig
+    trajectory: TrajectoryConfig
+    source: str = field(default="defaults", compare=False)
+
+    @property
+    def law_name(self) -> str:
+        """The law as telemetry names it (decentralized without projection is its own entry)."""
+        if self.law == "decentralized" and not self.decentralized.projection:
+            return "decentralized_no_projection"
+        return self.law
+
+    def with_law(self, law: str, projection: bool = True) -> RunConfig:
+        return replace(self, law=law, decentralized=replace(self.decentralized, projection=projection))
+
+
+def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
+    top = Table(data, "", source)
+    robot_table = top.table("robot", required=False)
+    robot = robot_from_dict(deep_merge(packaged_toml("reference_robot.toml"), robot_table.take_all()),
+                            f"{source} [robot]")
+
+    c = top.table("controller")
+    law = c.choice("law", LAWS)
+    arith = c.choice("arithmetic", ARITHMETICS)
+    d = c.table("decentralized")
+    dec = DecentralizedSettings(
+        kp=d.number("kp", low=0.0, low_open=True), ki=d.number("ki", low=0.0), kd=d.number("kd", low=0.0),
+        derivative_filter=d.number("derivative_filter", low=0.0), projection=d.boolean("projection"),
+    )
+    d.finish()
+    z = c.table("centralized")
+    kp, ki, kd = z.vector("kp", 2), z.vector("ki", 2), z.vector("kd", 2)
+    for key, vec in (("kp", kp), ("ki", ki), ("kd", kd)):
+        if min(vec) < 0 or (key == "kp" and min(vec) == 0):
+            raise z.error(key, f"{list(vec)}: gains must be {'> 0' if key == 'kp' else '>= 0'}")
+    cen = CentralizedSettings(
+        x=AxisGains(kp[0], ki[0], kd[0]), y=AxisGains(kp[1], ki[1], kd[1]),
+        derivative_filter=z.number("derivative_filter", low=0.0),
+        force_limit=z.number("force_limit", low=0.0, low_open=True, high=327.0),
+    )
+    z.finish()
+    g = c.table("gpc")
+    gpc = GPCConfig(
+        horizon=g.number("horizon", integer=True, low=1, high=200),
+        penalization=g.number("penalization", low=0.0, low_open=True),
+        constrained=g.boolean("constrained"),
+        anti_backlash_preload=g.number("anti_backlash_preload", low=0.0, high=robot.drive.arm_torque_limit),
+    )
+    g.finish()
+    c.finish()
+
+    f = top.table("firmware")
+    fw = FirmwareSettings(
+        telemetry_divider=f.number("telemetry_divider", integer=True, low=1, high=10000),
+        max_missing=f.number("max_missing", integer=True, low=0, high=1000),
+        enable_timeout=f.number("enable_timeout", integer=True, low=3, high=100000),
+        max_joint_speed=f.number("max_joint_speed", low=0.0, low_open=True),
+        workspace_half_width=robot.workspace_half_width,
+        heartbeat_periods=max(1, round(1.0 / robot.period)),
+    )
+    f.finish()
+    r = top.table("rig")
+    rig = RigSettings(
+        tpdo2_divider=r.number("tpdo2_divider", integer=True, low=1, high=10000),
+        telemetry_divider=r.number("telemetry_divider", integer=True, low=1, high=10000),
+        rpdo_timeout=r.number("rpdo_timeout", integer=True, low=1, high=100000),
+        sync_timeout=r.number("sync_timeout", integer=True, low=1, high=100000),
+    )
+    r.finish()
+    b = top.table("bus")
+    iface = b.value("interface", None)
+    chan = b.value("channel", None)
+    if iface is not None and not isinstance(iface, str):
+        raise b.error("interface", f"expected a python-can interface name, got {iface!r}")
+    if chan is not None and not isinstance(chan, str | int):
+        raise b.error("channel", f"expected a channel name, got {chan!r}")
+    bus = BusConfig(iface, None if chan is None else str(chan),
+                    b.number("bitrate", integer=True, low=10_000, high=8_000_000))
+    b.finish()
+    t = top.table("trajectory", required=False)
+    path = t.value("path", None)
+    if path is not None and not isinstance(path, str):
+        raise t.error("path", f"expected a file name, got {path!r}")
+    if path is not None and not Path(path).is_absolute() and source not in ("defaults",):
+        path = str(Path(source).parent / path)
+    traj = TrajectoryConfig(
+        path=path,
+        peak_speed=t.number("peak_speed", 0.2, low=0.0, low_open=True, high=2.0),
+        peak_acceleration=t.number("peak_acceleration", 2.0, low=0.0, low_open=True, high=50.0),
+        hold=t.number("hold", 1.0, low=0.0, high=3600.0),
+    )
+    t.finish()
+    top.finish()
+    return RunConfig(robot, law, arith, dec, cen, gpc, fw, rig, bus, traj, source)
+
+
+def load_run_config(path: str | Path | None = None) -> RunConfig:
+    """Shipped defaults, with a user file laid over them if given."""
+    data = packaged_toml("controllers.toml")
+    if path is None:
+        return run_config_from_dict(data, "defaults")
+    user = read_toml(path)
+    if not isinstance(user, dict):  # pragma: no cover - tomllib always returns a dict
+        raise ConfigError(f"{path}: not a TOML table")
+    return run_config_from_dict(deep_merge(data, user), str(path))
