@@ -8,10 +8,10 @@ The law (per period k, error e_k = target − actual position of one drive):
           difference Kd·(e_k − e_{k−1})/Ts)
     s'  = s_{k−1} + Ki·Ts·e_k                       (candidate Sum update)
     v   = p_k + s' + d_k
-    s_k = s_{k−1}                  if |v| > U and e_k·v > 0   (conditional integration:
+    s_k = clamp(s_{k−1}, −U, U)    if |v| > U and e_k·v > 0   (conditional integration:
                                                                  the output would be saturated
                                                                  and this error pushes it further)
-        = clamp(s', −U, U)         otherwise                    (the Sum is also kept within ±U)
+        = clamp(s', −U, U)         otherwise                    (the Sum is always kept within ±U)
     u_k = clamp(p_k + s_k + d_k, −U, U),   saturated = |p_k + s_k + d_k| > U
 
 with U the torque limit. The Sum state s is explicit, readable and writable data
@@ -111,6 +111,7 @@ _SH_U = STATE_Q.frac_bits  # 16 (Q15.16 → integer ‰)
 _H_P, _H_I, _H_A, _H_B, _H_U = (1 << (n - 1) for n in (_SH_P, _SH_I, _SH_A, _SH_B, _SH_U))
 _I32_MIN, _I32_MAX = ERROR_Q.min_raw, ERROR_Q.max_raw
 _Q_MIN, _Q_MAX = STATE_Q.min_raw, STATE_Q.max_raw
+_OUT_MAX = OUTPUT_Q.max_raw
 _MAX_LIMIT_PERMILLE = (STATE_Q.max_raw >> STATE_Q.frac_bits) // 2  # 16383: Sum holds ±2U
 
 
@@ -209,13 +210,17 @@ class PSDCoefficients:
         )
 
     def relative_quantisation(self, gains: PSDGains) -> dict[str, float]:
-        """|quantised − exact| / exact for each coefficient (0 where the exact value is 0)."""
+        """|quantised − exact| / exact for kp, ki_ts and kd_b (|quantised| where exact is 0).
+
+        For the filter pole kd_a the *absolute* error is reported (≤ 2^-32): a pole near 0
+        (Tf ≪ Ts) has a meaningless relative error but no effect on the dynamics.
+        """
         real = self.real_values(gains)
         fmts = {"kp": KP_Q, "ki_ts": KI_Q, "kd_a": KD_A_Q, "kd_b": KD_B_Q}
         out: dict[str, float] = {}
         for name, fmt in fmts.items():
-            q = fmt.to_float(getattr(self, name))
-            out[name] = abs(q - real[name]) / real[name] if real[name] else abs(q)
+            err = abs(fmt.to_float(getattr(self, name)) - real[name])
+            out[name] = err / real[name] if real[name] and name != "kd_a" else err
         return out
 
     def s_to_nm(self, s_raw: int) -> float:
@@ -254,7 +259,8 @@ class PSDState:
 class PSDOutput:
     """Result of one fixed step, all in integer ‰ of rated motor torque.
 
-    p, s, d: the components (each rounded from Q15.16; s is the Sum state after this step);
+    p, s, d: the components (each rounded from Q15.16 and limited to int16; s is the Sum state
+    after this step);
     u: the command sent to the drive (rounded from the Q15.16 sum p + s + d, then clamped, so it
     may differ from p + s + d of the rounded components by 1 ‰, or by the clamp);
     saturated: the clamp to ±U was active this step.
@@ -334,7 +340,8 @@ def psd_step_fixed(
     saturated to Q15.16 (``psd.p``, ``psd.s_increment``, ``psd.d``; the D sum a·d + b·Δe is
     saturated again at ``psd.d``). a·d cannot overflow because a < 1. The candidate Sum and
     p + s + d are formed in a 64-bit accumulator (three Q15.16 terms cannot overflow it). The
-    Sum is held (conditional integration) or clamped to ±U (``psd.s_channel``); the output
+    Sum is held (conditional integration) or integrated, and then clamped to ±U
+    (``psd.s_channel``; |s| ≤ U holds after every step even if s was written beyond it); the output
     saturates to ±U (``psd.u``) when the Q15.16 sum exceeds U — decided before rounding, so
     ``saturated`` means the exact sum was beyond U — otherwise it is rounded once to integer ‰
     (≤ 0.5 ‰). Component outputs p, s, d are rounded to ‰ for display only; the state keeps
@@ -378,14 +385,14 @@ def psd_step_fixed(
     v = p + s_cand + d
     if not ((v > lim and e > 0) or (v < -lim and e < 0)):
         s = s_cand
-        if s > lim:
-            s = lim
-            if counter is not None:
-                counter.hit("psd.s_channel")
-        elif s < -lim:
-            s = -lim
-            if counter is not None:
-                counter.hit("psd.s_channel")
+    if s > lim:  # also catches a held Sum written beyond ±U from outside (projection)
+        s = lim
+        if counter is not None:
+            counter.hit("psd.s_channel")
+    elif s < -lim:
+        s = -lim
+        if counter is not None:
+            counter.hit("psd.s_channel")
 
     # u: Q15.16 sum → clamp to ±U or round to integer ‰
     acc = p + s + d
@@ -404,13 +411,14 @@ def psd_step_fixed(
     state.s_channel = s
     state.d_state = d
     state.prev_error = e
-    return _make_output(
-        (p + _H_U) >> _SH_U if p >= 0 else -((_H_U - p) >> _SH_U),
-        (s + _H_U) >> _SH_U if s >= 0 else -((_H_U - s) >> _SH_U),
-        (d + _H_U) >> _SH_U if d >= 0 else -((_H_U - d) >> _SH_U),
-        u,
-        sat,
-    )
+    # display components in int16 ‰ (Q15.16 values ≥ 32767.5 ‰ would round to 32768; |s| ≤ U)
+    pc = (p + _H_U) >> _SH_U if p >= 0 else -((_H_U - p) >> _SH_U)
+    if pc > _OUT_MAX:
+        pc = _OUT_MAX
+    dc = (d + _H_U) >> _SH_U if d >= 0 else -((_H_U - d) >> _SH_U)
+    if dc > _OUT_MAX:
+        dc = _OUT_MAX
+    return _make_output(pc, (s + _H_U) >> _SH_U if s >= 0 else -((_H_U - s) >> _SH_U), dc, u, sat)
 
 
 def psd_step_float(gains: PSDGains, state_f: PSDStateFloat, error_rad: float) -> PSDOutputFloat:
@@ -429,7 +437,8 @@ def psd_step_float(gains: PSDGains, state_f: PSDStateFloat, error_rad: float) ->
     s_cand = s + g.ki * g.ts * e
     v = p + s_cand + d
     if not ((v > lim and e > 0) or (v < -lim and e < 0)):
-        s = min(max(s_cand, -lim), lim)
+        s = s_cand
+    s = min(max(s, -lim), lim)
     acc = p + s + d
     sat = acc > lim or acc < -lim
     u = min(max(acc, -lim), lim)
