@@ -547,6 +547,42 @@ def test_odd_symmetry() -> None:
             e = rng.randint(-3000, 3000)
             op, on = psd_step_fixed(coef, sp, e), psd_step_fixed(coef, sn, -e)
             assert (on.p, on.s, on.d, on.u, on.saturated) == (-op.p, -op.s, -op.d, -op.u, op.saturated)
+            assert (sn.s_channel, sn.d_state) == (-sp.s_channel, -sp.d_state)  # raw Q15.16 too
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_rounding_ties_at_every_shift(sign: int) -> None:
+    """Exact ties at each product shift and at the final rounding go away from zero."""
+    # Ki·Ts·e = 2^14 raw · 1 → Q31.31 value 2^14, shifted by 15: a tie of 0.5 raw → 1 raw
+    st_ = PSDState()
+    psd_step_fixed(PSDCoefficients(0, 2**14, 0, 0, 2000, 2000 << 16, NPM), st_, sign)
+    assert st_.s_channel == sign
+    # a·d = 0.5 · 1 raw → 1 raw (Q15.47 → Q15.16)
+    st_ = PSDState(d_state=sign)
+    psd_step_fixed(PSDCoefficients(0, 0, 2**30, 0, 2000, 2000 << 16, NPM), st_, 0)
+    assert st_.d_state == sign
+    # b·Δe = 128 · 1 → 0.5 raw → 1 raw (Q39.24 → Q15.16)
+    st_ = PSDState()
+    psd_step_fixed(PSDCoefficients(0, 0, 0, 128, 2000, 2000 << 16, NPM), st_, sign)
+    assert st_.d_state == sign
+    # the Q15.16 sum exactly 0.5 ‰ → u = 1 ‰
+    out = psd_step_fixed(
+        PSDCoefficients(0, 0, 0, 0, 2000, 2000 << 16, NPM), PSDState(s_channel=sign * 2**15), 0
+    )
+    assert (out.u, out.s) == (sign, sign)
+
+
+@pytest.mark.parametrize("e", [-3, -1, 1, 3])
+@pytest.mark.parametrize("s0", [-(2**15), 2**15, 3 * 2**15])
+def test_p_rounding_tie_is_visible_at_the_output(e: int, s0: int) -> None:
+    """kp·e = 128·e is an exact tie of the Q39.24 → Q15.16 shift; with the Sum at a half ‰ the
+    tie decides the integer command, so the stated rounding is observable at the output."""
+    coef = PSDCoefficients(128, 0, 0, 0, 2000, 2000 << 16, NPM)
+    p_raw = round_half_away(Fraction(128 * e, 2**8))
+    assert abs(p_raw) == (abs(e) + 1) // 2  # the product really is a tie
+    expected_u = round_half_away(Fraction(p_raw + s0, 2**16))
+    out = psd_step_fixed(coef, PSDState(s_channel=s0), e)
+    assert out.u == expected_u
 
 
 # --------------------------------------------------------------------------------------------
