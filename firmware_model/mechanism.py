@@ -181,8 +181,11 @@ class Mechanism:
         return self.conditioning(self.inverse(x, y))
 
     def forward(
-        self, q1: tuple[float, ...] | list[float], guess: tuple[float, float] = (0.0, 0.0),
-        tol: float = 1e-13, max_iter: int = 30,
+        self,
+        q1: tuple[float, ...] | list[float],
+        guess: tuple[float, float] = (0.0, 0.0),
+        tol: float = 1e-13,
+        max_iter: int = 30,
     ) -> ForwardResult:
         """Tool point from the four drive angles: Gauss–Newton least squares over the redundant arms.
 
@@ -363,4 +366,3 @@ class Mechanism:
         """½ẋᵀ(RᵀMR)ẋ (J)."""
         (m11, m12, m22), _, _ = self.reduced_dynamics(self.inverse(x, y), vx, vy)
         return 0.5 * (m11 * vx * vx + 2 * m12 * vx * vy + m22 * vy * vy)
-

@@ -62,8 +62,14 @@ class Table:
         return self._data
 
     def number(
-        self, key: str, default: Any = _MISSING, *, low: float | None = None, high: float | None = None,
-        low_open: bool = False, integer: bool = False,
+        self,
+        key: str,
+        default: Any = _MISSING,
+        *,
+        low: float | None = None,
+        high: float | None = None,
+        low_open: bool = False,
+        integer: bool = False,
     ) -> Any:
         """A float (or int with `integer`) within [low, high] ((low, high] with `low_open`)."""
         value = self._get(key, default)
@@ -297,8 +303,11 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot config") -> Robot
     rated = d.number("rated_torque", low=0.0, low_open=True)
     limit = d.number("torque_limit", low=0.0, low_open=True)
     if limit / rated * 1000 > 32767:
-        raise d.error("torque_limit", f"{limit} N·m is over 32.767 × rated torque: the int16 target "
-                      "torque (per-mille of rated) cannot carry it")
+        raise d.error(
+            "torque_limit",
+            f"{limit} N·m is over 32.767 × rated torque: the int16 target "
+            "torque (per-mille of rated) cannot carry it",
+        )
     enc = d.number("encoder_increments", integer=True, low=4, high=1 << 24)
     d.finish()
 
@@ -340,8 +349,11 @@ def _inaccuracy(t: Table) -> Inaccuracy:
         base = t.points("base_point_deviation", 4, ((0.0, 0.0),) * 4)
         prox = t.vector("proximal_length_deviation", 4, zero4)
         dist = t.vector("distal_length_deviation", 4, zero4)
-        for key, values in (("base_point_deviation", [v for p in base for v in p]),
-                            ("proximal_length_deviation", prox), ("distal_length_deviation", dist)):
+        for key, values in (
+            ("base_point_deviation", [v for p in base for v in p]),
+            ("proximal_length_deviation", prox),
+            ("distal_length_deviation", dist),
+        ):
             if any(abs(v) > 0.01 for v in values):
                 raise t.error(key, f"{values} has a deviation beyond ±0.01 m: that is a different robot")
         t.finish()

@@ -88,16 +88,20 @@ class RunConfig:
 def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
     top = Table(data, "", source)
     robot_table = top.table("robot", required=False)
-    robot = robot_from_dict(deep_merge(packaged_toml("reference_robot.toml"), robot_table.take_all()),
-                            f"{source} [robot]")
+    robot = robot_from_dict(
+        deep_merge(packaged_toml("reference_robot.toml"), robot_table.take_all()), f"{source} [robot]"
+    )
 
     c = top.table("controller")
     law = c.choice("law", LAWS)
     arith = c.choice("arithmetic", ARITHMETICS)
     d = c.table("decentralized")
     dec = DecentralizedSettings(
-        kp=d.number("kp", low=0.0, low_open=True), ki=d.number("ki", low=0.0), kd=d.number("kd", low=0.0),
-        derivative_filter=d.number("derivative_filter", low=0.0), projection=d.boolean("projection"),
+        kp=d.number("kp", low=0.0, low_open=True),
+        ki=d.number("ki", low=0.0),
+        kd=d.number("kd", low=0.0),
+        derivative_filter=d.number("derivative_filter", low=0.0),
+        projection=d.boolean("projection"),
     )
     d.finish()
     z = c.table("centralized")
@@ -106,7 +110,8 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         if min(vec) < 0 or (key == "kp" and min(vec) == 0):
             raise z.error(key, f"{list(vec)}: gains must be {'> 0' if key == 'kp' else '>= 0'}")
     cen = CentralizedSettings(
-        x=AxisGains(kp[0], ki[0], kd[0]), y=AxisGains(kp[1], ki[1], kd[1]),
+        x=AxisGains(kp[0], ki[0], kd[0]),
+        y=AxisGains(kp[1], ki[1], kd[1]),
         derivative_filter=z.number("derivative_filter", low=0.0),
         force_limit=z.number("force_limit", low=0.0, low_open=True, high=327.0),
     )
@@ -146,8 +151,11 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         raise b.error("interface", f"expected a python-can interface name, got {iface!r}")
     if chan is not None and not isinstance(chan, str | int):
         raise b.error("channel", f"expected a channel name, got {chan!r}")
-    bus = BusConfig(iface, None if chan is None else str(chan),
-                    b.number("bitrate", integer=True, low=10_000, high=8_000_000))
+    bus = BusConfig(
+        iface,
+        None if chan is None else str(chan),
+        b.number("bitrate", integer=True, low=10_000, high=8_000_000),
+    )
     b.finish()
     t = top.table("trajectory", required=False)
     path = t.value("path", None)

@@ -48,8 +48,12 @@ class CentralizedPSD:
     n_tuning_parameters = 6
 
     def __init__(
-        self, mechanism: Mechanism, settings: CentralizedSettings, period: float,
-        arithmetic: str = "fixed", counter: OverflowCounter | None = None,
+        self,
+        mechanism: Mechanism,
+        settings: CentralizedSettings,
+        period: float,
+        arithmetic: str = "fixed",
+        counter: OverflowCounter | None = None,
     ):
         if arithmetic not in ("fixed", "float"):
             raise ValueError(f"arithmetic must be 'fixed' or 'float', got {arithmetic!r}")
@@ -58,8 +62,16 @@ class CentralizedPSD:
         self.fixed = arithmetic == "fixed"
         self.counter = counter if counter is not None else OverflowCounter()
         self.gains = tuple(
-            PSDGains(a.kp, a.ki, a.kd, settings.derivative_filter, period, settings.force_limit,
-                     POSITION_LSB, FORCE_LSB)
+            PSDGains(
+                a.kp,
+                a.ki,
+                a.kd,
+                settings.derivative_filter,
+                period,
+                settings.force_limit,
+                POSITION_LSB,
+                FORCE_LSB,
+            )
             for a in (settings.x, settings.y)
         )
         self.coefficients = tuple(PSDCoefficients.from_gains(g) for g in self.gains)
@@ -77,8 +89,9 @@ class CentralizedPSD:
         if self.fixed:
             force, force_s = [], []
             for j in range(2):
-                out = psd_step_fixed(self.coefficients[j], self.states[j], round(errors[j] / POSITION_LSB),
-                                     self.counter)
+                out = psd_step_fixed(
+                    self.coefficients[j], self.states[j], round(errors[j] / POSITION_LSB), self.counter
+                )
                 force.append(out.u * FORCE_LSB)
                 force_s.append(self.coefficients[j].s_to_nm(self.states[j].s_channel))
         else:

@@ -48,8 +48,13 @@ class DecentralizedPSD:
     n_tuning_parameters = 3
 
     def __init__(
-        self, mechanism: Mechanism, scaling: DriveScaling, settings: DecentralizedSettings,
-        period: float, arithmetic: str = "fixed", counter: OverflowCounter | None = None,
+        self,
+        mechanism: Mechanism,
+        scaling: DriveScaling,
+        settings: DecentralizedSettings,
+        period: float,
+        arithmetic: str = "fixed",
+        counter: OverflowCounter | None = None,
     ):
         if arithmetic not in ("fixed", "float"):
             raise ValueError(f"arithmetic must be 'fixed' or 'float', got {arithmetic!r}")
@@ -60,8 +65,14 @@ class DecentralizedPSD:
         self.fixed = arithmetic == "fixed"
         self.counter = counter if counter is not None else OverflowCounter()
         self.gains = PSDGains(
-            settings.kp, settings.ki, settings.kd, settings.derivative_filter, period,
-            scaling.arm_torque_limit, scaling.rad_per_increment, scaling.nm_per_permille,
+            settings.kp,
+            settings.ki,
+            settings.kd,
+            settings.derivative_filter,
+            period,
+            scaling.arm_torque_limit,
+            scaling.rad_per_increment,
+            scaling.nm_per_permille,
         )
         self.coefficients = PSDCoefficients.from_gains(self.gains)
         self._rnd = to_float32 if self.fixed else as_float64

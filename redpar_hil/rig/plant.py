@@ -33,8 +33,13 @@ class Plant:
     saturation, viscous and Coulomb friction."""
 
     def __init__(
-        self, mechanism: Mechanism, friction: Friction, arm_torque_limit: float, period: float,
-        substeps: int = 1, start: tuple[float, float] = (0.0, 0.0),
+        self,
+        mechanism: Mechanism,
+        friction: Friction,
+        arm_torque_limit: float,
+        period: float,
+        substeps: int = 1,
+        start: tuple[float, float] = (0.0, 0.0),
     ):
         self.mechanism = mechanism
         self.friction = friction
@@ -47,8 +52,14 @@ class Plant:
 
     @classmethod
     def from_config(cls, robot: RobotConfig, start: tuple[float, float] = (0.0, 0.0)) -> Plant:
-        return cls(robot.true_mechanism(), robot.friction, robot.drive.arm_torque_limit, robot.period,
-                   robot.plant_substeps, start)
+        return cls(
+            robot.true_mechanism(),
+            robot.friction,
+            robot.drive.arm_torque_limit,
+            robot.period,
+            robot.plant_substeps,
+            start,
+        )
 
     # ------------------------------------------------------------------ integration
     def _accel(self, x: float, y: float, vx: float, vy: float) -> tuple[float, float]:

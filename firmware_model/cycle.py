@@ -1,0 +1,371 @@
+"""The firmware cycle: received frames in, frames to send out, once per control period.
+
+Each period has two entry points, as the target's two interrupts would:
+
+- `start_period()` at the period boundary (timer interrupt): SYNC, plus NMT start at boot and the
+  controller heartbeat.  The drives latch their encoders on this SYNC.
+- `finish_period(frames)` once the drives have answered (TPDO1 complete or deadline): decode →
+  checks → state estimate → control law → encode: four RPDO1 (controlword + target torque) and,
+  every n-th period, the telemetry frames.  The drives apply these torques at the next SYNC.
+
+Start-up over the wire: NMT start → per drive shutdown, switch on, enable operation as its
+statusword advances → cyclic phase once all four report "operation enabled" (with a timeout).
+Reactions: a missing TPDO1 is never replaced by stale data - the command is held for at most
+`max_missing` periods, then all drives quick-stop; a drive fault (statusword or EMCY), an encoder
+jump beyond what the mechanism can move in one period, or a tool estimate outside the workspace
+quick-stops all drives.  Only an explicit `fault_reset()` leaves the stopped state.
+
+Frames are (arbitration_id, payload) pairs: no python-can here, no threads, no wall clock.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+from .cia402 import Controlword, NmtCommand, NmtState, PowerState, decode_statusword
+from .codec import FrameCodec, FrameError, MessageSet
+from .estimator import ToolStateEstimator
+from .fixed_point import OverflowCounter
+from .laws.base import ControlLaw, LawInput, LawOutput, Reference
+from .mechanism import Mechanism, WorkspaceError
+from .units import DriveScaling
+
+Frame = tuple[int, bytes]
+
+
+class Mode(IntEnum):
+    """Controller state, as CTRL_STATUS.state carries it."""
+
+    INIT = 0
+    ENABLING = 1
+    RUNNING = 2
+    QUICK_STOP = 3
+    FAULT = 4
+    STOPPED = 5
+
+
+LAW_IDS = {"decentralized": 0, "decentralized_no_projection": 1, "centralized": 2, "gpc": 3}
+
+
+@dataclass(frozen=True)
+class FirmwareSettings:
+    """Cycle parameters (periods are control periods)."""
+
+    telemetry_divider: int = 20  # telemetry frames every n-th period
+    heartbeat_periods: int = 500  # controller heartbeat every n periods (1 s at 2 ms)
+    enable_timeout: int = 250  # periods to reach "operation enabled" on all drives
+    max_missing: int = 1  # consecutive periods a TPDO1 may be missing (command held) before quick stop
+    max_joint_speed: float = 20.0  # rad/s at the arm: a larger jump between two TPDO1 is an encoder fault
+    workspace_half_width: float = 0.08  # m: an estimate outside |x|,|y| <= this (plus margin) stops
+    workspace_margin: float = 0.01  # m
+
+
+@dataclass
+class FirmwareStatus:
+    """Everything the cycle keeps between periods, inspectable by tests and the dashboard."""
+
+    mode: Mode = Mode.INIT
+    period: int = 0  # periods since boot
+    k: int = 0  # reference index (periods in the cyclic phase)
+    enable_periods: int = 0
+    missing: list[int] = field(default_factory=lambda: [0, 0, 0, 0])  # consecutive misses per drive
+    missing_total: int = 0
+    rejected_frames: int = 0
+    foreign_frames: int = 0
+    overruns: int = 0
+    stop_reason: str = ""
+    drive_states: list[PowerState | None] = field(default_factory=lambda: [None] * 4)
+    q_inc: tuple[int, ...] | None = None  # last valid encoder counts
+    command: tuple[int, ...] = (0, 0, 0, 0)  # last target torques sent (‰)
+    last_output: LawOutput | None = None
+    x_meas: tuple[float, float] = (0.0, 0.0)
+    x_est: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    forward_residual: float = 0.0
+
+
+class Firmware:
+    """The controller: start-up, cyclic control, telemetry, fault reactions."""
+
+    def __init__(
+        self,
+        messages: MessageSet,
+        law: ControlLaw,
+        reference: Reference,
+        mechanism: Mechanism,
+        scaling: DriveScaling,
+        period: float,
+        settings: FirmwareSettings | None = None,
+        precision: str = "float32",
+        counter: OverflowCounter | None = None,
+    ):
+        self.law = law
+        self.reference = reference
+        self.mechanism = mechanism
+        self.scaling = scaling
+        self.period = period
+        self.settings = settings or FirmwareSettings()
+        self.counter = counter if counter is not None else OverflowCounter()
+        self.estimator = ToolStateEstimator(mechanism, period, precision=precision)
+        self.status = FirmwareStatus()
+        self._sync_counter = 0
+        self._fault_reset_pending = False
+        self._applied_prev = (0.0, 0.0, 0.0, 0.0)  # N·m acting during the period that just ended
+        m = messages
+        self._nmt = m.frame("NMT")
+        self._sync = m.frame("SYNC")
+        self._rpdo = [m.frame(f"RPDO1_DRIVE{i}") for i in range(1, 5)]
+        self._heartbeat = m.frame("HEARTBEAT_CONTROLLER")
+        self._telemetry = (m.frame("CTRL_ICHANNEL"), m.frame("CTRL_TRACKING"), m.frame("CTRL_STATUS"))
+        # dispatch: COB-ID -> (kind, drive index, codec); resolved once
+        self._dispatch: dict[int, tuple[str, int, FrameCodec]] = {}
+        for i in range(4):
+            for kind, name in (("tpdo1", "TPDO1"), ("tpdo2", "TPDO2"), ("emcy", "EMCY"), ("hb", "HEARTBEAT")):
+                codec = m.frame(f"{name}_DRIVE{i + 1}")
+                self._dispatch[codec.frame_id] = (kind, i, codec)
+        self._own_ids = {
+            c.frame_id for c in (self._nmt, self._sync, self._heartbeat, *self._rpdo, *self._telemetry)
+        }
+        self._max_jump = self.settings.max_joint_speed * period / scaling.rad_per_increment
+        self._limit = scaling.limit_permille
+        self._nm_per_permille = scaling.nm_per_permille
+
+    # ------------------------------------------------------------------ operator actions
+    def fault_reset(self) -> None:
+        """Explicit recovery: fault-reset the drives and run the enable sequence again."""
+        if self.status.mode in (Mode.QUICK_STOP, Mode.FAULT, Mode.STOPPED):
+            self._fault_reset_pending = True
+            self.status.mode = Mode.ENABLING
+            self.status.enable_periods = 0
+            self.status.stop_reason = ""
+            self.status.missing = [0, 0, 0, 0]
+            self.law.reset()
+
+    def note_overrun(self) -> None:
+        """The real-time runner reports a period whose deadline was missed."""
+        self.status.overruns += 1
+
+    def quick_stop(self, reason: str, fault: bool = True) -> None:
+        """Stop all drives (quick stop, zero torque) and say why."""
+        st = self.status
+        if st.mode not in (Mode.QUICK_STOP, Mode.FAULT):
+            st.mode = Mode.FAULT if fault else Mode.QUICK_STOP
+            st.stop_reason = reason
+
+    # ------------------------------------------------------------------ period boundary
+    def start_period(self) -> list[Frame]:
+        """Frames to send at the period boundary: SYNC (and NMT start at boot, heartbeat)."""
+        st = self.status
+        out: list[Frame] = []
+        if st.mode is Mode.INIT:
+            out.append((self._nmt.frame_id, self._nmt.encode_raw(NmtCommand.START, 0)))
+            st.mode = Mode.ENABLING
+        if st.period % self.settings.heartbeat_periods == 0:
+            out.append((self._heartbeat.frame_id, self._heartbeat.encode_raw(NmtState.OPERATIONAL)))
+        self._sync_counter = self._sync_counter % 240 + 1
+        out.append((self._sync.frame_id, self._sync.encode_raw(self._sync_counter)))
+        return out
+
+    # ------------------------------------------------------------------ after the feedback
+    def finish_period(self, received: Iterable[Frame]) -> list[Frame]:
+        """Decode this period's feedback, run the law, and return the frames to send."""
+        st = self.status
+        positions: list[int | None] = [None, None, None, None]
+        statuswords: list[int | None] = [None, None, None, None]
+        for frame_id, data in received:
+            entry = self._dispatch.get(frame_id)
+            if entry is None:
+                if frame_id not in self._own_ids:
+                    st.foreign_frames += 1
+                continue
+            kind, i, codec = entry
+            try:
+                values = codec.decode_raw(data)
+            except FrameError:
+                st.rejected_frames += 1
+                continue
+            if kind == "tpdo1":
+                statuswords[i], positions[i] = values[0], values[1]
+            elif kind == "emcy" and values[0] != 0:
+                self.quick_stop(f"drive {i + 1} reported EMCY 0x{values[0]:04X}")
+        for i, sw in enumerate(statuswords):
+            if sw is not None:
+                st.drive_states[i] = decode_statusword(sw)
+
+        if st.mode is Mode.ENABLING:
+            out = self._enable(statuswords)
+        elif st.mode is Mode.RUNNING:
+            out = self._run(positions)
+        else:
+            out = self._stopped_frames()
+        st.period += 1
+        return out
+
+    def _enable(self, statuswords: list[int | None]) -> list[Frame]:
+        st = self.status
+        st.enable_periods += 1
+        words = []
+        for sw in statuswords:
+            state = decode_statusword(sw) if sw is not None else None
+            if state is PowerState.FAULT and self._fault_reset_pending:
+                words.append(Controlword.FAULT_RESET)
+                continue
+            words.append(
+                {
+                    PowerState.SWITCH_ON_DISABLED: Controlword.SHUTDOWN,
+                    PowerState.READY_TO_SWITCH_ON: Controlword.SWITCH_ON,
+                    PowerState.SWITCHED_ON: Controlword.ENABLE_OPERATION,
+                    PowerState.OPERATION_ENABLED: Controlword.ENABLE_OPERATION,
+                }.get(state, Controlword.SHUTDOWN)
+            )  # type: ignore[arg-type]
+        if all(s is not None and decode_statusword(s) is PowerState.OPERATION_ENABLED for s in statuswords):
+            self._fault_reset_pending = False
+            self._begin_cyclic(statuswords)
+        elif st.enable_periods >= self.settings.enable_timeout:
+            waiting = [
+                f"drive {i + 1}: {st.drive_states[i].name if st.drive_states[i] else 'no TPDO1'}"
+                for i in range(4)
+                if st.drive_states[i] is not PowerState.OPERATION_ENABLED
+            ]
+            self.quick_stop(f"enable timeout after {st.enable_periods} periods ({'; '.join(waiting)})")
+            return self._stopped_frames()
+        return [(c.frame_id, c.encode_raw(w, 0)) for c, w in zip(self._rpdo, words, strict=True)]
+
+    def _begin_cyclic(self, statuswords: list[int | None]) -> None:
+        st = self.status
+        st.mode = Mode.RUNNING
+        st.k = 0
+        st.missing = [0, 0, 0, 0]
+        st.q_inc = None
+        st.command = (0, 0, 0, 0)
+        self._applied_prev = (0.0, 0.0, 0.0, 0.0)
+        self.law.reset()
+
+    def _run(self, positions: list[int | None]) -> list[Frame]:
+        st = self.status
+        if any(p is None for p in positions):
+            st.missing_total += 1
+            for i, p in enumerate(positions):
+                st.missing[i] = 0 if p is not None else st.missing[i] + 1
+            worst = max(range(4), key=lambda i: st.missing[i])
+            if st.missing[worst] > self.settings.max_missing:
+                self.quick_stop(f"drive {worst + 1}: TPDO1 missing for {st.missing[worst]} periods")
+                return self._stopped_frames()
+            # hold the last command: nothing is computed from stale or missing data
+            self._applied_prev = tuple(c * self._nm_per_permille for c in st.command)
+            st.k += 1
+            return self._rpdo_frames(st.command)
+        st.missing = [0, 0, 0, 0]
+        for i, ds in enumerate(st.drive_states):
+            if ds is not PowerState.OPERATION_ENABLED:
+                self.quick_stop(f"drive {i + 1} left operation enabled ({ds.name if ds else 'unknown'})")
+                return self._stopped_frames()
+        q_inc = tuple(positions)  # type: ignore[arg-type]
+        if st.q_inc is not None:
+            for i in range(4):
+                if abs(q_inc[i] - st.q_inc[i]) > self._max_jump:
+                    self.quick_stop(
+                        f"drive {i + 1}: encoder jump of {q_inc[i] - st.q_inc[i]} increments "
+                        f"in one period (more than the mechanism can move: {self._max_jump:.0f})"
+                    )
+                    return self._stopped_frames()
+        rpi = self.scaling.rad_per_increment
+        guess = st.x_meas if st.q_inc is not None else (0.0, 0.0)
+        fwd = self.mechanism.forward([q * rpi for q in q_inc], guess)
+        x_meas = (fwd.x, fwd.y)
+        lim = self.settings.workspace_half_width + self.settings.workspace_margin
+        if not (math.isfinite(fwd.x) and math.isfinite(fwd.y)) or abs(fwd.x) > lim or abs(fwd.y) > lim:
+            self.quick_stop(f"tool estimate ({fwd.x:.4f}, {fwd.y:.4f}) m is outside the workspace")
+            return self._stopped_frames()
+        try:
+            pose = self.mechanism.inverse(*x_meas)
+        except WorkspaceError as exc:
+            self.quick_stop(f"tool estimate near a singularity: {exc}")
+            return self._stopped_frames()
+        if st.q_inc is None:
+            self.estimator.reset(x_meas)
+            x_est = (x_meas[0], x_meas[1], 0.0, 0.0)
+        else:
+            x_est = self.estimator.update(x_meas, self._applied_prev)
+        u_next = tuple(c * self._nm_per_permille for c in st.command)
+        try:
+            output = self.law.step(LawInput(st.k, q_inc, x_meas, pose, x_est, u_next), self.reference)
+        except WorkspaceError as exc:
+            self.quick_stop(f"reference unreachable: {exc}")
+            return self._stopped_frames()
+        lim_pm = self._limit
+        command = tuple(max(-lim_pm, min(lim_pm, round(t / self._nm_per_permille))) for t in output.torque)
+        st.q_inc = q_inc
+        st.x_meas = x_meas
+        st.x_est = x_est
+        st.forward_residual = fwd.residual_norm
+        st.last_output = output
+        self._applied_prev = u_next
+        st.command = command
+        out = self._rpdo_frames(command)
+        if st.k % self.settings.telemetry_divider == 0:
+            out.extend(self._telemetry_frames(output))
+        st.k += 1
+        return out
+
+    # ------------------------------------------------------------------ encoding
+    def _rpdo_frames(self, command: tuple[int, ...]) -> list[Frame]:
+        cw = Controlword.ENABLE_OPERATION
+        return [(c.frame_id, c.encode_raw(cw, t)) for c, t in zip(self._rpdo, command, strict=True)]
+
+    def _stopped_frames(self) -> list[Frame]:
+        st = self.status
+        st.command = (0, 0, 0, 0)
+        self._applied_prev = (0.0, 0.0, 0.0, 0.0)
+        out = [(c.frame_id, c.encode_raw(Controlword.QUICK_STOP, 0)) for c in self._rpdo]
+        if st.period % self.settings.telemetry_divider == 0:
+            out.append(self._status_frame())
+        return out
+
+    def _status_frame(self) -> Frame:
+        st = self.status
+        out = st.last_output
+        law_id = LAW_IDS.get(self.law.name, 0)
+        unprod = out.i_unproductive if out else 0.0
+        return _encode_clamped(
+            self._telemetry[2],
+            {
+                "state": int(st.mode),
+                "law": law_id,
+                "overruns": st.overruns,
+                "i_unproductive": unprod,
+                "cycle": st.period % 65536,
+            },
+        )
+
+    def _telemetry_frames(self, output: LawOutput) -> list[Frame]:
+        ich, trk, _ = self._telemetry
+        st = self.status
+        i = output.i_channel
+        return [
+            _encode_clamped(
+                ich, {"i_channel_1": i[0], "i_channel_2": i[1], "i_channel_3": i[2], "i_channel_4": i[3]}
+            ),
+            _encode_clamped(
+                trk,
+                {
+                    "x_des": output.x_des[0],
+                    "y_des": output.x_des[1],
+                    "err_x": output.x_des[0] - st.x_meas[0],
+                    "err_y": output.x_des[1] - st.x_meas[1],
+                },
+            ),
+            self._status_frame(),
+        ]
+
+
+def _encode_clamped(codec: FrameCodec, values: dict[str, float]) -> Frame:
+    """Telemetry is informative: a value beyond its signal's range is sent saturated, not refused."""
+    raws = []
+    for name in codec.signal_names:
+        spec = codec.signal(name)
+        lo, hi = spec.raw_range
+        raws.append(max(lo, min(hi, spec.phys_to_raw(values[name]))))
+    return codec.frame_id, codec.encode_raw(*raws)

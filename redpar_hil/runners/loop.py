@@ -1,0 +1,150 @@
+"""One HIL period for the `all` role: frames between the firmware and the rig over a real bus.
+
+    start_period()  ->  SYNC on the controller's bus handle
+    rig.poll()      ->  the rig takes last period's RPDO1s, then the SYNC: latches, sends TPDO1s,
+                        advances the plant by Ts
+    drain           ->  the controller's handle reads the TPDO1s (and telemetry, EMCY, ...)
+    finish_period() ->  RPDO1s (and telemetry) on the controller's handle; the rig reads them at
+                        the start of the next period, before the next SYNC
+
+Observers (recorder, CAN log, dashboard feed, statistics) see each period once it is complete.
+The lockstep and real-time runners differ only in what happens between two periods.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+
+from firmware_model.cycle import Firmware, Mode
+
+from ..rig.rig import Rig
+
+Observer = Callable[["HilLoop", int], None]
+
+
+@dataclass
+class LoopStats:
+    """Running figures of a run (true tracking error from the plant, drive torques as sent)."""
+
+    periods: int = 0
+    running_periods: int = 0
+    max_error: float = 0.0
+    sum_sq_error: float = 0.0
+    peak_torque: list[float] = field(default_factory=lambda: [0.0] * 4)
+    sum_sq_torque: list[float] = field(default_factory=lambda: [0.0] * 4)
+    peak_internal: float = 0.0
+    frames_from_controller: int = 0
+    frames_to_controller: int = 0
+
+    @property
+    def rms_error(self) -> float:
+        return math.sqrt(self.sum_sq_error / self.running_periods) if self.running_periods else 0.0
+
+    def rms_torque(self) -> list[float]:
+        n = max(1, self.running_periods)
+        return [math.sqrt(s / n) for s in self.sum_sq_torque]
+
+
+class HilLoop:
+    """The firmware and the rig, each on its own handle of one bus."""
+
+    def __init__(
+        self, firmware: Firmware, rig: Rig, controller_bus: can.BusABC, feedback_timeout: float = 0.0
+    ):
+        self.firmware = firmware
+        self.rig = rig
+        self.bus = controller_bus
+        self.period = firmware.period
+        self.feedback_timeout = feedback_timeout  # s to wait for the 4th TPDO1 (0 on `virtual`)
+        self.stats = LoopStats()
+        self.observers: list[Observer] = []
+        self._tpdo1_ids = frozenset(
+            fid for fid, (kind, _i, _c) in firmware._dispatch.items() if kind == "tpdo1"
+        )
+        self.n = 0  # periods done
+        self.received: list[tuple[int, bytes]] = []  # this period's frames to the controller
+        self.sent_before_rig: list[tuple[int, bytes]] = []  # SYNC (+ NMT, heartbeat)
+        self.sent_after_rig: list[tuple[int, bytes]] = []  # RPDO1s (+ telemetry)
+        self.late = False  # set by the real-time pacer for the period about to run
+        self.x_true = (rig.plant.state.x, rig.plant.state.y)
+        self.internal_torque = 0.0
+
+    @property
+    def t(self) -> float:
+        """Simulated time of the current period's SYNC (s)."""
+        return self.n * self.period
+
+    def _send(self, frames: list[tuple[int, bytes]]) -> None:
+        send = self.bus.send
+        for fid, data in frames:
+            send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        self.stats.frames_from_controller += len(frames)
+
+    def _drain(self) -> list[tuple[int, bytes]]:
+        frames: list[tuple[int, bytes]] = []
+        recv = self.bus.recv
+        tpdo1 = self._tpdo1_ids
+        seen = 0
+        deadline = time.perf_counter() + self.feedback_timeout if self.feedback_timeout else 0.0
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                if seen >= 4 or not deadline:
+                    break
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0:
+                    break
+                msg = recv(remaining)
+                if msg is None:
+                    break
+            if msg.arbitration_id in tpdo1:
+                seen += 1
+            frames.append((msg.arbitration_id, bytes(msg.data)))
+        self.stats.frames_to_controller += len(frames)
+        return frames
+
+    def step(self) -> None:
+        """One control period."""
+        fw, rig = self.firmware, self.rig
+        rig.on_time(self.t)
+        first = fw.start_period()
+        self._send(first)
+        plant = rig.plant
+        # the true state at this SYNC, before the rig advances the plant past it
+        self.x_true = (plant.state.x, plant.state.y)
+        self.internal_torque = plant.internal_torque_norm()
+        rig.poll()
+        self.received = self._drain()
+        out = fw.finish_period(self.received)
+        self._send(out)
+        self.sent_before_rig, self.sent_after_rig = first, out
+        self._account()
+        for obs in self.observers:
+            obs(self, self.n)
+        self.n += 1
+
+    def _account(self) -> None:
+        st = self.stats
+        st.periods += 1
+        fw = self.firmware
+        if fw.status.mode is not Mode.RUNNING or fw.status.last_output is None:
+            return
+        st.running_periods += 1
+        err = math.dist(fw.status.last_output.x_des, self.x_true)
+        st.max_error = max(st.max_error, err)
+        st.sum_sq_error += err * err
+        nm = fw.scaling.nm_per_permille
+        for i, c in enumerate(fw.status.command):
+            tq = c * nm
+            st.peak_torque[i] = max(st.peak_torque[i], abs(tq))
+            st.sum_sq_torque[i] += tq * tq
+        st.peak_internal = max(st.peak_internal, self.internal_torque)
+
+    @property
+    def stopped(self) -> bool:
+        return self.firmware.status.mode in (Mode.QUICK_STOP, Mode.FAULT)

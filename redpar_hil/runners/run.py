@@ -1,0 +1,326 @@
+"""Running the HIL loop: lockstep (simulated time, as fast as the machine allows) or real time
+(periods paced by the wall clock), with recording, CAN log, dashboard feed and a summary.
+
+Everything opened here is closed on every exit path - normal end, Ctrl-C, a fault stop, an
+exception inside the loop - and the recording and the CAN log are written completely first.
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+import time
+from collections.abc import Callable
+from contextlib import ExitStack
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+
+from firmware_model.codec import MessageSet
+
+from .. import __version__
+from ..rig.drive import DriveConfig
+from ..rig.rig import Rig
+from ..settings import RunConfig
+from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
+from ..wire.busload import bus_load
+from .loop import HilLoop, LoopStats
+from .recorder import Recorder, check_writable
+from .session import build_firmware, build_reference
+
+MODES = ("lockstep", "realtime")
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How to run (the CLI's options); the physics and the laws are in RunConfig."""
+
+    mode: str = "lockstep"
+    periods: int | None = None  # None: the trajectory once, with its hold (or forever with repeat)
+    repeat: bool = False
+    record: Path | None = None
+    can_log: Path | None = None
+    bus: BusSettings = BusSettings()
+    stop_on_fault: bool = True  # end the run once the firmware has stopped the drives
+    dashboard: Callable[[HilLoop], Callable[[HilLoop, int], None]] | None = None
+
+
+@dataclass
+class RunResult:
+    """What a run did: its statistics and why it ended."""
+
+    stats: LoopStats
+    sim_time: float
+    wall_time: float
+    ended_by: str  # "completed", "interrupted", "firmware stop: ...", "error: ..."
+    stop_reason: str
+    bus: str
+    bus_load: float
+    rejected_by_controller: int
+    rejected_by_rig: int
+    final_unproductive: float
+    final_internal_torque: float
+    lateness: list[float] = field(default_factory=list)  # s per period, real time only
+    late_periods: int = 0
+    record: Path | None = None
+    can_log: Path | None = None
+
+    @property
+    def speed(self) -> float:
+        """Simulated seconds per wall second."""
+        return self.sim_time / self.wall_time if self.wall_time > 0 else math.inf
+
+    def lateness_percentiles(self) -> dict[str, float]:
+        if not self.lateness:
+            return {}
+        data = sorted(self.lateness)
+        pick = lambda q: data[min(len(data) - 1, int(q * len(data)))]  # noqa: E731
+        return {"p50": pick(0.5), "p99": pick(0.99), "p99.9": pick(0.999), "max": data[-1]}
+
+
+def run_meta(cfg: RunConfig, opts: RunOptions, bus: BusSettings) -> dict[str, Any]:
+    """The full resolved configuration, including the true geometry drawn, for the recording."""
+    robot = cfg.robot
+    return {
+        "version": __version__,
+        "law": cfg.law_name,
+        "arithmetic": cfg.arithmetic,
+        "mode": opts.mode,
+        "seed": robot.inaccuracy.seed,
+        "period": robot.period,
+        "bus": str(bus),
+        "config_source": cfg.source,
+        "robot": asdict(robot),
+        "true_geometry": asdict(robot.true_geometry),
+        "inaccuracy_deviations": asdict(robot.inaccuracy.deviations()),
+        "controller": {
+            "decentralized": asdict(cfg.decentralized),
+            "centralized": asdict(cfg.centralized),
+            "gpc": asdict(cfg.gpc),
+        },
+        "firmware": asdict(cfg.firmware),
+        "rig": asdict(cfg.rig),
+        "trajectory": asdict(cfg.trajectory),
+        "python": platform.python_version(),
+    }
+
+
+class _CanLog:
+    """Every frame of the run into a can.Logger, stamped with simulated time in lockstep."""
+
+    def __init__(self, path: Path, lockstep: bool, period: float):
+        self.logger = can.Logger(str(path))
+        self.lockstep = lockstep
+        self.period = period
+        self.frames = 0
+
+    def __call__(self, loop: HilLoop, n: int) -> None:
+        t = n * self.period
+        wall = time.time()
+        log = self.logger
+        for fid, data in loop.sent_before_rig:
+            log(
+                can.Message(
+                    timestamp=t if self.lockstep else wall,
+                    arbitration_id=fid,
+                    data=data,
+                    is_extended_id=False,
+                    channel="controller",
+                )
+            )
+        for fid, data in loop.received:
+            log(
+                can.Message(
+                    timestamp=t if self.lockstep else wall,
+                    arbitration_id=fid,
+                    data=data,
+                    is_extended_id=False,
+                    channel="rig",
+                )
+            )
+        for fid, data in loop.sent_after_rig:
+            log(
+                can.Message(
+                    timestamp=t if self.lockstep else wall,
+                    arbitration_id=fid,
+                    data=data,
+                    is_extended_id=False,
+                    channel="controller",
+                )
+            )
+        self.frames += len(loop.sent_before_rig) + len(loop.received) + len(loop.sent_after_rig)
+
+    def close(self) -> None:
+        self.logger.stop()
+
+
+def _recorder_observer(recorder: Recorder) -> Callable[[HilLoop, int], None]:
+    def observe(loop: HilLoop, n: int) -> None:
+        st = loop.firmware.status
+        out = st.last_output
+        nm = loop.firmware.scaling.nm_per_permille
+        rpi = loop.firmware.scaling.rad_per_increment
+        q = st.q_inc or (0, 0, 0, 0)
+        recorder.add(
+            t=n * loop.period,
+            x_des=out.x_des if out else (math.nan, math.nan),
+            x_true=loop.x_true,
+            x_est=st.x_est[:2],
+            q_enc=[v * rpi for v in q],
+            torque_cmd=[c * nm for c in st.command],
+            i_channel=out.i_channel if out else (0.0, 0.0, 0.0, 0.0),
+            i_unproductive=out.i_unproductive if out else 0.0,
+            internal_torque=loop.internal_torque,
+            late=loop.late,
+            mode=int(st.mode),
+        )
+
+    return observe
+
+
+def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None = None) -> RunResult:
+    """Run the `all` role (firmware and rig in this process) and return the result.
+
+    Raises BusOpenError / RecorderError / BusLoadError before anything runs if the setup is bad.
+    KeyboardInterrupt ends the run cleanly (result.ended_by == "interrupted")."""
+    if opts.mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {opts.mode!r}")
+    if opts.record is not None:
+        check_writable(opts.record)
+    if opts.can_log is not None:
+        check_writable(opts.can_log)
+    bus_settings = resolve_bus_settings(
+        opts.bus, BusSettings(cfg.bus.interface, cfg.bus.channel, cfg.bus.bitrate)
+    )
+    messages = MessageSet.load()
+    load = bus_load(
+        messages,
+        cfg.robot.period,
+        bus_settings.bitrate or 1_000_000,
+        telemetry_divider=cfg.firmware.telemetry_divider,
+        tpdo2_divider=cfg.rig.tpdo2_divider,
+    )
+    load.check()
+    traj, reference = build_reference(cfg, opts.periods, opts.repeat)
+    periods = opts.periods if opts.periods is not None else (None if opts.repeat else traj.n_samples)
+    lockstep = opts.mode == "lockstep"
+
+    with ExitStack() as stack:
+        rig_bus = stack.enter_context(open_bus(bus_settings))
+        ctrl_bus = stack.enter_context(open_bus(bus_settings))
+        rig = stack.enter_context(
+            Rig(
+                cfg.robot,
+                rig_bus,
+                messages,
+                drive_config=DriveConfig(
+                    tpdo2_every=cfg.rig.tpdo2_divider,
+                    rpdo_timeout_periods=cfg.rig.rpdo_timeout,
+                    sync_timeout_periods=cfg.rig.sync_timeout,
+                ),
+                telemetry_every=cfg.rig.telemetry_divider,
+            )
+        )
+        rig.realtime = not lockstep
+        firmware = build_firmware(cfg, messages, reference)
+        real_bus = bus_settings.interface != "virtual"
+        loop = HilLoop(firmware, rig, ctrl_bus, feedback_timeout=0.5 * cfg.robot.period if real_bus else 0.0)
+        recorder = Recorder(opts.record, run_meta(cfg, opts, bus_settings)) if opts.record else None
+        canlog = _CanLog(opts.can_log, lockstep, cfg.robot.period) if opts.can_log else None
+        if recorder:
+            loop.observers.append(_recorder_observer(recorder))
+        if canlog:
+            loop.observers.append(canlog)
+        if opts.dashboard:
+            loop.observers.append(opts.dashboard(loop))
+
+        lateness: list[float] = []
+        ended_by = "completed"
+        wall0 = time.perf_counter()
+        try:
+            if lockstep:
+                _lockstep(loop, periods, should_stop, opts.stop_on_fault)
+            else:
+                _realtime(loop, periods, should_stop, opts.stop_on_fault, lateness)
+            if loop.stopped:
+                ended_by = f"firmware stop: {firmware.status.stop_reason}"
+        except KeyboardInterrupt:
+            ended_by = "interrupted"
+        except Exception as exc:  # the loop died: keep what was recorded, then report it
+            ended_by = f"error: {type(exc).__name__}: {exc}"
+            raise
+        finally:
+            wall = time.perf_counter() - wall0
+            if canlog:
+                canlog.close()
+            if recorder:
+                recorder.save(ended_by=ended_by, periods=loop.n)
+        out = firmware.status.last_output
+        return RunResult(
+            stats=loop.stats,
+            sim_time=loop.n * cfg.robot.period,
+            wall_time=wall,
+            ended_by=ended_by,
+            stop_reason=firmware.status.stop_reason,
+            bus=str(bus_settings),
+            bus_load=load.load,
+            rejected_by_controller=firmware.status.rejected_frames,
+            rejected_by_rig=sum(rig.stats.rejected.values()),
+            final_unproductive=out.i_unproductive if out else 0.0,
+            final_internal_torque=loop.internal_torque,
+            lateness=lateness,
+            late_periods=sum(1 for x in lateness if x > 0.5 * cfg.robot.period),
+            record=opts.record,
+            can_log=opts.can_log,
+        )
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def _finished(
+    loop: HilLoop, periods: int | None, should_stop: Callable[[], bool] | None, stop_on_fault: bool
+) -> bool:
+    if periods is not None and loop.n >= periods:
+        return True
+    if stop_on_fault and loop.stopped:
+        return True
+    return bool(should_stop and should_stop())
+
+
+def _lockstep(
+    loop: HilLoop, periods: int | None, should_stop: Callable[[], bool] | None, stop_on_fault: bool
+) -> None:
+    """Simulated time only: one period after another, as fast as the machine allows."""
+    while not _finished(loop, periods, should_stop, stop_on_fault):
+        loop.step()
+
+
+def _realtime(
+    loop: HilLoop,
+    periods: int | None,
+    should_stop: Callable[[], bool] | None,
+    stop_on_fault: bool,
+    lateness: list[float],
+) -> None:
+    """Periods paced by the wall clock: sleep until ~0.3 ms before the boundary, then spin.
+
+    A late period is run at once (no catch-up burst beyond that); lateness is measured for each."""
+    ts = loop.period
+    clock = time.perf_counter
+    t0 = clock() + 0.01
+    while not _finished(loop, periods, should_stop, stop_on_fault):
+        due = t0 + loop.n * ts
+        remaining = due - clock()
+        if remaining > 0.0003:
+            time.sleep(remaining - 0.0003)
+        while clock() < due:
+            pass
+        late = clock() - due
+        lateness.append(late)
+        loop.late = late > 0.5 * ts
+        if loop.late:
+            loop.firmware.note_overrun()
+            loop.rig.deadline_missed = True
+        loop.step()
+        loop.late = False

@@ -1,0 +1,115 @@
+"""Building the parties of a run from its configuration: reference, control law, firmware, rig.
+
+Only this module knows how a `RunConfig` maps onto firmware and rig objects; the runners take
+the built objects and move frames between them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from firmware_model.codec import MessageSet
+from firmware_model.cycle import Firmware
+from firmware_model.fixed_point import OverflowCounter
+from firmware_model.laws.base import ControlLaw, LawInput, LawOutput, Reference
+from firmware_model.laws.centralized import CentralizedPSD
+from firmware_model.laws.decentralized import DecentralizedPSD
+
+from ..settings import RunConfig
+from ..trajectory import MotionLimits, Trajectory, load_path, reference_path
+
+
+class LoopedReference:
+    """A closed trajectory driven lap after lap (`--repeat`): index k wraps around."""
+
+    def __init__(self, trajectory: Trajectory):
+        self.trajectory = trajectory
+
+    def sample(self, k: int) -> tuple[tuple[float, float], ...]:
+        return self.trajectory.sample_wrapped(k)
+
+    def preview(self, k: int, horizon: int) -> np.ndarray:
+        return self.trajectory.preview_wrapped(k, horizon)
+
+
+def build_trajectory(cfg: RunConfig) -> Trajectory:
+    """The configured path (the paper's reference by default), time-parametrised at Ts."""
+    t = cfg.trajectory
+    half = cfg.robot.workspace_half_width
+    path = (
+        load_path(t.path, workspace_half_width=half) if t.path else reference_path(workspace_half_width=half)
+    )
+    limits = MotionLimits(peak_speed=t.peak_speed, peak_acceleration=t.peak_acceleration, hold=t.hold)
+    return Trajectory.from_path(path, limits, cfg.robot.period)
+
+
+def build_reference(cfg: RunConfig, periods: int | None, repeat: bool) -> tuple[Trajectory, Reference]:
+    """The trajectory, and what the firmware follows: laps repeated to cover `periods`, or looped."""
+    traj = build_trajectory(cfg)
+    if repeat:
+        return traj, LoopedReference(traj)
+    if periods is not None and periods > traj.n_samples:
+        traj = traj.repeated(math.ceil(periods / traj.n_samples))
+    return traj, traj
+
+
+class GPCLaw:
+    """The GPC of firmware_model.laws.gpc behind the common law interface."""
+
+    name = "gpc"
+    n_tuning_parameters = 2
+
+    def __init__(self, gpc: object, horizon: int):
+        self.gpc = gpc
+        self.horizon = horizon
+
+    def reset(self) -> None:
+        self.gpc.reset()  # type: ignore[attr-defined]
+
+    def step(self, inp: LawInput, reference: Reference) -> LawOutput:
+        (xd, yd), _, _ = reference.sample(inp.k)
+        w = reference.preview(inp.k, self.horizon + 1)
+        x, y, vx, vy = inp.x_est
+        torque = self.gpc.step((x, y), (vx, vy), inp.u_next, w)  # type: ignore[attr-defined]
+        return LawOutput(torque=tuple(torque), x_des=(xd, yd))
+
+
+def build_law(cfg: RunConfig, counter: OverflowCounter) -> ControlLaw:
+    robot = cfg.robot
+    mech = robot.nominal_mechanism()
+    if cfg.law == "decentralized":
+        return DecentralizedPSD(mech, robot.drive, cfg.decentralized, robot.period, cfg.arithmetic, counter)
+    if cfg.law == "centralized":
+        return CentralizedPSD(mech, cfg.centralized, robot.period, cfg.arithmetic, counter)
+    from firmware_model.laws.gpc import GPC, GPCSettings
+
+    g = cfg.gpc
+    settings = GPCSettings(
+        horizon=g.horizon,
+        penalization=g.penalization,
+        constrained=g.constrained or g.anti_backlash_preload > 0,
+        torque_limit=robot.drive.arm_torque_limit,
+        anti_backlash_preload=g.anti_backlash_preload or None,
+        precision="float32" if cfg.arithmetic == "fixed" else "float64",
+    )
+    return GPCLaw(GPC(mech, settings, robot.period), g.horizon)
+
+
+def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -> Firmware:
+    counter = OverflowCounter()
+    law = build_law(cfg, counter)
+    fw_settings = replace(cfg.firmware, workspace_half_width=cfg.robot.workspace_half_width)
+    return Firmware(
+        messages,
+        law,
+        reference,
+        cfg.robot.nominal_mechanism(),
+        cfg.robot.drive,
+        cfg.robot.period,
+        fw_settings,
+        precision="float32" if cfg.arithmetic == "fixed" else "float64",
+        counter=counter,
+    )
