@@ -1,0 +1,551 @@
+"""The simulated CiA 402 drive, cycle by cycle without a bus: NMT, power state machine, synchronous
+torque, limits, rejected frames, watchdogs and EMCY."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from firmware_model.cia402 import (
+    SW_FAULT,
+    SW_OPERATION_ENABLED,
+    SW_QUICK_STOP,
+    SW_READY_TO_SWITCH_ON,
+    SW_REMOTE,
+    SW_SWITCH_ON_DISABLED,
+    SW_SWITCHED_ON,
+    SW_TARGET_REACHED,
+    SW_VOLTAGE_ENABLED,
+    SW_WARNING,
+    EmcyCode,
+    NmtCommand,
+    NmtState,
+    PowerState,
+    decode_statusword,
+)
+from firmware_model.codec import MessageSet
+from redpar_hil.config import load_robot
+from redpar_hil.rig.drive import (
+    SW_FOLLOWS_TARGET,
+    SW_INTERNAL_LIMIT,
+    Drive,
+    DriveConfig,
+    DriveState,
+    FaultDetail,
+    Frame,
+    error_register,
+)
+
+ROBOT = load_robot()
+TS = ROBOT.period
+P = PowerState
+SHUTDOWN, SWITCH_ON, ENABLE_OP, DISABLE_VOLTAGE, QUICK_STOP, FAULT_RESET = 0x06, 0x07, 0x0F, 0x00, 0x02, 0x80
+
+# the seven state-defining statusword bits per state (CiA 402): RTSO, SO, OE, F, VE, QS, SOD
+STATE_BITS = (
+    SW_READY_TO_SWITCH_ON,
+    SW_SWITCHED_ON,
+    SW_OPERATION_ENABLED,
+    SW_FAULT,
+    SW_VOLTAGE_ENABLED,
+    SW_QUICK_STOP,
+    SW_SWITCH_ON_DISABLED,
+)
+EXPECTED_BITS = {
+    P.NOT_READY_TO_SWITCH_ON: (0, 0, 0, 0, 0, 0, 0),
+    P.SWITCH_ON_DISABLED: (0, 0, 0, 0, 1, 0, 1),
+    P.READY_TO_SWITCH_ON: (1, 0, 0, 0, 1, 1, 0),
+    P.SWITCHED_ON: (1, 1, 0, 0, 1, 1, 0),
+    P.OPERATION_ENABLED: (1, 1, 1, 0, 1, 1, 0),
+    P.QUICK_STOP_ACTIVE: (1, 1, 1, 0, 1, 0, 0),
+    P.FAULT_REACTION_ACTIVE: (1, 1, 1, 1, 1, 0, 0),
+    P.FAULT: (0, 0, 0, 1, 1, 0, 0),
+}
+
+
+class Bench:
+    """One drive (node 1) and the frames it sends, stepped period by period."""
+
+    def __init__(self, ms: MessageSet, config: DriveConfig | None = None, start: bool = True) -> None:
+        self.ms = ms
+        self.drive = Drive(1, ROBOT.drive, ms, TS, config)
+        self.k = 0  # SYNC index; SYNC k at t = k·Ts
+        self.frames: list[Frame] = self.drive.boot(0.0)
+        if start:
+            self.nmt(NmtCommand.START)
+
+    @property
+    def state(self) -> DriveState:
+        return self.drive.state
+
+    def nmt(self, command: int) -> str | None:
+        out: list[Frame] = []
+        reason = self.drive.nmt(command, out)
+        self.frames += out
+        return reason
+
+    def sync(self, angle: float = 1.0, rate: float | None = 0.0) -> list[Frame]:
+        """One SYNC; the frames it produced (also kept in self.frames)."""
+        out: list[Frame] = []
+        self.drive.on_sync(angle, rate, self.k * TS, out)
+        self.k += 1
+        self.frames += out
+        return out
+
+    def period(self, controlword: int | None, torque: int = 0) -> list[Frame]:
+        """RPDO1 (if any) during the current period, then the next SYNC."""
+        if controlword is not None:
+            assert self.drive.rpdo1(controlword, torque) is None
+        return self.sync()
+
+    def tpdo1(self, frames: list[Frame]) -> tuple[int, int]:
+        codec = self.ms.frame("TPDO1_DRIVE1")
+        (data,) = [d for i, d in frames if i == codec.frame_id]
+        return codec.decode_raw(data)
+
+    def emcys(self) -> list[tuple[int, ...]]:
+        codec = self.ms.frame("EMCY_DRIVE1")
+        return [codec.decode_raw(d) for i, d in self.frames if i == codec.frame_id]
+
+    def reach(self, target: PowerState) -> None:
+        """Drive the state machine to ``target`` by the normal commands (torque 600 ‰ on the way)."""
+        paths = {
+            P.SWITCH_ON_DISABLED: [],
+            P.READY_TO_SWITCH_ON: [SHUTDOWN],
+            P.SWITCHED_ON: [SHUTDOWN, SWITCH_ON],
+            P.OPERATION_ENABLED: [SHUTDOWN, SWITCH_ON, ENABLE_OP],
+            P.QUICK_STOP_ACTIVE: [SHUTDOWN, SWITCH_ON, ENABLE_OP, QUICK_STOP],
+        }
+        if target is P.FAULT:
+            self.frames += self.drive.fault(EmcyCode.INTERNAL_SOFTWARE)
+            self.sync()
+        else:
+            for cw in paths[target]:
+                self.period(cw, 600)  # a torque, so that a quick stop has something to ramp down
+        assert self.state.power is target
+
+
+@pytest.fixture
+def bench(message_set: MessageSet) -> Bench:
+    return Bench(message_set)
+
+
+def state_bits(word: int) -> tuple[int, ...]:
+    return tuple(int(bool(word & b)) for b in STATE_BITS)
+
+
+# ---------------------------------------------------------------------------- NMT and boot
+
+
+def test_boot_sends_boot_up_and_enters_pre_operational(message_set: MessageSet) -> None:
+    drive = Drive(1, ROBOT.drive, message_set, TS)
+    assert drive.state.power is P.NOT_READY_TO_SWITCH_ON
+    assert decode_statusword(drive.statusword) is P.NOT_READY_TO_SWITCH_ON
+    assert state_bits(drive.statusword) == EXPECTED_BITS[P.NOT_READY_TO_SWITCH_ON]
+    assert drive.nmt(NmtCommand.START, []) == "not_booted"
+    frames = drive.boot(0.0)
+    assert frames == [(0x701, bytes([0]))]  # boot-up heartbeat (CiA 301)
+    assert drive.state.nmt is NmtState.PRE_OPERATIONAL
+    assert drive.state.power is P.SWITCH_ON_DISABLED  # transition 1, automatic
+    assert state_bits(drive.statusword) == EXPECTED_BITS[P.SWITCH_ON_DISABLED]
+    assert drive.statusword & SW_REMOTE
+
+
+def test_no_pdos_outside_operational(message_set: MessageSet) -> None:
+    b = Bench(message_set, start=False)
+    b.frames.clear()
+    assert b.drive.rpdo1(SHUTDOWN, 0) == "not_operational"
+    assert b.sync() == []
+    assert b.state.counters.rpdo_ignored == 1
+    assert b.nmt(NmtCommand.START) is None
+    assert b.state.nmt is NmtState.OPERATIONAL
+    assert [i for i, _ in b.sync()] == [0x181, 0x281]  # TPDO1 + TPDO2 (the first SYNC is TPDO2's)
+    assert b.nmt(NmtCommand.STOP) is None
+    assert b.state.nmt is NmtState.STOPPED
+    assert b.sync() == []
+    assert b.nmt(NmtCommand.ENTER_PRE_OPERATIONAL) is None
+    assert b.state.nmt is NmtState.PRE_OPERATIONAL
+    assert b.nmt(0x55) == "nmt_command"
+
+
+def test_leaving_operational_disables_voltage_and_cuts_torque(bench: Bench) -> None:
+    bench.reach(P.OPERATION_ENABLED)
+    bench.period(ENABLE_OP, 300)
+    assert bench.state.active_torque == 300
+    bench.nmt(NmtCommand.ENTER_PRE_OPERATIONAL)
+    assert bench.state.power is P.SWITCH_ON_DISABLED
+    assert bench.state.active_torque == 0
+    bench.sync()
+    assert bench.state.active_torque == 0
+
+
+def test_reset_node_and_reset_communication(bench: Bench) -> None:
+    bench.reach(P.SWITCHED_ON)
+    bench.frames.clear()
+    assert bench.nmt(NmtCommand.RESET_COMMUNICATION) is None
+    assert bench.frames == [(0x701, bytes([0]))]
+    assert bench.state.nmt is NmtState.PRE_OPERATIONAL
+    assert bench.state.power is P.SWITCHED_ON  # communication reset leaves the application alone
+    bench.nmt(NmtCommand.START)
+    bench.frames.clear()
+    assert bench.nmt(NmtCommand.RESET_NODE) is None
+    assert bench.frames == [(0x701, bytes([0]))]
+    assert bench.state.nmt is NmtState.PRE_OPERATIONAL
+    assert bench.state.power is P.SWITCH_ON_DISABLED
+    assert bench.state.counters.syncs == 2  # diagnostics survive the reset
+
+
+def test_heartbeat_at_producer_time(message_set: MessageSet) -> None:
+    b = Bench(message_set, start=False)
+    b.frames.clear()
+    out: list[Frame] = []
+    b.drive.on_time(0.999, out)
+    assert out == []
+    b.drive.on_time(1.0, out)
+    assert out == [(0x701, bytes([NmtState.PRE_OPERATIONAL]))]
+    b.nmt(NmtCommand.START)
+    out.clear()
+    b.drive.on_time(1.5, out)
+    b.drive.on_time(2.0, out)
+    assert out == [(0x701, bytes([NmtState.OPERATIONAL]))]
+    silent = Bench(message_set, DriveConfig(heartbeat_time=0.0))
+    out.clear()
+    silent.drive.on_time(10.0, out)
+    assert out == []
+
+
+# ---------------------------------------------------------------------------- power state machine
+
+TRANSITIONS = [
+    # (number, from, controlword, to)
+    ("2", P.SWITCH_ON_DISABLED, SHUTDOWN, P.READY_TO_SWITCH_ON),
+    ("3", P.READY_TO_SWITCH_ON, SWITCH_ON, P.SWITCHED_ON),
+    ("3+4", P.READY_TO_SWITCH_ON, ENABLE_OP, P.OPERATION_ENABLED),
+    ("4", P.SWITCHED_ON, ENABLE_OP, P.OPERATION_ENABLED),
+    ("5", P.OPERATION_ENABLED, SWITCH_ON, P.SWITCHED_ON),
+    ("6", P.SWITCHED_ON, SHUTDOWN, P.READY_TO_SWITCH_ON),
+    ("7 disable voltage", P.READY_TO_SWITCH_ON, DISABLE_VOLTAGE, P.SWITCH_ON_DISABLED),
+    ("7 quick stop", P.READY_TO_SWITCH_ON, QUICK_STOP, P.SWITCH_ON_DISABLED),
+    ("8", P.OPERATION_ENABLED, SHUTDOWN, P.READY_TO_SWITCH_ON),
+    ("9", P.OPERATION_ENABLED, DISABLE_VOLTAGE, P.SWITCH_ON_DISABLED),
+    ("10 disable voltage", P.SWITCHED_ON, DISABLE_VOLTAGE, P.SWITCH_ON_DISABLED),
+    ("10 quick stop", P.SWITCHED_ON, QUICK_STOP, P.SWITCH_ON_DISABLED),
+    ("11", P.OPERATION_ENABLED, QUICK_STOP, P.QUICK_STOP_ACTIVE),
+    ("12 disable voltage", P.QUICK_STOP_ACTIVE, DISABLE_VOLTAGE, P.SWITCH_ON_DISABLED),
+    ("15", P.FAULT, FAULT_RESET, P.SWITCH_ON_DISABLED),
+    # commands that are not valid in a state change nothing
+    ("SOD: switch on", P.SWITCH_ON_DISABLED, SWITCH_ON, P.SWITCH_ON_DISABLED),
+    ("SOD: enable operation", P.SWITCH_ON_DISABLED, ENABLE_OP, P.SWITCH_ON_DISABLED),
+    ("SOD: shutdown with bit 7", P.SWITCH_ON_DISABLED, SHUTDOWN | FAULT_RESET, P.SWITCH_ON_DISABLED),
+    ("RTSO: shutdown", P.READY_TO_SWITCH_ON, SHUTDOWN, P.READY_TO_SWITCH_ON),
+    ("OE: enable operation", P.OPERATION_ENABLED, ENABLE_OP, P.OPERATION_ENABLED),
+    ("QSA: enable operation", P.QUICK_STOP_ACTIVE, ENABLE_OP, P.QUICK_STOP_ACTIVE),
+    ("Fault: enable operation", P.FAULT, ENABLE_OP, P.FAULT),
+    ("Fault: shutdown", P.FAULT, SHUTDOWN, P.FAULT),
+]
+
+
+@pytest.mark.parametrize(
+    ("number", "start", "controlword", "end"), TRANSITIONS, ids=[t[0] for t in TRANSITIONS]
+)
+def test_power_state_transition(
+    message_set: MessageSet, number: str, start: PowerState, controlword: int, end: PowerState
+) -> None:
+    b = Bench(message_set, DriveConfig(quick_stop_ramp_periods=3))  # keeps QSA alive for a few periods
+    b.reach(start)
+    word_before = b.drive.statusword
+    assert decode_statusword(word_before) is start
+    assert state_bits(word_before) == EXPECTED_BITS[start]
+    # applied at the next SYNC, and that SYNC's TPDO1 already reports it
+    assert b.drive.rpdo1(controlword, 0) is None
+    assert b.state.power is start
+    statusword, _ = b.tpdo1(b.sync())
+    assert b.state.power is end, number
+    assert statusword == b.drive.statusword
+    assert decode_statusword(statusword) is end
+    assert state_bits(statusword) == EXPECTED_BITS[end]
+    assert statusword & SW_REMOTE
+
+
+def test_statusword_values_and_dynamic_bits(bench: Bench) -> None:
+    words = {}
+    for state in (P.SWITCH_ON_DISABLED, P.READY_TO_SWITCH_ON, P.SWITCHED_ON, P.OPERATION_ENABLED):
+        bench.reach(state)
+        words[state] = bench.drive.statusword
+    assert words == {
+        P.SWITCH_ON_DISABLED: 0x0250,
+        P.READY_TO_SWITCH_ON: 0x0231,
+        P.SWITCHED_ON: 0x0233,
+        # bit 10 target reached, bit 12 drive follows the command value (CiA 402 cyclic modes)
+        P.OPERATION_ENABLED: 0x0237 | SW_TARGET_REACHED | SW_FOLLOWS_TARGET,
+    }
+
+
+def test_quick_stop_cuts_torque_then_switch_on_disabled(bench: Bench) -> None:
+    bench.reach(P.OPERATION_ENABLED)
+    bench.period(ENABLE_OP, 800)
+    assert bench.state.active_torque == 800
+    statusword, _ = bench.tpdo1(bench.period(QUICK_STOP, 800))
+    assert bench.state.power is P.QUICK_STOP_ACTIVE
+    assert decode_statusword(statusword) is P.QUICK_STOP_ACTIVE
+    assert not statusword & SW_QUICK_STOP  # active low
+    assert bench.state.active_torque == 0  # cut at once (default)
+    bench.period(QUICK_STOP, 800)  # transition 12 once the torque is zero
+    assert bench.state.power is P.SWITCH_ON_DISABLED
+    assert bench.state.active_torque == 0
+
+
+def test_quick_stop_ramp(message_set: MessageSet) -> None:
+    b = Bench(message_set, DriveConfig(quick_stop_ramp_periods=4))
+    b.reach(P.OPERATION_ENABLED)
+    b.period(ENABLE_OP, 1000)
+    torques = []
+    for _ in range(6):
+        b.period(QUICK_STOP, 1000)
+        torques.append((b.state.power, b.state.active_torque))
+    qsa = P.QUICK_STOP_ACTIVE
+    sod = P.SWITCH_ON_DISABLED
+    assert torques == [(qsa, 750), (qsa, 500), (qsa, 250), (qsa, 0), (sod, 0), (sod, 0)]
+
+
+def test_fault_reaction_then_fault_then_reset(bench: Bench) -> None:
+    bench.reach(P.OPERATION_ENABLED)
+    bench.period(ENABLE_OP, 500)
+    bench.frames.clear()
+    frames = bench.drive.fault(EmcyCode.OVERCURRENT, FaultDetail.INJECTED, 1234)
+    assert bench.state.power is P.FAULT_REACTION_ACTIVE  # (13)
+    assert bench.state.active_torque == 0  # torque off at once
+    assert state_bits(bench.drive.statusword) == EXPECTED_BITS[P.FAULT_REACTION_ACTIVE]
+    assert message_set_emcy(bench, frames) == [(0x2310, 0x03, FaultDetail.INJECTED, 1234)]
+    bench.period(ENABLE_OP, 500)
+    assert bench.state.power is P.FAULT  # (14) at the next SYNC
+    assert bench.state.active_torque == 0
+    bench.period(FAULT_RESET)
+    assert bench.state.power is P.SWITCH_ON_DISABLED  # (15)
+    assert bench.emcys()[-1] == (0, 0, 0, 0)  # EMCY "error reset"
+
+
+def message_set_emcy(bench: Bench, frames: list[Frame]) -> list[tuple[int, ...]]:
+    codec = bench.ms.frame("EMCY_DRIVE1")
+    return [codec.decode_raw(d) for i, d in frames if i == codec.frame_id]
+
+
+def test_fault_reset_needs_a_rising_edge_and_persistent_faults_stay(bench: Bench) -> None:
+    bench.reach(P.FAULT)
+    bench.state.controlword = FAULT_RESET  # bit 7 was already high: no edge
+    bench.period(FAULT_RESET)
+    assert bench.state.power is P.FAULT
+    bench.period(0)
+    bench.period(FAULT_RESET)
+    assert bench.state.power is P.SWITCH_ON_DISABLED
+    bench.frames += bench.drive.fault(EmcyCode.DEVICE_HARDWARE, FaultDetail.PLANT, persistent=True)
+    bench.sync()
+    bench.period(0)
+    bench.period(FAULT_RESET)
+    assert bench.state.power is P.FAULT
+    bench.nmt(NmtCommand.RESET_NODE)
+    assert bench.state.power is P.FAULT
+
+
+def test_fault_in_every_state_goes_through_fault_reaction(message_set: MessageSet) -> None:
+    for state in (P.SWITCH_ON_DISABLED, P.READY_TO_SWITCH_ON, P.SWITCHED_ON, P.OPERATION_ENABLED):
+        b = Bench(message_set)
+        b.reach(state)
+        b.drive.fault(EmcyCode.SENSOR)
+        assert b.state.power is P.FAULT_REACTION_ACTIVE
+        out: list[Frame] = []
+        b.drive.on_time(b.state.now + TS, out)  # the reaction also ends without a SYNC
+        assert b.state.power is P.FAULT
+
+
+# ---------------------------------------------------------------------------- torque
+
+
+def test_torque_acts_one_period_late_and_only_in_operation_enabled(bench: Bench) -> None:
+    bench.period(SHUTDOWN, 400)
+    assert bench.state.active_torque == 0  # ready to switch on: zero torque
+    bench.period(SWITCH_ON, 400)
+    assert bench.state.active_torque == 0  # switched on: zero torque
+    assert bench.drive.rpdo1(ENABLE_OP, 400) is None
+    assert bench.state.active_torque == 0  # received, not yet active
+    bench.sync()
+    assert bench.state.active_torque == 400  # active from the next SYNC, with the enable command
+    assert bench.drive.arm_torque == pytest.approx(400 * ROBOT.drive.nm_per_permille)
+    bench.drive.rpdo1(ENABLE_OP, -250)
+    assert bench.state.active_torque == 400
+    bench.sync()
+    assert bench.state.active_torque == -250
+    bench.sync()  # no new RPDO1: the last target is held
+    assert bench.state.active_torque == -250
+
+
+def test_torque_clamped_to_drive_limit_and_counted(message_set: MessageSet) -> None:
+    b = Bench(message_set, DriveConfig(max_torque_permille=500))
+    b.reach(P.OPERATION_ENABLED)
+    b.period(ENABLE_OP, 0)
+    b.state.counters.torque_clamped = 0
+    statusword, _ = b.tpdo1(b.period(ENABLE_OP, 1500))
+    assert b.state.active_torque == 500
+    assert b.state.counters.torque_clamped == 1
+    assert statusword & SW_INTERNAL_LIMIT
+    assert not statusword & SW_TARGET_REACHED
+    b.period(ENABLE_OP, -1999)
+    assert b.state.active_torque == -500
+    statusword, _ = b.tpdo1(b.period(ENABLE_OP, 100))
+    assert b.state.active_torque == 100
+    assert not statusword & SW_INTERNAL_LIMIT
+    assert b.state.counters.torque_clamped == 2
+
+
+def test_out_of_range_and_wrong_dlc_rejected_never_applied(bench: Bench) -> None:
+    bench.reach(P.OPERATION_ENABLED)
+    bench.period(ENABLE_OP, 100)
+    lo, hi = bench.drive.torque_range
+    assert (lo, hi) == (-ROBOT.drive.limit_permille, ROBOT.drive.limit_permille)
+    assert bench.drive.rpdo1(ENABLE_OP, hi + 1) == "torque_range"
+    assert bench.drive.rpdo1(DISABLE_VOLTAGE, lo - 1) == "torque_range"  # the whole frame is dropped
+    codec = bench.ms.frame("RPDO1_DRIVE1")
+    good = codec.encode_raw(DISABLE_VOLTAGE, 700)
+    assert bench.drive.rpdo1_frame(good[:3]) == "dlc"
+    assert bench.drive.rpdo1_frame(good + b"\0") == "dlc"
+    assert bench.drive.rpdo1_frame(b"") == "dlc"
+    bench.sync()
+    assert bench.state.power is P.OPERATION_ENABLED
+    assert bench.state.active_torque == 100
+    c = bench.state.counters
+    assert (c.rejected_range, c.rejected_dlc) == (2, 3)
+    assert bench.drive.rpdo1_frame(codec.encode_raw(ENABLE_OP, -hi)) is None
+    bench.sync()
+    assert bench.state.active_torque == -hi
+
+
+def test_encoder_latch_and_tpdo2(bench: Bench) -> None:
+    scaling = ROBOT.drive
+    for angle in (0.0, 1.5724672306431104, -1.5736377834461535, 3.1430633428798416, -1e-9, 2.5e-6):
+        rate = 0.37 if bench.drive.needs_velocity else None
+        frames = bench.sync(angle, rate)
+        _, position = bench.tpdo1(frames)
+        assert position == scaling.increments(angle)
+        assert 0 <= angle / scaling.rad_per_increment - position < 1
+    b = bench
+    while not b.drive.needs_velocity:
+        b.sync()
+    frames = b.sync(0.5, -2.0)
+    codec = b.ms.frame("TPDO2_DRIVE1")
+    (data,) = [d for i, d in frames if i == codec.frame_id]
+    velocity, torque = codec.decode_raw(data)
+    assert velocity == round(-2.0 / scaling.rad_per_increment)
+    assert torque == 0
+
+
+def test_tpdo2_every_nth_sync(message_set: MessageSet) -> None:
+    b = Bench(message_set, DriveConfig(tpdo2_every=5))
+    sent = [0x281 in [i for i, _ in b.sync()] for _ in range(12)]
+    assert [k for k, s in enumerate(sent) if s] == [0, 5, 10]
+
+
+def test_drive_state_can_be_built_and_inspected(message_set: MessageSet) -> None:
+    state = DriveState(
+        power=P.OPERATION_ENABLED, nmt=NmtState.OPERATIONAL, pending_torque=-42, rpdo_fresh=True
+    )
+    drive = Drive(2, ROBOT.drive, message_set, TS, state=state)
+    out: list[Frame] = []
+    drive.rpdo1(ENABLE_OP, -42)
+    drive.on_sync(0.0, None, 0.0, out)
+    assert drive.state is state
+    assert state.active_torque == -42
+    assert [i for i, _ in out] == [0x182, 0x282]
+    with pytest.raises(ValueError, match="NodeId 9"):
+        Drive(9, ROBOT.drive, message_set, TS)
+
+
+# ---------------------------------------------------------------------------- watchdogs
+
+
+def test_rpdo_watchdog_trips_after_exactly_n_missing_periods(message_set: MessageSet) -> None:
+    n = 3
+    b = Bench(message_set, DriveConfig(rpdo_timeout_periods=n))
+    b.reach(P.OPERATION_ENABLED)
+    b.period(ENABLE_OP, 600)
+    b.frames.clear()
+    for missed in range(1, n):
+        statusword, _ = b.tpdo1(b.sync())
+        assert b.state.power is P.OPERATION_ENABLED, missed
+        assert b.state.active_torque == 600  # held
+        assert statusword & SW_WARNING
+        assert b.emcys() == []
+    statusword, _ = b.tpdo1(b.sync())  # the n-th period without RPDO1 closes
+    assert b.state.power is P.FAULT_REACTION_ACTIVE
+    assert decode_statusword(statusword) is P.FAULT_REACTION_ACTIVE
+    assert b.state.active_torque == 0
+    assert b.emcys() == [(EmcyCode.RPDO_TIMEOUT, 0x11, FaultDetail.RPDO_TIMEOUT, n)]
+    assert b.state.counters.rpdo_timeouts == 1
+    b.sync()
+    assert b.state.power is P.FAULT
+    b.sync()
+    assert len(b.emcys()) == 1  # disarmed after the trip
+    b.period(FAULT_RESET)
+    assert b.state.power is P.SWITCH_ON_DISABLED
+    assert b.emcys()[-1] == (0, 0, 0, 0)
+    b.reach(P.OPERATION_ENABLED)
+    assert b.state.power is P.OPERATION_ENABLED
+
+
+def test_rpdo_watchdog_needs_arming_and_counts_only_accepted_frames(message_set: MessageSet) -> None:
+    b = Bench(message_set, DriveConfig(rpdo_timeout_periods=2))
+    for _ in range(10):
+        b.sync()  # never received an RPDO1: not armed
+    assert b.state.power is P.SWITCH_ON_DISABLED
+    b.period(SHUTDOWN)
+    b.drive.rpdo1(SHUTDOWN, 5000)  # rejected: does not feed the watchdog
+    b.sync()
+    b.drive.rpdo1_frame(b"\x06")
+    b.sync()
+    assert b.state.power is P.FAULT_REACTION_ACTIVE
+
+
+def test_sync_watchdog_trips_after_exactly_n_missing_periods(message_set: MessageSet) -> None:
+    n = 3
+    b = Bench(message_set, DriveConfig(sync_timeout_periods=n, heartbeat_time=0.0))
+    b.reach(P.OPERATION_ENABLED)
+    b.period(ENABLE_OP, 300)
+    last = (b.k - 1) * TS
+    out: list[Frame] = []
+    # regular SYNCs with time running between them never trip
+    for _ in range(10):
+        b.drive.on_time(b.k * TS, out)
+        b.period(ENABLE_OP, 300)
+        b.drive.on_time((b.k - 0.5) * TS, out)
+    assert out == []
+    last = (b.k - 1) * TS
+    b.drive.on_time(last + (n + 0.5) * TS - 1e-6, out)  # n - 1 SYNCs missing (the n-th within tolerance)
+    assert b.state.power is P.OPERATION_ENABLED
+    assert out == []
+    b.drive.on_time(last + (n + 0.5) * TS, out)
+    assert b.state.power is P.FAULT_REACTION_ACTIVE
+    assert b.state.active_torque == 0
+    codec = message_set.frame("EMCY_DRIVE1")
+    assert [codec.decode_raw(d) for _, d in out] == [(EmcyCode.COMMUNICATION, 0x11, FaultDetail.SYNC_LOSS, n)]
+    b.drive.on_time(last + (n + 2) * TS, out)
+    assert b.state.power is P.FAULT
+    assert len(out) == 1
+    b.period(FAULT_RESET)
+    assert b.state.power is P.SWITCH_ON_DISABLED
+
+
+def test_error_register() -> None:
+    assert error_register(0) == 0
+    assert error_register(EmcyCode.RPDO_TIMEOUT) == 0x11
+    assert error_register(EmcyCode.COMMUNICATION) == 0x11
+    assert error_register(EmcyCode.OVERCURRENT) == 0x03
+    assert error_register(EmcyCode.DEVICE_HARDWARE) == 0x01
+    assert error_register(EmcyCode.MANUFACTURER) == 0x81
+
+
+def test_config_is_validated() -> None:
+    with pytest.raises(ValueError, match="tpdo2_every"):
+        DriveConfig(tpdo2_every=0)
+    with pytest.raises(ValueError, match="rpdo_timeout_periods"):
+        DriveConfig(rpdo_timeout_periods=-1)
+    assert math.isinf(DriveState().next_heartbeat)
