@@ -53,6 +53,21 @@ Rounding: every right shift rounds to nearest, ties away from zero
 (:func:`~firmware_model.fixed_point.shift_right_round`), so the fixed law is odd-symmetric in
 e while no format saturation occurs. Each rounding costs ≤ 0.5 LSB of Q15.16 (7.6e-6 ‰); the
 only coarse rounding is the final one to integer ‰ (≤ 0.5 ‰). See :func:`psd_step_fixed`.
+
+Consequences worth knowing (all tested in tests/test_psd.py):
+
+* Agreement with the float reference: the Q15.16 sum is within ε of the exact one, ε < 0.01 ‰
+  on the test vectors (ε grows with the number of integrated steps and 1/(1−a)); the command is
+  therefore within 0.5 + ε ‰ of the float value, i.e. ≤ 1 ‰, saturated or not. The anti-windup
+  hold and the saturated flag can only differ at a boundary tie (float value within ε of U).
+* Headroom: the P and D components saturate at ±32768 ‰ (16·U). A larger kick (e.g. a
+  30000-increment error step with Kd = 9 N·m·s/rad, Tf = 1 ms) is clipped and counted at
+  ``psd.d``; the D filter then decays from the clipped value, so the fixed law departs from the
+  float reference for a few periods after such a kick (the output is saturated during the
+  kick in both).
+* D deadband: round-to-nearest of a·d returns d once |d| < 0.5/(1−a) raw LSB, so after a
+  transient the D state rests at up to 0.5/(1−a) LSB (e.g. 13 LSB = 2e-4 ‰ for a = 0.96)
+  instead of decaying to 0 — far below the 1 ‰ output LSB.
 """
 
 from __future__ import annotations
@@ -261,8 +276,8 @@ class PSDOutput:
 
     p, s, d: the components (each rounded from Q15.16 and limited to int16; s is the Sum state
     after this step);
-    u: the command sent to the drive (rounded from the Q15.16 sum p + s + d, then clamped, so it
-    may differ from p + s + d of the rounded components by 1 ‰, or by the clamp);
+    u: the command sent to the drive: ±U if the Q15.16 sum p + s + d exceeds U, else that sum
+    rounded once (so it may differ from the sum of the rounded components by at most 1 ‰);
     saturated: the clamp to ±U was active this step.
     """
 
