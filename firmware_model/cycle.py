@@ -196,6 +196,8 @@ class Firmware:
 
         if st.mode is Mode.ENABLING:
             out = self._enable(statuswords)
+            if st.mode is Mode.RUNNING:  # enabled this period: the first command goes out now
+                out = self._run(positions)
         elif st.mode is Mode.RUNNING:
             out = self._run(positions)
         else:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -72,8 +73,7 @@ class MassModel:
         return a, b, c
 
 
-@dataclass(frozen=True)
-class Pose:
+class Pose(NamedTuple):
     """The configuration belonging to one tool point: drive angles q1, passive angles q2, and the
     sines/cosines the Jacobians reuse.  `sin_elbow[i]` = sin(q2_i - q1_i) (0 at an arm singularity)."""
 

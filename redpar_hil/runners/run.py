@@ -38,12 +38,13 @@ class RunOptions:
     """How to run (the CLI's options); the physics and the laws are in RunConfig."""
 
     mode: str = "lockstep"
-    periods: int | None = None  # None: the trajectory once, with its hold (or forever with repeat)
+    periods: int | None = None  # cyclic periods; None: the trajectory once with its hold (or forever)
     repeat: bool = False
     record: Path | None = None
     can_log: Path | None = None
     bus: BusSettings = BusSettings()
     stop_on_fault: bool = True  # end the run once the firmware has stopped the drives
+    force_bus_load: bool = False  # run even above 100 % bus load
     dashboard: Callable[[HilLoop], Callable[[HilLoop, int], None]] | None = None
 
 
@@ -202,7 +203,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         telemetry_divider=cfg.firmware.telemetry_divider,
         tpdo2_divider=cfg.rig.tpdo2_divider,
     )
-    load.check()
+    load.check(force=opts.force_bus_load)
     traj, reference = build_reference(cfg, opts.periods, opts.repeat)
     periods = opts.periods if opts.periods is not None else (None if opts.repeat else traj.n_samples)
     lockstep = opts.mode == "lockstep"
@@ -229,9 +230,9 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         loop = HilLoop(firmware, rig, ctrl_bus, feedback_timeout=0.5 * cfg.robot.period if real_bus else 0.0)
         recorder = Recorder(opts.record, run_meta(cfg, opts, bus_settings)) if opts.record else None
         canlog = _CanLog(opts.can_log, lockstep, cfg.robot.period) if opts.can_log else None
-        if recorder:
+        if recorder is not None:
             loop.observers.append(_recorder_observer(recorder))
-        if canlog:
+        if canlog is not None:
             loop.observers.append(canlog)
         if opts.dashboard:
             loop.observers.append(opts.dashboard(loop))
@@ -253,9 +254,9 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             raise
         finally:
             wall = time.perf_counter() - wall0
-            if canlog:
+            if canlog is not None:
                 canlog.close()
-            if recorder:
+            if recorder is not None:
                 recorder.save(ended_by=ended_by, periods=loop.n)
         out = firmware.status.last_output
         return RunResult(
@@ -281,7 +282,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
 def _finished(
     loop: HilLoop, periods: int | None, should_stop: Callable[[], bool] | None, stop_on_fault: bool
 ) -> bool:
-    if periods is not None and loop.n >= periods:
+    if periods is not None and loop.firmware.status.k >= periods:
         return True
     if stop_on_fault and loop.stopped:
         return True

@@ -1,0 +1,261 @@
+"""`redpar-hil` - the command line.  `tools/hil_sim.py` is `redpar-hil run`.
+
+Bad input (options, config files, paths, buses) ends with one line on stderr and exit code 2,
+never a traceback; what was being recorded is written first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
+
+from rich.console import Console
+
+from firmware_model.codec import FrameError
+from firmware_model.mechanism import WorkspaceError
+
+from .config import ConfigError
+from .runners.recorder import RecorderError
+from .settings import RunConfig, load_run_config
+from .trajectory import TrajectoryError
+from .wire.bus import BusOpenError, BusSettings
+from .wire.busload import BusLoadError
+
+EXIT_USAGE = 2
+USER_ERRORS = (
+    ConfigError,
+    BusOpenError,
+    RecorderError,
+    BusLoadError,
+    TrajectoryError,
+    WorkspaceError,
+    FrameError,
+)
+
+
+class UsageError(Exception):
+    """A command-line value that cannot be used."""
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return v
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return v
+
+
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    """The options of `run` (and of tools/hil_sim.py)."""
+    g = p.add_argument_group("controller")
+    g.add_argument(
+        "--controller",
+        choices=("decentralized", "centralized", "gpc"),
+        help="control law (default: decentralized, or the config file's)",
+    )
+    g.add_argument(
+        "--no-projection",
+        action="store_true",
+        help="decentralized PSD without the S-channel projection of eq. (11): shows the windup",
+    )
+    g.add_argument(
+        "--arith",
+        choices=("fixed", "float"),
+        help="fixed: integer PSD, float32 matrix work (the MCU); float: float64 reference",
+    )
+    g = p.add_argument_group("robot and run")
+    g.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE.toml",
+        help="run configuration laid over the shipped defaults (see docs/CONFIG.md)",
+    )
+    g.add_argument("--ideal", action="store_true", help="no geometric inaccuracy (true = nominal geometry)")
+    g.add_argument("--seed", type=_nonneg_int, help="seed of the geometric inaccuracy draw")
+    g.add_argument(
+        "--mode",
+        choices=("lockstep", "realtime"),
+        default="realtime",
+        help="lockstep: simulated time as fast as possible (bit-reproducible); "
+        "realtime: paced by the wall clock (default)",
+    )
+    g.add_argument(
+        "--duration",
+        type=_positive_float,
+        metavar="SECONDS",
+        help="run length in simulated seconds (default: the reference trajectory and its hold; "
+        "longer repeats the trajectory)",
+    )
+    g.add_argument("--repeat", action="store_true", help="loop the trajectory until interrupted (Ctrl-C)")
+    g = p.add_argument_group("CAN bus (python-can names)")
+    g.add_argument(
+        "--interface",
+        help="python-can interface, e.g. virtual, socketcan, pcan, kvaser "
+        "(default: python-can config, then socketcan on vcan0 if present, else virtual)",
+    )
+    g.add_argument("--channel", help="channel, e.g. vcan0, can0")
+    g.add_argument("--bitrate", type=int, help="bit rate in bit/s (for the bus load; default 1000000)")
+    g.add_argument(
+        "--role",
+        choices=("all", "controller", "rig", "monitor"),
+        default="all",
+        help="all: firmware and rig here (the only role on virtual); controller / rig: one party "
+        "on a shared bus (SocketCAN); monitor: listen, decode, show",
+    )
+    g.add_argument("--force", action="store_true", help="run even if the bus load exceeds 100 %%")
+    g = p.add_argument_group("output")
+    g.add_argument("--record", type=Path, metavar="FILE.npz", help="record one row per period")
+    g.add_argument(
+        "--can-log",
+        type=Path,
+        metavar="FILE",
+        help="log every frame; format by suffix: .asc .blf .log .csv .trc",
+    )
+    g.add_argument(
+        "--no-dashboard", action="store_true", help="no live dashboard; print a summary at the end"
+    )
+    g.add_argument("--plot", type=Path, metavar="DIR", help="write PNG figures of the run into DIR")
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    cfg = load_run_config(args.config)
+    if args.controller:
+        cfg = replace(cfg, law=args.controller)
+    if args.no_projection:
+        if cfg.law != "decentralized":
+            raise UsageError(f"--no-projection applies to the decentralized controller, not {cfg.law}")
+        cfg = cfg.with_law("decentralized", projection=False)
+    if args.arith:
+        cfg = replace(cfg, arithmetic=args.arith)
+    robot = cfg.robot
+    if args.seed is not None:
+        robot = robot.with_inaccuracy(robot.inaccuracy.tolerance or 0.0005, args.seed)
+    if args.ideal:
+        robot = robot.ideal()
+    return replace(cfg, robot=robot)
+
+
+def cmd_run(args: argparse.Namespace, console: Console) -> int:
+    from .reports.summary import summary_table
+    from .runners.recorder import load_recording
+    from .runners.run import RunOptions, run
+
+    cfg = config_from_args(args)
+    bus = BusSettings(args.interface, args.channel, args.bitrate)
+    if args.role != "all":
+        from .runners.roles import run_role
+
+        return run_role(args.role, cfg, bus, args, console)
+    if args.repeat and args.duration:
+        raise UsageError("--repeat runs until interrupted; leave out --duration (or leave out --repeat)")
+    record = args.record
+    if args.plot and record is None:
+        args.plot.mkdir(parents=True, exist_ok=True)
+        record = args.plot / "recording.npz"
+    periods = round(args.duration / cfg.robot.period) if args.duration else None
+    dashboard = None
+    if not args.no_dashboard:
+        from .ui.live import dashboard_observer
+
+        dashboard = dashboard_observer(cfg, bus)
+    opts = RunOptions(
+        mode=args.mode,
+        periods=periods,
+        repeat=args.repeat,
+        record=record,
+        can_log=args.can_log,
+        bus=bus,
+        dashboard=dashboard,
+        force_bus_load=args.force,
+    )
+    result = run(cfg, opts)
+    console.print(summary_table(result, title=f"{cfg.law_name} ({cfg.arithmetic}, {args.mode})"))
+    if args.plot:
+        from .reports.plots import write_run_plots
+
+        arrays, meta = load_recording(record)
+        files = write_run_plots(arrays, meta, cfg.robot.nominal_mechanism(), args.plot)
+        console.print("figures: " + ", ".join(str(f) for f in files))
+    if result.ended_by.startswith("firmware stop"):
+        console.print(f"[yellow]the firmware stopped the drives: {result.stop_reason}[/]")
+    return 0
+
+
+def cmd_busload(args: argparse.Namespace, console: Console) -> int:
+    from firmware_model.codec import MessageSet
+
+    from .wire.busload import bus_load
+
+    cfg = load_run_config(args.config)
+    report = bus_load(
+        MessageSet.load(),
+        cfg.robot.period,
+        args.bitrate or cfg.bus.bitrate,
+        telemetry_divider=cfg.firmware.telemetry_divider,
+        tpdo2_divider=cfg.rig.tpdo2_divider,
+    )
+    console.print(report.format_table(per_frame=True))
+    if report.warning:
+        console.print(f"[yellow]{report.warning}[/]")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="redpar-hil", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    r = sub.add_parser("run", help="run the HIL simulation (the default command)")
+    add_run_options(r)
+    r.set_defaults(func=cmd_run)
+    b = sub.add_parser("busload", help="worst-case bus load of the configured message set")
+    b.add_argument("--config", type=Path, metavar="FILE.toml")
+    b.add_argument("--bitrate", type=int)
+    b.set_defaults(func=cmd_busload)
+    for name, module in (("compare", "compare"), ("tolerance", "compare"), ("bench", "bench")):
+        try:
+            mod = __import__(f"redpar_hil.reports.{module}", fromlist=["register"])
+        except ImportError:
+            continue
+        mod.register(sub, name)
+    return p
+
+
+def main(argv: Sequence[str] | None = None, default_command: str | None = None) -> int:
+    """Entry point; returns the exit code (0 ok, 2 bad input, 1 internal error)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    if default_command and (not argv or argv[0] not in parser._subparsers._group_actions[0].choices):
+        argv = [default_command, *argv]
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return EXIT_USAGE
+    console = Console()
+    err = Console(stderr=True)
+    func: Callable[[argparse.Namespace, Console], int] = args.func
+    try:
+        return func(args, console)
+    except (UsageError, *USER_ERRORS) as exc:
+        err.print(f"[bold red]redpar-hil: error:[/] {exc}", highlight=False)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        err.print("redpar-hil: interrupted")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,54 @@
+"""The end-of-run summary table (rich), from a RunResult."""
+
+from __future__ import annotations
+
+from rich.table import Table
+
+from ..runners.run import RunResult
+
+
+def summary_table(result: RunResult, title: str = "run summary") -> Table:
+    """Tracking, torques, windup, timing and bus figures of one run, SI units."""
+    st = result.stats
+    t = Table(title=title, show_header=True, header_style="bold")
+    t.add_column("quantity")
+    t.add_column("value", justify="right")
+    t.add_column("unit")
+    rows: list[tuple[str, str, str]] = [
+        ("ended by", result.ended_by, ""),
+        ("simulated time", f"{result.sim_time:.3f}", "s"),
+        ("wall time", f"{result.wall_time:.3f}", "s"),
+        ("speed (simulated / wall)", f"{result.speed:.2f}", "×"),
+        ("periods (cyclic)", f"{st.periods} ({st.running_periods})", ""),
+        ("max tracking error (true)", f"{st.max_error * 1e6:.1f}", "µm"),
+        ("RMS tracking error (true)", f"{st.rms_error * 1e6:.1f}", "µm"),
+        ("peak torque per drive", " ".join(f"{v:.2f}" for v in st.peak_torque), "N·m"),
+        ("RMS torque per drive", " ".join(f"{v:.2f}" for v in st.rms_torque()), "N·m"),
+        ("final unproductive I norm", f"{result.final_unproductive:.4g}", "N·m"),
+        (
+            "internal torque final / peak",
+            f"{result.final_internal_torque:.3g} / {st.peak_internal:.3g}",
+            "N·m",
+        ),
+        ("frames controller sent / received", f"{st.frames_from_controller} / {st.frames_to_controller}", ""),
+        (
+            "frames rejected (controller / rig)",
+            f"{result.rejected_by_controller} / {result.rejected_by_rig}",
+            "",
+        ),
+        ("bus", result.bus, ""),
+        ("bus load (worst case)", f"{result.bus_load * 100:.1f}", "%"),
+    ]
+    if result.lateness:
+        p = result.lateness_percentiles()
+        rows.append(("late periods (> Ts/2)", f"{result.late_periods} of {len(result.lateness)}", ""))
+        rows.append(("lateness p50 / p99 / p99.9 / max", " / ".join(f"{p[k] * 1e6:.0f}" for k in p), "µs"))
+    if result.stop_reason:
+        rows.append(("stop reason", result.stop_reason, ""))
+    if result.record:
+        rows.append(("recording", str(result.record), ""))
+    if result.can_log:
+        rows.append(("CAN log", str(result.can_log), ""))
+    for row in rows:
+        t.add_row(*row)
+    return t

@@ -1,0 +1,96 @@
+"""The lockstep runner end to end: reproducibility, the recording, the CAN log."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from firmware_model.codec import MessageSet
+from redpar_hil.runners.recorder import COLUMNS, load_recording
+from redpar_hil.runners.run import RunOptions, run
+from redpar_hil.settings import load_run_config
+from redpar_hil.wire.bus import BusSettings
+
+_channel = itertools.count()
+PERIODS = 150
+
+
+def _run(tmp_path: Path, name: str, law: str = "decentralized", **kw):
+    cfg = load_run_config().with_law(law)
+    opts = RunOptions(
+        mode="lockstep",
+        periods=PERIODS,
+        record=tmp_path / f"{name}.npz",
+        bus=BusSettings("virtual", f"runner-{next(_channel)}"),
+        **kw,
+    )
+    return run(cfg, opts)
+
+
+@pytest.mark.parametrize("law", ["decentralized", "centralized"])
+def test_lockstep_runs_are_bit_identical(tmp_path: Path, law: str) -> None:
+    a = _run(tmp_path, "a", law)
+    b = _run(tmp_path, "b", law)
+    ra, ma = load_recording(a.record)
+    rb, mb = load_recording(b.record)
+    for name in COLUMNS:
+        assert ra[name].tobytes() == rb[name].tobytes(), name
+    ma.pop("bus"), mb.pop("bus")  # each run used its own virtual channel name
+    assert ma == mb
+
+
+def test_recording_has_every_column_with_units_and_meta(tmp_path: Path) -> None:
+    result = _run(tmp_path, "r")
+    arrays, meta = load_recording(result.record)
+    n = len(arrays["t"])
+    assert n == result.stats.periods
+    assert arrays["x_des"].shape == (n, 2) and arrays["q_enc"].shape == (n, 4)
+    assert arrays["late"].dtype == np.bool_ and not arrays["late"].any()
+    running = arrays["mode"] == 2
+    assert running.sum() == PERIODS
+    err = np.linalg.norm(arrays["x_true"][running] - arrays["x_des"][running], axis=1)
+    assert err.max() == pytest.approx(result.stats.max_error, rel=1e-12)
+    # the estimate is the controller's view: close to, but not equal to, the truth
+    est_err = np.linalg.norm(arrays["x_est"][running] - arrays["x_true"][running], axis=1)
+    assert 0 < est_err.max() < 2e-3
+    assert meta["law"] == "decentralized" and meta["arithmetic"] == "fixed"
+    assert meta["true_geometry"]["base_points"] != meta["robot"]["nominal"]["base_points"]
+    assert json.dumps(meta)  # plain JSON
+
+
+def test_can_log_reads_back_with_one_sync_four_tpdo1_four_rpdo1_per_period(tmp_path: Path) -> None:
+    log = tmp_path / "run.log"
+    result = _run(tmp_path, "c", can_log=log)
+    ms = MessageSet.load()
+    names = {f.frame_id: f.name for f in ms.frames}
+    per_period: dict[float, Counter[str]] = {}
+    for msg in can.LogReader(str(log)):
+        kind = names[msg.arbitration_id].split("_DRIVE")[0]
+        per_period.setdefault(round(msg.timestamp, 6), Counter())[kind] += 1
+    assert len(per_period) == result.stats.periods
+    cyclic = [c for c in per_period.values() if c["RPDO1"] == 4]
+    assert len(cyclic) == result.stats.periods
+    assert all(c["SYNC"] == 1 and c["TPDO1"] == 4 for c in per_period.values())
+    decoded = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", str(ms.path)],
+        input=log.read_text(),
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert "RPDO1_DRIVE1(" in decoded and "target_torque:" in decoded and "N.m" in decoded
+
+
+def test_unwritable_record_path_is_refused_before_running(tmp_path: Path) -> None:
+    from redpar_hil.runners.recorder import RecorderError
+
+    with pytest.raises(RecorderError, match="does not exist"):
+        _run(tmp_path / "missing-dir", "x")
