@@ -1,0 +1,201 @@
+"""Model-based estimate of the tool state (x, ẋ) from the four encoders (DESIGN.md §7).
+
+A backward-difference velocity from quantised encoders is too noisy and one period late for the GPC
+(the feasibility study saw it go unstable within 0.05 s).  This estimator is a fixed-gain,
+steady-state Kalman filter per Cartesian axis:
+
+* **predict** over the period that just ended with the nominal dynamics ẍ = Mr⁻¹(R1ᵀτ − n) + b,
+  evaluated at the previous estimate, with τ the torque that actually acted during that period
+  (the command sent one period earlier - DESIGN.md §4), held constant (zero-order hold, the same
+  discretisation as the GPC's model):  x⁻ = x + Ts·ẋ + ½Ts²·a,  ẋ⁻ = ẋ + Ts·a;
+* **correct** with the tool point measured through the nominal forward kinematics of the four
+  encoder angles:  r = x_meas − x⁻,  x = x⁻ + k_x·r,  ẋ = ẋ⁻ + k_v·r,  b = b + k_b·r.
+
+b is an acceleration bias (m/s²): what the nominal model misses - Coulomb and viscous friction of
+the drives (about 0.5 m/s² at the tool for 0.3 N·m per drive), payload and geometry errors.  It is
+modelled as a random walk, so the filter tracks it without lag and the position/velocity estimate
+has no steady offset under a constant disturbance (a plain α-β filter would lag by b·Ts²/β).  The
+GPC can use it as part of its velocity bias (offset-free tracking).  ``bias_noise=None`` turns it
+off (the classic α-β filter).
+
+Gains.  They are the steady-state Kalman gains of the per-axis model
+    [x, ẋ, b](k+1) = F·[x, ẋ, b](k) + [½Ts², Ts, 0]ᵀ·w_a + [0, 0, 1]ᵀ·w_b,   y = x + v,
+computed once at construction by iterating the Riccati equation (no SciPy on the target):
+``measurement_noise`` σ_v (m) is the forward-kinematics error of the quantised encoders - one
+increment (2π/655 360 rad) moves the tool 2-3 µm, four encoders averaged and uniformly distributed
+give about 1 µm; ``accel_noise`` σ_a (m/s² per period) is how much the true acceleration differs
+from the model's from one period to the next (friction steps, model error); ``bias_noise`` σ_b
+(m/s² per period) how fast the bias may drift.  The defaults (1e-6 m, 0.2 m/s², 0.1 m/s²) give
+k_x ≈ 0.81, k_v·Ts ≈ 0.64, k_b·Ts² ≈ 0.17: a fast filter, because the Coulomb friction of a drive
+reverses within milliseconds when its arm turns back, and a slow bias lets that step through as a
+tracking error.  On the reference path in closed loop with the GPC (values tried: σ_a 0.1-1 m/s²,
+σ_b 0.02-0.5 m/s²) they are a compromise: near the lowest RMS tracking error (≈ 2.3 µm); a faster
+bias (σ_b 0.2-0.5) lowers the peak error somewhat (≈ 9 vs 11 µm) but doubles the velocity noise.
+The velocity error stays about 4× below a backward difference's (tests/test_estimator.py).
+Explicit ``gains=(k_x, k_v, k_b)`` override them.  With the bias off and the same σ they are the
+Kalata α-β gains.
+
+Precision.  ``precision="float32"`` rounds every arithmetic operation of the estimator's own work
+(the 2×4 and 2×2 products, the 2×2 solve, prediction and correction) to IEEE single precision, as
+an MCU with a single-precision FPU computes: values are ``numpy.float32`` scalars, whose operations
+round exactly like the FPU.  The model quantities from the shared mechanism code (Mr, n, R1 from
+``Mechanism``, in float64) and the measurement are rounded to float32 on entry; the kinematics itself
+stays float64 (it is shared with the plant and not part of this module).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from .mechanism import Mechanism
+
+__all__ = ["PRECISIONS", "ToolStateEstimator", "kalman_gains", "scalar_type"]
+
+PRECISIONS = ("float64", "float32")
+
+
+def scalar_type(precision: str) -> Callable[[Any], Any]:
+    """The scalar constructor for a precision mode: ``float`` or ``numpy.float32``."""
+    if precision == "float64":
+        return float
+    if precision == "float32":
+        return np.float32
+    raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, got {precision!r}")
+
+
+def kalman_gains(
+    period: float, measurement_noise: float, accel_noise: float, bias_noise: float | None,
+    iterations: int = 20000, tol: float = 1e-15,
+) -> tuple[float, float, float]:
+    """Steady-state Kalman gains (k_x, k_v, k_b) of the per-axis model described in the module
+    docstring (k_b = 0 without the bias state), by fixed-point iteration of the Riccati equation."""
+    if measurement_noise <= 0 or accel_noise < 0 or (bias_noise is not None and bias_noise < 0):
+        raise ValueError("noise levels must be positive (measurement) and non-negative (process)")
+    ts = period
+    if bias_noise is None:
+        F = np.array([[1.0, ts], [0.0, 1.0]])
+        g = np.array([[0.5 * ts * ts], [ts]])
+        Q = (g @ g.T) * accel_noise**2
+    else:
+        F = np.array([[1.0, ts, 0.5 * ts * ts], [0.0, 1.0, ts], [0.0, 0.0, 1.0]])
+        g = np.array([[0.5 * ts * ts], [ts], [0.0]])
+        Q = (g @ g.T) * accel_noise**2
+        Q[2, 2] += bias_noise**2
+    n = F.shape[0]
+    h = np.zeros((1, n))
+    h[0, 0] = 1.0
+    r = measurement_noise**2
+    P = np.eye(n) * 1e-6
+    K = np.zeros((n, 1))
+    for _ in range(iterations):
+        Pp = F @ P @ F.T + Q  # a-priori covariance
+        K_new = Pp @ h.T / (h @ Pp @ h.T + r)
+        P = (np.eye(n) - K_new @ h) @ Pp
+        if np.max(np.abs(K_new - K)) < tol * max(1.0, float(np.max(np.abs(K_new)))):
+            K = K_new
+            break
+        K = K_new
+    k = K[:, 0]
+    return float(k[0]), float(k[1]), float(k[2]) if bias_noise is not None else 0.0
+
+
+class ToolStateEstimator:
+    """Fixed-gain model-based observer of the tool point and its velocity (see module docstring).
+
+    State (readable, plain attributes): ``x``, ``y`` (m), ``vx``, ``vy`` (m/s), ``bias`` (m/s², the
+    acceleration the model misses), ``residual`` (m, the last innovation x_meas − x⁻), ``k`` (updates
+    since reset).  Call :meth:`reset` at the start, then :meth:`update` once per period."""
+
+    def __init__(
+        self, mechanism: Mechanism, period: float, *, measurement_noise: float = 1e-6,
+        accel_noise: float = 0.2, bias_noise: float | None = 0.1,
+        gains: tuple[float, float, float] | None = None, precision: str = "float64",
+    ):
+        if mechanism.masses is None:
+            raise ValueError("the estimator's prediction needs the mechanism's MassModel")
+        if not period > 0:
+            raise ValueError(f"period must be > 0 s, got {period!r}")
+        self.mechanism = mechanism
+        self.period = period
+        self.precision = precision
+        self._s = scalar_type(precision)
+        if gains is None:
+            gains = kalman_gains(period, measurement_noise, accel_noise, bias_noise)
+        self.gains = tuple(float(g) for g in gains)
+        s = self._s
+        self._kx, self._kv, self._kb = (s(g) for g in self.gains)
+        self._ts = s(period)
+        self._half_ts2 = s(0.5 * period * period)
+        self.reset((0.0, 0.0))
+
+    def reset(self, x0: tuple[float, float], v0: tuple[float, float] = (0.0, 0.0)) -> None:
+        """Start at rest (or at v0) on x0, with no bias."""
+        s = self._s
+        self.x, self.y = s(x0[0]), s(x0[1])
+        self.vx, self.vy = s(v0[0]), s(v0[1])
+        self.bias = (s(0.0), s(0.0))
+        self.residual = (s(0.0), s(0.0))
+        self.k = 0
+
+    def model_acceleration(self, tau: Sequence[float]) -> tuple[Any, Any]:
+        """Nominal ẍ = Mr⁻¹(R1ᵀτ − n) at the current estimate (without the bias), m/s²."""
+        s = self._s
+        mech = self.mechanism
+        pose = mech.inverse(float(self.x), float(self.y))
+        (m11, m12, m22), (n1, n2), _ = mech.reduced_dynamics(pose, float(self.vx), float(self.vy))
+        f1, f2 = -s(n1), -s(n2)
+        for (ra, rb), t in zip(mech.r1(pose), tau, strict=True):
+            st = s(t)
+            f1 += s(ra) * st
+            f2 += s(rb) * st
+        a, b, c = s(m11), s(m12), s(m22)
+        det = a * c - b * b
+        return (c * f1 - b * f2) / det, (a * f2 - b * f1) / det
+
+    def predict(self, tau_applied: Sequence[float]) -> tuple[Any, Any, Any, Any]:
+        """The a-priori state (x⁻, y⁻, ẋ⁻, ẏ⁻) one period on, under τ held over the period."""
+        ax, ay = self.model_acceleration(tau_applied)
+        ax += self.bias[0]
+        ay += self.bias[1]
+        ts, h2 = self._ts, self._half_ts2
+        return (self.x + ts * self.vx + h2 * ax, self.y + ts * self.vy + h2 * ay,
+                self.vx + ts * ax, self.vy + ts * ay)
+
+    def update(
+        self, x_meas: tuple[float, float], tau_applied: Sequence[float]
+    ) -> tuple[float, float, float, float]:
+        """One period: predict with ``tau_applied`` - the arm-side torques (N·m) that acted during the
+        period ending at this measurement, i.e. the command sent two SYNCs ago - then correct with
+        the tool point ``x_meas`` from the encoders latched at this SYNC.  Returns (x, y, ẋ, ẏ)."""
+        s = self._s
+        px, py, pvx, pvy = self.predict(tau_applied)
+        rx, ry = s(x_meas[0]) - px, s(x_meas[1]) - py
+        kx, kv, kb = self._kx, self._kv, self._kb
+        self.x, self.y = px + kx * rx, py + kx * ry
+        self.vx, self.vy = pvx + kv * rx, pvy + kv * ry
+        if kb:
+            self.bias = (self.bias[0] + kb * rx, self.bias[1] + kb * ry)
+        self.residual = (rx, ry)
+        self.k += 1
+        return self.state
+
+    @property
+    def state(self) -> tuple[float, float, float, float]:
+        """(x, y, ẋ, ẏ) as Python floats."""
+        return float(self.x), float(self.y), float(self.vx), float(self.vy)
+
+    @property
+    def position(self) -> tuple[float, float]:
+        return float(self.x), float(self.y)
+
+    @property
+    def velocity(self) -> tuple[float, float]:
+        return float(self.vx), float(self.vy)
+
+    @property
+    def accel_bias(self) -> tuple[float, float]:
+        """The estimated acceleration the nominal model misses (m/s²)."""
+        return float(self.bias[0]), float(self.bias[1])
