@@ -176,7 +176,6 @@ class DriveCounters:
     sync_timeouts: int = 0
     faults: int = 0
     emcy_sent: int = 0
-    tpdo_sent: int = 0
     heartbeats_sent: int = 0
 
 
@@ -251,6 +250,8 @@ class Drive:
         )
         self.max_torque = lim
         self._rad_per_inc = scaling.rad_per_increment
+        self._tpdo2_every = self.config.tpdo2_every
+        self._rpdo_timeout = self.config.rpdo_timeout_periods
         self._tpdo1_id, self._tpdo1_pack = self._tpdo1.frame_id, self._tpdo1.encode_raw
         self._tpdo2_id, self._tpdo2_pack = self._tpdo2.frame_id, self._tpdo2.encode_raw
         self._rpdo1_decode = self._rpdo1.decode_raw
@@ -290,7 +291,7 @@ class Drive:
     def needs_velocity(self) -> bool:
         """Whether the next SYNC sends TPDO2 (so the caller must pass the arm rate)."""
         s = self.state
-        return s.nmt is NmtState.OPERATIONAL and s.pdo_syncs % self.config.tpdo2_every == 0
+        return s.pdo_syncs % self._tpdo2_every == 0 and s.nmt is NmtState.OPERATIONAL
 
     @property
     def in_fault(self) -> bool:
@@ -410,11 +411,15 @@ class Drive:
             if s.rpdo_fresh:
                 s.rpdo_fresh = False
                 s.rpdo_missed = 0
-                self._command(s.pending_controlword, out)
-                p = s.power
+                cw = s.pending_controlword
+                if p is _P.OPERATION_ENABLED and cw & 0x8F == 0x0F:
+                    s.controlword = cw  # the cyclic case: enable operation held, no transition
+                else:
+                    self._command(cw, out)
+                    p = s.power
             elif s.rpdo_armed:
                 s.rpdo_missed += 1
-                limit = self.config.rpdo_timeout_periods
+                limit = self._rpdo_timeout
                 if limit and s.rpdo_missed >= limit:
                     s.counters.rpdo_timeouts += 1
                     self._fault(EmcyCode.RPDO_TIMEOUT, FaultDetail.RPDO_TIMEOUT, s.rpdo_missed, False, out)
@@ -437,15 +442,12 @@ class Drive:
                 s.active_torque = 0
                 s.limited = False
             out.append((self._tpdo1_id, self._tpdo1_pack(self.statusword, s.position)))
-            if s.pdo_syncs % self.config.tpdo2_every == 0:
+            if s.pdo_syncs % self._tpdo2_every == 0:
                 if rate is not None:
                     v = round(rate / self._rad_per_inc)
                     lo, hi = self._velocity_range
                     s.velocity = lo if v < lo else hi if v > hi else v
                 out.append((self._tpdo2_id, self._tpdo2_pack(s.velocity, s.active_torque)))
-                s.counters.tpdo_sent += 2
-            else:
-                s.counters.tpdo_sent += 1
             s.pdo_syncs += 1
         else:
             if p is _P.QUICK_STOP_ACTIVE:

@@ -1,0 +1,420 @@
+"""The simulated rig: the plant and the four CiA 402 drives as ONE CAN party on one bus handle.
+
+Frames are dispatched by COB-ID, resolved once at start-up from the DBC (NMT, SYNC, RPDO1_DRIVEi);
+other parties' frames are counted as ignored. Frames addressed to the rig's nodes that are
+malformed (wrong DLC, remote frame, target torque outside the DBC range, unknown NMT command,
+SYNC counter outside 1..240) are counted in :attr:`Rig.stats` by reason and never applied.
+
+Timeline of control period k (Ts = robot.period; the k-th SYNC is at t_k = k·Ts, k = 0, 1, ...)::
+
+    t_k   SYNC k arrives (NMT frames are applied the moment they arrive)
+          per drive i = 1..4, in node order:
+            1. latch the encoder: position = floor(q1_i(t_k) / rad_per_increment)   (x(t_k))
+            2. end a fault reaction (-> Fault) or a finished quick stop (-> Switch on disabled)
+            3. RPDO watchdog: no RPDO1 during period k-1 -> one more missed period (trip -> Fault)
+            4. apply the RPDO1 received during period k-1: controlword -> power state machine,
+               target torque -> active torque (clamped; zero outside Operation enabled)
+            5. send TPDO1 (statusword after 4, position of 1); TPDO2 every n-th SYNC
+          rig:
+            6. every n-th SYNC: RIG_POSITION (true x(t_k), y(t_k)) and RIG_INTERNAL (norm of the
+               internal part of the torques that acted during period k-1, at x(t_k); t_k; flags)
+            7. plant.step: integrate t_k -> t_k + Ts holding the active arm torques (‰ × N·m/‰)
+    t_k..t_k+1  the controller reads the TPDO1 of k, computes u_k, sends four RPDO1 (buffered)
+    t_k+1 SYNC k+1: u_k becomes active (step 4) and acts during period k+1; the positions
+          latched at t_k+1 (step 1) show the effect of u_{k-1} only: one period of command delay.
+
+Time: the rig's clock is ``max(time given to on_time(), t_k of the last SYNC)``; SYNC arrivals are
+stamped with it, and the drives' SYNC watchdogs and heartbeats run on it. Call ``on_time(t)``
+before delivering the frames of time t (lockstep runners may skip it: without SYNC, no time passes).
+
+A plant failure (the mechanism driven out of its workspace or to a singularity: WorkspaceError,
+a math error or a non-finite state) does not stop the rig: every drive faults (EMCY 0x5000 device
+hardware, manufacturer_info 3, persistent: fault reset does not clear it), the plant is frozen at
+its last valid state, TPDO1 keeps reporting that pose, and :attr:`RigStats.plant_fault` says why.
+The rig's telemetry node 0x20 is simulation-only: it is always operational (no NMT start needed).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from types import TracebackType
+
+import can
+
+from firmware_model.cia402 import EmcyCode, NmtState
+from firmware_model.codec import FrameError, MessageSet, SignalSpec
+
+from ..config import RobotConfig
+from .drive import Drive, DriveConfig, FaultDetail, Frame
+from .plant import Plant
+
+__all__ = ["RIG_FLAG_BITS", "Rig", "RigStats"]
+
+DRIVE_NODES = ("DRIVE1", "DRIVE2", "DRIVE3", "DRIVE4")
+RIG_NODE = "RIG"
+
+RIG_FLAG_BITS = {
+    "ideal_geometry": 1 << 0,
+    "plant_fault": 1 << 1,
+    "drive_fault": 1 << 2,
+    "torque_limited": 1 << 3,
+    "realtime": 1 << 4,
+    "deadline_missed": 1 << 5,
+}
+"""RIG_INTERNAL.rig_flags bits (DBC comment of the signal)."""
+
+
+@dataclass
+class RigStats:
+    """What the rig saw and did."""
+
+    received: int = 0  # every frame read from the bus
+    ignored: int = 0  # other parties' frames (not addressed to the rig's nodes)
+    sent: int = 0
+    send_errors: int = 0
+    syncs: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)  # by reason; never applied
+    plant_fault: str | None = None  # why the plant stopped
+    plant_fault_time: float | None = None
+
+
+class Rig:
+    """Plant + four drives behind one python-can bus handle (see the module docstring)."""
+
+    def __init__(
+        self,
+        robot: RobotConfig,
+        bus: can.BusABC,
+        message_set: MessageSet,
+        *,
+        drive_config: DriveConfig | None = None,
+        telemetry_every: int = 20,
+        start: tuple[float, float] = (0.0, 0.0),
+        owns_bus: bool = False,
+    ) -> None:
+        """Build the plant and the drives, resolve every frame, check the DBC against the robot's
+        scaling, and send the boot-up heartbeats. ``owns_bus``: ``close()`` shuts the bus down."""
+        if telemetry_every < 1:
+            raise ValueError(f"telemetry_every must be >= 1, got {telemetry_every}")
+        self.robot = robot
+        self.bus = bus
+        self.message_set = message_set
+        self.owns_bus = owns_bus
+        self.telemetry_every = telemetry_every
+        self.period = robot.period
+        self.plant = Plant.from_config(robot, start)
+        self.stats = RigStats()
+        self.realtime = False  # set by a real-time runner (rig_flags bit 4)
+        self.deadline_missed = False  # set by a real-time runner (rig_flags bit 5)
+        self._closed = False
+        self._plant_alive = True
+        self._now = 0.0
+        self._syncs = 0
+        self._limited_since_telemetry = False
+        scaling = robot.drive
+        _check_scaling(message_set, robot)
+
+        missing = [n for n in (*DRIVE_NODES, RIG_NODE) if n not in message_set.node_ids]
+        if missing:
+            raise ValueError(f"DBC {message_set.path} has no NodeId for {', '.join(missing)}")
+        self.drives: tuple[Drive, ...] = tuple(
+            Drive(message_set.node_ids[n], scaling, message_set, robot.period, drive_config)
+            for n in DRIVE_NODES
+        )
+        self._node_ids = {d.node_id: d for d in self.drives}
+        self._nm_per_permille = scaling.nm_per_permille
+
+        nmt = message_set.frame("NMT")
+        sync = message_set.frame("SYNC")
+        self._nmt_decode = nmt.decode_raw
+        self._sync_decode = sync.decode_raw
+        lo, hi = sync.signal("counter").raw_range
+        self._sync_counter_range = (lo, hi)
+        self._dispatch = {nmt.frame_id: self._on_nmt, sync.frame_id: self._on_sync}
+        for d in self.drives:
+            self._dispatch[d.rpdo1_id] = d.rpdo1_frame
+
+        pos = message_set.frame("RIG_POSITION")
+        internal = message_set.frame("RIG_INTERNAL")
+        heartbeat = message_set.frame("HEARTBEAT_RIG")
+        for codec in (
+            pos,
+            internal,
+            heartbeat,
+            *(
+                message_set.frame(f"{k}_{n}")
+                for n in DRIVE_NODES
+                for k in ("TPDO1", "TPDO2", "EMCY", "HEARTBEAT")
+            ),
+        ):
+            if codec.is_extended_frame:
+                raise ValueError(f"frame {codec.name}: the rig sends standard (11-bit) CANopen IDs only")
+        self._pos_id, self._pos_pack = pos.frame_id, pos.encode_raw
+        self._pos_scale = [_Scaler(pos.signal(n)) for n in ("x_true", "y_true")]
+        self._int_id, self._int_pack = internal.frame_id, internal.encode_raw
+        self._int_scale = [_Scaler(internal.signal(n)) for n in ("internal_torque", "sim_time")]
+        self._heartbeat = heartbeat
+        self._next_heartbeat = 1.0
+        self._ideal = _is_ideal(robot)
+
+        boot: list[Frame] = [(heartbeat.frame_id, heartbeat.encode_raw(NmtState.BOOT_UP))]
+        for d in self.drives:
+            boot += d.boot(0.0)
+        self._send(boot)
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def now(self) -> float:
+        """The rig's clock (s)."""
+        return self._now
+
+    @property
+    def plant_alive(self) -> bool:
+        return self._plant_alive
+
+    def process(self, msg: can.Message) -> None:
+        """Handle one received frame (dispatch by COB-ID; count and drop anything malformed)."""
+        if self._closed:
+            return
+        st = self.stats
+        st.received += 1
+        handler = self._dispatch.get(msg.arbitration_id)
+        if handler is None or msg.is_extended_id or msg.is_error_frame:
+            st.ignored += 1
+            return
+        if msg.is_remote_frame:
+            st.rejected["remote_frame"] += 1
+            return
+        reason = handler(msg.data)
+        if reason is not None:
+            st.rejected[reason] += 1
+
+    def poll(self, timeout: float = 0.0) -> int:
+        """Wait up to ``timeout`` s for a frame, then drain the bus; the number of frames handled."""
+        if self._closed:
+            return 0
+        recv = self.bus.recv
+        msg = recv(timeout)
+        n = 0
+        while msg is not None:
+            self.process(msg)
+            n += 1
+            msg = recv(0.0)
+        return n
+
+    def on_time(self, t: float) -> None:
+        """The simulated time is now ``t`` (s): SYNC watchdogs, fault reactions, heartbeats."""
+        if self._closed or t <= self._now:
+            return
+        self._now = t
+        out: list[Frame] = []
+        for d in self.drives:
+            d.on_time(t, out)
+        self._rig_heartbeat(t, out)
+        if out:
+            self._send(out)
+
+    def close(self) -> None:
+        """Stop handling frames; shut the bus down if the rig owns it. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        if self.owns_bus:
+            self.bus.shutdown()
+
+    def __enter__(self) -> Rig:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def arm_torques(self) -> list[float]:
+        """The drives' active torques at the arm (N·m): what the plant gets this period."""
+        k = self._nm_per_permille
+        return [d.state.active_torque * k for d in self.drives]
+
+    def flags(self) -> int:
+        """RIG_INTERNAL.rig_flags now."""
+        b = RIG_FLAG_BITS
+        f = b["ideal_geometry"] if self._ideal else 0
+        if not self._plant_alive:
+            f |= b["plant_fault"]
+        if any(d.in_fault for d in self.drives):
+            f |= b["drive_fault"]
+        if self._limited_since_telemetry or any(d.state.limited for d in self.drives):
+            f |= b["torque_limited"]
+        if self.realtime:
+            f |= b["realtime"]
+        if self.deadline_missed:
+            f |= b["deadline_missed"]
+        return f
+
+    # ------------------------------------------------------------------ handlers
+    def _on_nmt(self, data: bytes | bytearray) -> str | None:
+        try:
+            command, node_id = self._nmt_decode(data)
+        except FrameError:
+            return "dlc"
+        if node_id == 0:
+            targets: tuple[Drive, ...] = self.drives
+        else:
+            drive = self._node_ids.get(node_id)
+            if drive is None:
+                return None  # another node's NMT (the rig node 0x20 is always operational)
+            targets = (drive,)
+        out: list[Frame] = []
+        for d in targets:
+            reason = d.nmt(command, out)
+            if reason is not None:
+                return reason
+        if out:
+            self._send(out)
+        return None
+
+    def _on_sync(self, data: bytes | bytearray) -> str | None:
+        n = len(data)
+        if n:  # CiA 301 also allows a SYNC without counter (DLC 0)
+            try:
+                (counter,) = self._sync_decode(data)
+            except FrameError:
+                return "dlc"
+            lo, hi = self._sync_counter_range
+            if not lo <= counter <= hi:
+                return "sync_counter"
+        plant = self.plant
+        t_sync = self._syncs * self.period
+        self._syncs += 1
+        self.stats.syncs += 1
+        now = self._now
+        if t_sync > now:
+            now = self._now = t_sync
+        drives = self.drives
+        angles = plant.drive_angles()
+        out: list[Frame] = []
+        if (
+            drives[0].needs_velocity
+            or drives[1].needs_velocity
+            or drives[2].needs_velocity
+            or drives[3].needs_velocity
+        ):
+            rates = plant.drive_rates()
+            for d, a, r in zip(drives, angles, rates, strict=True):
+                d.on_sync(a, r, now, out)
+        else:
+            for d, a in zip(drives, angles, strict=True):
+                d.on_sync(a, None, now, out)
+        k = self._nm_per_permille
+        torques = [d.state.active_torque * k for d in drives]
+        limited = (
+            drives[0].state.limited
+            or drives[1].state.limited
+            or drives[2].state.limited
+            or drives[3].state.limited
+        )
+        if limited:
+            self._limited_since_telemetry = True
+        if (self._syncs - 1) % self.telemetry_every == 0:
+            self._telemetry(t_sync, out)
+        if now >= self._next_heartbeat:
+            self._rig_heartbeat(now, out)
+        self._send(out)
+        if self._plant_alive:
+            s = plant.state
+            before = (s.x, s.y, s.vx, s.vy, s.t)
+            try:
+                plant.step(torques)
+                if not (math.isfinite(s.x) and math.isfinite(s.y)):
+                    raise ArithmeticError(f"non-finite tool point ({s.x}, {s.y})")
+            except (ValueError, ArithmeticError) as exc:  # WorkspaceError is a ValueError
+                s.x, s.y, s.vx, s.vy, s.t = before  # back to the last valid state (matches plant.pose)
+                self._plant_failed(exc, t_sync)
+        return None
+
+    # ------------------------------------------------------------------ internals
+    def _telemetry(self, t_sync: float, out: list[Frame]) -> None:
+        plant = self.plant
+        s = plant.state
+        sx, sy = self._pos_scale
+        out.append((self._pos_id, self._pos_pack(sx.raw(s.x), sy.raw(s.y))))
+        si, st = self._int_scale
+        norm = plant.internal_torque_norm()  # torques of period k-1 at x(t_k)
+        out.append((self._int_id, self._int_pack(si.raw(norm), st.raw(t_sync), self.flags())))
+        self._limited_since_telemetry = False
+
+    def _rig_heartbeat(self, now: float, out: list[Frame]) -> None:
+        if now >= self._next_heartbeat:
+            out.append((self._heartbeat.frame_id, self._heartbeat.encode_raw(NmtState.OPERATIONAL)))
+            nxt = self._next_heartbeat + 1.0
+            self._next_heartbeat = nxt if nxt > now else now + 1.0
+
+    def _plant_failed(self, exc: BaseException, t: float) -> None:
+        self._plant_alive = False
+        self.stats.plant_fault = f"{type(exc).__name__}: {exc}"
+        self.stats.plant_fault_time = t
+        out: list[Frame] = []
+        for d in self.drives:
+            out += d.fault(EmcyCode.DEVICE_HARDWARE, FaultDetail.PLANT, self._syncs, persistent=True)
+        self._send(out)
+
+    def _send(self, frames: list[Frame]) -> None:
+        bus, msg, st = self.bus, can.Message, self.stats
+        for frame_id, data in frames:
+            try:
+                bus.send(msg(arbitration_id=frame_id, data=data, is_extended_id=False, check=False))
+            except can.CanError:
+                st.send_errors += 1
+            else:
+                st.sent += 1
+
+
+class _Scaler:
+    """Physical value → raw integer of one signal, saturated to its DBC range (telemetry)."""
+
+    __slots__ = ("hi", "inv", "lo", "offset")
+
+    def __init__(self, spec: SignalSpec) -> None:
+        self.inv = 1.0 / spec.scale
+        self.offset = spec.offset
+        self.lo, self.hi = spec.raw_range
+
+    def raw(self, value: float) -> int:
+        if not math.isfinite(value):
+            return 0
+        r = round((value - self.offset) * self.inv)
+        return self.lo if r < self.lo else self.hi if r > self.hi else r
+
+
+def _check_scaling(message_set: MessageSet, robot: RobotConfig) -> None:
+    """The DBC's raw scalings must be the robot's drive units (encoder increments, ‰ of rated)."""
+    d = robot.drive
+    checks = (
+        ("TPDO1_DRIVE1", "position_actual", 2.0 * math.pi / d.encoder_increments, "rad/increment (motor)"),
+        ("RPDO1_DRIVE1", "target_torque", d.rated_torque * 1e-3, "N·m per ‰ (motor)"),
+        ("TPDO2_DRIVE1", "torque_actual", d.rated_torque * 1e-3, "N·m per ‰ (motor)"),
+    )
+    for frame, signal, expected, what in checks:
+        scale = message_set.frame(frame).signal(signal).scale
+        if not math.isclose(scale, expected, rel_tol=1e-9):
+            raise ValueError(
+                f"DBC {frame}.{signal} scale {scale} does not match the robot's drive "
+                f"({expected} {what} from {robot.source or 'the robot config'})"
+            )
+
+
+def _is_ideal(robot: RobotConfig) -> bool:
+    d = robot.inaccuracy.deviations()
+    return not any(
+        v
+        for v in (
+            *(c for p in d.base_point_deviation for c in p),
+            *d.proximal_length_deviation,
+            *d.distal_length_deviation,
+        )
+    )
