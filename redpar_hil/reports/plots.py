@@ -47,7 +47,7 @@ def write_run_plots(
     ax.plot(arrays["x_true"][run, 0] * 1e3, arrays["x_true"][run, 1] * 1e3, lw=1, label="actual (true)")
     ax.set(xlabel="x [mm]", ylabel="y [mm]", title=f"tool path - {label}", aspect="equal")
     ax.legend()
-    files.append(_save(fig, out / "path.png"))
+    files.append(save_figure(fig, out / "path.png"))
 
     fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
     for i, a in enumerate(axes):
@@ -55,7 +55,7 @@ def write_run_plots(
         a.set_ylabel(f"u{i + 1} [N·m]")
     axes[0].set_title(f"drive torques (arm side) - {label}  (paper Fig. 8)")
     axes[-1].set_xlabel("t [s]")
-    files.append(_save(fig, out / "torques.png"))
+    files.append(save_figure(fig, out / "torques.png"))
 
     prod = productive_i_channels({k: v[run] for k, v in arrays.items()}, mechanism)
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
@@ -66,17 +66,17 @@ def write_run_plots(
     axes[1].set(ylabel="productive part [N·m]", xlabel="t [s]")
     axes[0].plot(t, arrays["i_unproductive"][run], "k", lw=1.2, label="unproductive norm")
     axes[0].legend(fontsize=7, ncol=5)
-    files.append(_save(fig, out / "i_channels.png"))
+    files.append(save_figure(fig, out / "i_channels.png"))
 
     err = np.linalg.norm(arrays["x_true"][run] - arrays["x_des"][run], axis=1)
     fig, ax = plt.subplots(figsize=(8, 3.5))
     ax.semilogy(t, np.maximum(err, 1e-9) * 1e6, lw=0.8)
     ax.set(xlabel="t [s]", ylabel="|x_true - x_des| [µm]", title=f"tracking error - {label}")
-    files.append(_save(fig, out / "tracking_error.png"))
+    files.append(save_figure(fig, out / "tracking_error.png"))
     return files
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
+def save_figure(fig: plt.Figure, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

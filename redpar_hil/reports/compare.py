@@ -1,0 +1,383 @@
+"""`redpar-hil compare` and `redpar-hil tolerance`: every controller through the full loop, side by side.
+
+Each case is one lockstep run on the reference trajectory (fixed-point firmware, CAN frames on the
+virtual bus, encoder and torque quantisation, the one-period command delay).  Cases run in a
+process pool, one per core, with a progress bar.  The numbers are machine-independent: lockstep
+runs are bit-reproducible, so the Markdown table in docs/RESULTS.md is regenerated exactly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from .plots import save_figure
+
+CONTROLLERS = ("decentralized", "decentralized_no_projection", "centralized", "gpc")
+TUNING_PARAMETERS = {"decentralized": 3, "decentralized_no_projection": 3, "centralized": 6, "gpc": 2}
+
+
+@dataclass(frozen=True)
+class Case:
+    """One run of the comparison."""
+
+    controller: str
+    tolerance: float  # m; 0 = ideal geometry
+    arithmetic: str = "fixed"
+    seed: int | None = None  # None: the shipped seed
+    periods: int | None = None  # None: the reference trajectory with its hold
+
+    @property
+    def label(self) -> str:
+        geom = "ideal" if self.tolerance == 0 else f"±{self.tolerance * 1e3:g} mm"
+        return f"{self.controller} / {geom} / {self.arithmetic}"
+
+
+@dataclass(frozen=True)
+class CaseResult:
+    """What one case measured (SI units)."""
+
+    case: Case
+    max_error: float
+    rms_error: float
+    peak_torque: tuple[float, ...]
+    rms_torque: tuple[float, ...]
+    final_unproductive: float
+    unproductive_quarter: float  # at a quarter of the run
+    max_unproductive: float
+    peak_internal: float
+    final_internal: float
+    ended_by: str
+    periods: int
+    t: tuple[float, ...] = ()  # series for the figures (every period of the run)
+    torque: tuple[tuple[float, ...], ...] = ()
+    i_channel_1: tuple[float, ...] = ()
+    i_unproductive: tuple[float, ...] = ()
+
+
+def run_case(case: Case, keep_series: bool = False) -> CaseResult:
+    """One lockstep run of a case (picklable: runs in a worker process)."""
+    from ..runners.recorder import load_recording
+    from ..runners.run import RunOptions, run
+    from ..settings import load_run_config
+    from ..wire.bus import BusSettings
+
+    cfg = load_run_config()
+    projection = case.controller != "decentralized_no_projection"
+    law = "decentralized" if case.controller.startswith("decentralized") else case.controller
+    cfg = replace(cfg.with_law(law, projection), arithmetic=case.arithmetic)
+    robot = cfg.robot.ideal() if case.tolerance == 0 else cfg.robot.with_inaccuracy(case.tolerance, case.seed)
+    cfg = replace(cfg, robot=robot)
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = Path(tmp) / "case.npz"
+        opts = RunOptions(
+            mode="lockstep",
+            periods=case.periods,
+            record=rec,
+            bus=BusSettings("virtual", f"compare-{os.getpid()}"),
+            stop_on_fault=True,
+        )
+        result = run(cfg, opts)
+        arrays, _ = load_recording(rec)
+    running = arrays["mode"] == 2
+    unprod = arrays["i_unproductive"][running]
+    n = len(unprod)
+    series = {}
+    if keep_series:
+        series = {
+            "t": tuple(arrays["t"][running]),
+            "torque": tuple(tuple(r) for r in arrays["torque_cmd"][running]),
+            "i_channel_1": tuple(arrays["i_channel"][running, 0]),
+            "i_unproductive": tuple(unprod),
+        }
+    st = result.stats
+    return CaseResult(
+        case=case,
+        max_error=st.max_error,
+        rms_error=st.rms_error,
+        peak_torque=tuple(st.peak_torque),
+        rms_torque=tuple(st.rms_torque()),
+        final_unproductive=float(unprod[-1]) if n else 0.0,
+        unproductive_quarter=float(unprod[n // 4]) if n else 0.0,
+        max_unproductive=float(unprod.max()) if n else 0.0,
+        peak_internal=st.peak_internal,
+        final_internal=result.final_internal_torque,
+        ended_by=result.ended_by,
+        periods=st.running_periods,
+        **series,
+    )
+
+
+def run_cases(
+    cases: Sequence[Case],
+    workers: int | None = None,
+    keep_series: bool = False,
+    console: Console | None = None,
+) -> list[CaseResult]:
+    """All cases on a process pool (one worker per core), with a progress bar."""
+    workers = workers or os.cpu_count() or 1
+    results: dict[Case, CaseResult] = {}
+    with Progress(console=console, transient=True) as progress:
+        task = progress.add_task("lockstep runs", total=len(cases))
+        if workers == 1:
+            for c in cases:
+                results[c] = run_case(c, keep_series)
+                progress.advance(task)
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                futures = {pool.submit(run_case, c, keep_series): c for c in cases}
+                for fut in as_completed(futures):
+                    results[futures[fut]] = fut.result()
+                    progress.advance(task)
+    return [results[c] for c in cases]
+
+
+def comparison_cases(
+    tolerance: float = 0.0005, arithmetics: Sequence[str] = ("fixed", "float"), periods: int | None = None
+) -> list[Case]:
+    return [
+        Case(c, tol, a, periods=periods)
+        for c, tol, a in itertools.product(CONTROLLERS, (0.0, tolerance), arithmetics)
+    ]
+
+
+HEADERS = (
+    "controller",
+    "geometry",
+    "arith",
+    "max err [µm]",
+    "RMS err [µm]",
+    "peak torque 1/2/3/4 [N·m]",
+    "RMS torque 1/2/3/4 [N·m]",
+    "final unprod. I [N·m]",
+    "internal peak / final [N·m]",
+    "params",
+)
+
+
+def table_rows(results: Sequence[CaseResult]) -> list[tuple[str, ...]]:
+    rows = []
+    for r in results:
+        c = r.case
+        rows.append(
+            (
+                c.controller,
+                "ideal" if c.tolerance == 0 else f"±{c.tolerance * 1e3:g} mm",
+                c.arithmetic,
+                f"{r.max_error * 1e6:.1f}",
+                f"{r.rms_error * 1e6:.1f}",
+                "/".join(f"{v:.1f}" for v in r.peak_torque),
+                "/".join(f"{v:.2f}" for v in r.rms_torque),
+                f"{r.final_unproductive:.3g}",
+                f"{r.peak_internal:.2f} / {r.final_internal:.2f}",
+                str(TUNING_PARAMETERS[c.controller]),
+            )
+        )
+    return rows
+
+
+def rich_table(results: Sequence[CaseResult], title: str) -> Table:
+    t = Table(title=title)
+    for h in HEADERS:
+        t.add_column(h, justify="left" if h in ("controller", "geometry", "arith") else "right")
+    for row in table_rows(results):
+        t.add_row(*row)
+    return t
+
+
+def markdown_table(results: Sequence[CaseResult]) -> str:
+    lines = ["| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]
+    lines += ["| " + " | ".join(row) + " |" for row in table_rows(results)]
+    return "\n".join(lines) + "\n"
+
+
+def write_results_markdown(results: Sequence[CaseResult], path: Path, command: str) -> None:
+    """docs/RESULTS.md: the machine-independent numbers, regenerated by the command."""
+    text = (
+        "# Controller comparison (lockstep, reference trajectory, full CAN path)\n\n"
+        f"Regenerate with `{command}`. Lockstep runs are bit-reproducible, so these numbers do not\n"
+        "depend on the machine. Tracking error is |x_true − x_des| of the plant's true tool point;\n"
+        "torques are arm side; geometry ±0.5 mm is the shipped inaccuracy draw (seed in the robot TOML).\n\n"
+        + markdown_table(results)
+    )
+    path.write_text(text)
+
+
+# ---------------------------------------------------------------------------- figures
+def write_figures(results: Sequence[CaseResult], out_dir: Path) -> list[Path]:
+    """Paper Fig. 6 (path, velocity, acceleration), Fig. 8 (torques per controller), Fig. 3 (I-channel
+    of drive 1 in the stop sequence with and without projection)."""
+    import matplotlib.pyplot as plt
+
+    from ..runners.session import build_trajectory
+    from ..settings import load_run_config
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = []
+    traj = build_trajectory(load_run_config())
+    fig, axes = plt.subplots(3, 1, figsize=(8, 8))
+    axes[0].plot(traj.position[:, 0] * 1e3, traj.position[:, 1] * 1e3)
+    axes[0].set(xlabel="x [mm]", ylabel="y [mm]", aspect="equal", title="desired trajectory (paper Fig. 6)")
+    for j, name in enumerate("xy"):
+        axes[1].plot(traj.t, traj.velocity[:, j], label=f"{name}'")
+        axes[2].plot(traj.t, traj.acceleration[:, j], label=f"{name}''")
+    axes[1].set(ylabel="velocity [m/s]")
+    axes[2].set(ylabel="acceleration [m/s²]", xlabel="t [s]")
+    axes[1].legend()
+    axes[2].legend()
+    files.append(save_figure(fig, out_dir / "fig6_trajectory.png"))
+
+    chosen = [
+        r
+        for r in results
+        if r.case.arithmetic == "fixed"
+        and r.case.tolerance > 0
+        and r.t
+        and r.case.controller != "decentralized_no_projection"
+    ]
+    if chosen:
+        fig, axes = plt.subplots(1, len(chosen), figsize=(5 * len(chosen), 4), sharey=True, squeeze=False)
+        for ax, r in zip(axes[0], chosen, strict=True):
+            tq = np.array(r.torque)
+            for i in range(4):
+                ax.plot(r.t, tq[:, i], lw=0.8, label=f"u{i + 1}")
+            ax.set(title=f"{r.case.controller} (max err {r.max_error * 1e6:.0f} µm)", xlabel="t [s]")
+        axes[0][0].set_ylabel("torque [N·m] (arm side)")
+        axes[0][0].legend()
+        fig.suptitle("drive torques per controller (paper Fig. 8)")
+        files.append(save_figure(fig, out_dir / "fig8_torques.png"))
+
+    pair = {
+        r.case.controller: r
+        for r in results
+        if r.case.arithmetic == "fixed"
+        and r.case.tolerance > 0
+        and r.t
+        and r.case.controller.startswith("decentralized")
+    }
+    if len(pair) == 2:
+        fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+        for ax, name in zip(axes, ("decentralized_no_projection", "decentralized"), strict=True):
+            r = pair[name]
+            ax.plot(r.t, r.i_channel_1, label="S-channel of drive 1")
+            ax.plot(r.t, r.i_unproductive, label="unproductive part (norm, 4 drives)")
+            ax.set(ylabel="[N·m]", title=("without" if "no_" in name else "with") + " projection (eq. 11)")
+            ax.legend()
+        axes[1].set_xlabel("t [s] (the last second is the stop sequence)")
+        fig.suptitle("I/S-channel on the inaccurate mechanism (paper Fig. 3)")
+        files.append(save_figure(fig, out_dir / "fig3_windup.png"))
+    return files
+
+
+def write_tolerance_figure(results: Sequence[CaseResult], out_dir: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    for ctrl in CONTROLLERS:
+        rs = sorted((r for r in results if r.case.controller == ctrl), key=lambda r: r.case.tolerance)
+        if not rs:
+            continue
+        tol = [r.case.tolerance * 1e3 for r in rs]
+        axes[0].plot(tol, [r.max_error * 1e6 for r in rs], "o-", label=ctrl)
+        axes[1].plot(tol, [_growth_rate(r) for r in rs], "o-", label=ctrl)
+        axes[2].plot(tol, [r.peak_internal for r in rs], "o-", label=ctrl)
+    axes[0].set(xlabel="inaccuracy [mm]", ylabel="max tracking error [µm]", yscale="log")
+    axes[1].set(xlabel="inaccuracy [mm]", ylabel="unproductive I growth [N·m/s]")
+    axes[2].set(xlabel="inaccuracy [mm]", ylabel="peak internal torque [N·m]")
+    axes[0].legend(fontsize=7)
+    return save_figure(fig, out_dir / "tolerance.png")
+
+
+def _growth_rate(r: CaseResult) -> float:
+    """Unproductive I growth from a quarter of the run to its end (N·m/s)."""
+    dt = 0.75 * r.periods * 0.002
+    return (r.final_unproductive - r.unproductive_quarter) / dt if dt > 0 else math.nan
+
+
+# ---------------------------------------------------------------------------- CLI
+def cmd_compare(args: argparse.Namespace, console: Console) -> int:
+    arith = ("fixed", "float") if args.arith == "both" else (args.arith,)
+    cases = comparison_cases(args.tolerance, arith)
+    results = run_cases(cases, args.jobs, keep_series=bool(args.plot), console=console)
+    console.print(rich_table(results, "controller comparison (lockstep, reference trajectory)"))
+    if args.markdown:
+        write_results_markdown(results, args.markdown, "redpar-hil compare --markdown docs/RESULTS.md")
+        console.print(f"wrote {args.markdown}")
+    if args.plot:
+        files = write_figures(results, args.plot)
+        console.print("figures: " + ", ".join(map(str, files)))
+    return 0
+
+
+def cmd_tolerance(args: argparse.Namespace, console: Console) -> int:
+    cases = [Case(c, tol * 1e-3, "fixed") for c, tol in itertools.product(CONTROLLERS, args.tolerances)]
+    results = run_cases(cases, args.jobs, console=console)
+    t = Table(title="tolerance study (fixed arithmetic, reference trajectory)")
+    for h in (
+        "controller",
+        "inaccuracy [mm]",
+        "max err [µm]",
+        "RMS err [µm]",
+        "unprod. I growth [N·m/s]",
+        "final unprod. I [N·m]",
+        "peak internal [N·m]",
+    ):
+        t.add_column(h, justify="right")
+    for r in results:
+        t.add_row(
+            r.case.controller,
+            f"{r.case.tolerance * 1e3:g}",
+            f"{r.max_error * 1e6:.1f}",
+            f"{r.rms_error * 1e6:.1f}",
+            f"{_growth_rate(r):.3g}",
+            f"{r.final_unproductive:.3g}",
+            f"{r.peak_internal:.2f}",
+        )
+    console.print(t)
+    if args.plot:
+        console.print(f"figure: {write_tolerance_figure(results, args.plot)}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction, name: str) -> None:
+    if name == "compare":
+        p = sub.add_parser(
+            "compare", help="every controller, ideal and inaccurate, fixed and float: one table"
+        )
+        p.add_argument(
+            "--tolerance", type=float, default=0.0005, help="inaccuracy of the 'inaccurate' case (m)"
+        )
+        p.add_argument("--arith", choices=("fixed", "float", "both"), default="both")
+        p.add_argument("--markdown", type=Path, metavar="FILE.md", help="also write the table as Markdown")
+        p.add_argument("--plot", type=Path, metavar="DIR", help="write the paper's Figures 3, 6 and 8")
+        p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
+        p.set_defaults(func=cmd_compare)
+    else:
+        p = sub.add_parser("tolerance", help="the comparison over a range of geometric inaccuracy")
+        p.add_argument(
+            "--tolerances",
+            type=float,
+            nargs="+",
+            default=[0.0, 0.1, 0.5, 1.0, 2.0],
+            metavar="MM",
+            help="inaccuracies in mm (default: 0 0.1 0.5 1 2)",
+        )
+        p.add_argument("--plot", type=Path, metavar="DIR", help="write the scaling figure")
+        p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
+        p.set_defaults(func=cmd_tolerance)
+
+
+__all__ = ["Case", "CaseResult", "comparison_cases", "run_case", "run_cases"]
