@@ -308,7 +308,13 @@ def _growth_rate(r: CaseResult) -> float:
 
 
 # ---------------------------------------------------------------------------- CLI
+def _wide(console: Console) -> Console:
+    """Tables of many columns: don't wrap them to a narrow pipe or CI log."""
+    return console if console.is_terminal else Console(width=200)
+
+
 def cmd_compare(args: argparse.Namespace, console: Console) -> int:
+    console = _wide(console)
     arith = ("fixed", "float") if args.arith == "both" else (args.arith,)
     cases = comparison_cases(args.tolerance, arith)
     results = run_cases(cases, args.jobs, keep_series=bool(args.plot), console=console)
@@ -323,6 +329,7 @@ def cmd_compare(args: argparse.Namespace, console: Console) -> int:
 
 
 def cmd_tolerance(args: argparse.Namespace, console: Console) -> int:
+    console = _wide(console)
     cases = [Case(c, tol * 1e-3, "fixed") for c, tol in itertools.product(CONTROLLERS, args.tolerances)]
     results = run_cases(cases, args.jobs, console=console)
     t = Table(title="tolerance study (fixed arithmetic, reference trajectory)")
