@@ -1,0 +1,520 @@
+"""Terminal dashboard of the HIL rig: a pure ``render(snapshot)``, a render process, and the monitor role.
+
+Rendering a rich layout costs milliseconds, and a rich ``Live`` refreshing inside the 500 Hz loop's
+process delays the loop by as much, so the control process never renders: it hands small
+:class:`~redpar_hil.ui.monitor.MonitorSnapshot` objects to :class:`DashboardProcess`, whose child
+process (``spawn``) owns the ``Live`` and draws the newest one it has.  The parent side never waits:
+a snapshot is pickled and written only when the pipe has room for all of it (else it is dropped),
+at most ``max_rate`` times a second.
+
+:func:`run_monitor` is the ``monitor`` role on any python-can bus (no control loop in that
+process, so it renders in-process).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import multiprocessing
+import pickle
+import select
+import signal
+import struct
+import time
+from collections.abc import Sequence
+from multiprocessing.connection import Connection
+from typing import Any
+
+import can
+from rich.console import Console, RenderableType
+from rich.live import Live
+from rich.text import Text
+
+from firmware_model.codec import MessageSet
+
+from .monitor import EXTENDED_FLAG, MonitorModel, MonitorSnapshot
+
+__all__ = ["DashboardProcess", "render", "run_monitor", "sparkline", "torque_bar"]
+
+_BLOCKS = "▁▂▃▄▅▆▇█"
+_DASH = "—"
+_STATE_LABELS = {
+    "NOT_READY_TO_SWITCH_ON": ("not ready", "yellow"),
+    "SWITCH_ON_DISABLED": ("on disabled", "yellow"),
+    "READY_TO_SWITCH_ON": ("ready", "yellow"),
+    "SWITCHED_ON": ("switched on", "yellow"),
+    "OPERATION_ENABLED": ("op enabled", "green"),
+    "QUICK_STOP_ACTIVE": ("quick stop", "bold yellow"),
+    "FAULT_REACTION_ACTIVE": ("fault react", "bold red"),
+    "FAULT": ("FAULT", "bold red"),
+}
+_CTRL_STATE_STYLE = {
+    "running": "green",
+    "quick_stop": "bold yellow",
+    "fault": "bold red",
+    "stopped": "yellow",
+}
+
+
+# ------------------------------------------------------------------------------------------- render
+def sparkline(values: Sequence[float], width: int = 24) -> str:
+    """``values`` as at most ``width`` block characters, scaled to their own min..max (flat: mid level)."""
+    n = len(values)
+    if n == 0 or width < 1:
+        return ""
+    if n > width:  # block means down to the width, aligned on the newest value
+        size = -(-n // width)
+        data = list(values)[n % size :]
+        values = [sum(data[i : i + size]) / size for i in range(0, len(data), size)]
+    finite = [v for v in values if math.isfinite(v)]
+    if not finite:
+        return ""
+    lo, hi = min(finite), max(finite)
+    span = hi - lo
+    if span <= 1e-12 * max(1.0, abs(hi)):
+        return _BLOCKS[3] * len(values)
+    top = len(_BLOCKS) - 1
+    return "".join(
+        _BLOCKS[min(top, int((v - lo) / span * top + 0.5))] if math.isfinite(v) else " " for v in values
+    )
+
+
+def torque_bar(value: float | None, limit: float, width: int = 17) -> Text:
+    """A bar from the centre: left for negative, right for positive, full scale = ±``limit``.
+
+    Half-cell resolution (``▌``/``▐``); green below 80 % of the limit, yellow below it, red at it.
+    """
+    half = max(1, (width - 1) // 2)
+    if value is None or not math.isfinite(value):
+        return Text(" " * half + "┆" + " " * half, style="dim")
+    frac = min(1.0, abs(value) / limit) if limit > 0 else 1.0
+    halves = round(frac * 2 * half)
+    full, part = divmod(halves, 2)
+    style = "red" if frac >= 1.0 else "yellow" if frac >= 0.8 else "green"
+    if value < 0:
+        body = "▐" * part + "█" * full
+        left, right = " " * (half - len(body)) + body, " " * half
+        text = Text(left[: half - len(body)], style="dim")
+        text.append(body, style=style)
+        text.append("│", style="bold")
+        text.append(right)
+    else:
+        body = "█" * full + "▌" * part
+        text = Text(" " * half)
+        text.append("│", style="bold")
+        text.append(body, style=style)
+        text.append(" " * (half - len(body)))
+    return text
+
+
+def _num(value: float | None, fmt: str, scale: float = 1.0) -> str:
+    if value is None or not math.isfinite(value):
+        return _DASH
+    return format(value * scale, fmt)
+
+
+def _fit(text: str, width: int, align: str = "<") -> str:
+    """``text`` padded or cut to exactly ``width`` cells (all our glyphs are one cell wide)."""
+    return format(text[:width], f"{align}{width}")
+
+
+# Layout is laid out by hand in fixed-width Text lines: on this machine a rich Table of the four drives
+# costs ~7 ms to render and nested panels as much again; styled Text lines cost a fraction of that.
+_WIDTH = 100
+_GAP = "  "
+_DRIVE_COLUMNS: tuple[tuple[str, str, int, str], ...] = (
+    # (header line 1, header line 2, width, alignment)
+    ("", "#", 1, ">"),
+    ("τ cmd", "(N·m)", 7, ">"),
+    ("command", "", 17, "<"),  # second header line: the full scale, filled in per snapshot
+    ("CiA 402", "state", 12, "<"),
+    ("q arm", "(°)", 8, ">"),
+    ("I", "(N·m)", 8, ">"),
+    ("I trend", "", 14, "<"),  # second header line: the trend span
+    ("I unprod", "(N·m)", 9, ">"),
+    ("EMCY", "code", 6, "<"),
+)
+
+
+def _drive_lines(snap: MonitorSnapshot) -> list[Text]:
+    lim = snap.torque_limit_nm
+    cols = list(_DRIVE_COLUMNS)
+    cols[2] = ("command", f"±{lim:g} N·m", 17, "<")
+    cols[6] = ("I trend", f"{snap.trend_seconds:g} s", 14, "<")
+    title = Text(f"drives (arm side; command bar full scale ±{lim:g} N·m)", style="bold")
+    head1 = Text(_GAP.join(_fit(c[0], c[2], c[3]) for c in cols), style="bold")
+    head2 = Text(_GAP.join(_fit(c[1], c[2], c[3]) for c in cols), style="bold")
+    rule = Text("─" * len(head1.plain), style="dim")
+    lines = [title, head1, head2, rule]
+    w = [c[2] for c in cols]
+    for d in snap.drives:
+        line = Text(_fit(str(d.drive), w[0], ">") + _GAP)
+        line.append(_fit(_num(d.torque_nm, "+.2f"), w[1], ">"), style="bold red" if d.torque_limited else "")
+        line.append(_GAP)
+        line.append_text(torque_bar(d.torque_nm, lim, w[2]))
+        line.append(_GAP)
+        if d.state is None:
+            line.append(_fit(_DASH, w[3]), style="dim")
+        else:
+            label, style = _STATE_LABELS.get(d.state, (f"? 0x{d.statusword or 0:04X}", "red"))
+            line.append(_fit(label, w[3]), style=style)
+        line.append(_GAP + _fit(_num(d.angle_rad, ".2f", 180.0 / math.pi), w[4], ">"))
+        line.append(_GAP + _fit(_num(d.i_channel, "+.3f"), w[5], ">") + _GAP)
+        line.append(_fit(sparkline(d.i_trend, w[6]), w[6]), style="cyan")
+        line.append(_GAP + _fit(_num(d.i_unproductive, "+.3f"), w[7], ">") + _GAP)
+        if d.emcy_code is None:
+            line.append(_fit(_DASH, w[8]), style="dim")
+        elif d.emcy_code == 0:
+            line.append(_fit("reset", w[8]), style="dim")
+        else:
+            line.append(_fit(f"{d.emcy_code:04X}", w[8]), style="bold red")
+        lines.append(line)
+    return lines
+
+
+def _boxed(title: str, body: list[Text], width: int, height: int) -> list[Text]:
+    """``body`` in a rounded box of ``width`` cells and ``height`` body lines, ``title`` in the top edge."""
+    inner = width - 4
+    top = Text("╭─ ", style="dim")
+    top.append(title, style="bold")
+    top.append(" " + "─" * max(0, width - len(title) - 5) + "╮", style="dim")
+    out = [top]
+    for k in range(height):
+        text = body[k].copy() if k < len(body) else Text()
+        text.truncate(inner, pad=True)
+        line = Text("│ ", style="dim")
+        line.append_text(text)
+        line.append(" │", style="dim")
+        out.append(line)
+    out.append(Text("╰" + "─" * (width - 2) + "╯", style="dim"))
+    return out
+
+
+def _channels_body(snap: MonitorSnapshot) -> list[Text]:
+    def row(label: str, value: float | None, trend: Sequence[float] | None) -> Text:
+        text = Text(_fit(label, 18) + " " + _fit(_num(value, ".3f"), 7, ">") + " ")
+        if trend is not None:
+            text.append(sparkline(trend, 16), style="magenta")
+        return text
+
+    return [
+        row("‖I unprod‖ (N·m)", snap.i_unproductive, snap.i_unproductive_trend),
+        row("  recomputed (N·m)", snap.i_unproductive_split_norm, None),
+        row("internal τ (N·m)", snap.internal_torque, snap.internal_torque_trend),
+        Text(f"trends: last {snap.trend_seconds:g} s, own min..max", style="dim"),
+    ]
+
+
+def _tracking_body(snap: MonitorSnapshot) -> list[Text]:
+    def row(label: str, *cells: str, style: str = "") -> Text:
+        return Text(_fit(label, 15) + "".join(_fit(c, 9, ">") for c in cells), style=style)
+
+    mm = 1e3
+    which = "true" if snap.err_true_um is not None else "ctrl"
+    trend = snap.err_true_trend_um if which == "true" else snap.err_ctrl_trend_um
+    spark = Text(_fit(f"{which} trend", 15), style="dim")
+    spark.append(sparkline(trend, 27), style="cyan")
+    return [
+        row("tool (mm)", "x", "y", style="bold"),
+        row("desired", _num(snap.x_des, ".3f", mm), _num(snap.y_des, ".3f", mm)),
+        row("true", _num(snap.x_true, ".3f", mm), _num(snap.y_true, ".3f", mm)),
+        row("error (µm)", "now", "max", "RMS", style="bold"),
+        row(
+            "des − true",
+            _num(snap.err_true_um, ".1f"),
+            _num(snap.err_true_max_um, ".1f"),
+            _num(snap.err_true_rms_um, ".1f"),
+        ),
+        row(
+            "des − ctrl est",
+            _num(snap.err_ctrl_um, ".1f"),
+            _num(snap.err_ctrl_max_um, ".1f"),
+            _num(snap.err_ctrl_rms_um, ".1f"),
+        ),
+        spark,
+    ]
+
+
+def _status_lines(snap: MonitorSnapshot) -> list[Text]:
+    line = Text()
+    state = snap.controller_state or _DASH
+    line.append("ctrl ", style="bold")
+    line.append(state, style=_CTRL_STATE_STYLE.get(state, ""))
+    line.append(f" · law {snap.law or _DASH}")
+    late = snap.overruns
+    line.append(" · late periods ")
+    line.append(str(late) if late is not None else _DASH, style="bold red" if late else "")
+    line.append(
+        f" · sim {_num(snap.sim_time, '.3f')} s · real-time factor {_num(snap.real_time_factor, '.2f')}"
+    )
+    line.append(f" (mean {_num(snap.real_time_factor_mean, '.2f')})")
+    bus = Text("bus ", style="bold")
+    bus.append(f"load (%) cfg {_num(snap.bus_load_configured, '.1f', 100.0)}")
+    bus.append(f" obs {_num(snap.bus_load_observed, '.1f', 100.0)} at {snap.bitrate / 1e3:g} kbit/s")
+    bus.append(f" · {snap.frames_per_s:.0f} frames/s · {snap.frames_total} frames · SYNC {snap.syncs}")
+    frames = Text("frames ", style="bold")
+    frames.append("bad ")
+    frames.append(str(snap.bad_frames), style="bold red" if snap.bad_frames else "")
+    frames.append(" · missing TPDO1 ")
+    frames.append(str(snap.missing_tpdo1), style="bold red" if snap.missing_tpdo1 else "")
+    frames.append(" · unknown ")
+    frames.append(str(snap.unknown_frames), style="yellow" if snap.unknown_frames else "")
+    if snap.unknown_ids:
+        shown = ", ".join(
+            f"0x{i & ~EXTENDED_FLAG:X}{'x' if i & EXTENDED_FLAG else ''}" for i in snap.unknown_ids[:4]
+        )
+        frames.append(f" ({shown}{', …' if len(snap.unknown_ids) > 4 else ''})", style="dim")
+    out = [line, bus, frames]
+    if snap.nmt:
+        nmt = Text("NMT ", style="bold")
+        nmt.append(" ".join(f"{node.lower()}:{state}" for node, state in snap.nmt))
+        out.append(nmt)
+    emcy = [
+        f"drive {d.drive}: {d.emcy_name} (reg 0x{d.emcy_register or 0:02X})"
+        for d in snap.drives
+        if d.emcy_code
+    ]
+    if emcy:
+        text = Text("EMCY ", style="bold red")
+        text.append("; ".join(emcy), style="red")
+        out.append(text)
+    return out
+
+
+def render(snapshot: MonitorSnapshot | None) -> RenderableType:
+    """The dashboard for one snapshot: at most 100 columns × 25 lines; pure, no I/O.
+
+    Lines are cropped (not wrapped) on a narrower console, so the layout never falls apart.
+    """
+    if snapshot is None:
+        return Text("redpar-hil monitor: waiting for frames …", style="dim")
+    left_w = (_WIDTH - 1) // 2
+    right_w = _WIDTH - 1 - left_w
+    left, right = _channels_body(snapshot), _tracking_body(snapshot)
+    height = max(len(left), len(right))
+    boxes = [
+        lb + Text(" ") + rb
+        for lb, rb in zip(
+            _boxed("S-channels, internal torque", left, left_w, height),
+            _boxed("tool point, tracking error", right, right_w, height),
+            strict=True,
+        )
+    ]
+    lines = [*_drive_lines(snapshot), *boxes, *_status_lines(snapshot)]
+    out = Text("\n").join(lines)
+    out.no_wrap = True
+    out.overflow = "crop"
+    return out
+
+
+# ------------------------------------------------------------------------------ render process
+_F_GETPIPE_SZ = 1032  # Linux fcntl: capacity of a pipe
+
+
+def _pipe_room(fd: int) -> int | None:
+    """Free bytes in the pipe behind ``fd`` (Linux), or None where the platform cannot tell."""
+    try:
+        import fcntl
+        import termios
+
+        capacity = fcntl.fcntl(fd, _F_GETPIPE_SZ)
+        queued = struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+    except (ImportError, OSError, AttributeError):
+        return None
+    return capacity - queued
+
+
+def _child_main(conn: Connection, refresh_per_second: float, width: int | None) -> None:
+    """Child process: draw the newest snapshot received at ``refresh_per_second`` until EOF."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it stops us
+    console = Console(width=width) if width else Console()
+    latest: MonitorSnapshot | None = None
+    interval = 1.0 / refresh_per_second
+    with Live(render(None), console=console, auto_refresh=False, screen=False, transient=False) as live:
+        running = True
+        while running:
+            deadline = time.monotonic() + interval
+            fresh = False
+            while running:  # drain the pipe until the next frame is due; keep only the newest
+                remaining = deadline - time.monotonic()
+                if not conn.poll(max(0.0, remaining)):
+                    break
+                try:
+                    latest = pickle.loads(conn.recv_bytes())
+                    fresh = True
+                except EOFError:
+                    running = False
+                if remaining <= 0:
+                    break
+            if fresh or not running:
+                live.update(render(latest), refresh=True)
+    conn.close()
+
+
+class DashboardProcess:
+    """The dashboard in a child process, fed snapshots without ever blocking the caller.
+
+    ``update(snapshot)`` sends at most ``max_rate`` snapshots per second and only when the pipe can
+    take the whole pickled snapshot at once; otherwise it drops it and returns False.  Use
+    ``due()`` to skip building a snapshot that would be dropped anyway.  ``stop()`` closes the pipe;
+    the child draws its last frame (left on screen) and exits.  Idempotent; a context manager.
+    """
+
+    def __init__(
+        self,
+        refresh_per_second: float = 8.0,
+        max_rate: float = 10.0,
+        width: int | None = None,
+        join_timeout: float = 5.0,
+    ) -> None:
+        if not refresh_per_second > 0 or not max_rate > 0:
+            raise ValueError("refresh_per_second and max_rate must be > 0")
+        self.refresh_per_second = refresh_per_second
+        self.min_interval = 1.0 / max_rate
+        self.width = width
+        self.join_timeout = join_timeout
+        self._process: Any = None
+        self._conn: Connection | None = None
+        self._last_sent = -math.inf
+        self.sent = 0
+        self.dropped = 0
+
+    @property
+    def running(self) -> bool:
+        """True between start() and stop() while the child is alive."""
+        return self._process is not None and self._process.is_alive()
+
+    def start(self) -> DashboardProcess:
+        """Spawn the render process (no-op if already started)."""
+        if self._process is not None:
+            return self
+        ctx = multiprocessing.get_context("spawn")
+        reader, writer = ctx.Pipe(duplex=False)
+        process = ctx.Process(
+            target=_child_main,
+            args=(reader, self.refresh_per_second, self.width),
+            name="redpar-hil-dashboard",
+            daemon=True,
+        )
+        process.start()
+        reader.close()  # the child holds its own copy; ours would keep the pipe open after it dies
+        self._process, self._conn = process, writer
+        return self
+
+    def due(self) -> bool:
+        """Whether update() would send now (started, alive pipe, rate limit passed)."""
+        return self._conn is not None and time.monotonic() - self._last_sent >= self.min_interval
+
+    def update(self, snapshot: MonitorSnapshot) -> bool:
+        """Send ``snapshot`` if due and the pipe has room; never blocks. Returns whether it was sent."""
+        conn = self._conn
+        now = time.monotonic()
+        if conn is None or now - self._last_sent < self.min_interval:
+            return False
+        self._last_sent = now
+        payload = pickle.dumps(snapshot, protocol=pickle.HIGHEST_PROTOCOL)
+        room = _pipe_room(conn.fileno())
+        if room is None:  # not Linux: select says "some room", which suffices for small snapshots
+            _, writable, _ = select.select([], [conn.fileno()], [], 0)
+            room = len(payload) + 8 if writable else 0
+        if room < len(payload) + 8:  # 4-byte length header (8 for > 2 GiB), keep a margin
+            self.dropped += 1
+            return False
+        try:
+            conn.send_bytes(payload)
+        except OSError:  # the child died: stop feeding it
+            self.dropped += 1
+            self._close_conn()
+            return False
+        self.sent += 1
+        return True
+
+    def _close_conn(self) -> None:
+        if self._conn is not None:
+            with contextlib.suppress(OSError):
+                self._conn.close()
+            self._conn = None
+
+    def stop(self, final: MonitorSnapshot | None = None) -> None:
+        """Optionally send a ``final`` snapshot, close the pipe and join the child (idempotent)."""
+        if final is not None and self._conn is not None:
+            self._last_sent = -math.inf
+            self.update(final)
+        self._close_conn()
+        process, self._process = self._process, None
+        if process is None:
+            return
+        process.join(self.join_timeout)
+        if process.is_alive():
+            process.terminate()
+            process.join(1.0)
+        with contextlib.suppress(ValueError):
+            process.close()
+
+    def __enter__(self) -> DashboardProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+# --------------------------------------------------------------------------------- monitor role
+def run_monitor(
+    bus: can.BusABC,
+    message_set: MessageSet,
+    *,
+    stop_after: float | None = None,
+    dashboard: bool = True,
+    model: MonitorModel | None = None,
+    refresh_per_second: float = 8.0,
+    console: Console | None = None,
+) -> MonitorSnapshot:
+    """The ``monitor`` role: feed every frame on ``bus`` to a model and show it until Ctrl-C.
+
+    Stops after ``stop_after`` seconds (wall clock) if given. Error frames count as bad frames; remote
+    frames carry no data and are skipped. The rates in the snapshots refer to the bus timestamps
+    advanced by the wall time since the newest frame, so a silent bus shows 0 frames/s whatever
+    clock the interface stamps with. Returns the final snapshot; the bus is left open (the caller owns it).
+    """
+    model = model if model is not None else MonitorModel(message_set)
+    deadline = time.monotonic() + stop_after if stop_after is not None else math.inf
+    interval = 1.0 / refresh_per_second
+    last_mono: float | None = None
+
+    def snapshot() -> MonitorSnapshot:
+        ts = model.last_timestamp
+        if ts is None or last_mono is None:
+            return model.snapshot()
+        return model.snapshot(wall_time=ts + (time.monotonic() - last_mono))
+
+    live = (
+        Live(render(None), console=console or Console(), auto_refresh=False, screen=False, transient=False)
+        if dashboard
+        else None
+    )
+    next_draw = time.monotonic()
+    try:
+        with live if live is not None else contextlib.nullcontext():
+            while True:
+                now = time.monotonic()
+                if now >= deadline:
+                    break
+                msg = bus.recv(timeout=min(0.05, max(0.0, deadline - now)))
+                while msg is not None:
+                    if msg.is_error_frame:
+                        model.count_bad(msg.timestamp)
+                    elif not msg.is_remote_frame:
+                        fid = msg.arbitration_id | EXTENDED_FLAG if msg.is_extended_id else msg.arbitration_id
+                        model.feed(msg.timestamp, fid, msg.data)
+                    last_mono = time.monotonic()
+                    if last_mono >= deadline or last_mono >= next_draw:
+                        break
+                    msg = bus.recv(timeout=0.0)
+                if live is not None and time.monotonic() >= next_draw:
+                    live.update(render(snapshot()), refresh=True)
+                    next_draw = time.monotonic() + interval
+            if live is not None:
+                live.update(render(snapshot()), refresh=True)
+    except KeyboardInterrupt:
+        pass
+    return snapshot()
