@@ -7,6 +7,8 @@ never a traceback; what was being recorded is written first.
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import replace
@@ -34,6 +36,10 @@ USER_ERRORS = (
     WorkspaceError,
     FrameError,
 )
+
+
+# subcommands that live in redpar_hil.reports.<module>, each with register(subparsers, name)
+REPORT_COMMANDS = (("compare", "compare"), ("tolerance", "compare"), ("tune", "tune"), ("bench", "bench"))
 
 
 class UsageError(Exception):
@@ -225,12 +231,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--config", type=Path, metavar="FILE.toml")
     b.add_argument("--bitrate", type=int)
     b.set_defaults(func=cmd_busload)
-    for name, module in (("compare", "compare"), ("tolerance", "compare"), ("bench", "bench")):
-        try:
-            mod = __import__(f"redpar_hil.reports.{module}", fromlist=["register"])
-        except ImportError:
-            continue
-        mod.register(sub, name)
+    for name, module in REPORT_COMMANDS:
+        if importlib.util.find_spec(f"redpar_hil.reports.{module}") is None:
+            continue  # not installed in this build
+        importlib.import_module(f"redpar_hil.reports.{module}").register(sub, name)
     return p
 
 

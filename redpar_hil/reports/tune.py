@@ -1,0 +1,85 @@
+"""`redpar-hil tune`: the grid search behind the shipped PSD gains (docs/TUNING.md).
+
+Every gain set is one lockstep run of the full loop (fixed-point firmware, CAN, quantisation, the
+one-period delay) on the reference trajectory with the *ideal* geometry, so the search sees the
+controller and not the geometric error.  The table is sorted by the maximum tracking error; a gain
+set that fails (unstable, or the firmware stops) sorts last.  GPC has no search: its two
+parameters (N, λ) are set by the rules in docs/TUNING.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import replace
+
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from firmware_model.laws.centralized import AxisGains
+
+GRIDS = {
+    "decentralized": {
+        "kp": (600.0, 1200.0, 2000.0, 3000.0),
+        "ki": (2000.0, 8000.0, 20000.0),
+        "kd": (9.0, 15.0, 25.0, 40.0),
+    },
+    "centralized": {
+        "kp": (26000.0, 50000.0, 90000.0),
+        "ki": (1.0e5, 4.0e5, 1.0e6),
+        "kd": (320.0, 600.0, 1000.0),
+    },
+}
+
+
+def tune_case(law: str, kp: float, ki: float, kd: float) -> tuple[str, float, float, float, float, str]:
+    """Max tracking error (m) of one gain set; runs in a worker process."""
+    from ..runners.run import RunOptions, run
+    from ..settings import load_run_config
+    from ..wire.bus import BusSettings
+
+    cfg = load_run_config().with_law(law)
+    if law == "decentralized":
+        cfg = replace(cfg, decentralized=replace(cfg.decentralized, kp=kp, ki=ki, kd=kd))
+    else:
+        g = AxisGains(kp, ki, kd)
+        cfg = replace(cfg, centralized=replace(cfg.centralized, x=g, y=g))
+    cfg = replace(cfg, robot=cfg.robot.ideal())
+    result = run(cfg, RunOptions(mode="lockstep", bus=BusSettings("virtual", f"tune-{os.getpid()}")))
+    return law, kp, ki, kd, result.stats.max_error, result.ended_by
+
+
+def cmd_tune(args: argparse.Namespace, console: Console) -> int:
+    grid = GRIDS[args.law]
+    combos = list(itertools.product(grid["kp"], grid["ki"], grid["kd"]))
+    results = []
+    with Progress(console=console, transient=True) as progress, ProcessPoolExecutor(args.jobs) as pool:
+        task = progress.add_task(f"tuning {args.law}", total=len(combos))
+        futures = [pool.submit(tune_case, args.law, *c) for c in combos]
+        for fut in as_completed(futures):
+            results.append(fut.result())
+            progress.advance(task)
+    results.sort(key=lambda r: (r[5] != "completed", r[4]))
+    units = (
+        ("N·m/rad", "N·m/(rad·s)", "N·m·s/rad")
+        if args.law == "decentralized"
+        else ("N/m", "N/(m·s)", "N·s/m")
+    )
+    t = Table(title=f"{args.law} PSD gain search (ideal geometry, lockstep, reference trajectory)")
+    for h in (f"Kp [{units[0]}]", f"Ki [{units[1]}]", f"Kd [{units[2]}]", "max err [µm]", "ended by"):
+        t.add_column(h, justify="right")
+    for _law, kp, ki, kd, err, ended in results[: args.top]:
+        t.add_row(f"{kp:g}", f"{ki:g}", f"{kd:g}", f"{err * 1e6:.1f}", ended)
+    console.print(t)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction, name: str) -> None:
+    p = sub.add_parser(name, help="grid search of the PSD gains (reproduces the shipped defaults)")
+    p.add_argument("--law", choices=tuple(GRIDS), default="decentralized")
+    p.add_argument("--top", type=int, default=15, help="rows to show (best first)")
+    p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
+    p.set_defaults(func=cmd_tune)
