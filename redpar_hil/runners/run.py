@@ -45,7 +45,7 @@ class RunOptions:
     bus: BusSettings = BusSettings()
     stop_on_fault: bool = True  # end the run once the firmware has stopped the drives
     force_bus_load: bool = False  # run even above 100 % bus load
-    dashboard: Callable[[HilLoop], Callable[[HilLoop, int], None]] | None = None
+    dashboard: Callable[[HilLoop], Any] | None = None  # factory of an observer with close()
 
 
 @dataclass
@@ -234,8 +234,9 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             loop.observers.append(_recorder_observer(recorder))
         if canlog is not None:
             loop.observers.append(canlog)
-        if opts.dashboard:
-            loop.observers.append(opts.dashboard(loop))
+        dashboard = opts.dashboard(loop) if opts.dashboard else None
+        if dashboard is not None:
+            loop.observers.append(dashboard)
 
         lateness: list[float] = []
         ended_by = "completed"
@@ -254,6 +255,8 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             raise
         finally:
             wall = time.perf_counter() - wall0
+            if dashboard is not None:
+                dashboard.close()
             if canlog is not None:
                 canlog.close()
             if recorder is not None:
