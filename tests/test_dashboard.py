@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import io
 import math
+import os
 import pickle
+import signal
+import threading
 import time
 import uuid
 from dataclasses import FrozenInstanceError
@@ -312,6 +315,25 @@ def test_run_monitor_without_dashboard(message_set: MessageSet, channel: str) ->
     assert snap.syncs == 1 and snap.frames_total == 1
 
 
+def test_run_monitor_stops_cleanly_on_ctrl_c(message_set: MessageSet, channel: str) -> None:
+    with (
+        can.Bus(interface="virtual", channel=channel) as rx,
+        can.Bus(interface="virtual", channel=channel) as tx,
+    ):
+        tx.send(can.Message(arbitration_id=0x80, data=b"\x01", is_extended_id=False))
+        timer = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT))
+        start = time.monotonic()
+        timer.start()
+        try:
+            snap = run_monitor(
+                rx, message_set, stop_after=10.0, console=Console(file=io.StringIO(), width=100)
+            )
+        finally:
+            timer.cancel()
+        assert time.monotonic() - start < 5.0
+    assert snap.syncs == 1
+
+
 def test_dashboard_process_smoke(
     model_fed: tuple[MonitorModel, MonitorSnapshot], capfd: pytest.CaptureFixture[str]
 ) -> None:
@@ -327,6 +349,14 @@ def test_dashboard_process_smoke(
         assert time.perf_counter() - t0 < 0.05  # never waits for the child
         assert dash.update(snap) is False  # rate-limited
         assert not dash.due()
+        dash.min_interval = 0.0  # flood it: whatever the child does, no call may wait for it
+        worst = 0.0
+        for _ in range(200):
+            t0 = time.perf_counter()
+            dash.update(snap)
+            worst = max(worst, time.perf_counter() - t0)
+        assert worst < 0.05
+        assert dash.sent + dash.dropped == 201
         dash.stop(final=snap)
         dash.stop()  # idempotent
     assert not dash.running

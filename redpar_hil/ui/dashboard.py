@@ -4,8 +4,8 @@ Rendering a rich layout costs milliseconds, and a rich ``Live`` refreshing insid
 process delays the loop by as much, so the control process never renders: it hands small
 :class:`~redpar_hil.ui.monitor.MonitorSnapshot` objects to :class:`DashboardProcess`, whose child
 process (``spawn``) owns the ``Live`` and draws the newest one it has.  The parent side never waits:
-a snapshot is pickled and written only when the pipe has room for all of it (else it is dropped),
-at most ``max_rate`` times a second.
+a snapshot is pickled and written only into an empty pipe, i.e. once the child has taken the previous
+one (else it is dropped), at most ``max_rate`` times a second.
 
 :func:`run_monitor` is the ``monitor`` role on any python-can bus (no control loop in that
 process, so it renders in-process).
@@ -91,16 +91,16 @@ def torque_bar(value: float | None, limit: float, width: int = 17) -> Text:
     halves = round(frac * 2 * half)
     full, part = divmod(halves, 2)
     style = "red" if frac >= 1.0 else "yellow" if frac >= 0.8 else "green"
+    text = Text()
     if value < 0:
         body = "▐" * part + "█" * full
-        left, right = " " * (half - len(body)) + body, " " * half
-        text = Text(left[: half - len(body)], style="dim")
+        text.append(" " * (half - len(body)))
         text.append(body, style=style)
         text.append("│", style="bold")
-        text.append(right)
+        text.append(" " * half)
     else:
         body = "█" * full + "▌" * part
-        text = Text(" " * half)
+        text.append(" " * half)
         text.append("│", style="bold")
         text.append(body, style=style)
         text.append(" " * (half - len(body)))
@@ -175,14 +175,16 @@ def _drive_lines(snap: MonitorSnapshot) -> list[Text]:
 def _boxed(title: str, body: list[Text], width: int, height: int) -> list[Text]:
     """``body`` in a rounded box of ``width`` cells and ``height`` body lines, ``title`` in the top edge."""
     inner = width - 4
-    top = Text("╭─ ", style="dim")
+    top = Text()
+    top.append("╭─ ", style="dim")
     top.append(title, style="bold")
     top.append(" " + "─" * max(0, width - len(title) - 5) + "╮", style="dim")
     out = [top]
     for k in range(height):
         text = body[k].copy() if k < len(body) else Text()
         text.truncate(inner, pad=True)
-        line = Text("│ ", style="dim")
+        line = Text()
+        line.append("│ ", style="dim")
         line.append_text(text)
         line.append(" │", style="dim")
         out.append(line)
@@ -212,7 +214,8 @@ def _tracking_body(snap: MonitorSnapshot) -> list[Text]:
     mm = 1e3
     which = "true" if snap.err_true_um is not None else "ctrl"
     trend = snap.err_true_trend_um if which == "true" else snap.err_ctrl_trend_um
-    spark = Text(_fit(f"{which} trend", 15), style="dim")
+    spark = Text()
+    spark.append(_fit(f"{which} trend", 15), style="dim")
     spark.append(sparkline(trend, 27), style="cyan")
     return [
         row("tool (mm)", "x", "y", style="bold"),
@@ -248,11 +251,13 @@ def _status_lines(snap: MonitorSnapshot) -> list[Text]:
         f" · sim {_num(snap.sim_time, '.3f')} s · real-time factor {_num(snap.real_time_factor, '.2f')}"
     )
     line.append(f" (mean {_num(snap.real_time_factor_mean, '.2f')})")
-    bus = Text("bus ", style="bold")
+    bus = Text()
+    bus.append("bus ", style="bold")
     bus.append(f"load (%) cfg {_num(snap.bus_load_configured, '.1f', 100.0)}")
     bus.append(f" obs {_num(snap.bus_load_observed, '.1f', 100.0)} at {snap.bitrate / 1e3:g} kbit/s")
     bus.append(f" · {snap.frames_per_s:.0f} frames/s · {snap.frames_total} frames · SYNC {snap.syncs}")
-    frames = Text("frames ", style="bold")
+    frames = Text()
+    frames.append("frames ", style="bold")
     frames.append("bad ")
     frames.append(str(snap.bad_frames), style="bold red" if snap.bad_frames else "")
     frames.append(" · missing TPDO1 ")
@@ -266,7 +271,8 @@ def _status_lines(snap: MonitorSnapshot) -> list[Text]:
         frames.append(f" ({shown}{', …' if len(snap.unknown_ids) > 4 else ''})", style="dim")
     out = [line, bus, frames]
     if snap.nmt:
-        nmt = Text("NMT ", style="bold")
+        nmt = Text()
+        nmt.append("NMT ", style="bold")
         nmt.append(" ".join(f"{node.lower()}:{state}" for node, state in snap.nmt))
         out.append(nmt)
     emcy = [
@@ -275,7 +281,8 @@ def _status_lines(snap: MonitorSnapshot) -> list[Text]:
         if d.emcy_code
     ]
     if emcy:
-        text = Text("EMCY ", style="bold red")
+        text = Text()
+        text.append("EMCY ", style="bold red")
         text.append("; ".join(emcy), style="red")
         out.append(text)
     return out
@@ -311,8 +318,8 @@ def render(snapshot: MonitorSnapshot | None) -> RenderableType:
 _F_GETPIPE_SZ = 1032  # Linux fcntl: capacity of a pipe
 
 
-def _pipe_room(fd: int) -> int | None:
-    """Free bytes in the pipe behind ``fd`` (Linux), or None where the platform cannot tell."""
+def _pipe_state(fd: int) -> tuple[int, int] | None:
+    """(bytes queued, capacity) of the pipe behind ``fd`` (Linux), or None where the platform cannot tell."""
     try:
         import fcntl
         import termios
@@ -321,7 +328,7 @@ def _pipe_room(fd: int) -> int | None:
         queued = struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
     except (ImportError, OSError, AttributeError):
         return None
-    return capacity - queued
+    return queued, capacity
 
 
 def _child_main(conn: Connection, refresh_per_second: float, width: int | None) -> None:
@@ -354,8 +361,9 @@ def _child_main(conn: Connection, refresh_per_second: float, width: int | None) 
 class DashboardProcess:
     """The dashboard in a child process, fed snapshots without ever blocking the caller.
 
-    ``update(snapshot)`` sends at most ``max_rate`` snapshots per second and only when the pipe can
-    take the whole pickled snapshot at once; otherwise it drops it and returns False.  Use
+    ``update(snapshot)`` sends at most ``max_rate`` snapshots per second and only when the child has
+    taken the previous one (the pipe is empty, so the write cannot wait); otherwise it drops the
+    snapshot and returns False.  Use
     ``due()`` to skip building a snapshot that would be dropped anyway.  ``stop()`` closes the pipe;
     the child draws its last frame (left on screen) and exits.  Idempotent; a context manager.
     """
@@ -413,11 +421,17 @@ class DashboardProcess:
             return False
         self._last_sent = now
         payload = pickle.dumps(snapshot, protocol=pickle.HIGHEST_PROTOCOL)
-        room = _pipe_room(conn.fileno())
-        if room is None:  # not Linux: select says "some room", which suffices for small snapshots
+        # A write blocks when the pipe lacks room, and the room in page slots is not the byte count
+        # (writes fragment pages), so send only into an empty pipe: the child has taken the previous
+        # snapshot. An empty Linux pipe takes up to its capacity (64 KiB) without waiting.
+        state = _pipe_state(conn.fileno())
+        if state is None:  # not Linux: select says "some room", enough for snapshots of a few KiB
             _, writable, _ = select.select([], [conn.fileno()], [], 0)
-            room = len(payload) + 8 if writable else 0
-        if room < len(payload) + 8:  # 4-byte length header (8 for > 2 GiB), keep a margin
+            ok = bool(writable)
+        else:
+            queued, capacity = state
+            ok = queued == 0 and len(payload) + 8 <= capacity  # 4-byte length header (8 for > 2 GiB)
+        if not ok:
             self.dropped += 1
             return False
         try:
