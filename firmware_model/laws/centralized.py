@@ -35,8 +35,8 @@ class CentralizedSettings:
     """Gains of the x and y channels (the paper counts 12 once velocity loops are split out;
     here 6 independent values), the derivative filter and the fictitious force limit."""
 
-    x: AxisGains = AxisGains(50000.0, 4.0e5, 600.0)
-    y: AxisGains = AxisGains(50000.0, 4.0e5, 600.0)
+    x: AxisGains = AxisGains(50000.0, 4.0e5, 1000.0)
+    y: AxisGains = AxisGains(50000.0, 4.0e5, 1000.0)
     derivative_filter: float = 0.001  # s
     force_limit: float = 320.0  # N, per axis
 

@@ -35,9 +35,9 @@ from .base import LawInput, LawOutput, Reference
 class DecentralizedSettings:
     """The paper's three tuning parameters (shared by all four drives), arm side SI."""
 
-    kp: float = 2000.0  # N·m/rad
+    kp: float = 3000.0  # N·m/rad
     ki: float = 8000.0  # N·m/(rad·s)
-    kd: float = 25.0  # N·m·s/rad
+    kd: float = 40.0  # N·m·s/rad
     derivative_filter: float = 0.001  # s, Tf of the D part
     projection: bool = True  # eq. (11) on the S-channels
 
