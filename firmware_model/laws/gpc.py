@@ -1,0 +1,472 @@
+"""Generalized Predictive Control of the redundant robot (paper §3.2, eqs. 19-25), with the one-period
+command delay of the wire, optional torque limits and anti-backlash preload as a QP.
+
+Model (linearised every period at the state estimate).  The ODE (2), Mr·ẍ + n = R1ᵀ·τ, gives
+ẍ = B_c·u + d with B_c = Mr⁻¹R1ᵀ (2×4) and the velocity bias d = −Mr⁻¹n (plus an optional measured
+acceleration bias), both held over the horizon.  Zero-order hold at Ts (exact for this double
+integrator) gives eq. (19) with X = (x, ẋ):
+
+    X(k+1) = A·X(k) + B·u(k) + e,   A = [[I, Ts·I], [0, I]],   B = [½Ts²·B_c; Ts·B_c],
+    e = [½Ts²·d; Ts·d],   x = C·X,  C = [I 0].
+
+Timing (DESIGN.md §4).  At SYNC k the encoders latch x(k); the command u_k computed now acts from
+SYNC k+1, while u_{k−1} (sent last period, known) acts during [t_k, t_{k+1}].  So the law first
+predicts X(k+1) = A·X̂(k) + B·u_{k−1} + e, then optimises u_k … u_{k+N−1} on the outputs they can
+move, x(k+2) … x(k+N+1):  x̂ = G·u + f  (eqs. 20-22 shifted by the delay),
+
+    G[r, l] = C·A^(r−l)·B = (r − l + ½)·Ts²·B_c   for l ≤ r (block lower-triangular Toeplitz),
+    f[r]    = x(k+1) + (r+1)·Ts·ẋ(k+1) + ½(r+1)²·Ts²·d,          r, l = 0 … N−1.
+
+Because A is the constant double integrator, every Markov parameter C·A^j·B is a scalar multiple of
+B_c:  G = T ⊗ B_c with the constant N×N Toeplitz T[r, l] = (r − l + ½)·Ts².  That is what makes the
+law cheap.  With the SVDs T = P·diag(s)·Qᵀ (constant, computed once) and B_c = Y·diag(σ)·Zᵀ (2×4,
+closed form from the 2×2 B_c·B_cᵀ each period), the criterion (23)
+
+    J = (x̂ − w)ᵀ(x̂ − w) + λ·uᵀu
+
+separates into 2N scalar problems, and (25) u = (GᵀG + λI)⁻¹Gᵀ(w − f) becomes
+
+    U = Q · [ s_i·σ_j / (s_i²σ_j² + λ) ⊙ Pᵀ(W − F)·Y ] · Zᵀ        (U: N×4, row l = u_{k+l})
+
+- no 4N×4N matrix is formed or factorised; the null-space (internal-torque) part of U is zero, as
+the paper notes for λ > 0.  Per period: one N×N by N×2 product and a few N×2 element-wise
+operations; only the first row u_k is applied.
+
+Disturbance.  The controller knows neither the drives' friction nor the true geometry; without
+integral action a constant unmodelled acceleration leaves a tracking offset of a few Ts²·a.  The
+optional ``accel_bias`` of :meth:`GPC.step` (the acceleration bias the estimator learns,
+``ToolStateEstimator.accel_bias``) is added to d, which makes the law offset-free; on the test
+circle (r = 20 mm, 0.1 m/s, true plant with friction) it lowers the RMS error from 9.6 to 2.4 µm
+(peak 13.2 → 10.7 µm), on the reference path from 7.9 to 2.3 µm (peak 14.1 → 11.3 µm).
+
+Constrained mode (paper ref. [7]).  Torque limits |u| ≤ limit on every step of the horizon, and in
+anti-backlash mode a one-sided band σ_i·u_i ≥ preload per drive, are box bounds on U.  If the
+unconstrained U already satisfies them it is the QP's optimum and is returned as is; otherwise the
+QP is solved with DAQP (``firmware_model.qp``).  Its Hessian H = GᵀG + λI = (TᵀT) ⊗ (B_cᵀB_c) + λI
+has the known eigen-decomposition (Q ⊗ [Z Z⊥])·diag(s_i²σ̄_j² + λ)·(…)ᵀ, so the factor of H⁻¹ is
+handed to the solver and it needs no factorisation; one DAQP workspace is kept, so each QP starts
+from the previous period's active set.  σ is the sign pattern of a pure internal-torque vector
+(null space of R1ᵀ, the null space of B_c) at the current pose: kept while such a vector still
+has all σ_i·z_i > 0, and (re)chosen as the pattern of the unit null-space vector whose smallest
+|component| is largest (ties: more + signs), so that internal torque alone can hold every drive
+on its side of the backlash whatever the motion needs.  In anti-backlash mode the penalization
+is taken relative to that internal torque: J = |x̂ − w|² + λ·Σ|u_l − u_pre|², u_pre = the
+smallest Z⊥·c with σ_i·u_pre_i ≥ preload.  G·u_pre = 0, so this changes only what internal torque
+costs, not the motion model; with plain λ|u|² the preload's internal torque (λ·Σ|u|² ≈ (15 µm)²
+for 1 N·m over 20 steps at λ = 1e-11) was traded against tracking, which grew the peak error on
+the test circle from 10.7 to 15 µm at 3 N·m preload, against 11 µm with the shifted penalty.
+
+Precision.  ``precision="float32"`` does the law's own matrix work in IEEE single precision, as an
+MCU with a single-precision FPU: the per-period scalar work (B_c, d, the 2×2 eigen-problem, the
+prediction of X(k+1)) in ``numpy.float32`` scalars, the N-sized products with float32 arrays (the
+constant factors are computed in float64 once and stored rounded to float32).  The inputs from
+the shared mechanism code (Mr, n, R1 in float64) are rounded on entry.  The QP data are formed
+in float32, but DAQP's Python binding solves in double (its C code builds in single precision).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..estimator import PRECISIONS, scalar_type
+from ..mechanism import Mechanism
+from ..qp import QPResult, QPSolver, solve_qp
+
+__all__ = ["GPC", "GPCSettings"]
+
+_TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class GPCSettings:
+    """The GPC's tuning: horizon N and input penalization λ (N·m⁻² weighting against m² of tracking
+    error), plus the optional constraints.  ``torque_limit`` (N·m, arm side) is used when
+    ``constrained`` or in anti-backlash mode; ``anti_backlash_preload`` (N·m) > 0 enables the
+    one-sided band σ_i·u_i ≥ preload (solved as the QP, with the torque limit)."""
+
+    horizon: int = 20
+    penalization: float = 1e-11
+    constrained: bool = False
+    torque_limit: float = 40.0
+    anti_backlash_preload: float | None = None
+    precision: str = "float64"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1, got {self.horizon!r}")
+        if not self.penalization > 0:
+            raise ValueError(f"penalization must be > 0 (λ = 0 leaves the redundancy undetermined), "
+                             f"got {self.penalization!r}")
+        if not self.torque_limit > 0:
+            raise ValueError(f"torque_limit must be > 0 N·m, got {self.torque_limit!r}")
+        p = self.anti_backlash_preload
+        if p is not None and not 0 < p < self.torque_limit:
+            raise ValueError(f"anti_backlash_preload must be in (0, torque_limit = {self.torque_limit}) "
+                             f"N·m, got {p!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, "
+                             f"got {self.precision!r}")
+
+    @property
+    def uses_qp(self) -> bool:
+        return self.constrained or self.anti_backlash_preload is not None
+
+
+class GPC:
+    """GPC law (see module docstring).  State between periods: the anti-backlash sign pattern and
+    the QP workspace (warm start); everything else is recomputed each period.
+
+    Inspection after each :meth:`step`: ``last_prediction`` (N×2 predicted positions x̂(k+2) …
+    x̂(k+N+1) under the optimal inputs), ``last_cost`` (J of eq. 23), ``last_solution`` (N×4, the
+    optimal u_k … u_{k+N−1}), ``last_free_response`` (f), ``last_state_next`` (X(k+1)),
+    ``last_qp`` (the QP result when one was solved, else None), ``sigma`` (the anti-backlash signs),
+    ``last_preload_torque`` (u_pre, anti-backlash mode)."""
+
+    def __init__(self, mechanism: Mechanism, settings: GPCSettings, period: float):
+        if mechanism.masses is None:
+            raise ValueError("the GPC's model needs the mechanism's MassModel")
+        if not period > 0:
+            raise ValueError(f"period must be > 0 s, got {period!r}")
+        self.mechanism = mechanism
+        self.settings = settings
+        self.period = period
+        self.horizon = n = settings.horizon
+        self._s = scalar_type(settings.precision)
+        self._dtype = np.float64 if settings.precision == "float64" else np.float32
+        self._f32 = settings.precision == "float32"
+        dt = self._dtype
+        ts = period
+        # constant part: T[r, l] = (r - l + 1/2)·Ts², its SVD, and what the free response needs
+        r = np.arange(n)
+        t0 = np.where(r[:, None] >= r[None, :], (r[:, None] - r[None, :]) + 0.5, 0.0)
+        self.toeplitz = t0 * ts * ts
+        p, sv, qt = np.linalg.svd(self.toeplitz)
+        steps = (r + 1).astype(float)
+        self._free_basis = np.column_stack((steps * ts, 0.5 * steps * steps * ts * ts))  # coeffs of ẋ(k+1), d
+        self._pt = p.T.astype(dt)
+        self._pt_t = p.astype(dt)
+        self._q = qt.T.astype(dt)
+        self._q0s_col = (qt.T[0] * sv).astype(dt)[:, None]  # first row of Q (u_k) times s
+        self._sv = sv.astype(dt)
+        self._sv2 = (sv * sv).astype(dt)
+        self._lam = dt(settings.penalization)
+        self._toeplitz_t = self.toeplitz.T.astype(dt)
+        self._free_basis_dt = self._free_basis.astype(dt)
+        self._sv2_col = self._sv2[:, None]
+        self._buf = np.empty((n, 4), dtype=dt)
+        self._buf[:, 2:] = self._free_basis_dt
+        s = self._s
+        self._ts, self._half_ts2 = s(ts), s(0.5 * ts * ts)
+        if self._f32:
+            self._sqrt, self._atan2, self._cos, self._sin = np.sqrt, np.arctan2, np.cos, np.sin
+        else:
+            self._sqrt, self._atan2, self._cos, self._sin = math.sqrt, math.atan2, math.cos, math.sin
+        th = np.linspace(0.0, _TWO_PI, 720, endpoint=False)
+        self._circle = np.vstack((np.cos(th), np.sin(th)))
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget the anti-backlash signs, the QP warm start and the inspection fields."""
+        self.sigma: tuple[int, ...] | None = None
+        self.last_preload_torque: np.ndarray | None = None
+        self._bounds_cache: tuple[tuple[int, ...] | None, np.ndarray, np.ndarray] | None = None
+        self._qp = QPSolver()
+        self.last_qp: QPResult | None = None
+        self.last_state_next: tuple[float, float, float, float] | None = None
+        self._last: dict[str, Any] | None = None
+
+    # ------------------------------------------------------------------ the model
+    def linearize(
+        self, x_est: tuple[float, float], v_est: tuple[float, float],
+        accel_bias: tuple[float, float] | None = None,
+    ) -> tuple[list[list[Any]], tuple[Any, Any], Any]:
+        """(B_c as two rows of 4, d, pose) at the estimate; B_c = Mr⁻¹R1ᵀ, d = −Mr⁻¹n (+ bias)."""
+        s = self._s
+        mech = self.mechanism
+        pose = mech.inverse(float(x_est[0]), float(x_est[1]))
+        (m11, m12, m22), (n1, n2), _ = mech.reduced_dynamics(pose, float(v_est[0]), float(v_est[1]))
+        a, b, c = s(m11), s(m12), s(m22)
+        det = a * c - b * b
+        ia, ib, ic = c / det, -b / det, a / det  # Mr⁻¹ = [[ia, ib], [ib, ic]]
+        row0, row1 = [], []
+        for ra, rb in mech.r1(pose):
+            ra, rb = s(ra), s(rb)
+            row0.append(ia * ra + ib * rb)
+            row1.append(ib * ra + ic * rb)
+        sn1, sn2 = s(n1), s(n2)
+        d0, d1 = -(ia * sn1 + ib * sn2), -(ib * sn1 + ic * sn2)
+        if accel_bias is not None:
+            d0 += s(accel_bias[0])
+            d1 += s(accel_bias[1])
+        return [row0, row1], (d0, d1), pose
+
+    def discrete_model(
+        self, x_est: tuple[float, float], v_est: tuple[float, float],
+        accel_bias: tuple[float, float] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A 4×4, B 4×4, e 4) of eq. (19) at the estimate, X = (x, y, ẋ, ẏ) - for tests and tools."""
+        bc, d, _ = self.linearize(x_est, v_est, accel_bias)
+        ts = self.period
+        bc = np.array(bc, dtype=float)
+        d = np.array(d, dtype=float)
+        A = np.block([[np.eye(2), ts * np.eye(2)], [np.zeros((2, 2)), np.eye(2)]])
+        B = np.vstack((0.5 * ts * ts * bc, ts * bc))
+        e = np.concatenate((0.5 * ts * ts * d, ts * d))
+        return A, B, e
+
+    def prediction_matrices(
+        self, x_est: tuple[float, float], v_est: tuple[float, float], u_prev: Sequence[float],
+        accel_bias: tuple[float, float] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The explicit G (2N×4N) and f (2N) of x̂ = G·u + f, x̂ = (x(k+2), y(k+2), …, y(k+N+1)),
+        u = (u_k, …, u_{k+N−1}) stacked drive by drive.  Reference form for tests; `step` never
+        builds them."""
+        bc, d, _ = self.linearize(x_est, v_est, accel_bias)
+        x1, v1 = self._next_state(x_est, v_est, u_prev, bc, d)
+        bc = np.array(bc, dtype=float)
+        G = np.kron(self.toeplitz, bc)
+        F = np.array(x1, float)[None, :] + self._free_basis @ np.array([v1, d], dtype=float)
+        return G, F.ravel()
+
+    def _next_state(
+        self, x_est: Sequence[float], v_est: Sequence[float], u_prev: Sequence[float],
+        bc: list[list[Any]], d: tuple[Any, Any],
+    ) -> tuple[tuple[Any, Any], tuple[Any, Any]]:
+        """X(k+1) = A·X(k) + B·u_{k−1} + e: the period already decided by the command in flight."""
+        s = self._s
+        a0, a1 = d
+        for j, uj in enumerate(u_prev):
+            su = s(uj)
+            a0 += bc[0][j] * su
+            a1 += bc[1][j] * su
+        ts, h2 = self._ts, self._half_ts2
+        x0, y0, vx, vy = s(x_est[0]), s(x_est[1]), s(v_est[0]), s(v_est[1])
+        return (x0 + ts * vx + h2 * a0, y0 + ts * vy + h2 * a1), (vx + ts * a0, vy + ts * a1)
+
+    # ------------------------------------------------------------------ the law
+    def step(
+        self, x_est: tuple[float, float], v_est: tuple[float, float], u_prev: Sequence[float],
+        reference: np.ndarray, accel_bias: tuple[float, float] | None = None,
+    ) -> list[float]:
+        """u_k: the four arm-side torques (N·m) to send now; they act from the next SYNC on.
+
+        ``x_est``, ``v_est``: the tool state estimate at this period's SYNC (m, m/s);
+        ``u_prev``: u_{k−1}, the torques sent last period, which act during this period;
+        ``reference``: desired positions, shape (N+1, 2) or (N+2, 2), row j = w(k+1+j).  Row 0
+        (t_{k+1}) is already decided by u_{k−1} and does not enter the criterion; rows 1 … N are
+        w(k+2) … w(k+N+1), the outputs u_k … u_{k+N−1} move; a row N+1 is ignored.  The natural call
+        is ``reference = trajectory.preview(k, N + 1)`` (samples k+1 … k+N+1).
+        ``accel_bias``: optional estimated acceleration the model misses (m/s², e.g.
+        ``ToolStateEstimator.accel_bias``), added to d - offset-free tracking under friction."""
+        n = self.horizon
+        ref = np.asarray(reference)
+        if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] not in (n + 1, n + 2):
+            raise ValueError(f"reference must have shape ({n + 1}, 2) or ({n + 2}, 2) - desired positions "
+                             f"at t_(k+1) … t_(k+N+1) - got {ref.shape}")
+        if len(u_prev) != 4:
+            raise ValueError(f"u_prev must hold the 4 drive torques, got {len(u_prev)}")
+        s = self._s
+        dt = self._dtype
+        bc, d, _pose = self.linearize(x_est, v_est, accel_bias)
+        x1, v1 = self._next_state(x_est, v_est, u_prev, bc, d)
+        self.last_state_next = (float(x1[0]), float(x1[1]), float(v1[0]), float(v1[1]))
+
+        # B_c = Y·diag(σ)·Zᵀ from the 2×2 B_c·B_cᵀ (closed form; MCU: sqrtf, atan2f, cosf, sinf)
+        b0, b1 = bc
+        g00 = b0[0] * b0[0] + b0[1] * b0[1] + b0[2] * b0[2] + b0[3] * b0[3]
+        g01 = b0[0] * b1[0] + b0[1] * b1[1] + b0[2] * b1[2] + b0[3] * b1[3]
+        g11 = b1[0] * b1[0] + b1[1] * b1[1] + b1[2] * b1[2] + b1[3] * b1[3]
+        half_sum, half_diff = (g00 + g11) * s(0.5), (g00 - g11) * s(0.5)
+        rad = self._sqrt(half_diff * half_diff + g01 * g01)
+        sig2 = np.array((half_sum + rad, max(half_sum - rad, s(0.0))), dtype=dt)  # σ1², σ2²
+        theta = self._atan2(g01 * s(2.0), g00 - g11) * s(0.5)
+        cs, sn = self._cos(theta), self._sin(theta)  # Y = [[cs, -sn], [sn, cs]]
+        yt_bc = ([cs * b0[j] + sn * b1[j] for j in range(4)],  # Yᵀ·B_c = diag(σ)·Zᵀ
+                 [cs * b1[j] - sn * b0[j] for j in range(4)])
+
+        self._last = {"x1": x1, "v1": v1, "d": d, "ref": ref, "bc": bc, "y": (cs, sn),
+                      "sig2": sig2, "yt_bc": yt_bc, "U": None}
+        if self.settings.uses_qp:
+            return self._constrained(bc, sig2, yt_bc)
+
+        # first row only: u_k = Σ_j c_j·(Yᵀ·B_c)_j,  c_j = h_jᵀ·(W − F)·Y_j,  h_j = P·(q0 ⊙ s/(s²σ_j² + λ));
+        # W − F = W_rel − F_basis·[ẋ(k+1); d] with W_rel = W − x(k+1) (small float32 cancellation)
+        self.last_qp = None
+        buf = self._buf  # [W_rel | F_basis], N×4
+        np.subtract(ref[1 : n + 1] if not self._f32 else ref[1 : n + 1].astype(dt), x1, out=buf[:, :2])
+        h = self._pt_t @ (self._q0s_col / (self._sv2_col * sig2 + self._lam))  # N×2
+        (hw00, hw01, hf00, hf01), (hw10, hw11, hf10, hf11) = (h.T @ buf).tolist()
+        vx1, vy1 = v1
+        d0, d1 = d
+        e00 = s(hw00) - s(hf00) * vx1 - s(hf01) * d0  # (h_0ᵀ(W − F))_x
+        e01 = s(hw01) - s(hf00) * vy1 - s(hf01) * d1
+        e10 = s(hw10) - s(hf10) * vx1 - s(hf11) * d0
+        e11 = s(hw11) - s(hf10) * vy1 - s(hf11) * d1
+        c0 = e00 * cs + e01 * sn
+        c1 = e11 * cs - e10 * sn
+        r0, r1 = yt_bc
+        return [float(c0 * r0[j] + c1 * r1[j]) for j in range(4)]
+
+    def _error_matrix(self) -> np.ndarray:
+        """W − F (N×2) of the last step, formed relative to x(k+1) as in `step`."""
+        last = self._last
+        dt = self._dtype
+        w_rel = np.asarray(last["ref"])[1 : self.horizon + 1].astype(dt) - np.array(last["x1"], dtype=dt)
+        return w_rel - self._free_basis_dt @ np.array([last["v1"], last["d"]], dtype=dt)
+
+    def _full_solution(self) -> np.ndarray:
+        """The unconstrained U (N×4) of the last step: Q·[Pᵀ(W − F)·Y ⊙ s/(s²σ²+λ)]·(Yᵀ·B_c)."""
+        last = self._last
+        dt = self._dtype
+        cs, sn = last["y"]
+        y_mat = np.array([[cs, -sn], [sn, cs]], dtype=dt)
+        e_mat = self._error_matrix()
+        gain = self._sv[:, None] / (self._sv2[:, None] * last["sig2"] + self._lam)
+        return self._q @ (((self._pt @ e_mat) @ y_mat) * gain) @ np.array(last["yt_bc"], dtype=dt)
+
+    def _constrained(
+        self, bc: list[list[Any]], sig2: np.ndarray, yt_bc: tuple[list[Any], list[Any]]
+    ) -> list[float]:
+        U = self._full_solution()
+        z_range = self._range_basis(sig2, yt_bc)
+        zperp = self._null_space(z_range) if self.settings.anti_backlash_preload is not None else None
+        lower, upper = self._bounds(zperp)
+        u_pre = None
+        if zperp is not None:  # λ prices torque relative to the preload's internal torque
+            u_pre = self._preload_torque(zperp)
+            U = U + u_pre  # G·u_pre = 0: the same motion, the unconstrained optimum of the shifted J
+        tol = 1e-9 * self.settings.torque_limit
+        if np.all(lower - tol <= U) and np.all(upper + tol >= U):
+            self.last_qp = None  # the unconstrained optimum is feasible, hence the QP's optimum
+        else:
+            if zperp is None:
+                zperp = self._null_space(z_range)
+            U = self._solve_qp(bc, sig2, z_range, zperp, lower, upper, u_pre)
+        self._last["U"] = U
+        return [float(v) for v in U[0]]
+
+    # ------------------------------------------------------------------ constraints
+    def _range_basis(self, sig2: np.ndarray, yt_bc: tuple[list[Any], list[Any]]) -> np.ndarray:
+        """Z (4×2), the right singular vectors of B_c: Zᵀ = diag(1/σ)·Yᵀ·B_c."""
+        sig = np.sqrt(sig2)
+        return (np.array(yt_bc, dtype=self._dtype) / np.where(sig > 0, sig, 1)[:, None]).T
+
+    def _null_space(self, z_range: np.ndarray) -> np.ndarray:
+        """Orthonormal basis Z⊥ (4×2) of the null space of B_c (= that of R1ᵀ: internal torques):
+        pivoted Gram-Schmidt on the projector I − Z·Zᵀ (no LAPACK call; an MCU does the same)."""
+        proj = np.eye(4, dtype=self._dtype) - z_range @ z_range.T
+        basis = []
+        for _ in range(2):
+            norms = np.einsum("ij,ij->j", proj, proj)
+            col = proj[:, int(np.argmax(norms))]
+            q = col / np.sqrt(norms.max())
+            basis.append(q)
+            proj = proj - np.outer(q, q @ proj)
+        return np.column_stack(basis)
+
+    def _preload_torque(self, zperp: np.ndarray) -> np.ndarray:
+        """u_pre: the smallest pure internal torque Z⊥·c with σ_i·u_pre_i ≥ preload (a 2-variable QP)."""
+        sg = np.array(self.sigma, dtype=float)
+        z = zperp.astype(float)
+        res = solve_qp(np.eye(2), np.zeros(2), None, None, sg[:, None] * z,
+                       self.settings.anti_backlash_preload)
+        self.last_preload_torque = z @ res.u
+        return self.last_preload_torque.astype(self._dtype)
+
+    def _choose_sigma(self, zperp: np.ndarray) -> tuple[int, ...]:
+        c = zperp.astype(float) @ self._circle  # 4 × 720 unit null-space vectors
+        if self.sigma is not None:
+            sig = np.array(self.sigma, dtype=float)[:, None]
+            if float((sig * c).min(axis=0).max()) > 1e-3:
+                return self.sigma
+        margin = np.abs(c).min(axis=0)
+        best = float(margin.max())
+        candidates = np.flatnonzero(margin >= best - 1e-3)
+        signs = np.sign(c[:, candidates])
+        pick = int(np.lexsort((-margin[candidates], -signs.sum(axis=0)))[0])
+        return tuple(int(v) for v in signs[:, pick])
+
+    def _bounds(self, zperp: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds on U (N×4): |u| ≤ limit, and the backlash side σ_i·u_i ≥ preload when enabled."""
+        st = self.settings
+        if st.anti_backlash_preload is not None and zperp is not None:
+            self.sigma = self._choose_sigma(zperp)
+        cached = self._bounds_cache
+        if cached is not None and cached[0] == self.sigma:
+            return cached[1], cached[2]
+        lower, upper = np.full(4, -st.torque_limit), np.full(4, st.torque_limit)
+        if self.sigma is not None and st.anti_backlash_preload is not None:
+            for i, sg in enumerate(self.sigma):
+                if sg > 0:
+                    lower[i] = st.anti_backlash_preload
+                else:
+                    upper[i] = -st.anti_backlash_preload
+        n = self.horizon
+        lower_t, upper_t = np.tile(lower, (n, 1)), np.tile(upper, (n, 1))
+        self._bounds_cache = (self.sigma, lower_t, upper_t)
+        return lower_t, upper_t
+
+    def _solve_qp(
+        self, bc: list[list[Any]], sig2: np.ndarray, z_range: np.ndarray,
+        zperp: np.ndarray, lower: np.ndarray, upper: np.ndarray, u_pre: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """The box-constrained criterion (23) as a QP, scaled by 1/λ (Hessian eigenvalues ≥ 1)."""
+        n = self.horizon
+        dt = self._dtype
+        lam = self._lam
+        w_full = np.hstack((z_range, zperp.astype(dt)))  # [Z Z⊥], orthonormal 4×4
+        sig2_full = np.concatenate((sig2, np.zeros(2, dtype=dt)))
+        root = np.sqrt((self._sv2[:, None] * sig2_full + lam) / lam)  # √eigenvalues of H/λ, [i, j]
+        # (H/λ)⁻¹ = L·Lᵀ, L[4l+b, 4i+j] = Q[l, i]·W[b, j] / root[i, j]  (= kron(Q, W)·diag(1/root))
+        factor = (self._q[:, None, :, None] * (w_full[None, :, None, :] / root[None, None, :, :]))
+        factor = factor.reshape(4 * n, 4 * n)
+        e_mat = self._error_matrix()  # W − F
+        f_lin = (self._toeplitz_t @ e_mat @ np.array(bc, dtype=dt)).ravel() / -lam  # −Gᵀ(w − f)/λ
+        if u_pre is not None:
+            f_lin = f_lin - np.tile(u_pre, n)
+        result = self._qp.solve(None, f_lin.astype(float), lower.ravel(), upper.ravel(),
+                                hessian_inverse_factor=factor.astype(float))
+        self.last_qp = result
+        return result.u.reshape(n, 4)
+
+    # ------------------------------------------------------------------ inspection
+    @property
+    def last_solution(self) -> np.ndarray:
+        """Optimal u_k … u_{k+N−1} of the last step (N×4, N·m)."""
+        if self._last is None:
+            raise RuntimeError("no step yet")
+        if self._last["U"] is None:
+            self._last["U"] = self._full_solution()
+        return np.asarray(self._last["U"], dtype=float)
+
+    @property
+    def last_free_response(self) -> np.ndarray:
+        """f: predicted x(k+2) … x(k+N+1) with u_k … = 0 (N×2, m)."""
+        if self._last is None:
+            raise RuntimeError("no step yet")
+        x1 = np.array(self._last["x1"], dtype=float)
+        return x1[None, :] + self._free_basis @ np.array([self._last["v1"], self._last["d"]], dtype=float)
+
+    @property
+    def last_prediction(self) -> np.ndarray:
+        """x̂ = G·u + f under the optimal inputs: x(k+2) … x(k+N+1) (N×2, m)."""
+        U = self.last_solution
+        bc = np.array(self._last["bc"], dtype=float)
+        return self.toeplitz @ U @ bc.T + self.last_free_response
+
+    @property
+    def last_cost(self) -> float:
+        """The criterion minimised at the applied solution: J of eq. (23), Σ|x̂ − w|² + λ·Σ|u|²
+        (anti-backlash mode: λ·Σ|u − u_pre|², see the module docstring)."""
+        w = np.asarray(self._last["ref"], dtype=float)[1 : self.horizon + 1]
+        err = self.last_prediction - w
+        U = self.last_solution
+        if self.settings.anti_backlash_preload is not None and self.last_preload_torque is not None:
+            U = U - self.last_preload_torque
+        return float(np.sum(err * err) + self.settings.penalization * np.sum(U * U))
