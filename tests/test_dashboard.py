@@ -234,6 +234,20 @@ def test_missing_tpdo1_after_sync_is_counted(message_set: MessageSet) -> None:
     assert model.snapshot().missing_tpdo1 == 2
 
 
+def test_reset_forgets_and_keeps_working(message_set: MessageSet) -> None:
+    model = MonitorModel(message_set)
+    for frame in _stream(message_set, 21):
+        model.feed(*frame)
+    model.reset()
+    empty = model.snapshot()
+    assert empty.frames_total == 0 and empty.drives[1].torque_nm is None and empty.i_unproductive is None
+    for frame in _stream(message_set, 1):
+        model.feed(*frame)
+    snap = model.snapshot()
+    assert snap.drives[1].torque_nm == pytest.approx(-5.0) and snap.err_ctrl_um == pytest.approx(12.5)
+    assert snap.drives[0].i_channel == pytest.approx(1.234) and snap.syncs == 1
+
+
 def test_emcy_and_heartbeat(message_set: MessageSet) -> None:
     model = MonitorModel(message_set)
     model.feed(*_frame(message_set, "EMCY_DRIVE3", 0.0, 0x2310, 0x02, 0, 1234))

@@ -349,6 +349,8 @@ class MonitorModel:
     def reset(self) -> None:
         """Forget everything received (counters, states, statistics, trends)."""
         self._reset_state()
+        self._dispatch.clear()  # the handlers hold the state containers they update
+        self._build_dispatch()
 
     def _frame(self, name: str) -> FrameCodec | None:
         return self.message_set.frame(name) if name in self.message_set else None
