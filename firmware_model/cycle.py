@@ -293,7 +293,8 @@ class Firmware:
             x_est = self.estimator.update(x_meas, self._applied_prev)
         u_next = tuple(c * self._nm_per_permille for c in st.command)
         try:
-            output = self.law.step(LawInput(st.k, q_inc, x_meas, pose, x_est, u_next), self.reference)
+            inp = LawInput(st.k, q_inc, x_meas, pose, x_est, u_next, self.estimator.accel_bias)
+            output = self.law.step(inp, self.reference)
         except WorkspaceError as exc:
             self.quick_stop(f"reference unreachable: {exc}")
             return self._stopped_frames()

@@ -38,6 +38,7 @@ class LawInput:
     pose: Pose  # nominal configuration at x_meas (R1 for the projection/redistribution)
     x_est: tuple[float, float, float, float]  # model-based estimate (x, y, ẋ, ẏ)
     u_next: tuple[float, ...]  # the torque that acts during this period (sent last period), N·m
+    accel_bias: tuple[float, float] = (0.0, 0.0)  # m/s² the estimator sees the model miss (friction, ...)
 
 
 @dataclass(frozen=True, slots=True)

@@ -73,7 +73,7 @@ class GPCLaw:
         (xd, yd), _, _ = reference.sample(inp.k)
         w = reference.preview(inp.k, self.horizon + 1)
         x, y, vx, vy = inp.x_est
-        torque = self.gpc.step((x, y), (vx, vy), inp.u_next, w)  # type: ignore[attr-defined]
+        torque = self.gpc.step((x, y), (vx, vy), inp.u_next, w, inp.accel_bias)  # type: ignore[attr-defined]
         return LawOutput(torque=tuple(torque), x_des=(xd, yd))
 
 
