@@ -13,10 +13,13 @@ this case - the small dense QPs of linear MPC, solved every sample:
   what would run on the controller board; here we call its Python binding.
 
 Its setup (Cholesky factorisation and triangular inverse of H) dominates the cost for the GPC's
-4N×4N Hessian (≈ 250 µs at N = 20).  A caller that knows a factor of H⁻¹ already - the GPC knows the
-eigen-decomposition of its Hessian in closed form - passes ``hessian_inverse_factor`` = L with
-H⁻¹ = L·Lᵀ: the problem is then handed to DAQP in z = L⁻¹u, where the Hessian is the identity,
-DAQP detects the diagonal Hessian and skips the factorisation.
+4N×4N Hessian.  A caller that knows a factor of H⁻¹ already - the GPC knows the eigen-decomposition
+of its Hessian in closed form - passes ``hessian_inverse_factor`` = L with H⁻¹ = L·Lᵀ: the problem
+is then handed to DAQP in z = L⁻¹u, where the Hessian is the identity; DAQP detects the diagonal
+Hessian and skips the factorisation.  (benchmarks/bench_gpc.py, anti-backlash QP at N = 20, 80
+variables, 80 box constraints, ~40 active: ≈ 110 µs per solve this way against ≈ 260 µs with the
+dense H; DAQP's own iterations take ≈ 20 µs of it, the rest is refreshing its data for the new A
+and re-factorising the warm-started active set.)
 
 Infeasible problems raise :class:`QPInfeasibleError`; any other failure (iteration limit, cycling,
 a non-convex H) raises :class:`QPError` with DAQP's exit flag spelt out.
@@ -102,7 +105,7 @@ class QPSolver:
         """Drop the workspace (and with it the warm start)."""
         self._model: daqp.Model | None = None
         self._key: tuple[int, int, bool] | None = None
-        self._hold: tuple[np.ndarray, ...] = ()
+        self._hold: tuple[np.ndarray | None, ...] = ()
 
     def solve(
         self,
@@ -126,14 +129,15 @@ class QPSolver:
         key = (n, m, factor is not None)
         if self._model is None or key != self._key:
             model = daqp.Model()
+            h_s = np.eye(n) if h_s is None else h_s
             model.setup(h_s, f_s, a_s, bupper, blower, np.zeros(n + m, dtype=np.int32))
             settings = model.settings
             settings["iter_limit"] = self.iter_limit
             settings["primal_tol"] = self.primal_tol
             model.settings = settings
             self._model, self._key = model, key
-        elif factor is None:
-            self._model.update(H=h_s, f=f_s, A=a_s, bupper=bupper, blower=blower)
+        elif factor is None:  # (DAQP's update refuses an A without rows: bounds-only problems skip it)
+            self._model.update(H=h_s, f=f_s, A=a_s if m else None, bupper=bupper, blower=blower)
         else:  # the Hessian stays I
             self._model.update(f=f_s, A=a_s, bupper=bupper, blower=blower)
         self._hold = (h_s, f_s, a_s, bupper, blower)  # DAQP may keep pointers into these
@@ -146,7 +150,7 @@ class QPSolver:
 def _prepare(
     H: np.ndarray | None, f: np.ndarray, lower: Any, upper: Any, A: np.ndarray | None,
     a_lower: Any, a_upper: Any, hessian_inverse_factor: np.ndarray | None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, int, int]:
+) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, int, int]:
     """Check shapes and bounds, and form DAQP's data (in z = L⁻¹u when a factor is given)."""
     f = np.ascontiguousarray(f, dtype=float)
     n = f.shape[0]
@@ -170,7 +174,7 @@ def _prepare(
             raise ValueError(f"hessian_inverse_factor must be {n}×{n}, got {L.shape}")
         # every bound becomes a general row L·z; DAQP then reads blower/bupper per row
         a_solver = np.ascontiguousarray(np.vstack((L, A @ L))) if m else L
-        return np.eye(n), L.T @ f, a_solver, bupper, blower, L, n, m
+        return None, L.T @ f, a_solver, bupper, blower, L, n, m  # H in z is I (formed only for a setup)
     if H is None:
         raise ValueError("give H or hessian_inverse_factor")
     h_solver = np.ascontiguousarray(H, dtype=float)
@@ -226,7 +230,7 @@ def solve_qp(
             raise ValueError(f"dual_start must have {n + m} entries, got shape {ds.shape}")
         kwargs["dual_start"] = ds
     z, fval, exitflag, info = daqp.solve(
-        h_s, f_s, a_s, bupper, blower, np.zeros(n + m, dtype=np.int32),
+        np.eye(n) if h_s is None else h_s, f_s, a_s, bupper, blower, np.zeros(n + m, dtype=np.int32),
         iter_limit=iter_limit, primal_tol=primal_tol, **kwargs,
     )
     return _result(z, fval, exitflag, info, factor, n, m)

@@ -379,11 +379,16 @@ def test_qp_wrapper_paths_agree_and_infeasibility_is_reported() -> None:
     loose = solve_qp(h, f, -1e6, 1e6)
     assert np.allclose(loose.u, -np.linalg.solve(h, f), atol=1e-9)
     # a workspace reused over a sequence gives the same answers as one-shot solves
-    ws = QPSolver()
+    ws, ws_h, ws_a = QPSolver(), QPSolver(), QPSolver()
     for _ in range(5):
         f2 = f + rng.normal(size=n)
-        assert np.allclose(ws.solve(None, f2, -1.0, 1.0, hessian_inverse_factor=factor).u,
-                           solve_qp(h, f2, -1.0, 1.0).u, atol=1e-9)
+        h2 = h + np.diag(rng.uniform(0.0, 1.0, n))
+        one_shot = solve_qp(h, f2, -1.0, 1.0).u
+        via_ws = ws.solve(None, f2, -1.0, 1.0, hessian_inverse_factor=factor).u
+        assert np.allclose(via_ws, one_shot, atol=1e-9)
+        assert np.allclose(ws_h.solve(h2, f2, -1.0, 1.0).u, solve_qp(h2, f2, -1.0, 1.0).u, atol=1e-9)
+        assert np.allclose(ws_a.solve(h2, f2, -1.0, 1.0, a, -0.5, 0.5).u,
+                           solve_qp(h2, f2, -1.0, 1.0, a, -0.5, 0.5).u, atol=1e-9)
     with pytest.raises(QPInfeasibleError, match="lower bound"):
         solve_qp(h, f, np.full(n, 1.0), np.full(n, 0.5))
     with pytest.raises(QPInfeasibleError, match="infeasible"):  # x0 ≥ 0.8 and x0 + … contradict

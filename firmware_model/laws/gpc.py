@@ -75,7 +75,7 @@ import numpy as np
 
 from ..estimator import PRECISIONS, scalar_type
 from ..mechanism import Mechanism
-from ..qp import QPResult, QPSolver, solve_qp
+from ..qp import QPResult, QPSolver
 
 __all__ = ["GPC", "GPCSettings"]
 
@@ -335,7 +335,7 @@ class GPC:
     ) -> list[float]:
         U = self._full_solution()
         z_range = self._range_basis(sig2, yt_bc)
-        zperp = self._null_space(z_range) if self.settings.anti_backlash_preload is not None else None
+        zperp = self._null_space(bc) if self.settings.anti_backlash_preload is not None else None
         lower, upper = self._bounds(zperp)
         u_pre = None
         if zperp is not None:  # λ prices torque relative to the preload's internal torque
@@ -346,7 +346,7 @@ class GPC:
             self.last_qp = None  # the unconstrained optimum is feasible, hence the QP's optimum
         else:
             if zperp is None:
-                zperp = self._null_space(z_range)
+                zperp = self._null_space(bc)
             U = self._solve_qp(bc, sig2, z_range, zperp, lower, upper, u_pre)
         self._last["U"] = U
         return [float(v) for v in U[0]]
@@ -357,30 +357,58 @@ class GPC:
         sig = np.sqrt(sig2)
         return (np.array(yt_bc, dtype=self._dtype) / np.where(sig > 0, sig, 1)[:, None]).T
 
-    def _null_space(self, z_range: np.ndarray) -> np.ndarray:
-        """Orthonormal basis Z⊥ (4×2) of the null space of B_c (= that of R1ᵀ: internal torques):
-        pivoted Gram-Schmidt on the projector I − Z·Zᵀ (no LAPACK call; an MCU does the same)."""
-        proj = np.eye(4, dtype=self._dtype) - z_range @ z_range.T
-        basis = []
-        for _ in range(2):
-            norms = np.einsum("ij,ij->j", proj, proj)
-            col = proj[:, int(np.argmax(norms))]
-            q = col / np.sqrt(norms.max())
-            basis.append(q)
-            proj = proj - np.outer(q, q @ proj)
-        return np.column_stack(basis)
+    def _null_space(self, bc: list[list[Any]]) -> np.ndarray:
+        """Orthonormal basis Z⊥ (4×2) of the null space of B_c (= that of R1ᵀ: internal torques), in
+        closed form: the rows of the Hodge dual of b0∧b1 (b0, b1 the rows of B_c) are orthogonal to
+        both rows; the two longest, Gram-Schmidt orthonormalised, span the null space."""
+        s = self._s
+        a, b = bc
+        p01, p02, p03 = a[0] * b[1] - a[1] * b[0], a[0] * b[2] - a[2] * b[0], a[0] * b[3] - a[3] * b[0]
+        p12, p13, p23 = a[1] * b[2] - a[2] * b[1], a[1] * b[3] - a[3] * b[1], a[2] * b[3] - a[3] * b[2]
+        zero = s(0.0)
+        rows = ((zero, p23, -p13, p12), (-p23, zero, p03, -p02),
+                (p13, -p03, zero, p01), (-p12, p02, -p01, zero))
+        norms = [r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[3] * r[3] for r in rows]
+        order = sorted(range(4), key=lambda i: -float(norms[i]))
+        inv1 = s(1.0) / self._sqrt(norms[order[0]])
+        n1 = [c * inv1 for c in rows[order[0]]]
+        best_norm, best = s(-1.0), n1
+        for i in order[1:]:  # the longest remainder after removing n1 (the rows have rank 2)
+            r = rows[i]
+            dot = r[0] * n1[0] + r[1] * n1[1] + r[2] * n1[2] + r[3] * n1[3]
+            rem = [r[j] - dot * n1[j] for j in range(4)]
+            nn = rem[0] * rem[0] + rem[1] * rem[1] + rem[2] * rem[2] + rem[3] * rem[3]
+            if nn > best_norm:
+                best_norm, best = nn, rem
+        inv2 = s(1.0) / self._sqrt(best_norm)
+        return np.array([n1, [c * inv2 for c in best]], dtype=self._dtype).T
 
     def _preload_torque(self, zperp: np.ndarray) -> np.ndarray:
-        """u_pre: the smallest pure internal torque Z⊥·c with σ_i·u_pre_i ≥ preload (a 2-variable QP)."""
-        sg = np.array(self.sigma, dtype=float)
-        z = zperp.astype(float)
-        res = solve_qp(np.eye(2), np.zeros(2), None, None, sg[:, None] * z,
-                       self.settings.anti_backlash_preload)
-        self.last_preload_torque = z @ res.u
+        """u_pre: the smallest pure internal torque Z⊥·c with σ_i·u_pre_i ≥ preload.
+
+        A 2-variable QP, min |c|² s.t. g_iᵀc ≥ p with g_i = σ_i·(row i of Z⊥), solved by enumeration:
+        its optimum has one or two active constraints, so it is the shortest feasible point among
+        p·g_i/|g_i|² (one active) and the intersections g_iᵀc = g_jᵀc = p (two active)."""
+        p = float(self.settings.anti_backlash_preload)
+        rows = zperp.tolist()
+        g = [(sg * r[0], sg * r[1]) for sg, r in zip(self.sigma, rows, strict=True)]
+        cands = [(p * gx / (gx * gx + gy * gy), p * gy / (gx * gx + gy * gy)) for gx, gy in g]
+        for i in range(4):
+            for j in range(i + 1, 4):
+                det = g[i][0] * g[j][1] - g[i][1] * g[j][0]
+                if abs(det) > 1e-12:
+                    cands.append((p * (g[j][1] - g[i][1]) / det, p * (g[i][0] - g[j][0]) / det))
+        tol = p * (1.0 - 1e-9)
+        best, best_norm = (0.0, 0.0), math.inf
+        for cx, cy in cands:
+            nn = cx * cx + cy * cy
+            if nn < best_norm and all(gx * cx + gy * cy >= tol for gx, gy in g):
+                best, best_norm = (cx, cy), nn
+        self.last_preload_torque = np.array([r[0] * best[0] + r[1] * best[1] for r in rows])
         return self.last_preload_torque.astype(self._dtype)
 
     def _choose_sigma(self, zperp: np.ndarray) -> tuple[int, ...]:
-        c = zperp.astype(float) @ self._circle  # 4 × 720 unit null-space vectors
+        c = zperp.astype(float, copy=False) @ self._circle  # 4 × 720 unit null-space vectors
         if self.sigma is not None:
             sig = np.array(self.sigma, dtype=float)[:, None]
             if float((sig * c).min(axis=0).max()) > 1e-3:
@@ -430,8 +458,8 @@ class GPC:
         f_lin = (self._toeplitz_t @ e_mat @ np.array(bc, dtype=dt)).ravel() / -lam  # −Gᵀ(w − f)/λ
         if u_pre is not None:
             f_lin = f_lin - np.tile(u_pre, n)
-        result = self._qp.solve(None, f_lin.astype(float), lower.ravel(), upper.ravel(),
-                                hessian_inverse_factor=factor.astype(float))
+        result = self._qp.solve(None, f_lin.astype(float, copy=False), lower.ravel(), upper.ravel(),
+                                hessian_inverse_factor=factor.astype(float, copy=False))
         self.last_qp = result
         return result.u.reshape(n, 4)
 
