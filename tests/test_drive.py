@@ -549,3 +549,69 @@ def test_config_is_validated() -> None:
     with pytest.raises(ValueError, match="rpdo_timeout_periods"):
         DriveConfig(rpdo_timeout_periods=-1)
     assert math.isinf(DriveState().next_heartbeat)
+
+
+# ---------------------------------------------------------------------------- fault-injection hooks
+
+
+def test_hooks_default_off_and_clear(bench: Bench) -> None:
+    hooks = bench.drive.hooks
+    assert not hooks.active
+    hooks.encoder_offset, hooks.torque_limit, hooks.offline = 5, 100, True
+    assert hooks.active
+    hooks.clear()
+    assert not hooks.active and hooks.torque_limit is None and not hooks.offline
+
+
+def test_encoder_offset_shifts_the_latched_position_while_set(bench: Bench) -> None:
+    angle = 0.7
+    true_inc = math.floor(angle / ROBOT.drive.rad_per_increment)
+    bench.drive.hooks.encoder_offset = 5000
+    _, position = bench.tpdo1(bench.sync(angle))
+    assert position == true_inc + 5000
+    bench.drive.hooks.encoder_offset = 0
+    _, position = bench.tpdo1(bench.sync(angle))
+    assert position == true_inc
+
+
+def test_stuck_encoder_repeats_the_last_latched_position(bench: Bench) -> None:
+    rpi = ROBOT.drive.rad_per_increment
+    _, before = bench.tpdo1(bench.sync(0.5))
+    bench.drive.hooks.encoder_stuck = True
+    for angle in (0.6, 0.7, 0.8):
+        _, position = bench.tpdo1(bench.sync(angle))
+        assert position == before
+    bench.drive.hooks.encoder_stuck = False
+    _, position = bench.tpdo1(bench.sync(0.9))
+    assert position == math.floor(0.9 / rpi)
+
+
+def test_torque_limit_hook_clamps_counts_and_sets_bit_11(bench: Bench) -> None:
+    bench.reach(P.OPERATION_ENABLED)
+    bench.drive.hooks.torque_limit = 150
+    clamped = bench.state.counters.torque_clamped
+    sw, _ = bench.tpdo1(bench.period(ENABLE_OP, -700))
+    assert bench.state.active_torque == -150
+    assert sw & SW_INTERNAL_LIMIT
+    assert bench.state.counters.torque_clamped == clamped + 1
+    bench.drive.hooks.torque_limit = None
+    sw, _ = bench.tpdo1(bench.period(ENABLE_OP, -700))
+    assert bench.state.active_torque == -700 and not sw & SW_INTERNAL_LIMIT
+    bench.drive.hooks.torque_limit = 5000  # above the drive's own limit: the drive's limit rules
+    bench.period(ENABLE_OP, 1900)
+    assert bench.state.active_torque == min(1900, bench.drive.max_torque)
+
+
+def test_fault_condition_blocks_fault_reset_until_it_goes_away(bench: Bench) -> None:
+    bench.reach(P.OPERATION_ENABLED)
+    bench.frames += bench.drive.fault(0x7300)
+    bench.drive.hooks.fault_condition = True
+    bench.sync()
+    assert bench.state.power is P.FAULT
+    bench.period(FAULT_RESET)
+    assert bench.state.power is P.FAULT  # the cause is still there
+    bench.period(0)
+    bench.drive.hooks.fault_condition = False
+    bench.period(FAULT_RESET)
+    assert bench.state.power is P.SWITCH_ON_DISABLED
+    assert bench.emcys()[-1][0] == EmcyCode.NO_ERROR

@@ -44,6 +44,13 @@ Behaviour (choices where CiA 301 / CiA 402 leave options open):
   (torque equals the commanded target in operation enabled; torque at zero in quick stop active),
   bit 11 internal limit active (clamped this period), bit 12 "drive follows the command value"
   (CiA 402 cyclic modes: 1 while the target torque is applied).
+- **Fault-injection hooks** (:class:`DriveHooks`, ``Drive.hooks``; see ``redpar_hil.faults``): what a
+  broken encoder, a derated power stage or a lasting fault cause does inside a real drive. An
+  encoder offset is added to every latched position (a glitch is an offset for one period); a
+  stuck encoder repeats the last latched position; a torque limit lowers the clamp (counted and
+  flagged in bit 11 like any clamp); a fault condition makes a fault reset fail while it lasts
+  (like a persistent fault, but it can go away). ``offline`` is honoured by the rig (the drive
+  neither receives nor sends: bus-off). With the hooks at their defaults nothing changes.
 """
 
 from __future__ import annotations
@@ -70,6 +77,7 @@ __all__ = [
     "Drive",
     "DriveConfig",
     "DriveCounters",
+    "DriveHooks",
     "DriveState",
     "FaultDetail",
     "Frame",
@@ -180,6 +188,39 @@ class DriveCounters:
 
 
 @dataclass(slots=True)
+class DriveHooks:
+    """Fault-injection hooks: drive-internal faults a test or ``redpar_hil.faults`` switches on and off.
+
+    Kept apart from :class:`DriveState` (what the drive itself remembers) so that a snapshot of the
+    state says what the drive did, and the hooks say what was done to it."""
+
+    encoder_offset: int = 0  # increments added to every latched position (glitch / jump)
+    encoder_stuck: bool = False  # the latched position stops changing (repeats the last one)
+    torque_limit: int | None = None  # ‰ at the motor: a lower clamp than max_torque while set
+    fault_condition: bool = False  # the cause of a fault persists: fault reset does not clear it
+    offline: bool = False  # bus-off: the rig delivers nothing to this drive and sends nothing from it
+
+    @property
+    def active(self) -> bool:
+        """Whether any hook changes the drive's behaviour (the cyclic fast path checks this)."""
+        return bool(
+            self.encoder_offset
+            or self.encoder_stuck
+            or self.torque_limit is not None
+            or self.fault_condition
+            or self.offline
+        )
+
+    def clear(self) -> None:
+        """Every hook back to its default (no injected fault)."""
+        self.encoder_offset = 0
+        self.encoder_stuck = False
+        self.torque_limit = None
+        self.fault_condition = False
+        self.offline = False
+
+
+@dataclass(slots=True)
 class DriveState:
     """Everything a drive remembers between calls."""
 
@@ -236,6 +277,7 @@ class Drive:
         self.period = period
         self.config = config or DriveConfig()
         self.state = state if state is not None else DriveState()
+        self.hooks = DriveHooks()
         self._tpdo1 = message_set.frame(f"TPDO1_{node}")
         self._tpdo2 = message_set.frame(f"TPDO2_{node}")
         self._rpdo1 = message_set.frame(f"RPDO1_{node}")
@@ -350,7 +392,7 @@ class Drive:
         s.controlword = s.pending_controlword = s.pending_torque = s.active_torque = 0
         s.limited = False
         # transition 1 (automatic after the self-test): a persistent fault is still there, though
-        s.power = _P.FAULT if s.fault_persistent else _P.SWITCH_ON_DISABLED
+        s.power = _P.FAULT if s.fault_persistent or self.hooks.fault_condition else _P.SWITCH_ON_DISABLED
 
     def _reset_communication(self, out: list[Frame]) -> None:
         s = self.state
@@ -399,7 +441,9 @@ class Drive:
         s = self.state
         s.now = now
         s.counters.syncs += 1
-        s.position = math.floor(angle / self._rad_per_inc)
+        h = self.hooks
+        if not h.encoder_stuck:
+            s.position = math.floor(angle / self._rad_per_inc) + h.encoder_offset
         p = s.power
         if p is _P.FAULT_REACTION_ACTIVE:
             p = s.power = _P.FAULT  # transition 14: the reaction (torque off) is complete
@@ -427,6 +471,8 @@ class Drive:
             if p is _P.OPERATION_ENABLED:
                 tq = s.pending_torque
                 lim = self.max_torque
+                if h.torque_limit is not None and h.torque_limit < lim:
+                    lim = h.torque_limit
                 if tq > lim:
                     tq, s.limited = lim, True
                 elif tq < -lim:
@@ -475,7 +521,12 @@ class Drive:
         s.controlword = cw
         p = s.power
         if p is _P.FAULT:
-            if cw & _CW_FAULT_RESET and not prev & _CW_FAULT_RESET and not s.fault_persistent:
+            if (
+                cw & _CW_FAULT_RESET
+                and not prev & _CW_FAULT_RESET
+                and not s.fault_persistent
+                and not self.hooks.fault_condition
+            ):
                 s.power = _P.SWITCH_ON_DISABLED  # (15)
                 s.fault_code = s.fault_info = s.fault_data = 0
                 self._send_emcy(EmcyCode.NO_ERROR, 0, 0, out)
