@@ -4,6 +4,7 @@ controller, the rig serves the four drive nodes and the plant."""
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Iterator
 from dataclasses import replace
 
@@ -389,3 +390,125 @@ def _drain_until(bus: can.BusABC, tpdo1: int, timeout: float) -> list[can.Messag
         if tpdo1 and sum(0x181 <= m.arbitration_id <= 0x184 for m in out) >= tpdo1:
             break
     return out
+
+
+# ---------------------------------------------------------------------------- fault-injection hooks
+
+
+def test_rejections_are_logged_with_reason_in_a_bounded_log(make) -> None:
+    from redpar_hil.rig.rig import REJECTION_LOG_LENGTH
+
+    ctl = make()
+    ctl.drain()
+    ctl.enable()
+    ctl.send(0x202, b"\x0f\x00\x01")  # wrong DLC
+    ctl.rig.poll()
+    (entry,) = ctl.rig.stats.rejection_log
+    assert (entry.arbitration_id, entry.data, entry.reason) == (0x202, b"\x0f\x00\x01", "dlc")
+    assert "0x202" in str(entry) and "dlc" in str(entry)
+    for _ in range(REJECTION_LOG_LENGTH + 20):
+        ctl.send(0x203, ctl.rpdo[2].encode_raw(ENABLE_OP, 30000))
+    ctl.rig.poll()
+    log = ctl.rig.stats.rejection_log
+    assert len(log) == REJECTION_LOG_LENGTH  # the most recent ones
+    assert all(e.reason == "torque_range" for e in log)
+    assert ctl.rig.stats.rejected == {"dlc": 1, "torque_range": REJECTION_LOG_LENGTH + 20}
+
+
+def test_plant_coasts_with_the_held_torques_while_sync_is_missing(message_set, channel) -> None:
+    """Without SYNC the mechanism keeps moving: a missed SYNC period is integrated with the torques
+    the drives hold, exactly as if the SYNC had come with the same targets."""
+    ts = ROBOT.period
+    with (
+        can.Bus(interface="virtual", channel=channel + "a") as ra,
+        can.Bus(interface="virtual", channel=channel + "a") as ca,
+        can.Bus(interface="virtual", channel=channel + "b") as rb,
+        can.Bus(interface="virtual", channel=channel + "b") as cb,
+    ):
+        with_sync = Controller(ca, Rig(ROBOT, ra, message_set), message_set)
+        without = Controller(cb, Rig(ROBOT, rb, message_set), message_set)
+        for ctl in (with_sync, without):
+            ctl.drain()
+            ctl.enable()  # SYNCs 0..3
+            ctl.rpdos(ENABLE_OP, (600, -400, 300, 200))
+            ctl.rig.on_time(4 * ts)
+            ctl.sync()  # SYNC 4: the torques act from here
+            ctl.rpdos(ENABLE_OP, (600, -400, 300, 200))
+        with_sync.rig.on_time(5 * ts)
+        with_sync.sync()  # SYNC 5 with the same targets
+        with_sync.rig.on_time(6 * ts)
+        without.rig.on_time(5 * ts)  # SYNC 5 is not overdue yet: nothing moves
+        assert without.rig.stats.coasted == 0
+        without.rig.on_time(6 * ts)  # SYNC 5 overdue by a period: the plant coasts over [5, 6]·Ts
+        assert without.rig.stats.coasted == 1
+        a, b = with_sync.rig.plant.state, without.rig.plant.state
+        assert (b.x, b.y, b.vx, b.vy) == (a.x, a.y, a.vx, a.vy)
+        assert math.hypot(b.vx, b.vy) > 0  # it did move
+        assert without.rig.drives[0].state.counters.syncs == 5  # the drives latched nothing
+        msgs = without.sync()  # the next SYNC is stamped t = 6·Ts and steps on from there
+        assert len(without.tpdo1(msgs)) == 4
+        assert without.rig.plant.state.t == pytest.approx(7 * ts)
+        assert without.rig.now == pytest.approx(6 * ts)
+
+
+def test_offline_drive_gets_nothing_and_sends_nothing(make) -> None:
+    ctl = make(drive_config=DriveConfig(sync_timeout_periods=3))
+    ctl.drain()
+    ctl.enable()
+    ctl.rpdos(ENABLE_OP, (100, 200, 300, 400))
+    ctl.sync()
+    ctl.rig.set_drive_offline(1, True)
+    assert ctl.rig.drives[1].hooks.offline
+    ctl.rpdos(ENABLE_OP, (100, 999, 300, 400))  # drive 2 does not get its RPDO1
+    msgs = ctl.sync()
+    assert {m.arbitration_id for m in msgs} & {0x182, 0x282, 0x82} == set()
+    assert len([m for m in msgs if m.arbitration_id in (0x181, 0x183, 0x184)]) == 3
+    assert ctl.rig.stats.rx_blocked == 1
+    assert ctl.rig.drives[1].state.active_torque == 200  # holds the last target it got
+    ts = ROBOT.period
+    emcys = []
+    for k in range(6, 10):  # SYNCs go on for the others; the offline drive's SYNC watchdog trips
+        ctl.rig.on_time(k * ts)
+        ctl.rpdos(ENABLE_OP, (100, 200, 300, 400))
+        emcys += ctl.emcy(ctl.sync())
+    assert ctl.rig.drives[1].in_fault and ctl.rig.drives[1].state.active_torque == 0
+    assert ctl.rig.drives[1].state.counters.sync_timeouts == 1
+    assert emcys == []  # its EMCY could not go out
+    assert not any(d.in_fault for i, d in enumerate(ctl.rig.drives) if i != 1)
+    assert ctl.rig.stats.tx_blocked >= 1
+    ctl.rig.set_drive_offline(1, False)
+    ctl.rig.on_time(1.0)  # heartbeats again from every node
+    assert 0x702 in {m.arbitration_id for m in ctl.drain()}
+
+
+def test_tx_and_rx_filters_see_every_frame(make) -> None:
+    ctl = make()
+    ctl.drain()
+    ctl.enable()
+    ctl.rig.rx_filter = lambda msg: msg.arbitration_id != 0x080  # the rig hears no SYNC
+    assert ctl.sync() == []
+    assert ctl.rig.stats.rx_blocked == 1
+    ctl.rig.rx_filter = None
+    seen: list[int] = []
+
+    def tx(frames: list[tuple[int, bytes]]) -> list[tuple[int, bytes]]:
+        seen.extend(fid for fid, _ in frames)
+        return [f for f in frames if f[0] != 0x183]
+
+    ctl.rig.tx_filter = tx
+    msgs = ctl.sync()
+    assert 0x183 in seen and 0x183 not in {m.arbitration_id for m in msgs}
+    ctl.rig.transmit([(0x183, bytes(6))])  # transmit() bypasses the filter
+    assert [m.arbitration_id for m in ctl.drain()] == [0x183]
+
+
+def test_drive_fault_sends_the_emcy_code_and_cuts_the_torque(make) -> None:
+    ctl = make()
+    ctl.drain()
+    ctl.enable()
+    ctl.rpdos(ENABLE_OP, (500, 500, 500, 500))
+    ctl.sync()
+    ctl.rig.drive_fault(2, 0x7300, 42)
+    assert ctl.emcy(ctl.drain()) == [(0x7300, 0x01, FaultDetail.INJECTED, 42)]
+    assert ctl.rig.drives[2].state.active_torque == 0
+    assert ctl.rig.arm_torques()[2] == 0.0 and ctl.rig.arm_torques()[0] != 0.0

@@ -3,7 +3,9 @@
 Frames are dispatched by COB-ID, resolved once at start-up from the DBC (NMT, SYNC, RPDO1_DRIVEi);
 other parties' frames are counted as ignored. Frames addressed to the rig's nodes that are
 malformed (wrong DLC, remote frame, target torque outside the DBC range, unknown NMT command,
-SYNC counter outside 1..240) are counted in :attr:`Rig.stats` by reason and never applied.
+SYNC counter outside 1..240) are counted in :attr:`Rig.stats` by reason, logged in the bounded
+:attr:`RigStats.rejection_log` (the last ``REJECTION_LOG_LENGTH`` with time, COB-ID, payload and
+reason) and never applied.
 
 Timeline of control period k (Ts = robot.period; the k-th SYNC is at t_k = k·Ts, k = 0, 1, ...)::
 
@@ -26,6 +28,18 @@ Timeline of control period k (Ts = robot.period; the k-th SYNC is at t_k = k·Ts
 Time: the rig's clock is ``max(time given to on_time(), t_k of the last SYNC)``; SYNC arrivals are
 stamped with it, and the drives' SYNC watchdogs and heartbeats run on it. Call ``on_time(t)``
 before delivering the frames of time t (lockstep runners may skip it: without SYNC, no time passes).
+t_k counts plant periods: SYNCs received plus periods coasted. The mechanism does not stop when
+the SYNCs do: once a SYNC is overdue by a whole period (the drives' SYNC watchdog rule, half a
+period of jitter allowed), ``on_time`` integrates the plant over that period with the torques the
+drives hold (the drives latch nothing and send nothing without SYNC) - one period per missing SYNC,
+counted in :attr:`RigStats.coasted` - until the SYNCs return or the drives' watchdogs cut the torque.
+
+Fault-injection hooks (used by ``redpar_hil.faults`` through the HIL loop; all off by default):
+``tx_filter`` sees every list of frames before it goes on the bus and returns what is sent;
+``rx_filter`` decides per received frame whether the rig gets it (False: counted in
+``rx_blocked``); :meth:`set_drive_offline` takes one drive off the bus (bus-off: it gets no SYNC,
+NMT or RPDO1 and its frames are not sent, counted in ``tx_blocked``); :meth:`drive_fault` makes a
+drive fault with an EMCY code; :meth:`transmit` sends frames as they are (held frames released).
 
 A plant failure (the mechanism driven out of its workspace or to a singularity: WorkspaceError,
 a math error or a non-finite state) does not stop the rig: every drive faults (EMCY 0x5000 device
@@ -37,7 +51,8 @@ The rig's telemetry node 0x20 is simulation-only: it is always operational (no N
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import TracebackType
 
@@ -50,7 +65,7 @@ from ..config import RobotConfig
 from .drive import Drive, DriveConfig, FaultDetail, Frame
 from .plant import Plant
 
-__all__ = ["RIG_FLAG_BITS", "Rig", "RigStats"]
+__all__ = ["REJECTION_LOG_LENGTH", "RIG_FLAG_BITS", "Rejection", "Rig", "RigStats"]
 
 DRIVE_NODES = ("DRIVE1", "DRIVE2", "DRIVE3", "DRIVE4")
 RIG_NODE = "RIG"
@@ -65,6 +80,23 @@ RIG_FLAG_BITS = {
 }
 """RIG_INTERNAL.rig_flags bits (DBC comment of the signal)."""
 
+REJECTION_LOG_LENGTH = 100
+"""How many rejected frames :attr:`RigStats.rejection_log` keeps (the most recent ones)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Rejection:
+    """One rejected frame: when (rig clock, s), what (COB-ID, payload as received) and why."""
+
+    time: float
+    arbitration_id: int
+    data: bytes
+    reason: str
+
+    def __str__(self) -> str:
+        frame = f"0x{self.arbitration_id:03X} [{len(self.data)}] {self.data.hex()}"
+        return f"t={self.time:.4f} s {frame}: {self.reason}"
+
 
 @dataclass
 class RigStats:
@@ -76,6 +108,10 @@ class RigStats:
     send_errors: int = 0
     syncs: int = 0
     rejected: Counter[str] = field(default_factory=Counter)  # by reason; never applied
+    rejection_log: deque[Rejection] = field(default_factory=lambda: deque(maxlen=REJECTION_LOG_LENGTH))
+    rx_blocked: int = 0  # frames the rig (or an offline drive) did not get: injected bus-off / rx fault
+    tx_blocked: int = 0  # frames an offline drive did not send
+    coasted: int = 0  # plant periods integrated without a SYNC (SYNC producer stalled)
     plant_fault: str | None = None  # why the plant stopped
     plant_fault_time: float | None = None
 
@@ -112,6 +148,13 @@ class Rig:
         self._plant_alive = True
         self._now = 0.0
         self._syncs = 0
+        self._plant_periods = 0  # SYNCs received + periods coasted: t_k = this · Ts
+        self._coast_from = 0.0  # rig time of the last SYNC (coasting counts missing SYNCs from it)
+        self._coasted_since_sync = 0
+        self.tx_filter: Callable[[list[Frame]], list[Frame]] | None = None
+        self.rx_filter: Callable[[can.Message], bool] | None = None
+        self._offline_tx: frozenset[int] = frozenset()  # COB-IDs of offline drives' frames
+        self._offline_rx: frozenset[int] = frozenset()  # RPDO1 COB-IDs of offline drives
         self._limited_since_telemetry = False
         scaling = robot.drive
         _check_scaling(message_set, robot)
@@ -125,6 +168,10 @@ class Rig:
         )
         self._node_ids = {d.node_id: d for d in self.drives}
         self._nm_per_permille = scaling.nm_per_permille
+        self._drive_tx_ids = tuple(
+            frozenset(message_set.frame(f"{k}_{n}").frame_id for k in ("TPDO1", "TPDO2", "EMCY", "HEARTBEAT"))
+            for n in DRIVE_NODES
+        )
 
         nmt = message_set.frame("NMT")
         sync = message_set.frame("SYNC")
@@ -180,16 +227,20 @@ class Rig:
             return
         st = self.stats
         st.received += 1
+        if self.rx_filter is not None and not self.rx_filter(msg):
+            st.rx_blocked += 1
+            return
         handler = self._dispatch.get(msg.arbitration_id)
         if handler is None or msg.is_extended_id or msg.is_error_frame:
             st.ignored += 1
             return
-        if msg.is_remote_frame:
-            st.rejected["remote_frame"] += 1
+        if self._offline_rx and msg.arbitration_id in self._offline_rx:
+            st.rx_blocked += 1
             return
-        reason = handler(msg.data)
+        reason = "remote_frame" if msg.is_remote_frame else handler(msg.data)
         if reason is not None:
             st.rejected[reason] += 1
+            st.rejection_log.append(Rejection(self._now, msg.arbitration_id, bytes(msg.data), reason))
 
     def poll(self, timeout: float = 0.0) -> int:
         """Wait up to ``timeout`` s for a frame, then drain the bus; the number of frames handled."""
@@ -205,16 +256,42 @@ class Rig:
         return n
 
     def on_time(self, t: float) -> None:
-        """The simulated time is now ``t`` (s): SYNC watchdogs, fault reactions, heartbeats."""
+        """The simulated time is now ``t`` (s): the plant coasts over missing SYNC periods, then
+        SYNC watchdogs, fault reactions, heartbeats."""
         if self._closed or t <= self._now:
             return
         self._now = t
+        if self._syncs:
+            missing = math.floor((t - self._coast_from) / self.period - 0.5 + 1e-9)
+            while self._coasted_since_sync < missing:
+                self._coasted_since_sync += 1
+                self._plant_periods += 1
+                self.stats.coasted += 1
+                self._step_plant(self.arm_torques(), (self._plant_periods - 1) * self.period)
         out: list[Frame] = []
         for d in self.drives:
             d.on_time(t, out)
         self._rig_heartbeat(t, out)
         if out:
             self._send(out)
+
+    def transmit(self, frames: list[Frame]) -> None:
+        """Put frames on the bus exactly as given (no tx filter, no offline check): the fault
+        injector releases held (delayed) frames through this."""
+        self._transmit(frames)
+
+    def set_drive_offline(self, index: int, offline: bool) -> None:
+        """Bus-off of drive ``index`` (0..3): it gets no SYNC, NMT or RPDO1 and sends nothing
+        (heartbeats, EMCYs and TPDOs are dropped and counted in ``tx_blocked``)."""
+        drive = self.drives[index]
+        drive.hooks.offline = offline
+        off = [i for i, d in enumerate(self.drives) if d.hooks.offline]
+        self._offline_tx = frozenset(fid for i in off for fid in self._drive_tx_ids[i])
+        self._offline_rx = frozenset(self.drives[i].rpdo1_id for i in off)
+
+    def drive_fault(self, index: int, code: int, data: int = 0) -> None:
+        """Drive ``index`` (0..3) faults now with EMCY ``code`` (manufacturer_info: injected)."""
+        self._send(self.drives[index].fault(code, FaultDetail.INJECTED, data))
 
     def close(self) -> None:
         """Stop handling frames; shut the bus down if the rig owns it. Idempotent."""
@@ -289,16 +366,24 @@ class Rig:
             if not lo <= counter <= hi:
                 return "sync_counter"
         plant = self.plant
-        t_sync = self._syncs * self.period
+        t_sync = self._plant_periods * self.period
+        self._plant_periods += 1
         self._syncs += 1
         self.stats.syncs += 1
         now = self._now
         if t_sync > now:
             now = self._now = t_sync
+        self._coast_from = now
+        self._coasted_since_sync = 0
         drives = self.drives
         angles = plant.drive_angles()
         out: list[Frame] = []
-        if (
+        if self._offline_rx:  # a drive in bus-off latches nothing and answers nothing
+            rates = plant.drive_rates() if any(d.needs_velocity for d in drives) else None
+            for i, (d, a) in enumerate(zip(drives, angles, strict=True)):
+                if not d.hooks.offline:
+                    d.on_sync(a, rates[i] if rates is not None and d.needs_velocity else None, now, out)
+        elif (
             drives[0].needs_velocity
             or drives[1].needs_velocity
             or drives[2].needs_velocity
@@ -325,17 +410,22 @@ class Rig:
         if now >= self._next_heartbeat:
             self._rig_heartbeat(now, out)
         self._send(out)
-        if self._plant_alive:
-            s = plant.state
-            before = (s.x, s.y, s.vx, s.vy, s.t)
-            try:
-                plant.step(torques)
-                if not (math.isfinite(s.x) and math.isfinite(s.y)):
-                    raise ArithmeticError(f"non-finite tool point ({s.x}, {s.y})")
-            except (ValueError, ArithmeticError) as exc:  # WorkspaceError is a ValueError
-                s.x, s.y, s.vx, s.vy, s.t = before  # back to the last valid state (matches plant.pose)
-                self._plant_failed(exc, t_sync)
+        self._step_plant(torques, t_sync)
         return None
+
+    def _step_plant(self, torques: list[float], t: float) -> None:
+        """One plant period from ``t`` holding ``torques``; a failure faults every drive."""
+        if not self._plant_alive:
+            return
+        s = self.plant.state
+        before = (s.x, s.y, s.vx, s.vy, s.t)
+        try:
+            self.plant.step(torques)
+            if not (math.isfinite(s.x) and math.isfinite(s.y)):
+                raise ArithmeticError(f"non-finite tool point ({s.x}, {s.y})")
+        except (ValueError, ArithmeticError) as exc:  # WorkspaceError is a ValueError
+            s.x, s.y, s.vx, s.vy, s.t = before  # back to the last valid state (matches plant.pose)
+            self._plant_failed(exc, t)
 
     # ------------------------------------------------------------------ internals
     def _telemetry(self, t_sync: float, out: list[Frame]) -> None:
@@ -364,6 +454,16 @@ class Rig:
         self._send(out)
 
     def _send(self, frames: list[Frame]) -> None:
+        st = self.stats
+        if self._offline_tx:
+            kept = [f for f in frames if f[0] not in self._offline_tx]
+            st.tx_blocked += len(frames) - len(kept)
+            frames = kept
+        if self.tx_filter is not None:
+            frames = self.tx_filter(frames)  # the injector counts what it drops or holds back
+        self._transmit(frames)
+
+    def _transmit(self, frames: list[Frame]) -> None:
         bus, msg, st = self.bus, can.Message, self.stats
         for frame_id, data in frames:
             try:
