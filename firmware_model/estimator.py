@@ -25,13 +25,15 @@ computed once at construction by iterating the Riccati equation (no SciPy on the
 increment (2π/655 360 rad) moves the tool 2-3 µm, four encoders averaged and uniformly distributed
 give about 1 µm; ``accel_noise`` σ_a (m/s² per period) is how much the true acceleration differs
 from the model's from one period to the next (friction steps, model error); ``bias_noise`` σ_b
-(m/s² per period) how fast the bias may drift.  The defaults (1e-6 m, 0.2 m/s², 0.1 m/s²) give
-k_x ≈ 0.81, k_v·Ts ≈ 0.64, k_b·Ts² ≈ 0.17: a fast filter, because the Coulomb friction of a drive
+(m/s² per period) how fast the bias may drift.  The defaults (1e-6 m, 0.2 m/s², 0.2 m/s²) give
+k_x ≈ 0.86, k_v·Ts ≈ 0.78, k_b·Ts² ≈ 0.30: a fast filter, because the Coulomb friction of a drive
 reverses within milliseconds when its arm turns back, and a slow bias lets that step through as a
-tracking error.  On the reference path in closed loop with the GPC (values tried: σ_a 0.1-1 m/s²,
-σ_b 0.02-0.5 m/s²) they are a compromise: near the lowest RMS tracking error (≈ 2.3 µm); a faster
-bias (σ_b 0.2-0.5) lowers the peak error somewhat (≈ 9 vs 11 µm) but doubles the velocity noise.
-The velocity error stays about 4× below a backward difference's (tests/test_estimator.py).
+tracking error.  Chosen in closed loop with the GPC (true plant with friction, quantised encoders,
+the reference path and four circles, float64 and float32; σ_a 0.1-1 m/s², σ_b 0.02-0.5 m/s²
+tried): against σ_b = 0.1 the mean peak tracking error drops from 11.7 to 9.2 µm for +2 % RMS
+error (2.45 µm) and +20 % velocity noise; still faster filters lower the peak a little more but
+raise RMS error and noise.  The velocity error stays about 3.4× below a backward difference's
+(0.40 vs 1.36 mm/s RMS, tests/test_estimator.py).
 Explicit ``gains=(k_x, k_v, k_b)`` override them.  With the bias off and the same σ they are the
 Kalata α-β gains.
 
@@ -111,7 +113,7 @@ class ToolStateEstimator:
 
     def __init__(
         self, mechanism: Mechanism, period: float, *, measurement_noise: float = 1e-6,
-        accel_noise: float = 0.2, bias_noise: float | None = 0.1,
+        accel_noise: float = 0.2, bias_noise: float | None = 0.2,
         gains: tuple[float, float, float] | None = None, precision: str = "float64",
     ):
         if mechanism.masses is None:

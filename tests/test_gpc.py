@@ -448,8 +448,8 @@ def circle_free() -> dict[str, np.ndarray]:
 
 
 def test_closed_loop_tracks_a_circle_within_micrometres(circle_free: dict[str, np.ndarray]) -> None:
-    # measured (r = 20 mm, 0.1 m/s): max 10.7 µm - at a Coulomb-friction reversal of a drive, which the
-    # controller does not model - RMS 2.4 µm; without friction the max is 5.4 µm (quantisation)
+    # measured (r = 20 mm, 0.1 m/s): max 7.3 µm - at a Coulomb-friction reversal of a drive, which the
+    # controller does not model - RMS 2.5 µm; without friction the max is 6.0 µm (quantisation)
     e = circle_free["error"]
     assert e.max() < 15e-6
     assert float(np.sqrt(np.mean(e**2))) < 4e-6
@@ -463,7 +463,7 @@ def test_closed_loop_float32_firmware_mode() -> None:
 
 def test_closed_loop_reference_path() -> None:
     """The project's reference path (rounded rectangle, 0.2 m/s, 2 m/s²) with its 1 s hold."""
-    # measured: max 11.3 µm, RMS 2.3 µm
+    # measured: max 8.9 µm, RMS 2.3 µm (float32: 8.8 µm, 2.3 µm)
     e = _closed_loop(GPCSettings(), reference_trajectory(TS))["error"]
     assert e.max() < 20e-6 and float(np.sqrt(np.mean(e**2))) < 4e-6
 
@@ -475,6 +475,6 @@ def test_closed_loop_anti_backlash(circle_free: dict[str, np.ndarray]) -> None:
     assert np.all(sigma == sigma[0]) and np.all(sigma[0] != 0)  # one pattern along the whole path
     assert np.all(run["torque"] * sigma >= preload - 1e-7)  # every drive, every period
     e, e_free = run["error"], circle_free["error"]
-    # measured: max 11.1 vs 10.7 µm, RMS 2.45 vs 2.40 µm (3 N·m preload: 11.3 µm, 2.41 µm)
+    # measured: max 8.6 vs 7.3 µm, RMS 2.39 vs 2.46 µm (3 N·m preload: 7.7 µm, 2.44 µm)
     assert e.max() < 2.0 * e_free.max()
     assert np.sqrt(np.mean(e**2)) < 1.5 * np.sqrt(np.mean(e_free**2))

@@ -36,8 +36,8 @@ Disturbance.  The controller knows neither the drives' friction nor the true geo
 integral action a constant unmodelled acceleration leaves a tracking offset of a few Ts²·a.  The
 optional ``accel_bias`` of :meth:`GPC.step` (the acceleration bias the estimator learns,
 ``ToolStateEstimator.accel_bias``) is added to d, which makes the law offset-free; on the test
-circle (r = 20 mm, 0.1 m/s, true plant with friction) it lowers the RMS error from 9.6 to 2.4 µm
-(peak 13.2 → 10.7 µm), on the reference path from 7.9 to 2.3 µm (peak 14.1 → 11.3 µm).
+circle (r = 20 mm, 0.1 m/s, true plant with friction) it lowers the RMS error from 9.5 to 2.5 µm
+(peak 14.7 → 7.3 µm), on the reference path from 7.8 to 2.3 µm (peak 13.2 → 8.9 µm).
 
 Constrained mode (paper ref. [7]).  Torque limits |u| ≤ limit on every step of the horizon, and in
 anti-backlash mode a one-sided band σ_i·u_i ≥ preload per drive, are box bounds on U.  If the
@@ -52,9 +52,11 @@ has all σ_i·z_i > 0, and (re)chosen as the pattern of the unit null-space vect
 on its side of the backlash whatever the motion needs.  In anti-backlash mode the penalization
 is taken relative to that internal torque: J = |x̂ − w|² + λ·Σ|u_l − u_pre|², u_pre = the
 smallest Z⊥·c with σ_i·u_pre_i ≥ preload.  G·u_pre = 0, so this changes only what internal torque
-costs, not the motion model; with plain λ|u|² the preload's internal torque (λ·Σ|u|² ≈ (15 µm)²
-for 1 N·m over 20 steps at λ = 1e-11) was traded against tracking, which grew the peak error on
-the test circle from 10.7 to 15 µm at 3 N·m preload, against 11 µm with the shifted penalty.
+costs, not the motion model.  With plain λ|u|² the preload's internal torque (1 N·m on 4 drives over
+20 steps: λ·Σ|u|² = 8e-10 m², as much as 6 µm of error on every predicted sample) is traded
+against tracking: at 3 N·m preload the
+peak error on the test circle grew to 14.3 µm (7.3 µm without preload), with the shifted penalty
+it is 7.7 µm; on the reference path 14.9 vs 11.2 µm (8.9 µm without preload).
 
 Precision.  ``precision="float32"`` does the law's own matrix work in IEEE single precision, as an
 MCU with a single-precision FPU: the per-period scalar work (B_c, d, the 2×2 eigen-problem, the
