@@ -275,7 +275,8 @@ class Firmware:
                     return self._stopped_frames()
         rpi = self.scaling.rad_per_increment
         guess = st.x_meas if st.q_inc is not None else (0.0, 0.0)
-        fwd = self.mechanism.forward([q * rpi for q in q_inc], guess)
+        # an incremental count n means an angle in [n, n+1) increments: read it at the middle
+        fwd = self.mechanism.forward([(q + 0.5) * rpi for q in q_inc], guess)
         x_meas = (fwd.x, fwd.y)
         lim = self.settings.workspace_half_width + self.settings.workspace_margin
         if not (math.isfinite(fwd.x) and math.isfinite(fwd.y)) or abs(fwd.x) > lim or abs(fwd.y) > lim:

@@ -98,12 +98,12 @@ class DecentralizedPSD:
         if self.fixed:
             torque = []
             for i in range(4):
-                error = round(q_des[i] / rpi) - inp.q_inc[i]
+                error = math.floor(q_des[i] / rpi) - inp.q_inc[i]  # count against count, as the encoder
                 out = psd_step_fixed(self.coefficients, self.states[i], error, self.counter)
                 torque.append(out.u * self.scaling.nm_per_permille)
         else:
             torque = [
-                psd_step_float(self.gains, self.states_float[i], q_des[i] - inp.q_inc[i] * rpi).u
+                psd_step_float(self.gains, self.states_float[i], q_des[i] - (inp.q_inc[i] + 0.5) * rpi).u
                 for i in range(4)
             ]
         # eq. (11) on the S-channels, A = R1ᵀ of the nominal model at the measured configuration
