@@ -254,7 +254,7 @@ def main(argv: Sequence[str] | None = None, default_command: str | None = None) 
     try:
         return func(args, console)
     except (UsageError, *USER_ERRORS) as exc:
-        err.print(f"[bold red]redpar-hil: error:[/] {exc}", highlight=False)
+        err.print(f"[bold red]redpar-hil: error:[/] {exc}", highlight=False, soft_wrap=True)
         return EXIT_USAGE
     except KeyboardInterrupt:
         err.print("redpar-hil: interrupted")
