@@ -11,6 +11,8 @@ and the plant (true geometry): it is written once, here, on the firmware side (D
 The per-cycle paths (`inverse`, `r1`, `forward`, `reduced_dynamics`) use plain Python floats: on
 arrays of 2-10 elements numpy costs 5-30x more per operation.  The numpy matrix forms (`mass_matrix`,
 `constraint_jacobian`, `null_space_basis`, `accel_dae`) are the reference the tests hold them to.
+`dynamics_terms` is the plant's fused form of `inverse` + `reduced_dynamics` + `r1` (no Pose, no
+angles, the trigonometry by rotation): the integrator evaluates it four times per control period.
 """
 
 from __future__ import annotations
@@ -119,6 +121,13 @@ class Mechanism:
         self._coef = (
             tuple(masses.arm_coefficients(l1) for l1 in geometry.proximal_lengths) if masses else None
         )
+        # per-arm constants of the hot paths: (bx, by, l1, l2, l1², l2², 2·l1) and (l1, l2, a, b, c)
+        self._kin = tuple((bx, by, l1, l2, l1 * l1, l2 * l2, 2.0 * l1) for bx, by, l1, l2 in self._arms)
+        self._dyn = (
+            tuple((l1, l2, *abc) for (_bx, _by, l1, l2), abc in zip(self._arms, self._coef, strict=True))
+            if self._coef
+            else None
+        )
 
     # ------------------------------------------------------------------ kinematics
     def inverse(self, x: float, y: float) -> Pose:
@@ -127,28 +136,23 @@ class Mechanism:
         Raises WorkspaceError naming the point, the arm and the margin if an arm cannot reach it or
         would be closer to its stretched/folded singularity than `min_sin_elbow`."""
         elbow = self.geometry.elbow
+        min_se = self.min_sin_elbow
+        sqrt, atan2, acos, cos, sin = math.sqrt, math.atan2, math.acos, math.cos, math.sin
         q1s, q2s, c1s, s1s, c2s, s2s, ses = [], [], [], [], [], [], []
-        for i, (bx, by, l1, l2) in enumerate(self._arms):
+        for i, (bx, by, l1, l2, l1sq, l2sq, l1x2) in enumerate(self._kin):
             dx, dy = x - bx, y - by
             r2 = dx * dx + dy * dy
-            r = math.sqrt(r2)
-            cos_alpha = (r2 + l1 * l1 - l2 * l2) / (2.0 * r * l1) if r > 0 else 2.0
+            r = sqrt(r2)
+            cos_alpha = (r2 + l1sq - l2sq) / (r * l1x2) if r > 0 else 2.0
             if not -1.0 < cos_alpha < 1.0:
-                raise WorkspaceError(
-                    f"tool point ({x:.6f}, {y:.6f}) m is out of reach of arm {i + 1}: distance "
-                    f"{r:.6f} m to its base, reachable range ({abs(l1 - l2):.6f}, {l1 + l2:.6f}) m"
-                )
-            q1 = math.atan2(dy, dx) + elbow * math.acos(cos_alpha)
-            c1, s1 = math.cos(q1), math.sin(q1)
-            ex, ey = bx + l1 * c1, by + l1 * s1
-            q2 = math.atan2(y - ey, x - ex)
-            c2, s2 = math.cos(q2), math.sin(q2)
+                raise _out_of_reach(x, y, i, r, l1, l2)
+            q1 = atan2(dy, dx) + elbow * acos(cos_alpha)
+            c1, s1 = cos(q1), sin(q1)
+            q2 = atan2(y - (by + l1 * s1), x - (bx + l1 * c1))
+            c2, s2 = cos(q2), sin(q2)
             se = s2 * c1 - c2 * s1
-            if abs(se) < self.min_sin_elbow:
-                raise WorkspaceError(
-                    f"tool point ({x:.6f}, {y:.6f}) m is too close to a singularity of arm {i + 1}: "
-                    f"|sin(q2-q1)| = {abs(se):.3f}, the margin requires >= {self.min_sin_elbow:.3f}"
-                )
+            if abs(se) < min_se:
+                raise _too_singular(x, y, i, se, min_se)
             q1s.append(q1)
             q2s.append(q2)
             c1s.append(c1)
@@ -161,8 +165,8 @@ class Mechanism:
     def r1(self, pose: Pose) -> tuple[tuple[float, float], ...]:
         """R1 = ∂q1/∂x (4×2, rad/m), eqs. (4)-(5): row i = u(q2_i) / (l1·sin(q2_i - q1_i))."""
         return tuple(
-            (pose.c2[i] / (arm[2] * pose.sin_elbow[i]), pose.s2[i] / (arm[2] * pose.sin_elbow[i]))
-            for i, arm in enumerate(self._arms)
+            (c2 / (arm[2] * se), s2 / (arm[2] * se))
+            for arm, c2, s2, se in zip(self._arms, pose.c2, pose.s2, pose.sin_elbow, strict=True)
         )
 
     def r2(self, pose: Pose) -> tuple[tuple[float, float], ...]:
@@ -238,23 +242,23 @@ class Mechanism:
         """ODE (2) in x:  Mr·ẍ + n = R1ᵀ·τ,  with Mr = RᵀMR, n = RᵀMṘẋ + Rᵀh (velocity terms).
 
         Returns (Mr as (m11, m12, m22), n as (n1, n2), q1') - friction is the caller's (drive side)."""
-        if self._coef is None or self.masses is None:
+        if self._dyn is None or self.masses is None:
             raise ValueError("reduced_dynamics needs the mechanism's MassModel")
         me = self.masses.end_effector_mass
         m11, m12, m22, n1, n2 = me, 0.0, me, 0.0, 0.0
         q1d_all = []
-        for i, (_bx, _by, l1, l2) in enumerate(self._arms):
-            c1, s1, c2, s2, se = pose.c1[i], pose.s1[i], pose.c2[i], pose.s2[i], pose.sin_elbow[i]
-            a, b, c = self._coef[i]
+        for (l1, l2, a, b, c), c1, s1, c2, s2, se in zip(
+            self._dyn, pose.c1, pose.s1, pose.c2, pose.s2, pose.sin_elbow, strict=True
+        ):
             # R_i = J_i^-1 rows (q1 row, q2 row)
-            r11, r12 = c2 / (l1 * se), s2 / (l1 * se)
-            r21, r22 = -c1 / (l2 * se), -s1 / (l2 * se)
+            k1, k2 = l1 * se, l2 * se
+            r11, r12 = c2 / k1, s2 / k1
+            r21, r22 = -c1 / k2, -s1 / k2
             q1d = r11 * vx + r12 * vy
             q2d = r21 * vx + r22 * vy
             q1d_all.append(q1d)
-            cd = c1 * c2 + s1 * s2  # cos(q1 - q2)
-            sd = s1 * c2 - c1 * s2  # sin(q1 - q2)
-            bc = b * cd
+            bc = b * (c1 * c2 + s1 * s2)  # b·cos(q1 - q2)
+            bs = b * (s1 * c2 - c1 * s2)  # b·sin(q1 - q2)
             # M_i R_i (2x2)
             mr11, mr12 = a * r11 + bc * r21, a * r12 + bc * r22
             mr21, mr22 = bc * r11 + c * r21, bc * r12 + c * r22
@@ -267,11 +271,74 @@ class Mechanism:
             cq1 = r11 * wx + r12 * wy
             cq2 = r21 * wx + r22 * wy
             # M_i Ṙ_i ẋ + h_i, h = (b sin(q1-q2) q2'^2, -b sin(q1-q2) q1'^2)
-            f1 = a * cq1 + bc * cq2 + b * sd * q2d * q2d
-            f2 = bc * cq1 + c * cq2 - b * sd * q1d * q1d
+            f1 = a * cq1 + bc * cq2 + bs * q2d * q2d
+            f2 = bc * cq1 + c * cq2 - bs * q1d * q1d
             n1 += r11 * f1 + r21 * f2
             n2 += r12 * f1 + r22 * f2
         return (m11, m12, m22), (n1, n2), q1d_all
+
+    def dynamics_terms(
+        self, x: float, y: float, vx: float, vy: float
+    ) -> tuple[float, float, float, float, float, list[float], list[float], list[float]]:
+        """What a forward-dynamics evaluation needs at (x, y, ẋ, ẏ), in one pass and without a Pose:
+        (m11, m12, m22, n1, n2, R1[:, 0], R1[:, 1], q1') - `reduced_dynamics` and `r1` of `inverse(x, y)`.
+
+        The trigonometry is done by rotation instead of angles: u(q1) is the unit vector B→P turned
+        by the elbow angle (cosine from the law of cosines, sine = ±√(1 - cos²)), u(q2) = (P - E)/|P - E|.
+        The same results as the Pose path to rounding (≈1e-15 relative); the same WorkspaceError checks."""
+        if self._dyn is None or self.masses is None:
+            raise ValueError("dynamics_terms needs the mechanism's MassModel")
+        elbow = self.geometry.elbow
+        min_se = self.min_sin_elbow
+        sqrt = math.sqrt
+        me = self.masses.end_effector_mass
+        m11, m12, m22, n1, n2 = me, 0.0, me, 0.0, 0.0
+        r1x: list[float] = []
+        r1y: list[float] = []
+        q1d_all: list[float] = []
+        for i, ((bx, by, l1, l2, l1sq, l2sq, l1x2), (_l1, _l2, a, b, c)) in enumerate(
+            zip(self._kin, self._dyn, strict=True)
+        ):
+            dx, dy = x - bx, y - by
+            r2 = dx * dx + dy * dy
+            r = sqrt(r2)
+            ca = (r2 + l1sq - l2sq) / (r * l1x2) if r > 0 else 2.0
+            if not -1.0 < ca < 1.0:
+                raise _out_of_reach(x, y, i, r, l1, l2)
+            sa = elbow * sqrt(1.0 - ca * ca)
+            ux, uy = dx / r, dy / r
+            c1, s1 = ux * ca - uy * sa, uy * ca + ux * sa
+            ex, ey = dx - l1 * c1, dy - l1 * s1  # P - E
+            d = sqrt(ex * ex + ey * ey)
+            c2, s2 = ex / d, ey / d
+            se = s2 * c1 - c2 * s1
+            if abs(se) < min_se:
+                raise _too_singular(x, y, i, se, min_se)
+            # from here as reduced_dynamics
+            k1, k2 = l1 * se, l2 * se
+            r11, r12 = c2 / k1, s2 / k1
+            r21, r22 = -c1 / k2, -s1 / k2
+            q1d = r11 * vx + r12 * vy
+            q2d = r21 * vx + r22 * vy
+            bc = b * (c1 * c2 + s1 * s2)
+            bs = b * (s1 * c2 - c1 * s2)
+            mr11, mr12 = a * r11 + bc * r21, a * r12 + bc * r22
+            mr21, mr22 = bc * r11 + c * r21, bc * r12 + c * r22
+            m11 += r11 * mr11 + r21 * mr21
+            m12 += r11 * mr12 + r21 * mr22
+            m22 += r12 * mr12 + r22 * mr22
+            wx = l1 * c1 * q1d * q1d + l2 * c2 * q2d * q2d
+            wy = l1 * s1 * q1d * q1d + l2 * s2 * q2d * q2d
+            cq1 = r11 * wx + r12 * wy
+            cq2 = r21 * wx + r22 * wy
+            f1 = a * cq1 + bc * cq2 + bs * q2d * q2d
+            f2 = bc * cq1 + c * cq2 - bs * q1d * q1d
+            n1 += r11 * f1 + r21 * f2
+            n2 += r12 * f1 + r22 * f2
+            r1x.append(r11)
+            r1y.append(r12)
+            q1d_all.append(q1d)
+        return m11, m12, m22, n1, n2, r1x, r1y, q1d_all
 
     def accel_ode(
         self, x: float, y: float, vx: float, vy: float, tau: tuple[float, ...] | list[float]
@@ -366,3 +433,17 @@ class Mechanism:
         """½ẋᵀ(RᵀMR)ẋ (J)."""
         (m11, m12, m22), _, _ = self.reduced_dynamics(self.inverse(x, y), vx, vy)
         return 0.5 * (m11 * vx * vx + 2 * m12 * vx * vy + m22 * vy * vy)
+
+
+def _out_of_reach(x: float, y: float, i: int, r: float, l1: float, l2: float) -> WorkspaceError:
+    return WorkspaceError(
+        f"tool point ({x:.6f}, {y:.6f}) m is out of reach of arm {i + 1}: distance "
+        f"{r:.6f} m to its base, reachable range ({abs(l1 - l2):.6f}, {l1 + l2:.6f}) m"
+    )
+
+
+def _too_singular(x: float, y: float, i: int, se: float, min_se: float) -> WorkspaceError:
+    return WorkspaceError(
+        f"tool point ({x:.6f}, {y:.6f}) m is too close to a singularity of arm {i + 1}: "
+        f"|sin(q2-q1)| = {abs(se):.3f}, the margin requires >= {min_se:.3f}"
+    )

@@ -126,3 +126,31 @@ def test_mass_matrix_is_symmetric_positive_definite_and_reduced_form_matches() -
 def test_ideal_inaccuracy_reproduces_the_nominal_geometry() -> None:
     assert Inaccuracy("ideal").apply(ROBOT.nominal) == ROBOT.nominal
     assert ROBOT.true_geometry != ROBOT.nominal
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_fused_dynamics_terms_match_the_pose_path(seed: int) -> None:
+    """dynamics_terms (rotation, no Pose) = reduced_dynamics + r1 of inverse(), to rounding."""
+    rng = np.random.default_rng(100 + seed)
+    for mech in (NOMINAL, TRUE):
+        x, y = rng.uniform(-0.08, 0.08, 2)
+        vx, vy = rng.uniform(-0.3, 0.3, 2)
+        pose = mech.inverse(x, y)
+        (m11, m12, m22), (n1, n2), q1d = mech.reduced_dynamics(pose, vx, vy)
+        rows = mech.r1(pose)
+        got = mech.dynamics_terms(x, y, vx, vy)
+        m_scale, n_scale = abs(m11) + abs(m22), abs(n1) + abs(n2)
+        assert np.allclose(got[0:3], (m11, m12, m22), rtol=0, atol=1e-13 * m_scale)
+        assert np.allclose(got[3:5], (n1, n2), rtol=0, atol=1e-12 * n_scale)
+        assert np.allclose(got[5], [r[0] for r in rows], rtol=1e-13, atol=0)
+        assert np.allclose(got[6], [r[1] for r in rows], rtol=1e-13, atol=0)
+        assert np.allclose(got[7], q1d, rtol=1e-12, atol=1e-15)
+
+
+def test_fused_dynamics_terms_refuse_what_inverse_refuses() -> None:
+    for point in ((0.5, 0.5), (0.123, 0.123)):
+        with pytest.raises(WorkspaceError) as pose_error:
+            NOMINAL.inverse(*point)
+        with pytest.raises(WorkspaceError) as fused_error:
+            NOMINAL.dynamics_terms(*point, 0.0, 0.0)
+        assert str(fused_error.value) == str(pose_error.value)
