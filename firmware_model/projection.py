@@ -10,7 +10,8 @@ Both solve the same 2×2 normal equations (R1ᵀR1)·f = b.  For the four-drive,
   (virtual work, eqs. 15–17).
 
 `rnd` rounds every intermediate result: identity for the float64 reference, `to_float32` for the
-firmware's fixed mode (matrix work on an MCU with a single-precision FPU).
+firmware's fixed mode (matrix work on an MCU with a single-precision FPU).  With `as_float64` the
+functions take a path without the identity calls (same arithmetic, same results).
 """
 
 from __future__ import annotations
@@ -22,11 +23,14 @@ Rows = Sequence[tuple[float, float]]
 Rounding = Callable[[float], float]
 
 _F32 = struct.Struct("<f")
+_pack, _unpack = _F32.pack, _F32.unpack  # bound once: the attribute lookups cost more than the work
 
 
 def to_float32(value: float) -> float:
-    """Round a float64 to the nearest float32 (round-to-nearest-even, as an FPU stores it)."""
-    return _F32.unpack(_F32.pack(value))[0]
+    """Round a float64 to the nearest float32 (round-to-nearest-even, as an FPU stores it).
+
+    OverflowError beyond the float32 range, as struct raises it."""
+    return _unpack(_pack(value))[0]
 
 
 def as_float64(value: float) -> float:
@@ -36,6 +40,13 @@ def as_float64(value: float) -> float:
 def _normal_solve(r1: Rows, b1: float, b2: float, rnd: Rounding) -> tuple[float, float]:
     """(R1ᵀR1)⁻¹·(b1, b2) by Cramer's rule (R1ᵀR1 is 2×2 SPD away from singularities)."""
     a11 = a12 = a22 = 0.0
+    if rnd is as_float64:
+        for r0, r1_ in r1:
+            a11 = a11 + r0 * r0
+            a12 = a12 + r0 * r1_
+            a22 = a22 + r1_ * r1_
+        det = a11 * a22 - a12 * a12
+        return (a22 * b1 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det
     for r in r1:
         a11 = rnd(a11 + rnd(r[0] * r[0]))
         a12 = rnd(a12 + rnd(r[0] * r[1]))
@@ -49,12 +60,20 @@ def _normal_solve(r1: Rows, b1: float, b2: float, rnd: Rounding) -> tuple[float,
 def redistribute(r1: Rows, force: Sequence[float], rnd: Rounding = as_float64) -> list[float]:
     """Eq. (18): drive torques M = R1(R1ᵀR1)⁻¹F for the Cartesian force F (N) - N·m, minimum norm."""
     f1, f2 = _normal_solve(r1, force[0], force[1], rnd)
+    if rnd is as_float64:
+        return [r[0] * f1 + r[1] * f2 for r in r1]
     return [rnd(rnd(r[0] * f1) + rnd(r[1] * f2)) for r in r1]
 
 
 def project(r1: Rows, u: Sequence[float], rnd: Rounding = as_float64) -> list[float]:
     """Eq. (11): the productive part Aᵀ(AAᵀ)⁻¹A·u of a drive vector u (same units as u)."""
     b1 = b2 = 0.0
+    if rnd is as_float64:
+        for r, v in zip(r1, u, strict=True):
+            b1 = b1 + r[0] * v
+            b2 = b2 + r[1] * v
+        f1, f2 = _normal_solve(r1, b1, b2, rnd)
+        return [r[0] * f1 + r[1] * f2 for r in r1]
     for r, v in zip(r1, u, strict=True):
         b1 = rnd(b1 + rnd(r[0] * v))
         b2 = rnd(b2 + rnd(r[1] * v))
@@ -64,4 +83,6 @@ def project(r1: Rows, u: Sequence[float], rnd: Rounding = as_float64) -> list[fl
 
 def unproductive(r1: Rows, u: Sequence[float], rnd: Rounding = as_float64) -> list[float]:
     """u − project(u): the part in the null space of A = R1ᵀ; it moves nothing."""
+    if rnd is as_float64:
+        return [v - p for v, p in zip(u, project(r1, u), strict=True)]
     return [rnd(v - p) for v, p in zip(u, project(r1, u, rnd), strict=True)]

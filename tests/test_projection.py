@@ -50,3 +50,25 @@ def test_float32_mode_is_close_to_float64_but_really_rounds() -> None:
     p32 = np.array(project(r1, u, to_float32))
     assert np.all(p32 == p32.astype(np.float32))
     assert 0 < np.abs(p64 - p32).max() < 1e-5
+
+
+@pytest.mark.parametrize("point", POINTS)
+def test_float64_path_is_the_rounding_path_with_identity_rounding(point) -> None:
+    """project/redistribute/unproductive skip the identity calls for as_float64: same bits."""
+    r1 = _r1(point)
+    identity = lambda v: v  # noqa: E731 - not as_float64, so the rounding path runs
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        u = list(rng.uniform(-5, 5, 4))
+        f = list(rng.uniform(-100, 100, 2))
+        assert project(r1, u) == project(r1, u, identity)
+        assert unproductive(r1, u) == unproductive(r1, u, identity)
+        assert redistribute(r1, f) == redistribute(r1, f, identity)
+
+
+def test_to_float32_rounds_like_numpy_and_refuses_overflow() -> None:
+    rng = np.random.default_rng(3)
+    values = rng.uniform(-1, 1, 2000) * 10.0 ** rng.integers(-30, 30, 2000)
+    assert all(to_float32(float(v)) == float(np.float32(v)) for v in values)
+    with pytest.raises(OverflowError):
+        to_float32(1e39)
