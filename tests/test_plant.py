@@ -76,3 +76,16 @@ def test_exposes_encoder_angles_internal_torque_and_constraint_forces() -> None:
     assert plant.drive_angles() == pytest.approx(plant.mechanism.inverse(plant.state.x, plant.state.y).q1)
     assert plant.internal_torque_norm() > 0.0
     assert len(plant.constraint_forces()) == 8
+
+
+def test_internal_torque_follows_every_step() -> None:
+    """internal_torque() is computed once per state: it must still follow each new step."""
+    from firmware_model.projection import unproductive
+
+    plant = Plant.from_config(ROBOT)
+    for k in range(5):
+        plant.step(_torques(k))
+        fresh = unproductive(plant.mechanism.r1(plant.pose), plant.applied)
+        assert plant.internal_torque() == fresh
+        assert plant.internal_torque() == fresh  # the cached value
+        assert plant.internal_torque_norm() == pytest.approx(math.sqrt(sum(t * t for t in fresh)))

@@ -4,11 +4,18 @@ State is the independent coordinate x and its rate (the ODE form (2) keeps the a
 tool point exactly, so nothing drifts).  Each control period the four arm-side torques are held
 (zero-order hold, as a drive applies its latched target) and the ODE is integrated with a fixed
 number of classical RK4 steps: deterministic, no adaptive step, no wall clock.
+
+Cost.  Each RK4 step evaluates the acceleration four times, each with `Mechanism.dynamics_terms`,
+the fused form of inverse kinematics + reduced dynamics + R1 that builds no Pose and computes no
+angles (reusing the pose kept for the encoders for the first one measured no faster).  The full
+Pose is computed once per period, at the end of the step, for the encoders.  The internal torque
+(read by the loop every period and by the rig's telemetry) is computed once per state.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from firmware_model.mechanism import Mechanism, Pose
@@ -49,6 +56,7 @@ class Plant:
         self.state = PlantState(start[0], start[1])
         self.applied = [0.0, 0.0, 0.0, 0.0]  # arm-side torques after saturation, N·m
         self._pose = mechanism.inverse(*start)
+        self._internal: list[float] | None = None  # internal_torque() of the current pose and torques
 
     @classmethod
     def from_config(cls, robot: RobotConfig, start: tuple[float, float] = (0.0, 0.0)) -> Plant:
@@ -63,27 +71,39 @@ class Plant:
 
     # ------------------------------------------------------------------ integration
     def _accel(self, x: float, y: float, vx: float, vy: float) -> tuple[float, float]:
-        mech = self.mechanism
-        pose = mech.inverse(x, y)
-        (m11, m12, m22), (n1, n2), q1d = mech.reduced_dynamics(pose, vx, vy)
+        """Tool acceleration at (x, y, ẋ, ẏ): ẍ = Mr⁻¹(R1ᵀτ − n) with the applied torques less the
+        drive friction, τ = applied − viscous·q1' − Coulomb·tanh(q1'/band) per drive."""
+        return self._accel_function()(x, y, vx, vy)
+
+    def _accel_function(self) -> Callable[[float, float, float, float], tuple[float, float]]:
+        """`_accel` with the mechanism, friction and applied torques bound (one closure per step)."""
+        terms = self.mechanism.dynamics_terms
         fr = self.friction
-        f1, f2 = -n1, -n2
-        for i, row in enumerate(mech.r1(pose)):
-            w = q1d[i]
-            tau = self.applied[i] - fr.viscous * w - fr.coulomb * math.tanh(w / fr.velocity_band)
-            f1 += row[0] * tau
-            f2 += row[1] * tau
-        det = m11 * m22 - m12 * m12
-        return (m22 * f1 - m12 * f2) / det, (m11 * f2 - m12 * f1) / det
+        visc, coul, band = fr.viscous, fr.coulomb, fr.velocity_band
+        applied = self.applied
+        tanh = math.tanh
+
+        def accel(x: float, y: float, vx: float, vy: float) -> tuple[float, float]:
+            m11, m12, m22, n1, n2, r1x, r1y, q1d = terms(x, y, vx, vy)
+            f1, f2 = -n1, -n2
+            for rx, ry, w, t in zip(r1x, r1y, q1d, applied, strict=True):
+                tau = t - visc * w - coul * tanh(w / band)
+                f1 += rx * tau
+                f2 += ry * tau
+            det = m11 * m22 - m12 * m12
+            return (m22 * f1 - m12 * f2) / det, (m11 * f2 - m12 * f1) / det
+
+        return accel
 
     def step(self, arm_torques: tuple[float, ...] | list[float]) -> None:
         """Advance one control period holding the given arm-side torques (saturated here)."""
         lim = self.arm_torque_limit
         self.applied = [min(lim, max(-lim, float(t))) for t in arm_torques]
+        self._internal = None
         s = self.state
         h = self.period / self.substeps
         x, y, vx, vy = s.x, s.y, s.vx, s.vy
-        acc = self._accel
+        acc = self._accel_function()
         for _ in range(self.substeps):
             a1x, a1y = acc(x, y, vx, vy)
             v2x, v2y = vx + 0.5 * h * a1x, vy + 0.5 * h * a1y
@@ -115,7 +135,9 @@ class Plant:
 
     def internal_torque(self) -> list[float]:
         """The part of the applied torques in the null space of A = R1ᵀ (true mechanism), N·m."""
-        return unproductive(self.mechanism.r1(self._pose), self.applied)
+        if self._internal is None:
+            self._internal = unproductive(self.mechanism.r1(self._pose), self.applied)
+        return list(self._internal)
 
     def internal_torque_norm(self) -> float:
         return math.sqrt(sum(t * t for t in self.internal_torque()))
