@@ -59,6 +59,54 @@ def test_virtual_bus_exchanges_a_frame(channel: str) -> None:
     assert channel not in virtual.channels  # both handles shut down by the context managers
 
 
+FIELDS = (
+    "arbitration_id",
+    "is_extended_id",
+    "is_remote_frame",
+    "is_error_frame",
+    "channel",
+    "dlc",
+    "data",
+    "is_fd",
+    "is_rx",
+    "bitrate_switch",
+    "error_state_indicator",
+)
+
+
+@pytest.mark.parametrize(
+    "frame",
+    [
+        can.Message(arbitration_id=0x181, data=bytes.fromhex("3706feffffff"), is_extended_id=False),
+        can.Message(arbitration_id=0x1ABCDE, data=b"\x01\x02", is_extended_id=True),
+        can.Message(arbitration_id=0x701, is_remote_frame=True, dlc=1, is_extended_id=False),
+        can.Message(is_error_frame=True, data=b"\x00" * 8),
+        can.Message(arbitration_id=0x123, data=bytes(range(12)), is_fd=True, bitrate_switch=True),
+    ],
+)
+def test_fast_virtual_bus_delivers_what_python_cans_deep_copy_delivers(channel: str, frame) -> None:
+    """open_bus's virtual bus builds each receiver's copy directly: every field as python-can's
+    VirtualBus delivers it, an independent buffer, and it talks to stock virtual buses."""
+    settings = BusSettings(interface="virtual", channel=channel)
+    with (
+        open_bus(settings, receive_own_messages=True) as fast,
+        can.Bus(interface="virtual", channel=channel, receive_own_messages=True) as stock,
+    ):
+        sent = can.Message(**{f: getattr(frame, f) for f in FIELDS if f != "channel"})
+        fast.send(sent)
+        via_fast = [fast.recv(1.0), stock.recv(1.0)]
+        stock.send(sent)
+        via_stock = [fast.recv(1.0), stock.recv(1.0)]
+        if not frame.is_remote_frame:
+            sent.data[0] ^= 0xFF  # the receivers' copies do not share the sender's buffer
+        # the sender's own echo against the other's, the received frame against the other's
+        for a, b in zip(via_fast, reversed(via_stock), strict=True):
+            assert a is not None and b is not None
+            assert {f: getattr(a, f) for f in FIELDS} == {f: getattr(b, f) for f in FIELDS}
+            assert a.data is not sent.data
+        assert via_fast[0].is_rx is False and via_fast[1].is_rx is True  # own echo vs received
+
+
 def test_receive_own_messages(channel: str) -> None:
     with open_bus(BusSettings("virtual", channel), receive_own_messages=True) as bus:
         bus.send(can.Message(arbitration_id=0x080, data=b"\x01", is_extended_id=False))

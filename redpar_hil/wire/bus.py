@@ -9,8 +9,10 @@ Default: SocketCAN on ``vcan0`` when that network interface exists, else python-
 from __future__ import annotations
 
 import os
+import queue
 import socket
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,6 +20,7 @@ from typing import Any
 import can
 import can.util
 from can.interfaces import VALID_INTERFACES
+from can.interfaces.virtual import VirtualBus
 
 __all__ = [
     "DEFAULT_BITRATE",
@@ -60,6 +63,43 @@ class BusSettings:
     def __str__(self) -> str:
         rate = f"{self.bitrate / 1000:g} kbit/s" if self.bitrate else "default bitrate"
         return f"{self.interface or '?'}:{self.channel or '?'} @ {rate}"
+
+
+class _VirtualBus(VirtualBus):
+    """python-can's ``virtual`` bus, delivering each frame without ``copy.deepcopy``.
+
+    ``VirtualBus.send`` deep-copies the message once per receiver - about half of a send + recv
+    (≈ 8 of ≈ 16 µs per frame measured here, 9-10 frames per control period).  A receiver needs only
+    an independent Message with the same fields, which this builds directly (≈ 1 µs).  Same queues,
+    same channel registry: it talks to any other python-can ``virtual`` bus on the channel."""
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._check_if_open()
+        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+        all_sent = True
+        for bus_queue in self.channel:
+            if bus_queue is self.queue and not self.receive_own_messages:
+                continue
+            copy = can.Message(
+                timestamp=timestamp,
+                arbitration_id=msg.arbitration_id,
+                is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame,
+                is_error_frame=msg.is_error_frame,
+                channel=self.channel_id,
+                dlc=msg.dlc,
+                data=bytearray(msg.data),
+                is_fd=msg.is_fd,
+                is_rx=bus_queue is not self.queue,
+                bitrate_switch=msg.bitrate_switch,
+                error_state_indicator=msg.error_state_indicator,
+            )
+            try:
+                bus_queue.put(copy, block=True, timeout=timeout)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
 
 
 def _netdev_exists(channel: str) -> bool:
@@ -138,7 +178,8 @@ def _hint(settings: BusSettings) -> str:
 def open_bus(settings: BusSettings, *, receive_own_messages: bool = False) -> can.BusABC:
     """Open the bus (resolving missing settings first); BusOpenError with one clear line on failure.
 
-    The result is a python-can bus: a context manager whose ``shutdown()`` is idempotent.
+    The result is a python-can bus: a context manager whose ``shutdown()`` is idempotent.  On
+    ``virtual`` it is python-can's VirtualBus with a cheaper copy of each delivered frame.
     """
     if settings.interface is None or settings.channel is None:
         settings = resolve_bus_settings(settings, None)
@@ -150,6 +191,8 @@ def open_bus(settings: BusSettings, *, receive_own_messages: bool = False) -> ca
     if settings.interface not in _NO_BITRATE and settings.bitrate is not None:
         kwargs["bitrate"] = settings.bitrate
     try:
+        if settings.interface == "virtual":
+            return _VirtualBus(settings.channel, **kwargs)
         return can.Bus(interface=settings.interface, channel=settings.channel, ignore_config=True, **kwargs)
     except Exception as exc:  # drivers raise OSError, CanError, NameError, ... when hardware is absent
         reason = " ".join(f"{type(exc).__name__}: {exc}".split())
