@@ -11,9 +11,15 @@ Each period has two entry points, as the target's two interrupts would:
 Start-up over the wire: NMT start → per drive shutdown, switch on, enable operation as its
 statusword advances → cyclic phase once all four report "operation enabled" (with a timeout).
 Reactions: a missing TPDO1 is never replaced by stale data - the command is held for at most
-`max_missing` periods, then all drives quick-stop; a drive fault (statusword or EMCY), an encoder
-jump beyond what the mechanism can move in one period, or a tool estimate outside the workspace
-quick-stops all drives.  Only an explicit `fault_reset()` leaves the stopped state.
+`max_missing` periods (0: quick stop at the first miss) while the state estimate is propagated
+with the model alone, then all drives quick-stop; a drive fault (statusword or EMCY), an encoder
+jump beyond what the mechanism can move in the periods since the last position, four encoder
+readings that no tool point explains (forward-kinematics residual above `max_forward_residual`:
+a stuck or slipping encoder), or a tool estimate outside the workspace or near a singularity
+quick-stops all drives.  Only an explicit `fault_reset()` leaves the stopped state.  Frames with
+an unknown COB-ID - or with one of the controller's own, which only another party can have sent -
+are counted in `foreign_frames`, undecodable ones in `rejected_frames`; a drive reporting its
+internal torque limit (statusword bit 11) is counted per drive in `torque_limited`.
 
 Frames are (arbitration_id, payload) pairs: no python-can here, no threads, no wall clock.
 """
@@ -34,6 +40,7 @@ from .mechanism import Mechanism, WorkspaceError
 from .units import DriveScaling
 
 Frame = tuple[int, bytes]
+_SW_INTERNAL_LIMIT = 1 << 11  # CiA 402 statusword bit 11: internal limit active
 
 
 class Mode(IntEnum):
@@ -61,6 +68,7 @@ class FirmwareSettings:
     max_joint_speed: float = 20.0  # rad/s at the arm: a larger jump between two TPDO1 is an encoder fault
     workspace_half_width: float = 0.08  # m: an estimate outside |x|,|y| <= this (plus margin) stops
     workspace_margin: float = 0.01  # m
+    max_forward_residual: float = 0.0  # m: encoders no tool point explains -> encoder fault (0 = off)
 
 
 @dataclass
@@ -76,6 +84,7 @@ class FirmwareStatus:
     rejected_frames: int = 0
     foreign_frames: int = 0
     overruns: int = 0
+    torque_limited: list[int] = field(default_factory=lambda: [0, 0, 0, 0])  # periods with bit 11
     stop_reason: str = ""
     drive_states: list[PowerState | None] = field(default_factory=lambda: [None] * 4)
     q_inc: tuple[int, ...] | None = None  # last valid encoder counts
@@ -111,6 +120,7 @@ class Firmware:
         self.estimator = ToolStateEstimator(mechanism, period, precision=precision)
         self.status = FirmwareStatus()
         self._sync_counter = 0
+        self._q_age = 1  # periods between the last valid positions and the next ones
         self._fault_reset_pending = False
         self._applied_prev = (0.0, 0.0, 0.0, 0.0)  # N·m acting during the period that just ended
         m = messages
@@ -125,9 +135,6 @@ class Firmware:
             for kind, name in (("tpdo1", "TPDO1"), ("tpdo2", "TPDO2"), ("emcy", "EMCY"), ("hb", "HEARTBEAT")):
                 codec = m.frame(f"{name}_DRIVE{i + 1}")
                 self._dispatch[codec.frame_id] = (kind, i, codec)
-        self._own_ids = {
-            c.frame_id for c in (self._nmt, self._sync, self._heartbeat, *self._rpdo, *self._telemetry)
-        }
         self._max_jump = self.settings.max_joint_speed * period / scaling.rad_per_increment
         self._limit = scaling.limit_permille
         self._nm_per_permille = scaling.nm_per_permille
@@ -176,9 +183,8 @@ class Firmware:
         statuswords: list[int | None] = [None, None, None, None]
         for frame_id, data in received:
             entry = self._dispatch.get(frame_id)
-            if entry is None:
-                if frame_id not in self._own_ids:
-                    st.foreign_frames += 1
+            if entry is None:  # unknown, or one of our own IDs sent by someone else
+                st.foreign_frames += 1
                 continue
             kind, i, codec = entry
             try:
@@ -193,6 +199,8 @@ class Firmware:
         for i, sw in enumerate(statuswords):
             if sw is not None:
                 st.drive_states[i] = decode_statusword(sw)
+                if sw & _SW_INTERNAL_LIMIT:
+                    st.torque_limited[i] += 1
 
         if st.mode is Mode.ENABLING:
             out = self._enable(statuswords)
@@ -241,6 +249,7 @@ class Firmware:
         st.k = 0
         st.missing = [0, 0, 0, 0]
         st.q_inc = None
+        self._q_age = 1
         st.command = (0, 0, 0, 0)
         self._applied_prev = (0.0, 0.0, 0.0, 0.0)
         self.law.reset()
@@ -255,7 +264,15 @@ class Firmware:
             if st.missing[worst] > self.settings.max_missing:
                 self.quick_stop(f"drive {worst + 1}: TPDO1 missing for {st.missing[worst]} periods")
                 return self._stopped_frames()
-            # hold the last command: nothing is computed from stale or missing data
+            # hold the last command: nothing is computed from stale or missing data; the estimate
+            # follows the model over the period, with the torque that acted during it
+            if st.q_inc is not None:
+                self._q_age += 1
+                try:
+                    self._propagate_estimate()
+                except WorkspaceError as exc:
+                    self.quick_stop(f"predicted tool state leaves the workspace: {exc}")
+                    return self._stopped_frames()
             self._applied_prev = tuple(c * self._nm_per_permille for c in st.command)
             st.k += 1
             return self._rpdo_frames(st.command)
@@ -266,11 +283,13 @@ class Firmware:
                 return self._stopped_frames()
         q_inc = tuple(positions)  # type: ignore[arg-type]
         if st.q_inc is not None:
+            age = self._q_age
             for i in range(4):
-                if abs(q_inc[i] - st.q_inc[i]) > self._max_jump:
+                if abs(q_inc[i] - st.q_inc[i]) > self._max_jump * age:
                     self.quick_stop(
                         f"drive {i + 1}: encoder jump of {q_inc[i] - st.q_inc[i]} increments "
-                        f"in one period (more than the mechanism can move: {self._max_jump:.0f})"
+                        f"in {age} period{'s' if age > 1 else ''} (more than the mechanism can move: "
+                        f"{self._max_jump * age:.0f})"
                     )
                     return self._stopped_frames()
         rpi = self.scaling.rad_per_increment
@@ -278,6 +297,15 @@ class Firmware:
         # an incremental count n means an angle in [n, n+1) increments: read it at the middle
         fwd = self.mechanism.forward([(q + 0.5) * rpi for q in q_inc], guess)
         x_meas = (fwd.x, fwd.y)
+        max_res = self.settings.max_forward_residual
+        if max_res and not fwd.residual_norm <= max_res:
+            worst = max(range(4), key=lambda i: abs(fwd.residual[i]))
+            self.quick_stop(
+                f"encoder fault: the four positions disagree by {fwd.residual_norm * 1e3:.2f} mm "
+                f"(forward-kinematics residual; limit {max_res * 1e3:.2f} mm, largest on arm {worst + 1}): "
+                "a stuck or slipping encoder"
+            )
+            return self._stopped_frames()
         lim = self.settings.workspace_half_width + self.settings.workspace_margin
         if not (math.isfinite(fwd.x) and math.isfinite(fwd.y)) or abs(fwd.x) > lim or abs(fwd.y) > lim:
             self.quick_stop(f"tool estimate ({fwd.x:.4f}, {fwd.y:.4f}) m is outside the workspace")
@@ -302,6 +330,7 @@ class Firmware:
         lim_pm = self._limit
         command = tuple(max(-lim_pm, min(lim_pm, round(t / self._nm_per_permille))) for t in output.torque)
         st.q_inc = q_inc
+        self._q_age = 1
         st.x_meas = x_meas
         st.x_est = x_est
         st.forward_residual = fwd.residual_norm
@@ -313,6 +342,12 @@ class Firmware:
             out.extend(self._telemetry_frames(output))
         st.k += 1
         return out
+
+    def _propagate_estimate(self) -> None:
+        """A period without positions: the estimate moves on with the model and the applied torque."""
+        est = self.estimator
+        est.x, est.y, est.vx, est.vy = est.predict(self._applied_prev)
+        self.status.x_est = est.state
 
     # ------------------------------------------------------------------ encoding
     def _rpdo_frames(self, command: tuple[int, ...]) -> list[Frame]:
