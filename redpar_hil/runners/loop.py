@@ -9,6 +9,12 @@
 
 Observers (recorder, CAN log, dashboard feed, statistics) see each period once it is complete.
 The lockstep and real-time runners differ only in what happens between two periods.
+
+The controller's CAN driver takes standard data frames only (an MCU's acceptance filter):
+extended-ID, remote and error frames are dropped before the firmware sees them and counted in
+`LoopStats.filtered_frames`.  A `FaultInjector` (redpar_hil.faults), if given, starts its faults
+at each period boundary and decides what the controller sends and receives; `sent_before_rig`,
+`received` and `sent_after_rig` are what actually went over the wire.
 """
 
 from __future__ import annotations
@@ -17,12 +23,16 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import can
 
 from firmware_model.cycle import Firmware, Mode
 
 from ..rig.rig import Rig
+
+if TYPE_CHECKING:
+    from ..faults import FaultInjector
 
 Observer = Callable[["HilLoop", int], None]
 
@@ -40,6 +50,7 @@ class LoopStats:
     peak_internal: float = 0.0
     frames_from_controller: int = 0
     frames_to_controller: int = 0
+    filtered_frames: int = 0  # extended-ID, remote or error frames the controller's driver dropped
 
     @property
     def rms_error(self) -> float:
@@ -54,7 +65,12 @@ class HilLoop:
     """The firmware and the rig, each on its own handle of one bus."""
 
     def __init__(
-        self, firmware: Firmware, rig: Rig, controller_bus: can.BusABC, feedback_timeout: float = 0.0
+        self,
+        firmware: Firmware,
+        rig: Rig,
+        controller_bus: can.BusABC,
+        feedback_timeout: float = 0.0,
+        injector: FaultInjector | None = None,
     ):
         self.firmware = firmware
         self.rig = rig
@@ -73,17 +89,24 @@ class HilLoop:
         self.late = False  # set by the real-time pacer for the period about to run
         self.x_true = (rig.plant.state.x, rig.plant.state.y)
         self.internal_torque = 0.0
+        self.injector = injector
+        if injector is not None:
+            injector.attach(self)
 
     @property
     def t(self) -> float:
         """Simulated time of the current period's SYNC (s)."""
         return self.n * self.period
 
-    def _send(self, frames: list[tuple[int, bytes]]) -> None:
+    def _send(self, frames: list[tuple[int, bytes]], phase: str) -> list[tuple[int, bytes]]:
+        """Send the controller's frames (through the injector, if any); what went on the wire."""
+        if self.injector is not None:
+            frames = self.injector.controller_tx(frames, phase)
         send = self.bus.send
         for fid, data in frames:
-            send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+            send(can.Message(arbitration_id=fid, data=data, is_extended_id=False, check=False))
         self.stats.frames_from_controller += len(frames)
+        return frames
 
     def _drain(self) -> list[tuple[int, bytes]]:
         frames: list[tuple[int, bytes]] = []
@@ -102,26 +125,35 @@ class HilLoop:
                 msg = recv(remaining)
                 if msg is None:
                     break
+            if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+                self.stats.filtered_frames += 1
+                continue
             if msg.arbitration_id in tpdo1:
                 seen += 1
             frames.append((msg.arbitration_id, bytes(msg.data)))
+        inj = self.injector
+        if inj is not None and not inj.controller_listens:  # bus-off: nothing reaches the firmware
+            inj.controller_rx_blocked(len(frames))
+            frames = []
         self.stats.frames_to_controller += len(frames)
         return frames
 
     def step(self) -> None:
         """One control period."""
-        fw, rig = self.firmware, self.rig
+        fw, rig, inj = self.firmware, self.rig, self.injector
+        if inj is not None:
+            inj.begin_period(self.n)
         rig.on_time(self.t)
-        first = fw.start_period()
-        self._send(first)
+        first = self._send(fw.start_period(), "pre")
         plant = rig.plant
         # the true state at this SYNC, before the rig advances the plant past it
         self.x_true = (plant.state.x, plant.state.y)
         self.internal_torque = plant.internal_torque_norm()
+        if inj is not None:
+            rig.transmit(inj.release("rig"))  # the rig's frames held back from earlier periods
         rig.poll()
         self.received = self._drain()
-        out = fw.finish_period(self.received)
-        self._send(out)
+        out = self._send(fw.finish_period(self.received), "post")
         self.sent_before_rig, self.sent_after_rig = first, out
         self._account()
         for obs in self.observers:
