@@ -220,7 +220,10 @@ class Firmware:
         for sw in statuswords:
             state = decode_statusword(sw) if sw is not None else None
             if state is PowerState.FAULT and self._fault_reset_pending:
-                words.append(Controlword.FAULT_RESET)
+                # bit 7 acts on its rising edge: pulse it (every other period) until the drive
+                # leaves fault - its cause may outlast the first edge - or the enable timeout
+                odd = st.enable_periods % 2
+                words.append(Controlword.FAULT_RESET if odd else Controlword.DISABLE_VOLTAGE)
                 continue
             words.append(
                 {
