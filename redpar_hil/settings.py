@@ -9,6 +9,14 @@ A user file names only what it changes; everything else comes from the shipped d
     [rig]              simulated drive parameters
     [bus]              interface / channel / bitrate, as python-can names them
     [trajectory]       path = "my_path.toml" (line/arc segments), peak_speed, peak_acceleration, hold
+    [[fault]]          scheduled faults, one table each (redpar_hil.faults, docs/FAULTS.md):
+                       kind = "drop", target = "TPDO1", at = 500 or "1s", for = 10 or "20ms", p = 0.01
+
+`[firmware] max_forward_residual` (m) is the encoder-consistency limit; "auto" (the default) is
+0.5 mm + 4 × the robot's manufacturing tolerance (the largest geometric deviation it allows), which
+stays above the residual any robot within that tolerance shows (≈ 2.9 × tolerance at worst), and
+0 switches the check off.  "auto" follows the robot: `RunConfig.resolved()` recomputes it after
+the robot was replaced (--seed, --ideal, a tolerance study).
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ from firmware_model.laws.centralized import AxisGains, CentralizedSettings
 from firmware_model.laws.decentralized import DecentralizedSettings
 
 from .config import ConfigError, RobotConfig, Table, deep_merge, packaged_toml, read_toml, robot_from_dict
+from .faults import Fault, faults_from_toml
 
 LAWS = ("decentralized", "centralized", "gpc")
 ARITHMETICS = ("fixed", "float")
@@ -72,6 +81,8 @@ class RunConfig:
     rig: RigSettings
     bus: BusConfig
     trajectory: TrajectoryConfig
+    faults: tuple[Fault, ...] = ()
+    forward_residual_auto: bool = True  # firmware.max_forward_residual follows the robot's tolerance
     source: str = field(default="defaults", compare=False)
 
     @property
@@ -83,6 +94,25 @@ class RunConfig:
 
     def with_law(self, law: str, projection: bool = True) -> RunConfig:
         return replace(self, law=law, decentralized=replace(self.decentralized, projection=projection))
+
+    def resolved(self) -> RunConfig:
+        """The configuration with its "auto" settings computed for the robot it now has."""
+        if not self.forward_residual_auto:
+            return self
+        limit = auto_forward_residual(self.robot)
+        return replace(self, firmware=replace(self.firmware, max_forward_residual=limit))
+
+
+def auto_forward_residual(robot: RobotConfig) -> float:
+    """Encoder-consistency limit for a robot: 0.5 mm + 4 × its tolerance (largest deviation), m."""
+    inac = robot.inaccuracy
+    d = inac.deviations()
+    tolerance = max(
+        [inac.tolerance if inac.mode == "random" else 0.0]
+        + [abs(v) for p in d.base_point_deviation for v in p]
+        + [abs(v) for v in (*d.proximal_length_deviation, *d.distal_length_deviation)]
+    )
+    return 0.0005 + 4.0 * tolerance
 
 
 def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
@@ -127,6 +157,13 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
     c.finish()
 
     f = top.table("firmware")
+    residual_value = f.value("max_forward_residual", "auto")
+    residual_auto = residual_value == "auto"
+    if isinstance(residual_value, str) and not residual_auto:
+        raise f.error("max_forward_residual", f'expected metres or "auto", got {residual_value!r}')
+    residual = (
+        auto_forward_residual(robot) if residual_auto else f.number("max_forward_residual", low=0.0, high=1.0)
+    )
     fw = FirmwareSettings(
         telemetry_divider=f.number("telemetry_divider", integer=True, low=1, high=10000),
         max_missing=f.number("max_missing", integer=True, low=0, high=1000),
@@ -134,6 +171,7 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         max_joint_speed=f.number("max_joint_speed", low=0.0, low_open=True),
         workspace_half_width=robot.workspace_half_width,
         heartbeat_periods=max(1, round(1.0 / robot.period)),
+        max_forward_residual=residual,
     )
     f.finish()
     r = top.table("rig")
@@ -170,8 +208,9 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         hold=t.number("hold", 1.0, low=0.0, high=3600.0),
     )
     t.finish()
+    faults = faults_from_toml(top.value("fault", None), robot.period, source)
     top.finish()
-    return RunConfig(robot, law, arith, dec, cen, gpc, fw, rig, bus, traj, source)
+    return RunConfig(robot, law, arith, dec, cen, gpc, fw, rig, bus, traj, faults, residual_auto, source)
 
 
 def load_run_config(path: str | Path | None = None) -> RunConfig:
