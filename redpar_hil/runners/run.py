@@ -3,6 +3,12 @@
 
 Everything opened here is closed on every exit path - normal end, Ctrl-C, a fault stop, an
 exception inside the loop - and the recording and the CAN log are written completely first.
+
+Faults (RunOptions.faults after the configuration's [[fault]] tables) are applied by one
+FaultInjector inside the loop; what it did is in RunResult.faults and the recording's metadata.
+After a firmware stop (stop_on_fault) the run goes on until every drive holds zero torque - the
+quick stop reaches the drives at the next SYNC, or their own watchdogs cut the torque - or at most
+the drives' watchdog time plus two periods, so that the recording ends with the drives safe.
 """
 
 from __future__ import annotations
@@ -19,15 +25,17 @@ from typing import Any
 import can
 
 from firmware_model.codec import MessageSet
+from firmware_model.cycle import Mode
 
 from .. import __version__
+from ..faults import Fault, FaultInjector
 from ..rig.drive import DriveConfig
 from ..rig.rig import Rig
 from ..settings import RunConfig
 from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
 from ..wire.busload import bus_load
 from .loop import HilLoop, LoopStats
-from .recorder import Recorder, check_writable
+from .recorder import Recorder, RecorderError, check_writable
 from .session import build_firmware, build_reference
 
 MODES = ("lockstep", "realtime")
@@ -46,6 +54,7 @@ class RunOptions:
     stop_on_fault: bool = True  # end the run once the firmware has stopped the drives
     force_bus_load: bool = False  # run even above 100 % bus load
     dashboard: Callable[[HilLoop], Any] | None = None  # factory of an observer with close()
+    faults: tuple[Fault, ...] = ()  # injected faults, after the configuration's [[fault]] tables
 
 
 @dataclass
@@ -67,6 +76,10 @@ class RunResult:
     late_periods: int = 0
     record: Path | None = None
     can_log: Path | None = None
+    faults: dict[str, Any] = field(default_factory=dict)  # FaultInjector.summary() (empty: none)
+    filtered_frames: int = 0  # extended/remote/error frames the controller's driver dropped
+    foreign_frames: int = 0  # frames with IDs the controller does not take (or its own, from others)
+    rig_rejections: list[str] = field(default_factory=list)  # the rig's rejection log, oldest first
 
     @property
     def speed(self) -> float:
@@ -104,6 +117,7 @@ def run_meta(cfg: RunConfig, opts: RunOptions, bus: BusSettings) -> dict[str, An
         "firmware": asdict(cfg.firmware),
         "rig": asdict(cfg.rig),
         "trajectory": asdict(cfg.trajectory),
+        "faults": [f.spec() for f in (*cfg.faults, *opts.faults)],
         "python": platform.python_version(),
     }
 
@@ -112,7 +126,10 @@ class _CanLog:
     """Every frame of the run into a can.Logger, stamped with simulated time in lockstep."""
 
     def __init__(self, path: Path, lockstep: bool, period: float):
-        self.logger = can.Logger(str(path))
+        try:
+            self.logger = can.Logger(str(path))
+        except (ValueError, ImportError, OSError) as exc:
+            raise RecorderError(f"cannot log CAN frames to {path}: {exc}") from None
         self.lockstep = lockstep
         self.period = period
         self.frames = 0
@@ -189,13 +206,21 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
     if opts.mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {opts.mode!r}")
     if opts.record is not None:
-        check_writable(opts.record)
+        _check_output(opts.record, "record to")
     if opts.can_log is not None:
-        check_writable(opts.can_log)
+        _check_output(opts.can_log, "log CAN frames to")
+        if opts.can_log.suffix.lower() not in CAN_LOG_SUFFIXES:
+            raise RecorderError(
+                f"cannot log CAN frames to {opts.can_log}: unknown format {opts.can_log.suffix!r}; "
+                f"use one of {', '.join(CAN_LOG_SUFFIXES)}"
+            )
+    cfg = cfg.resolved()
     bus_settings = resolve_bus_settings(
         opts.bus, BusSettings(cfg.bus.interface, cfg.bus.channel, cfg.bus.bitrate)
     )
     messages = MessageSet.load()
+    faults = (*cfg.faults, *opts.faults)
+    injector = FaultInjector(faults, messages) if faults else None
     load = bus_load(
         messages,
         cfg.robot.period,
@@ -227,7 +252,13 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         rig.realtime = not lockstep
         firmware = build_firmware(cfg, messages, reference)
         real_bus = bus_settings.interface != "virtual"
-        loop = HilLoop(firmware, rig, ctrl_bus, feedback_timeout=0.5 * cfg.robot.period if real_bus else 0.0)
+        loop = HilLoop(
+            firmware,
+            rig,
+            ctrl_bus,
+            feedback_timeout=0.5 * cfg.robot.period if real_bus else 0.0,
+            injector=injector,
+        )
         recorder = Recorder(opts.record, run_meta(cfg, opts, bus_settings)) if opts.record else None
         canlog = _CanLog(opts.can_log, lockstep, cfg.robot.period) if opts.can_log else None
         if recorder is not None:
@@ -240,27 +271,51 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
 
         lateness: list[float] = []
         ended_by = "completed"
+        failed = False
+        finished = _Finished(periods, should_stop, opts.stop_on_fault, cfg.rig)
         wall0 = time.perf_counter()
         try:
             if lockstep:
-                _lockstep(loop, periods, should_stop, opts.stop_on_fault)
+                _lockstep(loop, finished)
             else:
-                _realtime(loop, periods, should_stop, opts.stop_on_fault, lateness)
+                _realtime(loop, finished, lateness)
             if loop.stopped:
                 ended_by = f"firmware stop: {firmware.status.stop_reason}"
         except KeyboardInterrupt:
             ended_by = "interrupted"
         except Exception as exc:  # the loop died: keep what was recorded, then report it
             ended_by = f"error: {type(exc).__name__}: {exc}"
+            failed = True
             raise
         finally:
             wall = time.perf_counter() - wall0
-            if dashboard is not None:
-                dashboard.close()
+            # what was recorded first, each on its own: one failing close must not lose the others
+            closers: list[Callable[[], object]] = []
             if canlog is not None:
-                canlog.close()
+                closers.append(canlog.close)
             if recorder is not None:
-                recorder.save(ended_by=ended_by, periods=loop.n)
+                closers.append(
+                    lambda: recorder.save(
+                        ended_by=ended_by,
+                        periods=loop.stats.periods,
+                        faults=injector.summary() if injector else {},
+                        rig_rejected=dict(rig.stats.rejected),
+                        rig_rejections=[str(r) for r in rig.stats.rejection_log],
+                        controller_rejected=firmware.status.rejected_frames,
+                        controller_foreign=firmware.status.foreign_frames,
+                        controller_filtered=loop.stats.filtered_frames,
+                    )
+                )
+            if dashboard is not None:
+                closers.append(dashboard.close)
+            errors = []
+            for close in closers:
+                try:
+                    close()
+                except Exception as exc:
+                    errors.append(exc)
+            if errors and not failed:
+                raise errors[0]
         out = firmware.status.last_output
         return RunResult(
             stats=loop.stats,
@@ -278,42 +333,75 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             late_periods=sum(1 for x in lateness if x > 0.5 * cfg.robot.period),
             record=opts.record,
             can_log=opts.can_log,
+            faults=injector.summary() if injector else {},
+            filtered_frames=loop.stats.filtered_frames,
+            foreign_frames=firmware.status.foreign_frames,
+            rig_rejections=[str(r) for r in rig.stats.rejection_log],
         )
     raise AssertionError("unreachable")  # pragma: no cover
 
 
-def _finished(
-    loop: HilLoop, periods: int | None, should_stop: Callable[[], bool] | None, stop_on_fault: bool
-) -> bool:
-    if periods is not None and loop.firmware.status.k >= periods:
-        return True
-    if stop_on_fault and loop.stopped:
-        return True
-    return bool(should_stop and should_stop())
+CAN_LOG_SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".trc")
+"""CAN log formats python-can writes and reads back (can.Logger / can.LogReader)."""
 
 
-def _lockstep(
-    loop: HilLoop, periods: int | None, should_stop: Callable[[], bool] | None, stop_on_fault: bool
-) -> None:
+def _check_output(path: Path, what: str) -> None:
+    """Refuse an output path before anything runs (RecorderError, one line)."""
+    if path.is_dir():
+        raise RecorderError(f"cannot {what} {path}: it is a directory")
+    check_writable(path)
+
+
+class _Finished:
+    """When a run ends: its periods done (counted from the start of the cyclic phase, in simulated
+    time: a stop does not stretch the run), asked to stop, or - with stop_on_fault - the firmware
+    stopped and the drives are safe (zero torque) or had their watchdog time to get there."""
+
+    def __init__(
+        self,
+        periods: int | None,
+        should_stop: Callable[[], bool] | None,
+        stop_on_fault: bool,
+        rig: Any,
+    ) -> None:
+        self.periods = periods
+        self.should_stop = should_stop
+        self.stop_on_fault = stop_on_fault
+        self.grace = max(rig.rpdo_timeout, rig.sync_timeout) + 2
+        self.stopped_at: int | None = None
+        self.started_at: int | None = None  # loop period in which the cyclic phase began
+
+    def __call__(self, loop: HilLoop) -> bool:
+        st = loop.firmware.status
+        if self.started_at is None and st.mode is Mode.RUNNING:
+            self.started_at = loop.n - st.k
+        if loop.stopped:
+            if self.stopped_at is None:
+                self.stopped_at = loop.n
+            if self.stop_on_fault:
+                safe = all(d.state.active_torque == 0 for d in loop.rig.drives)
+                return safe or loop.n - self.stopped_at >= self.grace
+        else:
+            self.stopped_at = None
+        if self.periods is not None and loop.n - (self.started_at or 0) >= self.periods:
+            return True
+        return bool(self.should_stop and self.should_stop())
+
+
+def _lockstep(loop: HilLoop, finished: Callable[[HilLoop], bool]) -> None:
     """Simulated time only: one period after another, as fast as the machine allows."""
-    while not _finished(loop, periods, should_stop, stop_on_fault):
+    while not finished(loop):
         loop.step()
 
 
-def _realtime(
-    loop: HilLoop,
-    periods: int | None,
-    should_stop: Callable[[], bool] | None,
-    stop_on_fault: bool,
-    lateness: list[float],
-) -> None:
+def _realtime(loop: HilLoop, finished: Callable[[HilLoop], bool], lateness: list[float]) -> None:
     """Periods paced by the wall clock: sleep until ~0.3 ms before the boundary, then spin.
 
     A late period is run at once (no catch-up burst beyond that); lateness is measured for each."""
     ts = loop.period
     clock = time.perf_counter
     t0 = clock() + 0.01
-    while not _finished(loop, periods, should_stop, stop_on_fault):
+    while not finished(loop):
         due = t0 + loop.n * ts
         remaining = due - clock()
         if remaining > 0.0003:
