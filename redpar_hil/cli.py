@@ -1,7 +1,7 @@
 """`redpar-hil` - the command line.  `tools/hil_sim.py` is `redpar-hil run`.
 
-Bad input (options, config files, paths, buses) ends with one line on stderr and exit code 2,
-never a traceback; what was being recorded is written first.
+Bad input (options, config files, paths, buses, fault specs) ends with one line on stderr and
+exit code 2, never a traceback; what was being recorded is written first.
 """
 
 from __future__ import annotations
@@ -15,12 +15,15 @@ from dataclasses import replace
 from pathlib import Path
 
 from rich.console import Console
+from rich.markup import escape
 
 from firmware_model.codec import FrameError
 from firmware_model.mechanism import WorkspaceError
 
 from .config import ConfigError
+from .faults import KINDS, parse_fault
 from .runners.recorder import RecorderError
+from .runners.roles import RoleError
 from .settings import RunConfig, load_run_config
 from .trajectory import TrajectoryError
 from .wire.bus import BusOpenError, BusSettings
@@ -35,6 +38,22 @@ USER_ERRORS = (
     TrajectoryError,
     WorkspaceError,
     FrameError,
+    RoleError,
+)
+MAX_DURATION = 3600.0  # s of simulated time for --duration (longer: --repeat, which streams the path)
+
+FAULT_HELP = (
+    "inject a fault (repeatable). SPEC = KIND[:TARGET][@AT][+FOR][,KEY=VALUE...]; AT and FOR in "
+    "periods of the run (500) or seconds with a unit (1s, 20ms), from the first SYNC; without FOR "
+    "to the end. KIND: " + ", ".join(KINDS) + ". Frame kinds (drop, delay, corrupt) take TARGET "
+    "all | controller | rig | driveN | a group (TPDO1, TPDO2, RPDO1, EMCY, HEARTBEAT) | a frame "
+    "name | a COB-ID (0x182), and keys p (probability per frame), count (at most this many "
+    "frames), seed; delay: n (periods); corrupt: bits (random flips), bit (this bit), dlc (wrong "
+    "length). Drive kinds take driveN: emcy code=0x7300 (FOR: the cause lasts), encoder_glitch "
+    "inc=N, encoder_stuck, torque_limit limit=PERMILLE, silent. bus_off: controller | rig | "
+    "driveN. sync_stall and fault_reset take no target. Examples: drop:TPDO1,p=0.01  "
+    "delay:RPDO1_DRIVE2@1s+50ms,n=2  emcy:drive3@600,code=0x2310  bus_off:rig@1s+10  "
+    "fault_reset@2s. See docs/FAULTS.md"
 )
 
 
@@ -46,6 +65,17 @@ class UsageError(Exception):
     """A command-line value that cannot be used."""
 
 
+class _ArgumentError(Exception):
+    """argparse found a bad option; main() prints it as one line."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse without the usage dump on errors: one line on stderr, exit code 2 (from main)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise _ArgumentError(f"{self.prog}: error: {message} (see {self.prog} --help)")
+
+
 def _positive_float(text: str) -> float:
     try:
         v = float(text)
@@ -53,6 +83,20 @@ def _positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
     if not v > 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    if not v <= MAX_DURATION:
+        raise argparse.ArgumentTypeError(
+            f"{text} s is more than {MAX_DURATION:g} s; use --repeat for longer runs (Ctrl-C stops)"
+        )
+    return v
+
+
+def _bitrate(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected bit/s as a whole number, got {text!r}") from None
+    if not 10_000 <= v <= 8_000_000:
+        raise argparse.ArgumentTypeError(f"{text} bit/s is outside 10000 .. 8000000")
     return v
 
 
@@ -108,6 +152,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         "longer repeats the trajectory)",
     )
     g.add_argument("--repeat", action="store_true", help="loop the trajectory until interrupted (Ctrl-C)")
+    g.add_argument("--fault", action="append", metavar="SPEC", default=[], help=FAULT_HELP)
     g = p.add_argument_group("CAN bus (python-can names)")
     g.add_argument(
         "--interface",
@@ -115,7 +160,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         "(default: python-can config, then socketcan on vcan0 if present, else virtual)",
     )
     g.add_argument("--channel", help="channel, e.g. vcan0, can0")
-    g.add_argument("--bitrate", type=int, help="bit rate in bit/s (for the bus load; default 1000000)")
+    g.add_argument("--bitrate", type=_bitrate, help="bit rate in bit/s (for the bus load; default 1000000)")
     g.add_argument(
         "--role",
         choices=("all", "controller", "rig", "monitor"),
@@ -169,9 +214,16 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         return run_role(args.role, cfg, bus, args, console)
     if args.repeat and args.duration:
         raise UsageError("--repeat runs until interrupted; leave out --duration (or leave out --repeat)")
+    faults = tuple(parse_fault(spec, cfg.robot.period) for spec in args.fault)
     record = args.record
+    if args.plot:
+        try:
+            args.plot.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UsageError(
+                f"--plot {args.plot}: cannot create the directory: {exc.strerror or exc}"
+            ) from None
     if args.plot and record is None:
-        args.plot.mkdir(parents=True, exist_ok=True)
         record = args.plot / "recording.npz"
     periods = round(args.duration / cfg.robot.period) if args.duration else None
     dashboard = None
@@ -188,6 +240,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         bus=bus,
         dashboard=dashboard,
         force_bus_load=args.force,
+        faults=faults,
     )
     result = run(cfg, opts)
     console.print(summary_table(result, title=f"{cfg.law_name} ({cfg.arithmetic}, {args.mode})"))
@@ -197,8 +250,11 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         arrays, meta = load_recording(record)
         files = write_run_plots(arrays, meta, cfg.robot.nominal_mechanism(), args.plot)
         console.print("figures: " + ", ".join(str(f) for f in files))
+    if result.faults:
+        done = ", ".join(f"{k} {v}" for k, v in result.faults["counters"].items() if v)
+        console.print(f"faults: {'; '.join(result.faults['faults'])} ({done or 'no frame touched'})")
     if result.ended_by.startswith("firmware stop"):
-        console.print(f"[yellow]the firmware stopped the drives: {result.stop_reason}[/]")
+        console.print(f"[yellow]the firmware stopped the drives: {escape(result.stop_reason)}[/]")
     return 0
 
 
@@ -222,14 +278,14 @@ def cmd_busload(args: argparse.Namespace, console: Console) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="redpar-hil", description=__doc__.splitlines()[0])
+    p = _Parser(prog="redpar-hil", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     r = sub.add_parser("run", help="run the HIL simulation (the default command)")
     add_run_options(r)
     r.set_defaults(func=cmd_run)
     b = sub.add_parser("busload", help="worst-case bus load of the configured message set")
     b.add_argument("--config", type=Path, metavar="FILE.toml")
-    b.add_argument("--bitrate", type=int)
+    b.add_argument("--bitrate", type=_bitrate)
     b.set_defaults(func=cmd_busload)
     for name, module in REPORT_COMMANDS:
         if importlib.util.find_spec(f"redpar_hil.reports.{module}") is None:
@@ -244,17 +300,22 @@ def main(argv: Sequence[str] | None = None, default_command: str | None = None) 
     parser = build_parser()
     if default_command and (not argv or argv[0] not in parser._subparsers._group_actions[0].choices):
         argv = [default_command, *argv]
-    args = parser.parse_args(argv)
+    err = Console(stderr=True)
+    try:
+        args = parser.parse_args(argv)
+    except _ArgumentError as exc:
+        err.print(escape(" ".join(str(exc).split())), highlight=False, soft_wrap=True)
+        return EXIT_USAGE
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE
     console = Console()
-    err = Console(stderr=True)
     func: Callable[[argparse.Namespace, Console], int] = args.func
     try:
         return func(args, console)
     except (UsageError, *USER_ERRORS) as exc:
-        err.print(f"[bold red]redpar-hil: error:[/] {exc}", highlight=False, soft_wrap=True)
+        line = escape(" ".join(str(exc).split()))  # one line, and brackets are text, not markup
+        err.print(f"[bold red]redpar-hil: error:[/] {line}", highlight=False, soft_wrap=True)
         return EXIT_USAGE
     except KeyboardInterrupt:
         err.print("redpar-hil: interrupted")
