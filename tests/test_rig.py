@@ -512,3 +512,14 @@ def test_drive_fault_sends_the_emcy_code_and_cuts_the_torque(make) -> None:
     assert ctl.emcy(ctl.drain()) == [(0x7300, 0x01, FaultDetail.INJECTED, 42)]
     assert ctl.rig.drives[2].state.active_torque == 0
     assert ctl.rig.arm_torques()[2] == 0.0 and ctl.rig.arm_torques()[0] != 0.0
+
+
+def test_another_nodes_nmt_is_counted_as_ignored(make) -> None:
+    ctl = make()
+    ctl.drain()
+    before = ctl.rig.stats.ignored
+    ctl.nmt(NmtCommand.STOP, 0x55)  # somebody else's node: not ours to act on, nor to reject
+    ctl.nmt(0x33, 0x10)  # even with a command the drives would refuse
+    assert ctl.rig.stats.ignored == before + 2
+    assert not ctl.rig.stats.rejected
+    assert all(d.state.nmt is NmtState.PRE_OPERATIONAL for d in ctl.rig.drives)

@@ -68,6 +68,7 @@ from .plant import Plant
 __all__ = ["REJECTION_LOG_LENGTH", "RIG_FLAG_BITS", "Rejection", "Rig", "RigStats"]
 
 DRIVE_NODES = ("DRIVE1", "DRIVE2", "DRIVE3", "DRIVE4")
+_NOT_MINE = "not addressed to the rig"  # a handler's answer for another node's frame: counted as ignored
 RIG_NODE = "RIG"
 
 RIG_FLAG_BITS = {
@@ -238,7 +239,9 @@ class Rig:
             st.rx_blocked += 1
             return
         reason = "remote_frame" if msg.is_remote_frame else handler(msg.data)
-        if reason is not None:
+        if reason is _NOT_MINE:
+            st.ignored += 1
+        elif reason is not None:
             st.rejected[reason] += 1
             st.rejection_log.append(Rejection(self._now, msg.arbitration_id, bytes(msg.data), reason))
 
@@ -344,7 +347,7 @@ class Rig:
         else:
             drive = self._node_ids.get(node_id)
             if drive is None:
-                return None  # another node's NMT (the rig node 0x20 is always operational)
+                return _NOT_MINE  # another node's NMT (the rig node 0x20 is always operational)
             targets = (drive,)
         out: list[Frame] = []
         for d in targets:
