@@ -209,6 +209,10 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     cfg = config_from_args(args)
     bus = BusSettings(args.interface, args.channel, args.bitrate)
     if args.role != "all":
+        if args.fault or cfg.faults:
+            raise UsageError(
+                f"faults are injected between the parties of one process: use --role all, not {args.role}"
+            )
         from .runners.roles import run_role
 
         return run_role(args.role, cfg, bus, args, console)
