@@ -128,6 +128,10 @@ def test_single_party_role_on_the_virtual_bus(capsys) -> None:
     refused(capsys, "--role", "rig", expect="needs a bus shared with another process")
 
 
+def test_faults_need_the_all_role(capsys) -> None:
+    refused(capsys, "--role", "controller", "--fault", "sync_stall@5", expect="use --role all")
+
+
 # ---------------------------------------------------------------------------- outputs
 
 

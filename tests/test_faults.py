@@ -409,6 +409,33 @@ def test_stuck_encoder_is_caught_by_the_consistency_of_the_four_encoders() -> No
         assert_safe_after_stop(trace)
 
 
+def test_an_estimate_driven_out_of_the_workspace_stops() -> None:
+    """All four encoders drift together (a consistent offset, 12 steps each below the jump limit)
+    towards the nominal angles of (0.12, 0) m: the estimate leaves |x| <= 0.08 + 0.01 m -> stop. The
+    consistency check is off here to isolate this reaction (with it on, it trips two periods earlier)."""
+    mech, rpi = CFG.robot.nominal_mechanism(), CFG.robot.drive.rad_per_increment
+    q0, q1 = mech.inverse(0.0, 0.0).q1, mech.inverse(0.12, 0.0).q1
+    start, steps = 6, 12
+    faults = [
+        Fault("encoder_glitch", f"drive{i + 1}", start + j, 1000, inc=round((q1[i] - q0[i]) / rpi / steps))
+        for i in range(4)
+        for j in range(steps)
+    ]
+    cfg = replace(CFG, forward_residual_auto=False, firmware=replace(CFG.firmware, max_forward_residual=0.0))
+    with hil(faults, cfg) as (loop, trace):
+        run_to(loop, start + steps + 5)
+        assert trace.stop is not None and start < trace.stop < start + steps
+        m = re.match(
+            r"tool estimate \((-?[\d.]+), (-?[\d.]+)\) m is outside the workspace", trace.rows[-1].reason
+        )
+        assert m is not None and abs(float(m[1])) > 0.09 >= abs(float(m[2]))
+        assert abs(loop.x_true[0]) < 0.03  # the real tool never went there
+        assert_safe_after_stop(trace)
+    with hil(faults) as (loop, trace):  # the default: the four encoders disagree first
+        run_to(loop, start + steps + 5)
+        assert trace.rows[-1].reason.startswith("encoder fault")
+
+
 def test_torque_saturation_is_clamped_flagged_and_the_loop_stays_stable() -> None:
     limit = 5  # ‰ = 0.1 N·m at the arm: drive 3 is all but gone; the other three carry the tool
     with hil([Fault("torque_limit", "drive3", T, 400, limit=limit)]) as (loop, trace):
