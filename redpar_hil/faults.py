@@ -681,6 +681,7 @@ class FaultInjector:
         """Plain data for the recording's metadata and the run result."""
         return {
             "faults": [f.spec() for f in self.faults],
+            "reached": [self.n >= f.start for f in self.faults],  # False: the run ended before it
             "counters": self.counters.as_dict(),
             "per_fault": [dict(c) for c in self.per_fault],
             "events": [str(e) for e in self.events],
