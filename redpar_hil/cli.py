@@ -254,9 +254,12 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         arrays, meta = load_recording(record)
         files = write_run_plots(arrays, meta, cfg.robot.nominal_mechanism(), args.plot)
         console.print("figures: " + ", ".join(str(f) for f in files))
-    if result.faults:
-        done = ", ".join(f"{k} {v}" for k, v in result.faults["counters"].items() if v)
-        console.print(f"faults: {'; '.join(result.faults['faults'])} ({done or 'no frame touched'})")
+    summary = result.faults
+    for spec, reached, done in zip(
+        summary.get("faults", ()), summary.get("reached", ()), summary.get("per_fault", ()), strict=True
+    ):
+        what = ", ".join(f"{k} {v}" for k, v in done.items()) or ("active" if reached else "not reached")
+        console.print(f"fault {escape(spec)}: {what}")
     if result.ended_by.startswith("firmware stop"):
         console.print(f"[yellow]the firmware stopped the drives: {escape(result.stop_reason)}[/]")
     return 0
