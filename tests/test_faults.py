@@ -9,6 +9,7 @@ The firmware decides in period n (`Trace.stop`), its quick stop reaches the driv
 from __future__ import annotations
 
 import itertools
+import math
 import re
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -51,6 +52,7 @@ class Row:
     torque: tuple[int, ...]  # the drives' active torques during period n (‰)
     power: tuple[PowerState, ...]
     command: tuple[int, ...]
+    error: float  # m, true tracking error |x_des - x_true| (0 outside the cyclic phase)
 
 
 class Trace:
@@ -62,6 +64,8 @@ class Trace:
     def __call__(self, loop: HilLoop, n: int) -> None:
         st = loop.firmware.status
         drives = loop.rig.drives
+        out = st.last_output
+        error = math.dist(out.x_des, loop.x_true) if out is not None and st.mode is Mode.RUNNING else 0.0
         self.rows.append(
             Row(
                 n,
@@ -70,6 +74,7 @@ class Trace:
                 tuple(d.state.active_torque for d in drives),
                 tuple(d.state.power for d in drives),
                 st.command,
+                error,
             )
         )
 
@@ -438,19 +443,21 @@ def test_an_estimate_driven_out_of_the_workspace_stops() -> None:
 
 def test_torque_saturation_is_clamped_flagged_and_the_loop_stays_stable() -> None:
     limit = 5  # ‰ = 0.1 N·m at the arm: drive 3 is all but gone; the other three carry the tool
-    with hil([Fault("torque_limit", "drive3", T, 400, limit=limit)]) as (loop, trace):
-        run_to(loop, T)
-        clean_err = loop.stats.max_error
+    window = slice(T, T + 400)
+    with hil() as (loop, clean):
         run_to(loop, T + 400)
-        window = trace.rows[T : T + 400]
-        assert all(abs(r.torque[2]) <= limit for r in window)
-        assert any(abs(r.command[2]) > limit for r in window)  # the firmware asked for more
-        assert loop.firmware.status.torque_limited[2] > 100  # statusword bit 11 seen
-        assert loop.rig.drives[2].state.counters.torque_clamped > 100
-        assert trace.stop is None
-        assert loop.stats.max_error < max(2 * clean_err, 1e-3)
+    with hil([Fault("torque_limit", "drive3", T, 400, limit=limit)]) as (loop, trace):
         run_to(loop, T + 420)
-        assert loop.rig.drives[2].hooks.torque_limit is None
+        rows = trace.rows[window]
+        assert all(abs(r.torque[2]) <= limit for r in rows)
+        assert sum(abs(r.command[2]) > limit for r in rows) > 200  # the firmware asked for more
+        assert loop.firmware.status.torque_limited[2] > 200  # statusword bit 11 seen
+        assert loop.rig.drives[2].state.counters.torque_clamped > 200
+        assert trace.stop is None
+        worst = max(r.error for r in rows)
+        clean_worst = max(r.error for r in clean.rows[window])
+        assert worst != clean_worst and worst < 2 * clean_worst  # it shows, and it stays bounded
+        assert loop.rig.drives[2].hooks.torque_limit is None  # lifted after the window
         assert any(abs(r.torque[2]) > limit for r in trace.rows[T + 400 :])
 
 
