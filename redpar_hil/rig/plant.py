@@ -9,7 +9,9 @@ Cost.  Each RK4 step evaluates the acceleration four times, each with `Mechanism
 the fused form of inverse kinematics + reduced dynamics + R1 that builds no Pose and computes no
 angles (reusing the pose kept for the encoders for the first one measured no faster).  The full
 Pose is computed once per period, at the end of the step, for the encoders.  The internal torque
-(read by the loop every period and by the rig's telemetry) is computed once per state.
+(read by the loop every period and by the rig's telemetry) is computed once per state.  With numba
+installed the RK4 period runs compiled (`plant_kernel`, the same bits; ``REDPAR_HIL_JIT=0`` or
+``plant.compiled = False`` switches it off).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from firmware_model.mechanism import Mechanism, Pose
 from firmware_model.projection import unproductive
 
 from ..config import Friction, RobotConfig
+from . import plant_kernel
 
 
 @dataclass
@@ -57,6 +60,11 @@ class Plant:
         self.applied = [0.0, 0.0, 0.0, 0.0]  # arm-side torques after saturation, N·m
         self._pose = mechanism.inverse(*start)
         self._internal: list[float] | None = None  # internal_torque() of the current pose and torques
+        self._kernel: plant_kernel.PlantKernel | None = None
+        self.compiled = plant_kernel.available()  # use the numba step (same bits) when there is one
+        if self.compiled:  # compile (or load the cached machine code) now, not in the first period
+            self._kernel = plant_kernel.PlantKernel(mechanism, friction)
+            self._kernel.warm_up(start, period / substeps, substeps)
 
     @classmethod
     def from_config(cls, robot: RobotConfig, start: tuple[float, float] = (0.0, 0.0)) -> Plant:
@@ -103,6 +111,16 @@ class Plant:
         s = self.state
         h = self.period / self.substeps
         x, y, vx, vy = s.x, s.y, s.vx, s.vy
+        if self.compiled:
+            k = self._kernel
+            if k is None or k.mechanism is not self.mechanism or k.friction is not self.friction:
+                k = self._kernel = plant_kernel.PlantKernel(self.mechanism, self.friction)
+            status, nx, ny, nvx, nvy = k.step(x, y, vx, vy, self.applied, h, self.substeps)
+            if status == 0:  # else: the Python path below meets the same state and raises
+                s.x, s.y, s.vx, s.vy = nx, ny, nvx, nvy
+                s.t += self.period
+                self._pose = self.mechanism.inverse(nx, ny)
+                return
         acc = self._accel_function()
         for _ in range(self.substeps):
             a1x, a1y = acc(x, y, vx, vy)
