@@ -135,39 +135,19 @@ class _CanLog:
         self.frames = 0
 
     def __call__(self, loop: HilLoop, n: int) -> None:
-        t = n * self.period
-        wall = time.time()
+        stamp = n * self.period if self.lockstep else time.time()
         log = self.logger
-        for fid, data in loop.sent_before_rig:
-            log(
-                can.Message(
-                    timestamp=t if self.lockstep else wall,
-                    arbitration_id=fid,
-                    data=data,
-                    is_extended_id=False,
-                    channel="controller",
+        for frames, sender in (
+            (loop.sent_before_rig, "controller"),
+            (loop.received, "rig"),
+            (loop.sent_after_rig, "controller"),
+        ):
+            for fid, data in frames:
+                log(
+                    can.Message(
+                        timestamp=stamp, arbitration_id=fid, data=data, is_extended_id=False, channel=sender
+                    )
                 )
-            )
-        for fid, data in loop.received:
-            log(
-                can.Message(
-                    timestamp=t if self.lockstep else wall,
-                    arbitration_id=fid,
-                    data=data,
-                    is_extended_id=False,
-                    channel="rig",
-                )
-            )
-        for fid, data in loop.sent_after_rig:
-            log(
-                can.Message(
-                    timestamp=t if self.lockstep else wall,
-                    arbitration_id=fid,
-                    data=data,
-                    is_extended_id=False,
-                    channel="controller",
-                )
-            )
         self.frames += len(loop.sent_before_rig) + len(loop.received) + len(loop.sent_after_rig)
 
     def close(self) -> None:
