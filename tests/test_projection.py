@@ -72,3 +72,17 @@ def test_to_float32_rounds_like_numpy_and_refuses_overflow() -> None:
     assert all(to_float32(float(v)) == float(np.float32(v)) for v in values)
     with pytest.raises(OverflowError):
         to_float32(1e39)
+
+
+def test_float32_fast_path_is_the_generic_rounding_path() -> None:
+    """For to_float32 the functions round independent results together: the same bits as rounding
+    every operation on its own (the generic path, run here through a wrapper of to_float32)."""
+    one_by_one = lambda v: to_float32(v)  # noqa: E731 - not to_float32 itself: the generic path runs
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        r1 = _r1(tuple(rng.uniform(-0.08, 0.08, 2)))
+        u = list(rng.uniform(-50, 50, 4) * 10.0 ** rng.integers(-3, 3))
+        f = list(rng.uniform(-300, 300, 2))
+        assert project(r1, u, to_float32) == project(r1, u, one_by_one)
+        assert unproductive(r1, u, to_float32) == unproductive(r1, u, one_by_one)
+        assert redistribute(r1, f, to_float32) == redistribute(r1, f, one_by_one)
