@@ -195,22 +195,20 @@ class Mechanism:
 
         Each drive angle puts its elbow E_i; the tool point should lie at distance l2 from every
         elbow.  Minimises Σ(|x - E_i| - l2_i)², started from `guess` (the last estimate in a loop)."""
+        cos, sin, sqrt = math.cos, math.sin, math.sqrt
         elbows = [
-            (bx + l1 * math.cos(q), by + l1 * math.sin(q), l2)
+            (bx + l1 * cos(q), by + l1 * sin(q), l2)
             for (bx, by, l1, l2), q in zip(self._arms, q1, strict=True)
         ]
         x, y = guess
         it = 0
-        res: list[float] = []
         for it in range(1, max_iter + 1):  # noqa: B007 - the count is reported
             a11 = a12 = a22 = g1 = g2 = 0.0
-            res = []
             for ex, ey, l2 in elbows:
                 dx, dy = x - ex, y - ey
-                d = math.sqrt(dx * dx + dy * dy)
+                d = sqrt(dx * dx + dy * dy)
                 ux, uy = dx / d, dy / d
                 r = d - l2
-                res.append(r)
                 a11 += ux * ux
                 a12 += ux * uy
                 a22 += uy * uy
@@ -223,7 +221,8 @@ class Mechanism:
             y -= sy
             if sx * sx + sy * sy < tol * tol:
                 break
-        res = [math.hypot(x - ex, y - ey) - l2 for ex, ey, l2 in elbows]
+        hypot = math.hypot
+        res = [hypot(x - ex, y - ey) - l2 for ex, ey, l2 in elbows]
         return ForwardResult(x, y, tuple(res), it)
 
     # ------------------------------------------------------------------ dynamics (per-cycle forms)
