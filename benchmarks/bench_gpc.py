@@ -1,10 +1,11 @@
 """Cost of one GPC period (run: .venv/bin/python benchmarks/bench_gpc.py).
 
 Inputs are replayed from a recorded closed loop (true plant, quantised encoders, estimator, GPC
-N = 20) on the reference path, so every configuration sees realistic states, commands and previews.
-For each horizon N, mode and precision it times `GPC.step` with time.perf_counter_ns and prints the
-median (and 90th percentile) µs per step over all periods; for the QP modes also how often DAQP was
-called, DAQP's own median solve time and iterations.  Modes:
+N = 20, friction compensation on as shipped) on the reference path, so every configuration sees
+realistic states, commands and previews.  For each horizon N, mode and precision it times `GPC.step`
+(with the friction feedforward) with time.perf_counter_ns and prints the median (and 90th percentile)
+µs per step over all periods; for the QP modes also how often DAQP was called, DAQP's own median
+solve time and iterations.  Modes:
 
 * unconstrained: eq. (25) in the closed form of firmware_model/laws/gpc.py (first row only);
 * limit 40 N·m:  constrained, but the path never needs 40 N·m - the full horizon U is formed and
@@ -12,7 +13,10 @@ called, DAQP's own median solve time and iterations.  Modes:
 * limit 1.5 N·m: constrained, binds on the accelerating stretches - DAQP runs there;
 * anti-backlash: preload 1 N·m (σ_i·u_i ≥ 1 N·m on every step of the horizon) - DAQP every period.
 
-Then the references the design is measured against: the part of a step spent in the shared
+Then what friction compensation costs per period: `GPC.step` (N = 20, unconstrained) and
+`ToolStateEstimator.update` with and without the `FrictionModel`, timed interleaved on the same
+records (alternating calls, so machine load hits both alike).  Then the references the design is
+measured against: the part of a step spent in the shared
 mechanism code (inverse kinematics + reduced dynamics + R1, identical in every mode), the textbook
 way of evaluating (25) - build G = kron(T, B_c), Cholesky of the 4N×4N GᵀG + λI, two triangular
 solves - and the anti-backlash QP handed to DAQP in u (DAQP factorises the dense Hessian itself)
@@ -38,6 +42,7 @@ import numpy as np
 import scipy.linalg
 
 from firmware_model.estimator import ToolStateEstimator
+from firmware_model.friction import FrictionModel
 from firmware_model.laws.gpc import GPC, GPCSettings
 from firmware_model.qp import QPSolver
 from redpar_hil.config import load_robot
@@ -45,15 +50,26 @@ from redpar_hil.rig.plant import Plant
 from redpar_hil.trajectory import Trajectory, reference_trajectory
 
 Record = tuple[tuple[float, float], tuple[float, float], list[float], int, tuple[float, float]]
+# the estimator's input and state before its update: (x_meas, τ acted, (x, y, ẋ, ẏ), bias)
+EstimatorRecord = tuple[tuple[float, float], list[float], tuple[float, ...], tuple[float, float]]
 
 
-def record_inputs(traj: Trajectory, n: int) -> list[Record]:
-    """(x_est, v_est, u_prev, k, accel_bias) of the first n periods of a closed loop on the plant."""
+def robot_friction() -> FrictionModel:
+    fr = load_robot().friction
+    return FrictionModel(fr.viscous, fr.coulomb, fr.velocity_band)
+
+
+def record_inputs(
+    traj: Trajectory, n: int, estimator_records: list[EstimatorRecord] | None = None
+) -> list[Record]:
+    """(x_est, v_est, u_prev, k, accel_bias) of the first n periods of a closed loop on the plant
+    (friction compensation on); the estimator's inputs are appended to ``estimator_records``."""
     robot = load_robot().ideal()
     mech = robot.nominal_mechanism()
     plant = Plant.from_config(robot)
-    est = ToolStateEstimator(mech, robot.period)
-    gpc = GPC(mech, GPCSettings(), robot.period)
+    friction = robot_friction()
+    est = ToolStateEstimator(mech, robot.period, friction=friction)
+    gpc = GPC(mech, GPCSettings(), robot.period, friction=friction)
     lsb, per_mille = robot.drive.rad_per_increment, robot.drive.nm_per_permille
     in_flight, acted, guess = [0.0] * 4, [0.0] * 4, (0.0, 0.0)
     out: list[Record] = []
@@ -63,6 +79,8 @@ def record_inputs(traj: Trajectory, n: int) -> list[Record]:
         if k == 0:
             est.reset(guess)
         else:
+            if estimator_records is not None:
+                estimator_records.append((guess, list(acted), est.state, est.accel_bias))
             est.update(guess, acted)
         out.append((est.position, est.velocity, list(in_flight), k, est.accel_bias))
         u = gpc.step(est.position, est.velocity, in_flight, traj.preview(k, 21), accel_bias=est.accel_bias)
@@ -85,6 +103,21 @@ def time_steps(fn: Callable[[Record], object], records: list[Record], repeat: in
     return times
 
 
+def interleaved(fns: dict[str, Callable[[int], None]], indices: range, repeat: int) -> dict[str, float]:
+    """Median µs per call of each fn over `indices`, calls alternating between the fns (first pass
+    discarded as warm-up)."""
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for rep in range(repeat + 1):
+        for i in indices:
+            for name, fn in fns.items():
+                t0 = time.perf_counter_ns()
+                fn(i)
+                dt = (time.perf_counter_ns() - t0) / 1e3
+                if rep:
+                    times[name].append(dt)
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
 def pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
@@ -99,7 +132,9 @@ def main() -> None:
     robot = load_robot()
     mech, ts = robot.nominal_mechanism(), robot.period
     traj = reference_trajectory(ts)
-    records = record_inputs(traj, min(args.periods, traj.n_samples))
+    est_records: list[EstimatorRecord] = []
+    records = record_inputs(traj, min(args.periods, traj.n_samples), est_records)
+    friction = robot_friction()
     modes = {
         "unconstrained": {},
         "limit 40 N·m": {"constrained": True},
@@ -115,7 +150,7 @@ def main() -> None:
         previews = [traj.preview(k, n + 1) for k in range(len(records))]
         for mode, extra in modes.items():
             for precision in ("float64", "float32"):
-                gpc = GPC(mech, GPCSettings(horizon=n, precision=precision, **extra), ts)
+                gpc = GPC(mech, GPCSettings(horizon=n, precision=precision, **extra), ts, friction=friction)
                 qp_stats: list[tuple[float, int]] = []
 
                 def step(rec: Record, gpc: GPC = gpc, qp_stats: list[tuple[float, int]] = qp_stats,
@@ -134,6 +169,34 @@ def main() -> None:
                 print(f"{n:>3}  {mode:<20} {precision:<9} {statistics.median(times):9.1f} "
                       f"{pct(times, 90):8.1f}   {qp_col}")
         print()
+
+    # ---------------------------------------------------------------- friction compensation
+    print("friction compensation, µs per period (interleaved; median over all periods):")
+    print(f"  {'precision':<9} {'GPC.step off':>12} {'on':>7} {'update off':>11} {'on':>7}   "
+          f"{'+ per period':>12}")
+    previews = [traj.preview(k, 21) for k in range(len(records))]
+    for precision in ("float64", "float32"):
+        fns: dict[str, Callable[[int], None]] = {}
+        for label, fr in (("off", None), ("on", friction)):
+            gpc = GPC(mech, GPCSettings(precision=precision), ts, friction=fr)
+            est = ToolStateEstimator(mech, ts, precision=precision, friction=fr)
+
+            def gpc_step(i: int, gpc: GPC = gpc) -> None:
+                x, v, up, k, bias = records[i]
+                gpc.step(x, v, up, previews[k], accel_bias=bias)
+
+            def est_update(i: int, est: ToolStateEstimator = est) -> None:
+                meas, acted, (x, y, vx, vy), bias = est_records[i - 1]
+                s = est._s
+                est.x, est.y, est.vx, est.vy, est.bias = s(x), s(y), s(vx), s(vy), (s(bias[0]), s(bias[1]))
+                est.update(meas, acted)
+
+            fns[f"gpc {label}"], fns[f"est {label}"] = gpc_step, est_update
+        med = interleaved(fns, range(1, len(records)), args.repeat)
+        extra_us = med["gpc on"] - med["gpc off"] + med["est on"] - med["est off"]
+        print(f"  {precision:<9} {med['gpc off']:12.1f} {med['gpc on']:7.1f} {med['est off']:11.1f} "
+              f"{med['est on']:7.1f}   {extra_us:+12.1f}")
+    print()
 
     # ---------------------------------------------------------------- references
     def mechanism_part(rec: Record) -> None:

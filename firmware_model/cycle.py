@@ -35,6 +35,7 @@ from .cia402 import Controlword, NmtCommand, NmtState, PowerState, decode_status
 from .codec import FrameCodec, FrameError, MessageSet
 from .estimator import ToolStateEstimator
 from .fixed_point import OverflowCounter
+from .friction import FrictionModel
 from .laws.base import ControlLaw, LawInput, LawOutput, Reference
 from .mechanism import Mechanism, WorkspaceError
 from .units import DriveScaling
@@ -109,6 +110,7 @@ class Firmware:
         settings: FirmwareSettings | None = None,
         precision: str = "float32",
         counter: OverflowCounter | None = None,
+        friction: FrictionModel | None = None,
     ):
         self.law = law
         self.reference = reference
@@ -117,7 +119,8 @@ class Firmware:
         self.period = period
         self.settings = settings or FirmwareSettings()
         self.counter = counter if counter is not None else OverflowCounter()
-        self.estimator = ToolStateEstimator(mechanism, period, precision=precision)
+        # friction: the drives' nominal friction, subtracted in the estimator's prediction (GPC)
+        self.estimator = ToolStateEstimator(mechanism, period, precision=precision, friction=friction)
         self.status = FirmwareStatus()
         self._sync_counter = 0
         self._q_age = 1  # periods between the last valid positions and the next ones

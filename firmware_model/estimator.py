@@ -12,11 +12,23 @@ steady-state Kalman filter per Cartesian axis:
   encoder angles:  r = x_meas − x⁻,  x = x⁻ + k_x·r,  ẋ = ẋ⁻ + k_v·r,  b = b + k_b·r.
 
 b is an acceleration bias (m/s²): what the nominal model misses - Coulomb and viscous friction of
-the drives (about 0.5 m/s² at the tool for 0.3 N·m per drive), payload and geometry errors.  It is
-modelled as a random walk, so the filter tracks it without lag and the position/velocity estimate
-has no steady offset under a constant disturbance (a plain α-β filter would lag by b·Ts²/β).  The
-GPC can use it as part of its velocity bias (offset-free tracking).  ``bias_noise=None`` turns it
-off (the classic α-β filter).
+the drives (about 0.5 m/s² at the tool for 0.3 N·m per drive) unless it is modelled, payload and
+geometry errors.  It is modelled as a random walk, so the filter tracks it without lag and the
+position/velocity estimate has no steady offset under a constant disturbance (a plain α-β filter
+would lag by b·Ts²/β).  The GPC can use it as part of its velocity bias (offset-free tracking).
+``bias=False`` turns it off (the classic α-β filter).
+
+Friction (``friction=FrictionModel(...)``, the drives' identified friction, firmware_model/friction.py).
+The prediction then uses the torque net of it, τ − τ̄_f, with τ̄_f the mean friction per drive over
+the period at the estimated joint rates: q̇0 = R1·ẋ at the start, q̇1 = R1·ẋ⁻ at the end (R1 of the
+start pose; ẋ⁻ from a predictor with last period's friction force, since it depends on τ̄_f itself),
+averaged over the linear ramp between them.  The torque the estimator is handed stays what acted -
+the command, feedforward included: a law that adds a friction feedforward (the GPC) must not also
+subtract it here, and an estimator without the model would learn the friction into the bias and
+hand it to the GPC a second time.  One period against the plant along the reference path, from its
+true state: RMS prediction error 1.1e-8 m instead of 1.0e-6 m, 1.1e-7 m at worst (a reversal, where
+the friction's steep tanh damps the rate away from a linear ramp) instead of 1.3e-6 m.  The bias is
+left with a few hundredths of m/s² (tests/test_estimator.py).
 
 Gains.  They are the steady-state Kalman gains of the per-axis model
     [x, ẋ, b](k+1) = F·[x, ẋ, b](k) + [½Ts², Ts, 0]ᵀ·w_a + [0, 0, 1]ᵀ·w_b,   y = x + v,
@@ -25,17 +37,32 @@ computed once at construction by iterating the Riccati equation (no SciPy on the
 increment (2π/655 360 rad) moves the tool 2-3 µm, four encoders averaged and uniformly distributed
 give about 1 µm; ``accel_noise`` σ_a (m/s² per period) is how much the true acceleration differs
 from the model's from one period to the next (friction steps, model error); ``bias_noise`` σ_b
-(m/s² per period) how fast the bias may drift.  The defaults (1e-6 m, 0.2 m/s², 0.2 m/s²) give
-k_x ≈ 0.86, k_v·Ts ≈ 0.78, k_b·Ts² ≈ 0.30: a fast filter, because the Coulomb friction of a drive
-reverses within milliseconds when its arm turns back, and a slow bias lets that step through as a
-tracking error.  Chosen in closed loop with the GPC (true plant with friction, quantised encoders,
-the reference path and four circles, float64 and float32; σ_a 0.1-1 m/s², σ_b 0.02-0.5 m/s²
-tried): against σ_b = 0.1 the mean peak tracking error drops from 11.7 to 9.2 µm for +2 % RMS
-error (2.45 µm) and +20 % velocity noise; still faster filters lower the peak a little more but
-raise RMS error and noise.  The velocity error stays about 3.4× below a backward difference's
-(0.40 vs 1.36 mm/s RMS, tests/test_estimator.py).
-Explicit ``gains=(k_x, k_v, k_b)`` override them.  With the bias off and the same σ they are the
-Kalata α-β gains.
+(m/s² per period) how fast the bias may drift.  The defaults depend on whether the friction is
+modelled (`default_noise`):
+
+* without a friction model (1e-6 m, 0.2 m/s², 0.2 m/s²): k_x ≈ 0.86, k_v·Ts ≈ 0.78, k_b·Ts² ≈ 0.30,
+  a fast filter, because the Coulomb friction of a drive reverses within milliseconds when its arm
+  turns back, and a slow bias lets that step through as a tracking error.  Chosen in closed loop
+  with the GPC (true plant with friction, quantised encoders, the reference path and four circles,
+  float64 and float32; σ_a 0.1-1 m/s², σ_b 0.02-0.5 m/s² tried): against σ_b = 0.1 the mean peak
+  tracking error drops from 11.7 to 9.2 µm for +2 % RMS error (2.45 µm) and +20 % velocity noise.
+  The velocity error stays about 3.4× below a backward difference's (0.40 vs 1.36 mm/s RMS).
+* with one (1e-6 m, 0.1 m/s², 0.01 m/s²): k_x ≈ 0.63, k_v·Ts ≈ 0.30, k_b·Ts² ≈ 0.025.  With the
+  friction steps in the model, what is left between periods is mostly encoder quantisation, and a
+  slower filter averages more of it.  Through the full loop with the GPC (reference path, ideal
+  geometry, fixed and float; σ_a 0.02-0.5, σ_b 0.002-0.2 tried) the peak error falls from 5.9 / 5.6
+  µm at the fast defaults to 3.0 / 2.9 µm (RMS 2.05 → 1.03 µm, command change per period 1.0 →
+  0.27 N·m RMS); over eight variants of the path's speed and acceleration 2.8 µm on average, 3.15
+  at worst.  The choice weighs that against a friction model that is off (not simulated by
+  default): with the plant's friction 30 % off the peak is 6.2-7.0 µm, 50 % off 8.8-10.4 µm, the
+  end-effector mass 20 % off 7.0-7.4 µm.  Slower filters are at best a little better on the
+  nominal plant and worse off it - σ_a 0.03-0.05 at the same σ_b: 2.65-2.9 µm on average, 10-11 µm
+  at 50 %; σ_b 0.002: about 2 µm, but 10.5 µm at 30 % - and their fixed and float peaks differed
+  more (over the eight variants 3-7 within 10 % of each other, against 8 of 8 here).  The velocity
+  error is 0.15 mm/s RMS (tests/test_estimator.py).
+
+Explicit ``accel_noise``/``bias_noise`` or ``gains=(k_x, k_v, k_b)`` override them.  With the bias off
+and the same σ they are the Kalata α-β gains.
 
 Precision.  ``precision="float32"`` rounds every arithmetic operation of the estimator's own work
 (the 2×4 and 2×2 products, the 2×2 solve, prediction and correction) to IEEE single precision, as
@@ -52,11 +79,22 @@ from typing import Any
 
 import numpy as np
 
+from .friction import FrictionModel
 from .mechanism import Mechanism
 
-__all__ = ["PRECISIONS", "ToolStateEstimator", "kalman_gains", "scalar_type"]
+__all__ = ["PRECISIONS", "ToolStateEstimator", "default_noise", "kalman_gains", "scalar_type"]
 
 PRECISIONS = ("float64", "float32")
+
+# (σ_a, σ_b) in m/s² per period, without / with a model of the drives' friction (module docstring)
+NOISE_WITHOUT_FRICTION_MODEL = (0.2, 0.2)
+NOISE_WITH_FRICTION_MODEL = (0.1, 0.01)
+
+
+def default_noise(friction_modelled: bool) -> tuple[float, float]:
+    """The default (accel_noise, bias_noise): a fast filter when the drives' friction is left to the
+    bias state (it must follow each Coulomb reversal), a slow one when the prediction models it."""
+    return NOISE_WITH_FRICTION_MODEL if friction_modelled else NOISE_WITHOUT_FRICTION_MODEL
 
 
 def scalar_type(precision: str) -> Callable[[Any], Any]:
@@ -113,8 +151,9 @@ class ToolStateEstimator:
 
     def __init__(
         self, mechanism: Mechanism, period: float, *, measurement_noise: float = 1e-6,
-        accel_noise: float = 0.2, bias_noise: float | None = 0.2,
+        accel_noise: float | None = None, bias_noise: float | None = None, bias: bool = True,
         gains: tuple[float, float, float] | None = None, precision: str = "float64",
+        friction: FrictionModel | None = None,
     ):
         if mechanism.masses is None:
             raise ValueError("the estimator's prediction needs the mechanism's MassModel")
@@ -124,13 +163,18 @@ class ToolStateEstimator:
         self.period = period
         self.precision = precision
         self._s = scalar_type(precision)
+        default_a, default_b = default_noise(friction is not None)
+        self.accel_noise = default_a if accel_noise is None else accel_noise
+        self.bias_noise = (default_b if bias_noise is None else bias_noise) if bias else None
         if gains is None:
-            gains = kalman_gains(period, measurement_noise, accel_noise, bias_noise)
+            gains = kalman_gains(period, measurement_noise, self.accel_noise, self.bias_noise)
         self.gains = tuple(float(g) for g in gains)
         s = self._s
         self._kx, self._kv, self._kb = (s(g) for g in self.gains)
         self._ts = s(period)
         self._half_ts2 = s(0.5 * period * period)
+        self.friction = friction
+        self._friction_mean = friction.evaluator(precision) if friction is not None else None
         self.reset((0.0, 0.0))
 
     def reset(self, x0: tuple[float, float], v0: tuple[float, float] = (0.0, 0.0)) -> None:
@@ -140,6 +184,8 @@ class ToolStateEstimator:
         self.vx, self.vy = s(v0[0]), s(v0[1])
         self.bias = (s(0.0), s(0.0))
         self.residual = (s(0.0), s(0.0))
+        self.last_friction: tuple[Any, ...] = (s(0.0),) * 4
+        self._friction_force = (s(0.0), s(0.0))  # R1ᵀ·last_friction
         self.k = 0
 
     def model_acceleration(self, tau: Sequence[float]) -> tuple[Any, Any]:
@@ -158,13 +204,58 @@ class ToolStateEstimator:
         return (c * f1 - b * f2) / det, (a * f2 - b * f1) / det
 
     def predict(self, tau_applied: Sequence[float]) -> tuple[Any, Any, Any, Any]:
-        """The a-priori state (x⁻, y⁻, ẋ⁻, ẏ⁻) one period on, under τ held over the period."""
+        """The a-priori state (x⁻, y⁻, ẋ⁻, ẏ⁻) one period on, under τ held over the period (less the
+        modelled friction when the estimator has a `FrictionModel`)."""
+        if self._friction_mean is not None:
+            return self._predict_with_friction(tau_applied)
         ax, ay = self.model_acceleration(tau_applied)
         ax += self.bias[0]
         ay += self.bias[1]
         ts, h2 = self._ts, self._half_ts2
         return (self.x + ts * self.vx + h2 * ax, self.y + ts * self.vy + h2 * ay,
                 self.vx + ts * ax, self.vy + ts * ay)
+
+    def _predict_with_friction(self, tau_applied: Sequence[float]) -> tuple[Any, Any, Any, Any]:
+        """`predict` with the drives' friction subtracted from the torque that acted: τ − τ̄_f, τ̄_f the
+        mean friction over the period at the estimated joint rates, which go (linearly) from
+        q̇0 = R1·ẋ at the start to q̇1 = R1·ẋ⁻ at the end.  ẋ⁻ itself depends on τ̄_f: a predictor
+        with last period's friction force R1ᵀτ̄_f gives q̇1 (friction changes ẋ by ~1 mm/s per
+        period, a few ‰ rad/s at the joints).  R1 and Mr are those of the start pose."""
+        s = self._s
+        mech = self.mechanism
+        x, y, vx, vy = self.x, self.y, self.vx, self.vy
+        pose = mech.inverse(float(x), float(y))
+        (m11, m12, m22), (n1, n2), _ = mech.reduced_dynamics(pose, float(vx), float(vy))
+        f1, f2 = -s(n1), -s(n2)
+        r1 = []
+        for (ra, rb), t in zip(mech.r1(pose), tau_applied, strict=True):
+            ra, rb, st = s(ra), s(rb), s(t)
+            f1 += ra * st
+            f2 += rb * st
+            r1.append((ra, rb))
+        a, b, c = s(m11), s(m12), s(m22)
+        det = a * c - b * b
+        ia, ib, ic = c / det, -b / det, a / det  # Mr⁻¹
+        bx, by = self.bias
+        ts, h2 = self._ts, self._half_ts2
+        g1, g2 = self._friction_force
+        h1, h2_ = f1 - g1, f2 - g2
+        v1x = vx + ts * (ia * h1 + ib * h2_ + bx)  # predictor
+        v1y = vy + ts * (ib * h1 + ic * h2_ + by)
+        fmean = self._friction_mean
+        friction = []
+        g1 = g2 = s(0.0)
+        for ra, rb in r1:
+            tf = fmean(ra * vx + rb * vy, ra * v1x + rb * v1y)
+            g1 += ra * tf
+            g2 += rb * tf
+            friction.append(tf)
+        self.last_friction = tuple(friction)
+        self._friction_force = (g1, g2)
+        h1, h2_ = f1 - g1, f2 - g2
+        ax = ia * h1 + ib * h2_ + bx
+        ay = ib * h1 + ic * h2_ + by
+        return (x + ts * vx + h2 * ax, y + ts * vy + h2 * ay, vx + ts * ax, vy + ts * ay)
 
     def update(
         self, x_meas: tuple[float, float], tau_applied: Sequence[float]

@@ -42,6 +42,7 @@ class GPCConfig:
     penalization: float = 1e-11
     constrained: bool = False
     anti_backlash_preload: float = 0.0
+    friction_compensation: bool = True  # the drives' nominal friction in the estimator and the law
 
 
 @dataclass(frozen=True)
@@ -152,6 +153,7 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         penalization=g.number("penalization", low=0.0, low_open=True),
         constrained=g.boolean("constrained"),
         anti_backlash_preload=g.number("anti_backlash_preload", low=0.0, high=robot.drive.arm_torque_limit),
+        friction_compensation=g.boolean("friction_compensation"),
     )
     g.finish()
     c.finish()

@@ -1,12 +1,14 @@
 """GPC (paper §3.2) with the one-period command delay: the law against independent solutions of its
 criterion, its predictions against a simulation of the discrete model, constraints against a
-bounded least-squares solver, preview, and closed loop on the true plant with the estimator."""
+bounded least-squares solver, preview, the friction feedforward against the plant's friction along
+the reference, and closed loop on the true plant with the estimator (with and without friction
+compensation; without it, bit for bit what the law did before compensation existed)."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -15,11 +17,16 @@ import scipy.optimize
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_model.estimator import ToolStateEstimator
+from firmware_model.codec import MessageSet
+from firmware_model.estimator import ToolStateEstimator, kalman_gains
+from firmware_model.fixed_point import OverflowCounter
+from firmware_model.friction import FrictionModel
 from firmware_model.laws.gpc import GPC, GPCSettings
 from firmware_model.qp import QPInfeasibleError, QPSolver, solve_qp
-from redpar_hil.config import load_robot
+from redpar_hil.config import ConfigError, deep_merge, load_robot, packaged_toml
 from redpar_hil.rig.plant import Plant
+from redpar_hil.runners.session import build_firmware, build_law
+from redpar_hil.settings import load_run_config, run_config_from_dict
 from redpar_hil.trajectory import ArcSegment, MotionLimits, Path, Trajectory, reference_trajectory
 
 ROBOT = load_robot().ideal()
@@ -27,6 +34,8 @@ TS = ROBOT.period
 MECH = ROBOT.nominal_mechanism()
 N = 20
 LAM = 1e-11
+PLANT_FRICTION = ROBOT.friction  # what the plant uses; the controller is given the same values
+FRICTION = FrictionModel(PLANT_FRICTION.viscous, PLANT_FRICTION.coulomb, PLANT_FRICTION.velocity_band)
 
 
 # ---------------------------------------------------------------------------- independent references
@@ -408,13 +417,16 @@ def _circle(speed: float = 0.1, radius: float = 0.02) -> Trajectory:
     return Trajectory.from_path(Path((arc,)), MotionLimits(peak_speed=speed, hold=0.1), TS)
 
 
-def _closed_loop(gpc_settings: GPCSettings, traj: Trajectory) -> dict[str, np.ndarray]:
+def _closed_loop(
+    gpc_settings: GPCSettings, traj: Trajectory, friction: FrictionModel | None = None
+) -> dict[str, np.ndarray]:
     """True plant (ideal geometry, with the drives' friction), encoders floored to 2π/655 360 rad,
     nominal forward kinematics, the estimator, the GPC, per-mille torque quantisation, and the
-    one-period delay: u_k computed at SYNC k acts during [t_{k+1}, t_{k+2}]."""
+    one-period delay: u_k computed at SYNC k acts during [t_{k+1}, t_{k+2}].  ``friction``: the
+    model the estimator and the GPC are given (friction compensation), None without."""
     plant = Plant.from_config(ROBOT)
-    est = ToolStateEstimator(MECH, TS, precision=gpc_settings.precision)
-    gpc = GPC(MECH, gpc_settings, TS)
+    est = ToolStateEstimator(MECH, TS, precision=gpc_settings.precision, friction=friction)
+    gpc = GPC(MECH, gpc_settings, TS, friction=friction)
     lsb, per_mille = ROBOT.drive.rad_per_increment, ROBOT.drive.nm_per_permille
     limit = ROBOT.drive.limit_permille
     n = gpc_settings.horizon
@@ -461,11 +473,76 @@ def test_closed_loop_float32_firmware_mode() -> None:
     assert e.max() < 15e-6 and float(np.sqrt(np.mean(e**2))) < 4e-6
 
 
-def test_closed_loop_reference_path() -> None:
+# Recorded with the law and estimator as they were before friction compensation existed (commit
+# 594ea23): max error, RMS error and Σ|u| of the closed loop below on the reference path.  Without a
+# FrictionModel the code must reproduce them bit for bit (rel 1e-12 allows for nothing but the
+# printing of the last digit).
+_BEFORE_FRICTION_COMPENSATION = {
+    "float64": (8.90461270533012e-06, 2.3182392845282672e-06, 5059.822955183681),
+    "float32": (8.824844225097646e-06, 2.3385238086195763e-06, 5172.071857352625),
+}
+
+
+@pytest.fixture(scope="module")
+def reference_runs() -> dict[tuple[str, bool], dict[str, np.ndarray]]:
+    traj = reference_trajectory(TS)
+    return {(p, fr): _closed_loop(GPCSettings(precision=p), traj, FRICTION if fr else None)
+            for p in ("float64", "float32") for fr in (False, True)}
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_closed_loop_reference_path_without_friction_compensation_is_unchanged(
+    reference_runs: dict[tuple[str, bool], dict[str, np.ndarray]], precision: str
+) -> None:
     """The project's reference path (rounded rectangle, 0.2 m/s, 2 m/s²) with its 1 s hold."""
-    # measured: max 8.9 µm, RMS 2.3 µm (float32: 8.8 µm, 2.3 µm)
-    e = _closed_loop(GPCSettings(), reference_trajectory(TS))["error"]
+    run = reference_runs[precision, False]
+    e = run["error"]
     assert e.max() < 20e-6 and float(np.sqrt(np.mean(e**2))) < 4e-6
+    figures = (float(e.max()), float(np.sqrt(np.mean(e**2))), float(np.abs(run["torque"]).sum()))
+    assert figures == pytest.approx(_BEFORE_FRICTION_COMPENSATION[precision], rel=1e-12, abs=0)
+
+
+def _torque_noise(torque: np.ndarray) -> float:
+    """RMS of the command's change from one period to the next (N·m)."""
+    return float(np.sqrt(np.mean(np.diff(torque, axis=0) ** 2)))
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_closed_loop_friction_compensation_on_the_reference_path(
+    reference_runs: dict[tuple[str, bool], dict[str, np.ndarray]], precision: str
+) -> None:
+    """The drives' friction in the estimator's prediction and as the law's feedforward: the peaks a
+    few ms after each drive reversal are gone, and the slower estimator it permits filters the
+    encoder quantisation better - with smoother, smaller torques."""
+    before, after = reference_runs[precision, False], reference_runs[precision, True]
+    e, e0 = after["error"], before["error"]
+    # measured: max 3.0 µm, RMS 1.05 µm (float32 2.7 / 1.06) against 8.9 / 2.3 µm; command change per
+    # period 0.27 vs 0.99 N·m RMS, peak command 2.2 vs 3.5 N·m
+    assert e.max() < 5e-6 and e.max() < 0.5 * e0.max()
+    assert float(np.sqrt(np.mean(e**2))) < 0.6 * float(np.sqrt(np.mean(e0**2)))
+    assert _torque_noise(after["torque"]) < 0.5 * _torque_noise(before["torque"])
+    assert np.abs(after["torque"]).max() <= np.abs(before["torque"]).max()
+    assert e[-20:].max() < 3e-6  # settled on the end point
+
+
+def test_closed_loop_friction_compensation_on_a_circle(circle_free: dict[str, np.ndarray]) -> None:
+    run = _closed_loop(GPCSettings(), _circle(), FRICTION)
+    e, e0 = run["error"], circle_free["error"]
+    # measured: max 3.0 µm, RMS 1.0 µm against 7.3 / 2.5 µm
+    assert e.max() < 5e-6 and e.max() < 0.5 * e0.max()
+    assert _torque_noise(run["torque"]) < 0.5 * _torque_noise(circle_free["torque"])
+
+
+def test_closed_loop_friction_compensation_with_limits_and_preload() -> None:
+    """The limits and the backlash side are on the command (net torque + feedforward)."""
+    limited = _closed_loop(GPCSettings(constrained=True, torque_limit=1.5), _circle(), FRICTION)
+    assert np.abs(limited["torque"]).max() <= 1.5 + 1e-7
+    preload = 1.0
+    run = _closed_loop(GPCSettings(anti_backlash_preload=preload), _circle(), FRICTION)
+    sigma = run["sigma"].astype(float)
+    assert np.all(sigma == sigma[0]) and np.all(run["torque"] * sigma >= preload - 1e-7)
+    # measured: max 2.7 µm (without friction compensation 8.6 µm)
+    assert run["error"].max() < 5e-6
 
 
 def test_closed_loop_anti_backlash(circle_free: dict[str, np.ndarray]) -> None:
@@ -478,3 +555,136 @@ def test_closed_loop_anti_backlash(circle_free: dict[str, np.ndarray]) -> None:
     # measured: max 8.6 vs 7.3 µm, RMS 2.39 vs 2.46 µm (3 N·m preload: 7.7 µm, 2.44 µm)
     assert e.max() < 2.0 * e_free.max()
     assert np.sqrt(np.mean(e**2)) < 1.5 * np.sqrt(np.mean(e_free**2))
+
+
+# ---------------------------------------------------------------------------- friction compensation
+
+
+def _plant_friction(w: np.ndarray) -> np.ndarray:
+    """The plant's formula (redpar_hil/rig/plant.py) with the plant's parameters, elementwise."""
+    fr = PLANT_FRICTION
+    return fr.viscous * w + fr.coulomb * np.tanh(w / fr.velocity_band)
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_friction_feedforward_is_the_plants_friction_along_the_reference(precision: str) -> None:
+    """The feedforward of u_k is the mean friction over [t_{k+1}, t_{k+2}], the period u_k acts in.
+    Independent reference: the trajectory's own velocities at t_{k+1}, t_{k+2} (not differences of
+    previewed positions), the exact joint rates at the reference's poses (not R1 at the estimate),
+    and the plant's tanh formula integrated numerically over the linear rate between them."""
+    gpc = GPC(MECH, GPCSettings(precision=precision), TS, friction=FRICTION)
+    traj = reference_trajectory(TS)
+    s = np.linspace(0.0, 1.0, 801)
+    errors = []
+    for k in range(traj.n_samples - N - 2):
+        p, v, _ = traj.sample(k)
+        gpc.step(p, v, [0.0] * 4, traj.preview(k, N + 1))
+        ends = [np.array(MECH.joint_rates(MECH.inverse(*traj.sample(j)[0]), *traj.sample(j)[1])[0])
+                for j in (k + 1, k + 2)]
+        rates = ends[0][None, :] + (ends[1] - ends[0])[None, :] * s[:, None]
+        expected = np.trapezoid(_plant_friction(rates), s, axis=0)
+        errors.append(np.abs(np.array(gpc.last_friction_torque) - expected).max())
+    errors = np.array(errors)
+    # measured: max 0.041 N·m, at the slow reversals (the joint rate lingers in the Coulomb band for
+    # ~20 periods there, and R1 of the pose at t_k misjudges the rate at t_{k+1.5} by ~1e-3 rad/s);
+    # median 7e-5 N·m.  Uncompensated, the error would be the whole friction: 0.3 N·m and more.
+    assert errors.max() < 0.05
+    assert np.median(errors) < 1e-3
+    assert np.mean(errors) < 0.01
+
+
+@settings(max_examples=8, deadline=None)
+@given(_coord, _coord, _speed, _speed, st.lists(_torque, min_size=4, max_size=4), st.integers(0, 2**31))
+def test_friction_compensation_is_a_feedforward_on_the_net_torque(
+    x: float, y: float, vx: float, vy: float, u_prev: list[float], seed: int
+) -> None:
+    """With a FrictionModel the law is the law without one, fed the in-flight command net of the
+    feedforward it carried (the delay bookkeeping: u_{k−1} acts during [t_k, t_{k+1}], minus the
+    friction expected then), with this period's feedforward added to its result."""
+    rng = np.random.default_rng(seed)
+    ref0, ref1 = _reference(rng, (x, y), (vx, vy)), _reference(rng, (x, y), (vx, vy))
+    comp = GPC(MECH, GPCSettings(), TS, friction=FRICTION)
+    plain = GPC(MECH, GPCSettings(), TS)
+    first = comp.step((x, y), (vx, vy), [0.0] * 4, ref0)  # after reset: nothing in flight
+    ff0 = np.array(comp.last_friction_torque)
+    assert np.allclose(first, np.array(plain.step((x, y), (vx, vy), [0.0] * 4, ref0)) + ff0, atol=1e-12)
+    u = comp.step((x, y), (vx, vy), u_prev, ref1)
+    ff1 = np.array(comp.last_friction_torque)
+    u_net = plain.step((x, y), (vx, vy), list(np.array(u_prev) - ff0), ref1)
+    assert np.allclose(u, np.array(u_net) + ff1, rtol=0, atol=1e-12)
+    assert np.allclose(comp.last_solution, plain.last_solution + ff1, atol=1e-12)
+    assert np.allclose(comp.last_prediction, plain.last_prediction, atol=1e-15)
+    assert comp.last_cost == pytest.approx(plain.last_cost, rel=1e-9, abs=1e-20)
+    # the feedforward is the friction of the previewed motion, per drive
+    v_ref = (ref1[2] - ref1[1]) / TS
+    rates = np.array(MECH.r1(MECH.inverse(x, y))) @ v_ref
+    assert np.all(np.sign(ff1[np.abs(rates) > 0.05]) == np.sign(rates[np.abs(rates) > 0.05]))
+    comp.reset()
+    assert comp.last_friction_torque is None
+    assert comp.step((x, y), (vx, vy), [0.0] * 4, ref0) == pytest.approx(first, abs=0)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_constrained_friction_compensation_is_optimal_for_the_shifted_bounds(seed: int) -> None:
+    """Torque limits bind on the command: the net torques the QP chooses are the bounded least-squares
+    optimum within [−limit − ff, limit − ff] (an independent BVLS solve)."""
+    rng = np.random.default_rng(100 + seed)
+    x, v, up, ref = _saturating_case(rng)
+    limit = 40.0
+    gpc = GPC(MECH, GPCSettings(horizon=N, constrained=True, torque_limit=limit), TS, friction=FRICTION)
+    u = gpc.step(x, v, up, ref)  # nothing in flight carries a feedforward after reset: up is net
+    ff = np.array(gpc.last_friction_torque)
+    assert gpc.last_qp is not None and np.abs(gpc.last_solution).max() <= limit + 1e-7
+    assert u == pytest.approx(list(gpc.last_solution[0]), abs=1e-12)
+    g, f = _simulated_prediction(x, v, up)
+    lo, hi = np.tile(-limit - ff, N), np.tile(limit - ff, N)
+    expected = _bounded_lstsq(g, f, ref[1:].ravel(), lo, hi)
+    assert np.allclose((gpc.last_solution - ff).ravel(), expected, rtol=0, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------- configuration
+
+
+def _gpc_config(**gpc: object) -> object:
+    data = deep_merge(packaged_toml("controllers.toml"), {"controller": {"law": "gpc", "gpc": gpc}})
+    return run_config_from_dict(data, "test.toml")
+
+
+def test_friction_compensation_setting_wires_law_and_estimator() -> None:
+    on = load_run_config().with_law("gpc")
+    off = _gpc_config(friction_compensation=False)
+    assert on.gpc.friction_compensation and not off.gpc.friction_compensation  # shipped: on
+    messages = MessageSet.load()
+    traj = reference_trajectory(TS)
+    fw_on, fw_off = build_firmware(on, messages, traj), build_firmware(off, messages, traj)
+    # on: law and estimator get the robot's [drive] friction (the values the plant uses)
+    assert fw_on.law.gpc.friction == FRICTION and fw_on.estimator.friction == FRICTION
+    # off: neither has a friction model, and the estimator's gains are the ones it always had
+    assert fw_off.law.gpc.friction is None and fw_off.estimator.friction is None
+    assert fw_off.estimator.gains == kalman_gains(TS, 1e-6, 0.2, 0.2)
+    # the other laws never get it, whatever the setting
+    assert build_law(on.with_law("decentralized"), OverflowCounter()).name == "decentralized"
+    assert build_firmware(on.with_law("centralized"), messages, traj).estimator.friction is None
+    with pytest.raises(ConfigError, match="friction_compensation"):
+        _gpc_config(friction_compensation="yes")
+    with pytest.raises(ConfigError, match="friction_compensation"):
+        _gpc_config(friction_compensation=1)
+
+
+def test_full_loop_friction_compensation_on_and_off() -> None:
+    """Through the whole wire (lockstep, fixed-point firmware on the virtual CAN bus, ideal geometry):
+    the shipped setting against friction_compensation = false."""
+    from redpar_hil.runners.run import RunOptions, run
+    from redpar_hil.wire.bus import BusSettings
+
+    results = {}
+    for on in (True, False):
+        cfg = _gpc_config(friction_compensation=on)
+        cfg = replace(cfg, robot=cfg.robot.ideal(), arithmetic="fixed")
+        res = run(cfg, RunOptions(mode="lockstep", bus=BusSettings("virtual", f"test-gpc-friction-{on}")))
+        assert res.ended_by == "completed"
+        results[on] = res.stats
+    # measured: max 3.0 vs 10.4 µm, RMS 1.0 vs 2.3 µm, peak torque 2.1 vs 3.5 N·m
+    assert results[True].max_error < 5e-6
+    assert results[True].max_error < 0.5 * results[False].max_error
+    assert max(results[True].peak_torque) <= max(results[False].peak_torque)

@@ -32,12 +32,48 @@ separates into 2N scalar problems, and (25) u = (GᵀG + λI)⁻¹Gᵀ(w − f) 
 the paper notes for λ > 0.  Per period: one N×N by N×2 product and a few N×2 element-wise
 operations; only the first row u_k is applied.
 
-Disturbance.  The controller knows neither the drives' friction nor the true geometry; without
-integral action a constant unmodelled acceleration leaves a tracking offset of a few Ts²·a.  The
-optional ``accel_bias`` of :meth:`GPC.step` (the acceleration bias the estimator learns,
-``ToolStateEstimator.accel_bias``) is added to d, which makes the law offset-free; on the test
-circle (r = 20 mm, 0.1 m/s, true plant with friction) it lowers the RMS error from 9.5 to 2.5 µm
-(peak 14.7 → 7.3 µm), on the reference path from 7.8 to 2.3 µm (peak 13.2 → 8.9 µm).
+Disturbance.  The controller does not know the true geometry, and without a `FrictionModel` not
+the drives' friction either; without integral action a constant unmodelled acceleration leaves a
+tracking offset of a few Ts²·a.  The optional ``accel_bias`` of :meth:`GPC.step` (the acceleration
+bias the estimator learns, ``ToolStateEstimator.accel_bias``) is added to d, which makes the law
+offset-free; without friction compensation, on the test circle (r = 20 mm, 0.1 m/s, true plant with
+friction) it lowers the RMS error from 9.5 to 2.5 µm (peak 14.7 → 7.3 µm), on the reference path
+from 7.8 to 2.3 µm (peak 13.2 → 8.9 µm).  The peaks then sit a few ms after a drive reverses: its
+Coulomb friction (±0.3 N·m) flips within about a period, and a bias state has to learn the step.
+
+Friction compensation (``friction=FrictionModel(...)``, the drives' identified friction; the
+estimator must be given the same model, see below). The model's input becomes the torque net of the
+friction, ẍ = B_c·(u − τ̄_f) + d, with τ̄_f the mean friction over each period. u_k acts during
+[t_{k+1}, t_{k+2}]; its τ̄_f is taken along the reference: the previewed positions give the desired
+mean tool velocities over that period and the next, (w(k+2) − w(k+1))/Ts and (w(k+3) − w(k+2))/Ts,
+R1 at the estimate's pose turns them into joint rates, a linear rate through both gives the rates at
+t_{k+1} and t_{k+2}, and `FrictionModel.mean_torque` averages the friction over that ramp. The
+penalty is taken on the net torque, J = |x̂ − w|² + λ·Σ|u_l − τ̄_f,l|² (compensating friction is not
+"effort" to be traded against tracking, as the preload below), so with the substitution u' = u −
+τ̄_f the criterion is (23) in u' and, unconstrained, u_k = u'_k + τ̄_f(k): a feedforward on top of
+the unchanged law, one R1 product and four friction means per period. A friction profile along the
+horizon would change nothing here (each u'_l absorbs its own τ̄_f,l); τ̄_f(k) is held over the
+horizon where the horizon is seen at all - in the constrained modes' bounds, which are on the
+command u = u' + τ̄_f. Tried side by side through the full loop: the friction instead as a
+disturbance along the horizon in the free response, f − G·vec(τ̄_f) with τ̄_f,l from the previewed
+velocities, and the paper's λ·|u|² - which then prices the compensation - tracked the same within
+the noise (peak over eight variants of the reference path 2.96 µm on average and 3.23 at worst,
+against 2.82 and 3.15) for N×4 friction means and an extra N×N·N×2 product per period. The command
+in flight, u_{k−1}, carries last period's feedforward, which the friction during [t_k, t_{k+1}] is
+taken to use up: X(k+1) is predicted with u_{k−1} − τ̄_f(k−1). What the estimator must see is the
+same split: the torque that acted, less the friction at its own estimated joint rates
+(``ToolStateEstimator(friction=...)``). Were it left without the model, its bias would learn the
+friction the feedforward already cancels and the law would compensate it twice. The joint-rate
+approximation (R1 of the pose at t_k for rates at t_{k+1} … t_{k+2}) misjudges the rate by ~1e-3
+rad/s, which matters only where a drive creeps through the Coulomb band (0.04 N·m there, against the
+0.6 N·m step uncompensated); exact rates from the inverse kinematics of the previewed points gave no
+smaller peak in closed loop (RMS −3 %, with an earlier estimator tuning) for up to three more
+inverse kinematics per period. With the slower estimator the model permits
+(firmware_model/estimator.py), through the full loop on the reference path (ideal geometry): max 3.0
+µm, RMS 1.0 µm, command change per period 0.27 N·m RMS, peak command 2.1 N·m, against 10.4 µm, 2.3
+µm, 0.96 N·m and 3.5 N·m without (fixed; float 2.9 vs 9.6 µm). The plant uses the same friction
+values: no friction mismatch is simulated (with the plant's friction 30 % off the model, 6.2-7.0 µm;
+50 % off, 8.8-10.4 µm, about the uncompensated level).
 
 Constrained mode (paper ref. [7]).  Torque limits |u| ≤ limit on every step of the horizon, and in
 anti-backlash mode a one-sided band σ_i·u_i ≥ preload per drive, are box bounds on U.  If the
@@ -64,6 +100,12 @@ prediction of X(k+1)) in ``numpy.float32`` scalars, the N-sized products with fl
 constant factors are computed in float64 once and stored rounded to float32).  The inputs from
 the shared mechanism code (Mr, n, R1 in float64) are rounded on entry.  The QP data are formed
 in float32, but DAQP's Python binding solves in double (its C code builds in single precision).
+The friction feedforward's joint rates and means are float32 too; only the reference's position
+differences are taken in double (as the trajectory is stored) and rounded where they meet R1.
+
+Cost (benchmarks/bench_gpc.py, interleaved on the same records): friction compensation adds about
+7 µs to `step` in float64 and 13 µs in float32, and 7 / 15 µs to the estimator's update: 13-28 µs
+per period, 10-20 % (on a shared machine, whose load scales all of these).
 """
 
 from __future__ import annotations
@@ -76,6 +118,7 @@ from typing import Any
 import numpy as np
 
 from ..estimator import PRECISIONS, scalar_type
+from ..friction import FrictionModel
 from ..mechanism import Mechanism
 from ..qp import QPResult, QPSolver
 
@@ -127,9 +170,14 @@ class GPC:
     x̂(k+N+1) under the optimal inputs), ``last_cost`` (J of eq. 23), ``last_solution`` (N×4, the
     optimal u_k … u_{k+N−1}), ``last_free_response`` (f), ``last_state_next`` (X(k+1)),
     ``last_qp`` (the QP result when one was solved, else None), ``sigma`` (the anti-backlash signs),
-    ``last_preload_torque`` (u_pre, anti-backlash mode)."""
+    ``last_preload_torque`` (u_pre, anti-backlash mode), ``last_friction_torque`` (the friction
+    feedforward τ̄_f(k) in the command, with a `FrictionModel`).  With one, the state between
+    periods includes the feedforward in the command in flight."""
 
-    def __init__(self, mechanism: Mechanism, settings: GPCSettings, period: float):
+    def __init__(
+        self, mechanism: Mechanism, settings: GPCSettings, period: float,
+        friction: FrictionModel | None = None,
+    ):
         if mechanism.masses is None:
             raise ValueError("the GPC's model needs the mechanism's MassModel")
         if not period > 0:
@@ -137,6 +185,8 @@ class GPC:
         self.mechanism = mechanism
         self.settings = settings
         self.period = period
+        self.friction = friction
+        self._friction_mean = friction.evaluator(settings.precision) if friction is not None else None
         self.horizon = n = settings.horizon
         self._s = scalar_type(settings.precision)
         self._dtype = np.float64 if settings.precision == "float64" else np.float32
@@ -164,6 +214,7 @@ class GPC:
         self._buf[:, 2:] = self._free_basis_dt
         s = self._s
         self._ts, self._half_ts2 = s(ts), s(0.5 * ts * ts)
+        self.period_inverse = 1.0 / ts
         if self._f32:
             self._sqrt, self._atan2, self._cos, self._sin = np.sqrt, np.arctan2, np.cos, np.sin
         else:
@@ -182,6 +233,8 @@ class GPC:
         self.last_qp: QPResult | None = None
         self.last_state_next: tuple[float, float, float, float] | None = None
         self._last: dict[str, Any] | None = None
+        zero = self._s(0.0)
+        self._ff_prev: tuple[Any, ...] = (zero,) * 4  # friction feedforward inside the command in flight
 
     # ------------------------------------------------------------------ the model
     def linearize(
@@ -189,6 +242,14 @@ class GPC:
         accel_bias: tuple[float, float] | None = None,
     ) -> tuple[list[list[Any]], tuple[Any, Any], Any]:
         """(B_c as two rows of 4, d, pose) at the estimate; B_c = Mr⁻¹R1ᵀ, d = −Mr⁻¹n (+ bias)."""
+        bc, d, pose, _ = self._linearize(x_est, v_est, accel_bias)
+        return bc, d, pose
+
+    def _linearize(
+        self, x_est: tuple[float, float], v_est: tuple[float, float],
+        accel_bias: tuple[float, float] | None = None,
+    ) -> tuple[list[list[Any]], tuple[Any, Any], Any, list[tuple[Any, Any]]]:
+        """`linearize` and R1 (rows (∂q1_i/∂x, ∂q1_i/∂y) in the precision's scalars)."""
         s = self._s
         mech = self.mechanism
         pose = mech.inverse(float(x_est[0]), float(x_est[1]))
@@ -196,9 +257,10 @@ class GPC:
         a, b, c = s(m11), s(m12), s(m22)
         det = a * c - b * b
         ia, ib, ic = c / det, -b / det, a / det  # Mr⁻¹ = [[ia, ib], [ib, ic]]
-        row0, row1 = [], []
+        row0, row1, r1 = [], [], []
         for ra, rb in mech.r1(pose):
             ra, rb = s(ra), s(rb)
+            r1.append((ra, rb))
             row0.append(ia * ra + ib * rb)
             row1.append(ib * ra + ic * rb)
         sn1, sn2 = s(n1), s(n2)
@@ -206,7 +268,7 @@ class GPC:
         if accel_bias is not None:
             d0 += s(accel_bias[0])
             d1 += s(accel_bias[1])
-        return [row0, row1], (d0, d1), pose
+        return [row0, row1], (d0, d1), pose, r1
 
     def discrete_model(
         self, x_est: tuple[float, float], v_est: tuple[float, float],
@@ -238,13 +300,14 @@ class GPC:
 
     def _next_state(
         self, x_est: Sequence[float], v_est: Sequence[float], u_prev: Sequence[float],
-        bc: list[list[Any]], d: tuple[Any, Any],
+        bc: list[list[Any]], d: tuple[Any, Any], friction: Sequence[Any] | None = None,
     ) -> tuple[tuple[Any, Any], tuple[Any, Any]]:
-        """X(k+1) = A·X(k) + B·u_{k−1} + e: the period already decided by the command in flight."""
+        """X(k+1) = A·X(k) + B·u_{k−1} + e: the period already decided by the command in flight
+        (B·(u_{k−1} − friction) when the modelled friction torque during it is given)."""
         s = self._s
         a0, a1 = d
         for j, uj in enumerate(u_prev):
-            su = s(uj)
+            su = s(uj) if friction is None else s(uj) - friction[j]
             a0 += bc[0][j] * su
             a1 += bc[1][j] * su
         ts, h2 = self._ts, self._half_ts2
@@ -265,7 +328,9 @@ class GPC:
         w(k+2) … w(k+N+1), the outputs u_k … u_{k+N−1} move; a row N+1 is ignored.  The natural call
         is ``reference = trajectory.preview(k, N + 1)`` (samples k+1 … k+N+1).
         ``accel_bias``: optional estimated acceleration the model misses (m/s², e.g.
-        ``ToolStateEstimator.accel_bias``), added to d - offset-free tracking under friction."""
+        ``ToolStateEstimator.accel_bias``), added to d - offset-free tracking under friction.
+        With a `FrictionModel` the result includes the friction feedforward, and ``u_prev`` is
+        expected to be the command this law returned last period (quantised), as the cycle passes."""
         n = self.horizon
         ref = np.asarray(reference)
         if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] not in (n + 1, n + 2):
@@ -275,8 +340,16 @@ class GPC:
             raise ValueError(f"u_prev must hold the 4 drive torques, got {len(u_prev)}")
         s = self._s
         dt = self._dtype
-        bc, d, _pose = self.linearize(x_est, v_est, accel_bias)
-        x1, v1 = self._next_state(x_est, v_est, u_prev, bc, d)
+        bc, d, _pose, jac = self._linearize(x_est, v_est, accel_bias)
+        ff = None
+        if self._friction_mean is not None:
+            # the model works in torque net of the modelled friction: the command in flight carries
+            # last period's feedforward, which the friction during [t_k, t_{k+1}] is taken to eat
+            ff = self._friction_feedforward(ref, jac)
+            ff_prev, self._ff_prev = self._ff_prev, ff
+            x1, v1 = self._next_state(x_est, v_est, u_prev, bc, d, ff_prev)
+        else:
+            x1, v1 = self._next_state(x_est, v_est, u_prev, bc, d)
         self.last_state_next = (float(x1[0]), float(x1[1]), float(v1[0]), float(v1[1]))
 
         # B_c = Y·diag(σ)·Zᵀ from the 2×2 B_c·B_cᵀ (closed form; MCU: sqrtf, atan2f, cosf, sinf)
@@ -293,9 +366,9 @@ class GPC:
                  [cs * b1[j] - sn * b0[j] for j in range(4)])
 
         self._last = {"x1": x1, "v1": v1, "d": d, "ref": ref, "bc": bc, "y": (cs, sn),
-                      "sig2": sig2, "yt_bc": yt_bc, "U": None}
+                      "sig2": sig2, "yt_bc": yt_bc, "U": None, "ff": ff}
         if self.settings.uses_qp:
-            return self._constrained(bc, sig2, yt_bc)
+            return self._constrained(bc, sig2, yt_bc, ff)
 
         # first row only: u_k = Σ_j c_j·(Yᵀ·B_c)_j,  c_j = h_jᵀ·(W − F)·Y_j,  h_j = P·(q0 ⊙ s/(s²σ_j² + λ));
         # W − F = W_rel − F_basis·[ẋ(k+1); d] with W_rel = W − x(k+1) (small float32 cancellation)
@@ -313,7 +386,30 @@ class GPC:
         c0 = e00 * cs + e01 * sn
         c1 = e11 * cs - e10 * sn
         r0, r1 = yt_bc
+        if ff is not None:
+            return [float(c0 * r0[j] + c1 * r1[j] + ff[j]) for j in range(4)]
         return [float(c0 * r0[j] + c1 * r1[j]) for j in range(4)]
+
+    def _friction_feedforward(self, ref: np.ndarray, jac: list[tuple[Any, Any]]) -> tuple[Any, ...]:
+        """Mean friction torque per drive over [t_{k+1}, t_{k+2}] - the period u_k acts in - along the
+        reference.  (w(k+2) − w(k+1))/Ts and (w(k+3) − w(k+2))/Ts are the desired mean tool velocities
+        over that period and the next, R1 (at the estimate's pose) maps them to joint rates ω_a, ω_b,
+        and a linear rate through both gives (3ω_a − ω_b)/2 at t_{k+1} and (ω_a + ω_b)/2 at t_{k+2}:
+        the ends of the linear ramp `FrictionModel.mean_torque` averages over."""
+        # the tool velocities in double, as the trajectory is stored (float32 mode: each is rounded to
+        # single where it meets the single-precision R1)
+        (x1, y1), (x2, y2), *rest = ref[:3].tolist()
+        inv_ts = self.period_inverse
+        vax, vay = (x2 - x1) * inv_ts, (y2 - y1) * inv_ts
+        if rest:
+            x3, y3 = rest[0]
+            vbx, vby = (x3 - x2) * inv_ts, (y3 - y2) * inv_ts
+        else:  # N = 1 with N + 1 rows: no second period to see, constant velocity
+            vbx, vby = vax, vay
+        v0x, v0y = 1.5 * vax - 0.5 * vbx, 1.5 * vay - 0.5 * vby  # at t_{k+1}
+        v1x, v1y = 0.5 * (vax + vbx), 0.5 * (vay + vby)  # at t_{k+2}
+        fmean = self._friction_mean
+        return tuple(fmean(ra * v0x + rb * v0y, ra * v1x + rb * v1y) for ra, rb in jac)
 
     def _error_matrix(self) -> np.ndarray:
         """W − F (N×2) of the last step, formed relative to x(k+1) as in `step`."""
@@ -333,12 +429,16 @@ class GPC:
         return self._q @ (((self._pt @ e_mat) @ y_mat) * gain) @ np.array(last["yt_bc"], dtype=dt)
 
     def _constrained(
-        self, bc: list[list[Any]], sig2: np.ndarray, yt_bc: tuple[list[Any], list[Any]]
+        self, bc: list[list[Any]], sig2: np.ndarray, yt_bc: tuple[list[Any], list[Any]],
+        ff: tuple[Any, ...] | None = None,
     ) -> list[float]:
-        U = self._full_solution()
+        U = self._full_solution()  # net of the friction feedforward, as the model's inputs
         z_range = self._range_basis(sig2, yt_bc)
         zperp = self._null_space(bc) if self.settings.anti_backlash_preload is not None else None
         lower, upper = self._bounds(zperp)
+        if ff is not None:  # the limits are on the command: net torque + the feedforward (held)
+            ff_arr = np.array(ff, dtype=self._dtype)
+            lower, upper = lower - ff_arr, upper - ff_arr
         u_pre = None
         if zperp is not None:  # λ prices torque relative to the preload's internal torque
             u_pre = self._preload_torque(zperp)
@@ -351,6 +451,8 @@ class GPC:
                 zperp = self._null_space(bc)
             U = self._solve_qp(bc, sig2, z_range, zperp, lower, upper, u_pre)
         self._last["U"] = U
+        if ff is not None:
+            return [float(v + f) for v, f in zip(U[0], ff, strict=True)]
         return [float(v) for v in U[0]]
 
     # ------------------------------------------------------------------ constraints
@@ -467,8 +569,23 @@ class GPC:
 
     # ------------------------------------------------------------------ inspection
     @property
+    def last_friction_torque(self) -> tuple[float, ...] | None:
+        """The friction feedforward added to the last command (N·m per drive), None without a
+        `FrictionModel` or before the first step."""
+        if self._last is None or self._last["ff"] is None:
+            return None
+        return tuple(float(v) for v in self._last["ff"])
+
+    @property
     def last_solution(self) -> np.ndarray:
-        """Optimal u_k … u_{k+N−1} of the last step (N×4, N·m)."""
+        """Optimal u_k … u_{k+N−1} of the last step (N×4, N·m): the commands, i.e. with friction
+        compensation the model's net torques plus the feedforward (held over the horizon)."""
+        net = self._net_solution()
+        ff = self._last["ff"]
+        return net if ff is None else net + np.array(ff, dtype=float)
+
+    def _net_solution(self) -> np.ndarray:
+        """The model's inputs u_k … u_{k+N−1} (net of the friction feedforward), N×4."""
         if self._last is None:
             raise RuntimeError("no step yet")
         if self._last["U"] is None:
@@ -486,7 +603,7 @@ class GPC:
     @property
     def last_prediction(self) -> np.ndarray:
         """x̂ = G·u + f under the optimal inputs: x(k+2) … x(k+N+1) (N×2, m)."""
-        U = self.last_solution
+        U = self._net_solution()
         bc = np.array(self._last["bc"], dtype=float)
         return self.toeplitz @ U @ bc.T + self.last_free_response
 
@@ -496,7 +613,7 @@ class GPC:
         (anti-backlash mode: λ·Σ|u − u_pre|², see the module docstring)."""
         w = np.asarray(self._last["ref"], dtype=float)[1 : self.horizon + 1]
         err = self.last_prediction - w
-        U = self.last_solution
+        U = self._net_solution()
         if self.settings.anti_backlash_preload is not None and self.last_preload_torque is not None:
             U = U - self.last_preload_torque
         return float(np.sum(err * err) + self.settings.penalization * np.sum(U * U))

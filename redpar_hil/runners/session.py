@@ -14,6 +14,7 @@ import numpy as np
 from firmware_model.codec import MessageSet
 from firmware_model.cycle import Firmware
 from firmware_model.fixed_point import OverflowCounter
+from firmware_model.friction import FrictionModel
 from firmware_model.laws.base import ControlLaw, LawInput, LawOutput, Reference
 from firmware_model.laws.centralized import CentralizedPSD
 from firmware_model.laws.decentralized import DecentralizedPSD
@@ -77,6 +78,16 @@ class GPCLaw:
         return LawOutput(torque=tuple(torque), x_des=(xd, yd))
 
 
+def controller_friction(cfg: RunConfig) -> FrictionModel | None:
+    """The drives' friction as the firmware is given it (the identified parameters of the robot
+    configuration's [drive] table), when the configured law compensates it: GPC with
+    ``friction_compensation`` on.  The plant uses the same values: no friction mismatch is simulated."""
+    if cfg.law != "gpc" or not cfg.gpc.friction_compensation:
+        return None
+    fr = cfg.robot.friction
+    return FrictionModel(fr.viscous, fr.coulomb, fr.velocity_band)
+
+
 def build_law(cfg: RunConfig, counter: OverflowCounter) -> ControlLaw:
     robot = cfg.robot
     mech = robot.nominal_mechanism()
@@ -95,7 +106,7 @@ def build_law(cfg: RunConfig, counter: OverflowCounter) -> ControlLaw:
         anti_backlash_preload=g.anti_backlash_preload or None,
         precision="float32" if cfg.arithmetic == "fixed" else "float64",
     )
-    return GPCLaw(GPC(mech, settings, robot.period), g.horizon)
+    return GPCLaw(GPC(mech, settings, robot.period, friction=controller_friction(cfg)), g.horizon)
 
 
 def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -> Firmware:
@@ -112,4 +123,5 @@ def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -
         fw_settings,
         precision="float32" if cfg.arithmetic == "fixed" else "float64",
         counter=counter,
+        friction=controller_friction(cfg),
     )
