@@ -176,7 +176,7 @@ def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]
 
 @dataclass(frozen=True)
 class Friction:
-    """Drive friction at the arm side (plant only: the controller does not know it)."""
+    """Drive friction at the arm side: the plant applies it; the GPC may compensate the same values."""
 
     viscous: float  # N·m·s/rad
     coulomb: float  # N·m
