@@ -72,8 +72,11 @@ def test_centralized_torques_realise_the_cartesian_force_with_no_internal_part(a
     pose = MECH.inverse(xd, yd)
     err = (1e-4, -5e-5)
     out = law.step(LawInput(600, (0,) * 4, (xd - err[0], yd - err[1]), pose, (0.0,) * 4, (0.0,) * 4), TRAJ)
-    # the force an independent float PSD gives for the same error, per axis
-    expected = [psd_step_float(g, PSDStateFloat(), e).u for g, e in zip(law.gains, err, strict=True)]
+    # the force an independent float PSD gives for the same error, per axis (a bumpless first step:
+    # the previous error is the current one, so the D part does not kick)
+    expected = [
+        psd_step_float(g, PSDStateFloat(prev_error=e), e).u for g, e in zip(law.gains, err, strict=True)
+    ]
     force = np.array(MECH.r1(pose)).T @ np.array(out.torque)
     tol = 1e-9 if arith == "float" else 2 * FORCE_LSB + 1e-3 * np.abs(expected).max()
     assert np.allclose(force, expected, atol=tol)

@@ -78,23 +78,31 @@ class CentralizedPSD:
         self._rnd = to_float32 if self.fixed else as_float64
         self.states = [PSDState(), PSDState()]
         self.states_float = [PSDStateFloat(), PSDStateFloat()]
+        self._first = True  # the next step starts the law (bumpless: D sees no step from zero)
 
     def reset(self) -> None:
         for s in (*self.states, *self.states_float):
             s.reset()
+        self._first = True
 
     def step(self, inp: LawInput, reference: Reference) -> LawOutput:
         (xd, yd), _, _ = reference.sample(inp.k)
         errors = (xd - inp.x_meas[0], yd - inp.x_meas[1])
+        first = self._first
+        self._first = False
         if self.fixed:
             force, force_s = [], []
             for j in range(2):
-                out = psd_step_fixed(
-                    self.coefficients[j], self.states[j], round(errors[j] / POSITION_LSB), self.counter
-                )
+                counts = round(errors[j] / POSITION_LSB)
+                if first:  # bumpless start: no derivative kick from a zero previous error
+                    self.states[j].prev_error = counts
+                out = psd_step_fixed(self.coefficients[j], self.states[j], counts, self.counter)
                 force.append(out.u * FORCE_LSB)
                 force_s.append(self.coefficients[j].s_to_nm(self.states[j].s_channel))
         else:
+            if first:
+                for state_f, e in zip(self.states_float, errors, strict=True):
+                    state_f.prev_error = e
             outs = [psd_step_float(self.gains[j], self.states_float[j], errors[j]) for j in range(2)]
             force = [o.u for o in outs]
             force_s = [s.s_channel for s in self.states_float]

@@ -78,12 +78,14 @@ class DecentralizedPSD:
         self._rnd = to_float32 if self.fixed else as_float64
         self.states: list[PSDState] = [PSDState() for _ in range(4)]
         self.states_float: list[PSDStateFloat] = [PSDStateFloat() for _ in range(4)]
+        self._first = True  # the next step starts the law (bumpless: D sees no step from zero)
 
     def reset(self) -> None:
         for s in self.states:
             s.reset()
         for s in self.states_float:
             s.reset()
+        self._first = True
 
     def s_channels(self) -> list[float]:
         """The four S-channel states in N·m at the arm side."""
@@ -95,17 +97,23 @@ class DecentralizedPSD:
         (xd, yd), _, _ = reference.sample(inp.k)
         q_des = self.mechanism.inverse(xd, yd).q1
         rpi = self.scaling.rad_per_increment
+        first = self._first
+        self._first = False
         if self.fixed:
             torque = []
             for i in range(4):
                 error = math.floor(q_des[i] / rpi) - inp.q_inc[i]  # count against count, as the encoder
+                if first:  # bumpless start: no derivative kick from a zero previous error
+                    self.states[i].prev_error = error
                 out = psd_step_fixed(self.coefficients, self.states[i], error, self.counter)
                 torque.append(out.u * self.scaling.nm_per_permille)
         else:
-            torque = [
-                psd_step_float(self.gains, self.states_float[i], q_des[i] - (inp.q_inc[i] + 0.5) * rpi).u
-                for i in range(4)
-            ]
+            torque = []
+            for i in range(4):
+                error_rad = q_des[i] - (inp.q_inc[i] + 0.5) * rpi
+                if first:
+                    self.states_float[i].prev_error = error_rad
+                torque.append(psd_step_float(self.gains, self.states_float[i], error_rad).u)
         # eq. (11) on the S-channels, A = R1ᵀ of the nominal model at the measured configuration
         s = self.s_channels()
         r1 = self.mechanism.r1(inp.pose)
