@@ -43,6 +43,7 @@ class GPCConfig:
     constrained: bool = False
     anti_backlash_preload: float = 0.0
     friction_compensation: bool = True  # the drives' nominal friction in the estimator and the law
+    soft_start: float = 0.1  # s: the start offset (estimate vs reference) is blended out over this
 
 
 @dataclass(frozen=True)
@@ -154,6 +155,7 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         constrained=g.boolean("constrained"),
         anti_backlash_preload=g.number("anti_backlash_preload", low=0.0, high=robot.drive.arm_torque_limit),
         friction_compensation=g.boolean("friction_compensation"),
+        soft_start=g.number("soft_start", 0.1, low=0.0, high=10.0),
     )
     g.finish()
     c.finish()

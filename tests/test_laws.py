@@ -82,3 +82,21 @@ def test_centralized_torques_realise_the_cartesian_force_with_no_internal_part(a
     assert np.allclose(force, expected, atol=tol)
     assert np.linalg.norm(unproductive(MECH.r1(pose), out.torque)) < 1e-4 * np.linalg.norm(out.torque)
     assert out.i_unproductive < 1e-6
+
+
+@pytest.mark.parametrize("soft_start", [0.0, 0.1])
+def test_gpc_soft_start_removes_the_start_step_on_the_inaccurate_robot(soft_start: float) -> None:
+    from dataclasses import replace
+
+    from redpar_hil.runners.run import RunOptions, run
+    from redpar_hil.settings import load_run_config
+    from redpar_hil.wire.bus import BusSettings
+
+    cfg = load_run_config().with_law("gpc")
+    cfg = replace(cfg, gpc=replace(cfg.gpc, soft_start=soft_start))
+    result = run(cfg, RunOptions(mode="lockstep", periods=100, bus=BusSettings("virtual", "soft-start")))
+    peak = max(result.stats.peak_torque)
+    if soft_start == 0:
+        assert peak > 20.0  # the ~0.4 mm step between the nominal estimate and the reference's start
+    else:
+        assert peak < 5.0

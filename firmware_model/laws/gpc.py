@@ -121,6 +121,7 @@ from ..estimator import PRECISIONS, scalar_type
 from ..friction import FrictionModel
 from ..mechanism import Mechanism
 from ..qp import QPResult, QPSolver
+from .base import LawInput, LawOutput, Reference
 
 __all__ = ["GPC", "GPCSettings"]
 
@@ -617,3 +618,46 @@ class GPC:
         if self.settings.anti_backlash_preload is not None and self.last_preload_torque is not None:
             U = U - self.last_preload_torque
         return float(np.sum(err * err) + self.settings.penalization * np.sum(U * U))
+
+
+class GPCLaw:
+    """The GPC behind the common law interface (laws/base.py), with a bumpless start.
+
+    When the cyclic phase begins, the nominal model's estimate of the tool point differs from the
+    reference's start by the geometric error (~0.4 mm on the ±0.5 mm robot); handing GPC that step
+    at once would saturate the drives in the first periods.  The offset is blended out along the
+    horizon's reference over `soft_start_periods` with a smoothstep (acceleration stays continuous)."""
+
+    name = "gpc"
+    n_tuning_parameters = 2
+
+    def __init__(self, gpc: GPC, soft_start_periods: int = 50):
+        self.gpc = gpc
+        self.horizon = gpc.settings.horizon
+        self.soft_start_periods = soft_start_periods
+        self._offset: tuple[float, float] | None = None
+
+    def reset(self) -> None:
+        self.gpc.reset()
+        self._offset = None
+
+    def _blend(self, k: int) -> float:
+        """Share of the start offset still in the reference at period k (1 → 0)."""
+        m = self.soft_start_periods
+        if m <= 0 or k >= m:
+            return 0.0
+        u = k / m
+        return 1.0 - u * u * (3.0 - 2.0 * u)
+
+    def step(self, inp: LawInput, reference: Reference) -> LawOutput:
+        (xd, yd), _, _ = reference.sample(inp.k)
+        w = reference.preview(inp.k, self.horizon + 1)
+        x, y, vx, vy = inp.x_est
+        if self._offset is None:
+            self._offset = (x - xd, y - yd)
+        if inp.k < self.soft_start_periods:
+            ox, oy = self._offset
+            shares = np.array([self._blend(inp.k + 1 + j) for j in range(len(w))])
+            w = np.asarray(w) + np.outer(shares, (ox, oy))
+        torque = self.gpc.step((x, y), (vx, vy), inp.u_next, w, inp.accel_bias)
+        return LawOutput(torque=tuple(torque), x_des=(xd, yd))

@@ -15,7 +15,7 @@ from firmware_model.codec import MessageSet
 from firmware_model.cycle import Firmware
 from firmware_model.fixed_point import OverflowCounter
 from firmware_model.friction import FrictionModel
-from firmware_model.laws.base import ControlLaw, LawInput, LawOutput, Reference
+from firmware_model.laws.base import ControlLaw, Reference
 from firmware_model.laws.centralized import CentralizedPSD
 from firmware_model.laws.decentralized import DecentralizedPSD
 
@@ -57,27 +57,6 @@ def build_reference(cfg: RunConfig, periods: int | None, repeat: bool) -> tuple[
     return traj, traj
 
 
-class GPCLaw:
-    """The GPC of firmware_model.laws.gpc behind the common law interface."""
-
-    name = "gpc"
-    n_tuning_parameters = 2
-
-    def __init__(self, gpc: object, horizon: int):
-        self.gpc = gpc
-        self.horizon = horizon
-
-    def reset(self) -> None:
-        self.gpc.reset()  # type: ignore[attr-defined]
-
-    def step(self, inp: LawInput, reference: Reference) -> LawOutput:
-        (xd, yd), _, _ = reference.sample(inp.k)
-        w = reference.preview(inp.k, self.horizon + 1)
-        x, y, vx, vy = inp.x_est
-        torque = self.gpc.step((x, y), (vx, vy), inp.u_next, w, inp.accel_bias)  # type: ignore[attr-defined]
-        return LawOutput(torque=tuple(torque), x_des=(xd, yd))
-
-
 def controller_friction(cfg: RunConfig) -> FrictionModel | None:
     """The drives' friction as the firmware is given it (the identified parameters of the robot
     configuration's [drive] table), when the configured law compensates it: GPC with
@@ -95,7 +74,7 @@ def build_law(cfg: RunConfig, counter: OverflowCounter) -> ControlLaw:
         return DecentralizedPSD(mech, robot.drive, cfg.decentralized, robot.period, cfg.arithmetic, counter)
     if cfg.law == "centralized":
         return CentralizedPSD(mech, cfg.centralized, robot.period, cfg.arithmetic, counter)
-    from firmware_model.laws.gpc import GPC, GPCSettings
+    from firmware_model.laws.gpc import GPC, GPCLaw, GPCSettings
 
     g = cfg.gpc
     settings = GPCSettings(
@@ -106,7 +85,8 @@ def build_law(cfg: RunConfig, counter: OverflowCounter) -> ControlLaw:
         anti_backlash_preload=g.anti_backlash_preload or None,
         precision="float32" if cfg.arithmetic == "fixed" else "float64",
     )
-    return GPCLaw(GPC(mech, settings, robot.period, friction=controller_friction(cfg)), g.horizon)
+    gpc = GPC(mech, settings, robot.period, friction=controller_friction(cfg))
+    return GPCLaw(gpc, soft_start_periods=round(g.soft_start / robot.period))
 
 
 def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -> Firmware:
