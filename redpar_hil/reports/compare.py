@@ -328,34 +328,61 @@ def cmd_compare(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
-def cmd_tolerance(args: argparse.Namespace, console: Console) -> int:
-    console = _wide(console)
-    cases = [Case(c, tol * 1e-3, "fixed") for c, tol in itertools.product(CONTROLLERS, args.tolerances)]
-    results = run_cases(cases, args.jobs, console=console)
-    t = Table(title="tolerance study (fixed arithmetic, reference trajectory)")
-    for h in (
-        "controller",
-        "inaccuracy [mm]",
-        "max err [µm]",
-        "RMS err [µm]",
-        "unprod. I growth [N·m/s]",
-        "final unprod. I [N·m]",
-        "peak internal [N·m]",
-    ):
-        t.add_column(h, justify="right")
-    for r in results:
-        t.add_row(
+TOLERANCE_HEADERS = (
+    "controller",
+    "inaccuracy [mm]",
+    "max err [µm]",
+    "RMS err [µm]",
+    "unprod. I growth [N·m/s]",
+    "final unprod. I [N·m]",
+    "internal peak / final [N·m]",
+)
+
+
+def tolerance_rows(results: Sequence[CaseResult]) -> list[tuple[str, ...]]:
+    return [
+        (
             r.case.controller,
             f"{r.case.tolerance * 1e3:g}",
             f"{r.max_error * 1e6:.1f}",
             f"{r.rms_error * 1e6:.1f}",
             f"{_growth_rate(r):.3g}",
             f"{r.final_unproductive:.3g}",
-            f"{r.peak_internal:.2f}",
+            f"{r.peak_internal:.2f} / {r.final_internal:.2f}",
         )
+        for r in results
+    ]
+
+
+def cmd_tolerance(args: argparse.Namespace, console: Console) -> int:
+    console = _wide(console)
+    cases = [Case(c, tol * 1e-3, "fixed") for c, tol in itertools.product(CONTROLLERS, args.tolerances)]
+    results = run_cases(cases, args.jobs, console=console)
+    t = Table(title="tolerance study (fixed arithmetic, reference trajectory)")
+    for h in TOLERANCE_HEADERS:
+        t.add_column(h, justify="right")
+    rows = tolerance_rows(results)
+    for row in rows:
+        t.add_row(*row)
     console.print(t)
-    if args.plot:
-        console.print(f"figure: {write_tolerance_figure(results, args.plot)}")
+    figure = write_tolerance_figure(results, args.plot) if args.plot else None
+    if figure:
+        console.print(f"figure: {figure}")
+    if args.markdown:
+        lines = ["| " + " | ".join(TOLERANCE_HEADERS) + " |", "|" + "---|" * len(TOLERANCE_HEADERS)]
+        lines += ["| " + " | ".join(row) + " |" for row in rows]
+        text = (
+            "# Tolerance study (lockstep, reference trajectory, fixed arithmetic, full CAN path)\n\n"
+            "Regenerate with `redpar-hil tolerance --markdown docs/TOLERANCE.md --plot docs/figures`.\n"
+            "Each inaccuracy is a uniform ±tolerance draw on every base coordinate and link length\n"
+            "(the shipped seed). Unproductive I growth is measured from a quarter of the run to its end.\n\n"
+            + "\n".join(lines)
+            + "\n"
+        )
+        if figure:
+            text += f"\n![tolerance study]({Path('figures') / figure.name})\n"
+        args.markdown.write_text(text)
+        console.print(f"wrote {args.markdown}")
     return 0
 
 
@@ -383,6 +410,7 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
             help="inaccuracies in mm (default: 0 0.1 0.5 1 2)",
         )
         p.add_argument("--plot", type=Path, metavar="DIR", help="write the scaling figure")
+        p.add_argument("--markdown", type=Path, metavar="FILE.md", help="also write the table as Markdown")
         p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
         p.set_defaults(func=cmd_tolerance)
 
