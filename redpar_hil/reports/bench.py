@@ -81,6 +81,7 @@ class BenchSettings:
     realtime_controller: str = "decentralized"
     dashboard: bool = True
     long_seconds: float = 600.0
+    rt_priority: int | None = None  # SCHED_FIFO priority for the real-time runs (Linux, privileged)
 
     @classmethod
     def quick(cls, **changes: Any) -> BenchSettings:
@@ -527,12 +528,30 @@ def realtime_once(law: str, period: float, seconds: float, dashboard: bool) -> d
     }
 
 
+@contextlib.contextmanager
+def _fifo(priority: int | None) -> Iterator[None]:
+    """This process under SCHED_FIFO at ``priority`` inside the block (None: unchanged)."""
+    if priority is None:
+        yield
+        return
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))  # PermissionError if not allowed
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, before[0], before[1])
+
+
 def realtime_runs(settings: BenchSettings, progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """Every real-time case (period × dashboard), optionally under SCHED_FIFO."""
     out = []
     for period in settings.realtime_periods_s:
         for dash in (False, True) if settings.dashboard else (False,):
             progress(f"real time Ts={period * 1e3:g} ms dashboard={'on' if dash else 'off'}")
-            out.append(realtime_once(settings.realtime_controller, period, settings.realtime_seconds, dash))
+            with _fifo(settings.rt_priority):
+                r = realtime_once(settings.realtime_controller, period, settings.realtime_seconds, dash)
+            r["rt_priority"] = settings.rt_priority
+            out.append(r)
     return out
 
 
@@ -703,7 +722,9 @@ def tables(results: dict[str, Any]) -> list[Table]:
                 t2.add_row(str(r["horizon"]), r["mode"], f"{r['us_median']:.1f}", f"{r['us_p90']:.1f}")
             out.append(t2)
     if "realtime" in results:
-        t = Table(title="real time: lateness of the period start")
+        prio = results["realtime"][0].get("rt_priority") if results["realtime"] else None
+        sched = f"SCHED_FIFO {prio}" if prio is not None else "normal scheduling"
+        t = Table(title=f"real time: lateness of the period start ({sched})")
         for h in (
             "Ts ms",
             "dashboard",
@@ -778,6 +799,8 @@ def settings_from_args(args: argparse.Namespace) -> BenchSettings:
             changes[name] = v
     if args.no_dashboard:
         changes["dashboard"] = False
+    if args.rt_priority is not None:
+        changes["rt_priority"] = args.rt_priority
     return replace(s, **changes)
 
 
@@ -813,6 +836,12 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
     p.add_argument("--realtime-seconds", type=float, help="length of each real-time run (default 60 s)")
     p.add_argument("--long-seconds", type=float, help="simulated length of the memory run (default 600 s)")
     p.add_argument("--no-dashboard", action="store_true", help="real-time runs without the dashboard only")
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="run the real-time cases under SCHED_FIFO priority N (Linux; needs CAP_SYS_NICE)",
+    )
     p.add_argument(
         "--json",
         type=Path,
