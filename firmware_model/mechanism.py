@@ -243,38 +243,14 @@ class Mechanism:
         Returns (Mr as (m11, m12, m22), n as (n1, n2), q1') - friction is the caller's (drive side)."""
         if self._dyn is None or self.masses is None:
             raise ValueError("reduced_dynamics needs the mechanism's MassModel")
-        me = self.masses.end_effector_mass
-        m11, m12, m22, n1, n2 = me, 0.0, me, 0.0, 0.0
-        q1d_all = []
-        for (l1, l2, a, b, c), c1, s1, c2, s2, se in zip(
-            self._dyn, pose.c1, pose.s1, pose.c2, pose.s2, pose.sin_elbow, strict=True
-        ):
-            # R_i = J_i^-1 rows (q1 row, q2 row)
-            k1, k2 = l1 * se, l2 * se
-            r11, r12 = c2 / k1, s2 / k1
-            r21, r22 = -c1 / k2, -s1 / k2
-            q1d = r11 * vx + r12 * vy
-            q2d = r21 * vx + r22 * vy
-            q1d_all.append(q1d)
-            bc = b * (c1 * c2 + s1 * s2)  # b·cos(q1 - q2)
-            bs = b * (s1 * c2 - c1 * s2)  # b·sin(q1 - q2)
-            # M_i R_i (2x2)
-            mr11, mr12 = a * r11 + bc * r21, a * r12 + bc * r22
-            mr21, mr22 = bc * r11 + c * r21, bc * r12 + c * r22
-            m11 += r11 * mr11 + r21 * mr21
-            m12 += r11 * mr12 + r21 * mr22
-            m22 += r12 * mr12 + r22 * mr22
-            # Ṙ_i ẋ = J_i^-1 (l1 u1 q1'^2 + l2 u2 q2'^2)
-            wx = l1 * c1 * q1d * q1d + l2 * c2 * q2d * q2d
-            wy = l1 * s1 * q1d * q1d + l2 * s2 * q2d * q2d
-            cq1 = r11 * wx + r12 * wy
-            cq2 = r21 * wx + r22 * wy
-            # M_i Ṙ_i ẋ + h_i, h = (b sin(q1-q2) q2'^2, -b sin(q1-q2) q1'^2)
-            f1 = a * cq1 + bc * cq2 + bs * q2d * q2d
-            f2 = bc * cq1 + c * cq2 - bs * q1d * q1d
-            n1 += r11 * f1 + r21 * f2
-            n2 += r12 * f1 + r22 * f2
-        return (m11, m12, m22), (n1, n2), q1d_all
+        arms = [
+            (*d, c1, s1, c2, s2, se)
+            for d, c1, s1, c2, s2, se in zip(
+                self._dyn, pose.c1, pose.s1, pose.c2, pose.s2, pose.sin_elbow, strict=True
+            )
+        ]
+        m11, m12, m22, n1, n2, _r1x, _r1y, q1d = _reduced_terms(self.masses.end_effector_mass, arms, vx, vy)
+        return (m11, m12, m22), (n1, n2), q1d
 
     def dynamics_terms(
         self, x: float, y: float, vx: float, vy: float
@@ -290,14 +266,8 @@ class Mechanism:
         elbow = self.geometry.elbow
         min_se = self.min_sin_elbow
         sqrt = math.sqrt
-        me = self.masses.end_effector_mass
-        m11, m12, m22, n1, n2 = me, 0.0, me, 0.0, 0.0
-        r1x: list[float] = []
-        r1y: list[float] = []
-        q1d_all: list[float] = []
-        for i, ((bx, by, l1, l2, l1sq, l2sq, l1x2), (_l1, _l2, a, b, c)) in enumerate(
-            zip(self._kin, self._dyn, strict=True)
-        ):
+        arms = []
+        for i, ((bx, by, l1, l2, l1sq, l2sq, l1x2), dyn) in enumerate(zip(self._kin, self._dyn, strict=True)):
             dx, dy = x - bx, y - by
             r2 = dx * dx + dy * dy
             r = sqrt(r2)
@@ -313,31 +283,8 @@ class Mechanism:
             se = s2 * c1 - c2 * s1
             if abs(se) < min_se:
                 raise _too_singular(x, y, i, se, min_se)
-            # from here as reduced_dynamics
-            k1, k2 = l1 * se, l2 * se
-            r11, r12 = c2 / k1, s2 / k1
-            r21, r22 = -c1 / k2, -s1 / k2
-            q1d = r11 * vx + r12 * vy
-            q2d = r21 * vx + r22 * vy
-            bc = b * (c1 * c2 + s1 * s2)
-            bs = b * (s1 * c2 - c1 * s2)
-            mr11, mr12 = a * r11 + bc * r21, a * r12 + bc * r22
-            mr21, mr22 = bc * r11 + c * r21, bc * r12 + c * r22
-            m11 += r11 * mr11 + r21 * mr21
-            m12 += r11 * mr12 + r21 * mr22
-            m22 += r12 * mr12 + r22 * mr22
-            wx = l1 * c1 * q1d * q1d + l2 * c2 * q2d * q2d
-            wy = l1 * s1 * q1d * q1d + l2 * s2 * q2d * q2d
-            cq1 = r11 * wx + r12 * wy
-            cq2 = r21 * wx + r22 * wy
-            f1 = a * cq1 + bc * cq2 + bs * q2d * q2d
-            f2 = bc * cq1 + c * cq2 - bs * q1d * q1d
-            n1 += r11 * f1 + r21 * f2
-            n2 += r12 * f1 + r22 * f2
-            r1x.append(r11)
-            r1y.append(r12)
-            q1d_all.append(q1d)
-        return m11, m12, m22, n1, n2, r1x, r1y, q1d_all
+            arms.append((*dyn, c1, s1, c2, s2, se))
+        return _reduced_terms(self.masses.end_effector_mass, arms, vx, vy)
 
     def accel_ode(
         self, x: float, y: float, vx: float, vy: float, tau: tuple[float, ...] | list[float]
@@ -446,3 +393,45 @@ def _too_singular(x: float, y: float, i: int, se: float, min_se: float) -> Works
         f"tool point ({x:.6f}, {y:.6f}) m is too close to a singularity of arm {i + 1}: "
         f"|sin(q2-q1)| = {abs(se):.3f}, the margin requires >= {min_se:.3f}"
     )
+
+
+def _reduced_terms(
+    me: float, arms: list[tuple[float, ...]], vx: float, vy: float
+) -> tuple[float, float, float, float, float, list[float], list[float], list[float]]:
+    """ODE (2)'s terms summed over the arms: Mr = me·I + Σ RᵢᵀMᵢRᵢ and n = Σ Rᵢᵀ(MᵢṘᵢẋ + hᵢ).
+
+    `arms` holds per arm (l1, l2, a, b, c, cos q1, sin q1, cos q2, sin q2, sin(q2 - q1)); returns
+    (m11, m12, m22, n1, n2, R1[:, 0], R1[:, 1], q1')."""
+    m11, m12, m22, n1, n2 = me, 0.0, me, 0.0, 0.0
+    r1x: list[float] = []
+    r1y: list[float] = []
+    q1d_all: list[float] = []
+    for l1, l2, a, b, c, c1, s1, c2, s2, se in arms:
+        # R_i = J_i^-1 rows (q1 row, q2 row)
+        k1, k2 = l1 * se, l2 * se
+        r11, r12 = c2 / k1, s2 / k1
+        r21, r22 = -c1 / k2, -s1 / k2
+        q1d = r11 * vx + r12 * vy
+        q2d = r21 * vx + r22 * vy
+        bc = b * (c1 * c2 + s1 * s2)  # b·cos(q1 - q2)
+        bs = b * (s1 * c2 - c1 * s2)  # b·sin(q1 - q2)
+        # M_i R_i (2x2)
+        mr11, mr12 = a * r11 + bc * r21, a * r12 + bc * r22
+        mr21, mr22 = bc * r11 + c * r21, bc * r12 + c * r22
+        m11 += r11 * mr11 + r21 * mr21
+        m12 += r11 * mr12 + r21 * mr22
+        m22 += r12 * mr12 + r22 * mr22
+        # Ṙ_i ẋ = J_i^-1 (l1 u1 q1'^2 + l2 u2 q2'^2)
+        wx = l1 * c1 * q1d * q1d + l2 * c2 * q2d * q2d
+        wy = l1 * s1 * q1d * q1d + l2 * s2 * q2d * q2d
+        cq1 = r11 * wx + r12 * wy
+        cq2 = r21 * wx + r22 * wy
+        # M_i Ṙ_i ẋ + h_i, h = (b sin(q1-q2) q2'^2, -b sin(q1-q2) q1'^2)
+        f1 = a * cq1 + bc * cq2 + bs * q2d * q2d
+        f2 = bc * cq1 + c * cq2 - bs * q1d * q1d
+        n1 += r11 * f1 + r21 * f2
+        n2 += r12 * f1 + r22 * f2
+        r1x.append(r11)
+        r1y.append(r12)
+        q1d_all.append(q1d)
+    return m11, m12, m22, n1, n2, r1x, r1y, q1d_all
