@@ -238,7 +238,7 @@ class Firmware:
             )  # type: ignore[arg-type]
         if all(s is not None and decode_statusword(s) is PowerState.OPERATION_ENABLED for s in statuswords):
             self._fault_reset_pending = False
-            self._begin_cyclic(statuswords)
+            self._begin_cyclic()
         elif st.enable_periods >= self.settings.enable_timeout:
             waiting = [
                 f"drive {i + 1}: {st.drive_states[i].name if st.drive_states[i] else 'no TPDO1'}"
@@ -249,7 +249,7 @@ class Firmware:
             return self._stopped_frames()
         return [(c.frame_id, c.encode_raw(w, 0)) for c, w in zip(self._rpdo, words, strict=True)]
 
-    def _begin_cyclic(self, statuswords: list[int | None]) -> None:
+    def _begin_cyclic(self) -> None:
         st = self.status
         st.mode = Mode.RUNNING
         st.k = 0
