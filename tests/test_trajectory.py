@@ -552,3 +552,17 @@ def test_error_file_problems(tmp_path: FsPath):
     msg = _errmsg(bad)
     assert "bad.toml" in msg and "not valid TOML" in msg
     assert issubclass(TrajectoryError, ValueError)
+
+
+def test_lap_reference_equals_the_repeated_trajectory_without_copying_it() -> None:
+    from redpar_hil.runners.session import LapReference
+
+    traj = reference_trajectory()
+    laps, n = 3, traj.n_samples
+    tiled, lapped = traj.repeated(laps), LapReference(traj, laps)
+    for k in [*range(0, 30), *range(n - 30, n + 30), *range(laps * n - 30, laps * n + 30)]:
+        assert lapped.sample(k) == tiled.sample(k)
+        for horizon in (1, 21):
+            assert np.array_equal(lapped.preview(k, horizon), tiled.preview(k, horizon))
+    endless = LapReference(traj)
+    assert endless.sample(5 * n + 7) == traj.sample(7)

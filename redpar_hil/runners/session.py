@@ -23,17 +23,27 @@ from ..settings import RunConfig
 from ..trajectory import MotionLimits, Trajectory, load_path, reference_path
 
 
-class LoopedReference:
-    """A closed trajectory driven lap after lap (`--repeat`): index k wraps around."""
+class LapReference:
+    """A closed trajectory driven lap after lap without copying it: `laps` laps, then the end point
+    held (as `Trajectory.repeated(laps)` would give), or forever with `laps=None` (`--repeat`)."""
 
-    def __init__(self, trajectory: Trajectory):
+    def __init__(self, trajectory: Trajectory, laps: int | None = None):
         self.trajectory = trajectory
+        self.end = None if laps is None else laps * trajectory.n_samples  # first index past the last lap
 
     def sample(self, k: int) -> tuple[tuple[float, float], ...]:
+        if self.end is not None and k >= self.end:
+            return self.trajectory.sample(k)  # past the end: the final, held sample
         return self.trajectory.sample_wrapped(k)
 
     def preview(self, k: int, horizon: int) -> np.ndarray:
-        return self.trajectory.preview_wrapped(k, horizon)
+        traj = self.trajectory
+        if self.end is None or k + horizon < self.end:
+            return traj.preview_wrapped(k, horizon)
+        idx = np.minimum(np.arange(k + 1, k + 1 + horizon), self.end - 1) % traj.n_samples
+        out = traj.position[idx]
+        out.setflags(write=False)
+        return out
 
 
 def build_trajectory(cfg: RunConfig) -> Trajectory:
@@ -48,12 +58,12 @@ def build_trajectory(cfg: RunConfig) -> Trajectory:
 
 
 def build_reference(cfg: RunConfig, periods: int | None, repeat: bool) -> tuple[Trajectory, Reference]:
-    """The trajectory, and what the firmware follows: laps repeated to cover `periods`, or looped."""
+    """The trajectory, and what the firmware follows: enough laps to cover `periods`, or looped."""
     traj = build_trajectory(cfg)
     if repeat:
-        return traj, LoopedReference(traj)
+        return traj, LapReference(traj)
     if periods is not None and periods > traj.n_samples:
-        traj = traj.repeated(math.ceil(periods / traj.n_samples))
+        return traj, LapReference(traj, math.ceil(periods / traj.n_samples))
     return traj, traj
 
 
