@@ -23,10 +23,20 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
+from firmware_model.laws.centralized import CentralizedPSD
+from firmware_model.laws.decentralized import DecentralizedPSD
+from firmware_model.laws.gpc import GPCLaw
+
 from .plots import save_figure
 
 CONTROLLERS = ("decentralized", "decentralized_no_projection", "centralized", "gpc")
-TUNING_PARAMETERS = {"decentralized": 3, "decentralized_no_projection": 3, "centralized": 6, "gpc": 2}
+# as each law declares it (the paper counts 3, 12 and 2)
+TUNING_PARAMETERS = {
+    "decentralized": DecentralizedPSD.n_tuning_parameters,
+    "decentralized_no_projection": DecentralizedPSD.n_tuning_parameters,
+    "centralized": CentralizedPSD.n_tuning_parameters,
+    "gpc": GPCLaw.n_tuning_parameters,
+}
 
 
 @dataclass(frozen=True)
