@@ -86,7 +86,6 @@ class _Evaluator:
         else:
             raise ValueError(f"precision must be 'float64' or 'float32', got {precision!r}")
         self._s = s
-        self._b = s(model.viscous)
         self._tc = s(model.coulomb)
         self._inv_band = s(1.0 / model.velocity_band)
         self._half_b = s(0.5 * model.viscous)

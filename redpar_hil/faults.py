@@ -706,8 +706,3 @@ def _corrupt(data: bytes, f: Fault, rng: random.Random) -> bytes:
     for pos in flips:
         b[pos >> 3] ^= 1 << (pos & 7)
     return bytes(b)
-
-
-def describe_kinds() -> str:
-    """One line per kind for --help."""
-    return "; ".join(f"{k} ({s.summary})" for k, s in KINDS.items())

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import platform
 import time
+from array import array
 from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
@@ -72,7 +73,7 @@ class RunResult:
     rejected_by_rig: int
     final_unproductive: float
     final_internal_torque: float
-    lateness: list[float] = field(default_factory=list)  # s per period, real time only
+    lateness: array = field(default_factory=lambda: array("d"))  # s per period, real time only (8 B each)
     late_periods: int = 0
     record: Path | None = None
     can_log: Path | None = None
@@ -249,7 +250,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         if dashboard is not None:
             loop.observers.append(dashboard)
 
-        lateness: list[float] = []
+        lateness = array("d")
         ended_by = "completed"
         failed = False
         finished = _Finished(periods, should_stop, opts.stop_on_fault, cfg.rig)
@@ -374,7 +375,7 @@ def _lockstep(loop: HilLoop, finished: Callable[[HilLoop], bool]) -> None:
         loop.step()
 
 
-def _realtime(loop: HilLoop, finished: Callable[[HilLoop], bool], lateness: list[float]) -> None:
+def _realtime(loop: HilLoop, finished: Callable[[HilLoop], bool], lateness: array) -> None:
     """Periods paced by the wall clock: sleep until ~0.3 ms before the boundary, then spin.
 
     A late period is run at once (no catch-up burst beyond that); lateness is measured for each."""
