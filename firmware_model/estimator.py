@@ -192,10 +192,11 @@ class ToolStateEstimator:
         """Nominal ẍ = Mr⁻¹(R1ᵀτ − n) at the current estimate (without the bias), m/s²."""
         s = self._s
         mech = self.mechanism
-        pose = mech.inverse(float(self.x), float(self.y))
-        (m11, m12, m22), (n1, n2), _ = mech.reduced_dynamics(pose, float(self.vx), float(self.vy))
+        _, (m11, m12, m22), (n1, n2), r1 = mech.model_terms(
+            float(self.x), float(self.y), float(self.vx), float(self.vy)
+        )
         f1, f2 = -s(n1), -s(n2)
-        for (ra, rb), t in zip(mech.r1(pose), tau, strict=True):
+        for (ra, rb), t in zip(r1, tau, strict=True):
             st = s(t)
             f1 += s(ra) * st
             f2 += s(rb) * st
@@ -224,11 +225,10 @@ class ToolStateEstimator:
         s = self._s
         mech = self.mechanism
         x, y, vx, vy = self.x, self.y, self.vx, self.vy
-        pose = mech.inverse(float(x), float(y))
-        (m11, m12, m22), (n1, n2), _ = mech.reduced_dynamics(pose, float(vx), float(vy))
+        _, (m11, m12, m22), (n1, n2), r1_rows = mech.model_terms(float(x), float(y), float(vx), float(vy))
         f1, f2 = -s(n1), -s(n2)
         r1 = []
-        for (ra, rb), t in zip(mech.r1(pose), tau_applied, strict=True):
+        for (ra, rb), t in zip(r1_rows, tau_applied, strict=True):
             ra, rb, st = s(ra), s(rb), s(t)
             f1 += ra * st
             f2 += rb * st

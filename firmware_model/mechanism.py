@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -121,6 +121,8 @@ class Mechanism:
         self._coef = (
             tuple(masses.arm_coefficients(l1) for l1 in geometry.proximal_lengths) if masses else None
         )
+        self._model_key: tuple[float, ...] | None = None  # model_terms' memo
+        self._model_terms: Any = None
         # per-arm constants of the hot paths: (bx, by, l1, l2, l1², l2², 2·l1) and (l1, l2, a, b, c)
         self._kin = tuple((bx, by, l1, l2, l1 * l1, l2 * l2, 2.0 * l1) for bx, by, l1, l2 in self._arms)
         self._dyn = (
@@ -251,6 +253,22 @@ class Mechanism:
         ]
         m11, m12, m22, n1, n2, _r1x, _r1y, q1d = _reduced_terms(self.masses.end_effector_mass, arms, vx, vy)
         return (m11, m12, m22), (n1, n2), q1d
+
+    def model_terms(
+        self, x: float, y: float, vx: float, vy: float
+    ) -> tuple[Pose, tuple[float, float, float], tuple[float, float], tuple[tuple[float, float], ...]]:
+        """(pose, Mr, n, R1) at a state: what a model-based law or estimator linearises with.
+
+        The last evaluation is kept (a pure memo, same results): the estimator's prediction in
+        period k starts from the state the GPC linearised at in period k−1, so it costs nothing."""
+        key = (x, y, vx, vy)
+        if key == self._model_key:
+            return self._model_terms
+        pose = self.inverse(x, y)
+        mr, n, _ = self.reduced_dynamics(pose, vx, vy)
+        terms = (pose, mr, n, self.r1(pose))
+        self._model_key, self._model_terms = key, terms
+        return terms
 
     def dynamics_terms(
         self, x: float, y: float, vx: float, vy: float

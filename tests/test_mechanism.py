@@ -154,3 +154,12 @@ def test_fused_dynamics_terms_refuse_what_inverse_refuses() -> None:
         with pytest.raises(WorkspaceError) as fused_error:
             NOMINAL.dynamics_terms(*point, 0.0, 0.0)
         assert str(fused_error.value) == str(pose_error.value)
+
+
+def test_model_terms_equal_the_separate_calls_and_the_memo_follows_the_state() -> None:
+    mech = ROBOT.nominal_mechanism()
+    for state in [(0.01, -0.02, 0.1, 0.05), (0.01, -0.02, 0.1, 0.05), (0.03, 0.01, -0.2, 0.0)]:
+        pose, mr, n, r1 = mech.model_terms(*state)
+        expected_pose = mech.inverse(state[0], state[1])
+        emr, en, _ = mech.reduced_dynamics(expected_pose, state[2], state[3])
+        assert (pose, mr, n, r1) == (expected_pose, emr, en, mech.r1(expected_pose))

@@ -253,13 +253,14 @@ class GPC:
         """`linearize` and R1 (rows (∂q1_i/∂x, ∂q1_i/∂y) in the precision's scalars)."""
         s = self._s
         mech = self.mechanism
-        pose = mech.inverse(float(x_est[0]), float(x_est[1]))
-        (m11, m12, m22), (n1, n2), _ = mech.reduced_dynamics(pose, float(v_est[0]), float(v_est[1]))
+        pose, (m11, m12, m22), (n1, n2), r1_rows = mech.model_terms(
+            float(x_est[0]), float(x_est[1]), float(v_est[0]), float(v_est[1])
+        )
         a, b, c = s(m11), s(m12), s(m22)
         det = a * c - b * b
         ia, ib, ic = c / det, -b / det, a / det  # Mr⁻¹ = [[ia, ib], [ib, ic]]
         row0, row1, r1 = [], [], []
-        for ra, rb in mech.r1(pose):
+        for ra, rb in r1_rows:
             ra, rb = s(ra), s(rb)
             r1.append((ra, rb))
             row0.append(ia * ra + ib * rb)
