@@ -239,6 +239,11 @@ class _LinearMechanism:
     ) -> tuple[tuple[float, float, float], tuple[float, float], list[float]]:
         return self.mr, (0.0, 0.0), [0.0] * 4
 
+    def model_terms(
+        self, x: float, y: float, vx: float, vy: float
+    ) -> tuple[None, tuple[float, float, float], tuple[float, float], tuple[tuple[float, float], ...]]:
+        return None, self.mr, (0.0, 0.0), self.r1_rows
+
 
 def _track_step(preview: bool) -> float:
     pose = MECH.inverse(0.0, 0.0)
