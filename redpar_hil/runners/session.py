@@ -18,6 +18,7 @@ from firmware_model.friction import FrictionModel
 from firmware_model.laws.base import ControlLaw, Reference
 from firmware_model.laws.centralized import CentralizedPSD
 from firmware_model.laws.decentralized import DecentralizedPSD
+from firmware_model.mechanism import Mechanism
 
 from ..settings import RunConfig
 from ..trajectory import MotionLimits, Trajectory, load_path, reference_path
@@ -77,9 +78,10 @@ def controller_friction(cfg: RunConfig) -> FrictionModel | None:
     return FrictionModel(fr.viscous, fr.coulomb, fr.velocity_band)
 
 
-def build_law(cfg: RunConfig, counter: OverflowCounter) -> ControlLaw:
+def build_law(cfg: RunConfig, counter: OverflowCounter, mechanism: Mechanism | None = None) -> ControlLaw:
+    """The configured law on the nominal mechanism (the firmware's own, when it passes it)."""
     robot = cfg.robot
-    mech = robot.nominal_mechanism()
+    mech = mechanism or robot.nominal_mechanism()
     if cfg.law == "decentralized":
         return DecentralizedPSD(mech, robot.drive, cfg.decentralized, robot.period, cfg.arithmetic, counter)
     if cfg.law == "centralized":
@@ -101,13 +103,14 @@ def build_law(cfg: RunConfig, counter: OverflowCounter) -> ControlLaw:
 
 def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -> Firmware:
     counter = OverflowCounter()
-    law = build_law(cfg, counter)
+    mechanism = cfg.robot.nominal_mechanism()  # one model for the cycle, the estimator and the law
+    law = build_law(cfg, counter, mechanism)
     fw_settings = replace(cfg.firmware, workspace_half_width=cfg.robot.workspace_half_width)
     return Firmware(
         messages,
         law,
         reference,
-        cfg.robot.nominal_mechanism(),
+        mechanism,
         cfg.robot.drive,
         cfg.robot.period,
         fw_settings,
