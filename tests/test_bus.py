@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import uuid
 from pathlib import Path
 
@@ -105,6 +106,42 @@ def test_fast_virtual_bus_delivers_what_python_cans_deep_copy_delivers(channel: 
             assert {f: getattr(a, f) for f in FIELDS} == {f: getattr(b, f) for f in FIELDS}
             assert a.data is not sent.data
         assert via_fast[0].is_rx is False and via_fast[1].is_rx is True  # own echo vs received
+
+
+def test_fast_virtual_bus_keeps_filters_bounded_queues_and_blocking_recv(channel: str) -> None:
+    """The fast paths of open_bus's virtual bus leave python-can's semantics alone: software filters
+    still filter, a bounded rx queue still reports Full, a blocking recv wakes for a frame sent from
+    another thread, and an empty poll returns None."""
+    settings = BusSettings(interface="virtual", channel=channel)
+    with open_bus(settings) as tx, open_bus(settings) as rx:
+        assert rx.recv(0.0) is None and rx.recv(0.01) is None
+        rx.set_filters([{"can_id": 0x181, "can_mask": 0x7FF, "extended": False}])
+        for fid in (0x182, 0x181):
+            tx.send(can.Message(arbitration_id=fid, data=b"\x01", is_extended_id=False))
+        got = rx.recv(1.0)
+        assert got is not None and got.arbitration_id == 0x181
+        assert rx.recv(0.0) is None
+        rx.set_filters(None)
+        timer = threading.Timer(0.05, tx.send, [can.Message(arbitration_id=0x080, is_extended_id=False)])
+        timer.start()
+        got = rx.recv(5.0)
+        timer.join()
+        assert got is not None and got.arbitration_id == 0x080
+    with (
+        can.Bus(interface="virtual", channel=channel) as tx,
+        _open_virtual(channel, rx_queue_size=1) as rx,
+    ):
+        tx.send(can.Message(arbitration_id=0x001, is_extended_id=False))
+        with pytest.raises(can.CanOperationError):
+            tx.send(can.Message(arbitration_id=0x002, is_extended_id=False), timeout=0.01)
+        got = rx.recv(0.0)
+        assert got is not None and got.arbitration_id == 0x001
+
+
+def _open_virtual(channel: str, **kwargs):
+    from redpar_hil.wire.bus import _VirtualBus
+
+    return _VirtualBus(channel, **kwargs)
 
 
 def test_receive_own_messages(channel: str) -> None:

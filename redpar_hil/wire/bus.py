@@ -8,6 +8,7 @@ Default: SocketCAN on ``vcan0`` when that network interface exists, else python-
 
 from __future__ import annotations
 
+import logging
 import os
 import queue
 import socket
@@ -20,7 +21,7 @@ from typing import Any
 import can
 import can.util
 from can.interfaces import VALID_INTERFACES
-from can.interfaces.virtual import VirtualBus
+from can.interfaces.virtual import VirtualBus, channels_lock
 
 __all__ = [
     "DEFAULT_BITRATE",
@@ -66,40 +67,72 @@ class BusSettings:
 
 
 class _VirtualBus(VirtualBus):
-    """python-can's ``virtual`` bus, delivering each frame without ``copy.deepcopy``.
+    """python-can's ``virtual`` bus with the per-frame cost cut where python-can spends it needlessly.
 
-    ``VirtualBus.send`` deep-copies the message once per receiver - about half of a send + recv
-    (≈ 8 of ≈ 16 µs per frame measured here, 9-10 frames per control period).  A receiver needs only
-    an independent Message with the same fields, which this builds directly (≈ 1 µs).  Same queues,
-    same channel registry: it talks to any other python-can ``virtual`` bus on the channel."""
+    Same channel registry, same semantics: it talks to any stock python-can ``virtual`` bus on the
+    channel (tests hold it to python-can's delivery field by field).  Measured here, one frame send +
+    recv 17.3 µs (stock) → 9.2 (no deepcopy) → ≈ 3.5 µs (all three):
+
+    - ``send`` builds each receiver's ``Message`` slot by slot instead of ``copy.deepcopy`` (same
+      fields, an independent data buffer);
+    - the receive queue is a ``queue.SimpleQueue`` (C, no Python-level lock and condition: put + get
+      0.34 vs 3.2 µs) when it is unbounded - python-can's default, and the only size ``open_bus`` uses;
+    - ``recv`` without filters and without python-can's debug logging is one queue get (the general
+      loop of ``BusABC.recv`` reduces to exactly that then); otherwise it is ``BusABC.recv``.
+    """
+
+    def __init__(self, channel: Any = None, **kwargs: Any) -> None:
+        super().__init__(channel, **kwargs)
+        if kwargs.get("rx_queue_size", 0) <= 0:
+            with channels_lock:
+                fast: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
+                self.channel[self.channel.index(self.queue)] = fast
+                self.queue = fast  # type: ignore[assignment]
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self._filters is not None or _CAN_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+            return super().recv(timeout)
+        self._check_if_open()
+        q = self.queue
+        if timeout == 0.0 and q.empty():  # polling an empty bus: no exception raised and caught
+            return None
+        try:
+            return q.get(True, timeout)
+        except queue.Empty:
+            return None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._check_if_open()
         timestamp = msg.timestamp if self.preserve_timestamps else time.time()
         all_sent = True
+        own = self.queue
         for bus_queue in self.channel:
-            if bus_queue is self.queue and not self.receive_own_messages:
+            if bus_queue is own and not self.receive_own_messages:
                 continue
-            copy = can.Message(
-                timestamp=timestamp,
-                arbitration_id=msg.arbitration_id,
-                is_extended_id=msg.is_extended_id,
-                is_remote_frame=msg.is_remote_frame,
-                is_error_frame=msg.is_error_frame,
-                channel=self.channel_id,
-                dlc=msg.dlc,
-                data=bytearray(msg.data),
-                is_fd=msg.is_fd,
-                is_rx=bus_queue is not self.queue,
-                bitrate_switch=msg.bitrate_switch,
-                error_state_indicator=msg.error_state_indicator,
-            )
+            copy = _new_message(_Message)
+            copy.timestamp = timestamp
+            copy.arbitration_id = msg.arbitration_id
+            copy.is_extended_id = msg.is_extended_id
+            copy.is_remote_frame = msg.is_remote_frame
+            copy.is_error_frame = msg.is_error_frame
+            copy.channel = self.channel_id
+            copy.dlc = msg.dlc
+            copy.data = bytearray(msg.data)
+            copy.is_fd = msg.is_fd
+            copy.is_rx = bus_queue is not own
+            copy.bitrate_switch = msg.bitrate_switch
+            copy.error_state_indicator = msg.error_state_indicator
             try:
-                bus_queue.put(copy, block=True, timeout=timeout)
+                bus_queue.put(copy, True, timeout)
             except queue.Full:
                 all_sent = False
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
+
+
+_new_message = object.__new__
+_Message = can.Message
+_CAN_LOG = logging.getLogger("can.bus")  # the logger BusABC.recv writes received frames to
 
 
 def _netdev_exists(channel: str) -> bool:
