@@ -17,6 +17,7 @@ from redpar_hil.wire.bus import (
     SYS_CLASS_NET,
     BusOpenError,
     BusSettings,
+    data_frame,
     open_bus,
     python_can_settings,
     resolve_bus_settings,
@@ -142,6 +143,15 @@ def _open_virtual(channel: str, **kwargs):
     from redpar_hil.wire.bus import _VirtualBus
 
     return _VirtualBus(channel, **kwargs)
+
+
+@pytest.mark.parametrize("data", [b"", b"\x01", bytes(range(8))])
+def test_data_frame_is_the_message_python_can_builds(data: bytes) -> None:
+    fast, stock = data_frame(0x7FF, data), can.Message(arbitration_id=0x7FF, data=data, is_extended_id=False)
+    assert {f: getattr(fast, f) for f in (*FIELDS, "timestamp")} == {
+        f: getattr(stock, f) for f in (*FIELDS, "timestamp")
+    }
+    assert type(fast.data) is bytearray
 
 
 def test_receive_own_messages(channel: str) -> None:

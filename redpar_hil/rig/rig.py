@@ -62,6 +62,7 @@ from firmware_model.cia402 import EmcyCode, NmtState
 from firmware_model.codec import FrameError, MessageSet, SignalSpec
 
 from ..config import RobotConfig
+from ..wire.bus import data_frame
 from .drive import Drive, DriveConfig, FaultDetail, Frame
 from .plant import Plant
 
@@ -467,10 +468,10 @@ class Rig:
         self._transmit(frames)
 
     def _transmit(self, frames: list[Frame]) -> None:
-        bus, msg, st = self.bus, can.Message, self.stats
+        bus, st = self.bus, self.stats
         for frame_id, data in frames:
             try:
-                bus.send(msg(arbitration_id=frame_id, data=data, is_extended_id=False, check=False))
+                bus.send(data_frame(frame_id, data))
             except can.CanError:
                 st.send_errors += 1
             else:

@@ -30,6 +30,7 @@ import can
 from firmware_model.cycle import Firmware, Mode
 
 from ..rig.rig import Rig
+from ..wire.bus import data_frame
 
 if TYPE_CHECKING:
     from ..faults import FaultInjector
@@ -104,7 +105,7 @@ class HilLoop:
             frames = self.injector.controller_tx(frames, phase)
         send = self.bus.send
         for fid, data in frames:
-            send(can.Message(arbitration_id=fid, data=data, is_extended_id=False, check=False))
+            send(data_frame(fid, data))
         self.stats.frames_from_controller += len(frames)
         return frames
 

@@ -29,6 +29,7 @@ __all__ = [
     "DEFAULT_VIRTUAL_CHANNEL",
     "BusOpenError",
     "BusSettings",
+    "data_frame",
     "open_bus",
     "python_can_settings",
     "resolve_bus_settings",
@@ -133,6 +134,26 @@ class _VirtualBus(VirtualBus):
 _new_message = object.__new__
 _Message = can.Message
 _CAN_LOG = logging.getLogger("can.bus")  # the logger BusABC.recv writes received frames to
+
+
+def data_frame(arbitration_id: int, data: bytes) -> can.Message:
+    """A classic CAN data frame with an 11-bit identifier, as ``can.Message(arbitration_id=...,
+    data=..., is_extended_id=False)`` builds it, slot by slot (0.5 instead of 1.3 µs: the loop sends
+    9-10 per period).  The caller guarantees what ``check=True`` would: id < 0x800, ≤ 8 bytes."""
+    msg = _new_message(_Message)
+    msg.timestamp = 0.0
+    msg.arbitration_id = arbitration_id
+    msg.is_extended_id = False
+    msg.is_remote_frame = False
+    msg.is_error_frame = False
+    msg.channel = None
+    msg.data = bytearray(data)
+    msg.dlc = len(data)
+    msg.is_fd = False
+    msg.is_rx = True
+    msg.bitrate_switch = False
+    msg.error_state_indicator = False
+    return msg
 
 
 def _netdev_exists(channel: str) -> bool:
