@@ -90,6 +90,16 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def _nonneg_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not 0 <= v <= 1:
+        raise argparse.ArgumentTypeError(f"must be between 0 and 1 s, got {text}")
+    return v
+
+
 def _bitrate(text: str) -> int:
     try:
         v = int(text)
@@ -152,6 +162,13 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         "longer repeats the trajectory)",
     )
     g.add_argument("--repeat", action="store_true", help="loop the trajectory until interrupted (Ctrl-C)")
+    g.add_argument(
+        "--busy-wait",
+        type=_nonneg_float,
+        metavar="SECONDS",
+        help="real time: sleep until this long before each period boundary, then spin (default: spin "
+        "the whole period - one CPU busy, but on time even where the kernel wakes sleepers late)",
+    )
     g.add_argument("--fault", action="append", metavar="SPEC", default=[], help=FAULT_HELP)
     g = p.add_argument_group("CAN bus (python-can names)")
     g.add_argument(
@@ -245,6 +262,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         dashboard=dashboard,
         force_bus_load=args.force,
         faults=faults,
+        busy_wait=args.busy_wait,
     )
     result = run(cfg, opts)
     console.print(summary_table(result, title=f"{cfg.law_name} ({cfg.arithmetic}, {args.mode})"))

@@ -47,6 +47,26 @@ def test_lockstep_runs_are_bit_identical(tmp_path: Path, law: str) -> None:
     assert ma == mb
 
 
+@pytest.mark.parametrize("busy_wait", [None, 0.0003])
+def test_realtime_runner_paces_every_period_by_the_wall_clock(busy_wait: float | None) -> None:
+    """Spinning the whole period or sleeping to 0.3 ms before it: every period is started no earlier
+    than its boundary and its lateness kept (nothing here depends on how fast the machine is)."""
+    cfg = load_run_config()
+    periods = 60
+    opts = RunOptions(
+        mode="realtime",
+        periods=periods,
+        bus=BusSettings("virtual", f"runner-{next(_channel)}"),
+        busy_wait=busy_wait,
+    )
+    result = run(cfg, opts)
+    assert result.ended_by == "completed" and result.stats.running_periods == periods
+    n = result.stats.periods  # the cyclic periods and the few of the enable sequence before them
+    assert len(result.lateness) == n and min(result.lateness) >= 0.0
+    assert result.late_periods == sum(1 for x in result.lateness if x > 0.5 * cfg.robot.period)
+    assert result.wall_time >= (n - 1) * cfg.robot.period
+
+
 def test_recording_has_every_column_with_units_and_meta(tmp_path: Path) -> None:
     result = _run(tmp_path, "r")
     arrays, meta = load_recording(result.record)

@@ -24,6 +24,7 @@ from ..rig.drive import DriveConfig
 from ..rig.rig import Rig
 from ..settings import RunConfig
 from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
+from .pacer import Pacer
 from .session import build_firmware, build_reference
 
 
@@ -64,14 +65,12 @@ def _controller(
     fw = build_firmware(cfg, messages, reference)
     ts = cfg.robot.period
     clock = time.perf_counter
-    t0 = clock() + 0.05
+    pacer = Pacer(ts, busy_wait=None, start_delay=0.05)
     n = 0
     while total is None or n < total:
-        due = t0 + n * ts
-        while clock() < due:
-            pass
-        if clock() - due > 0.5 * ts:
+        if pacer.wait(n) > 0.5 * ts:
             fw.note_overrun()
+        due = pacer.t0 + n * ts
         for fid, data in fw.start_period():
             bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
         frames = []

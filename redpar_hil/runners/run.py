@@ -36,6 +36,7 @@ from ..settings import RunConfig
 from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
 from ..wire.busload import bus_load
 from .loop import HilLoop, LoopStats
+from .pacer import Pacer
 from .recorder import Recorder, RecorderError, check_writable
 from .session import build_firmware, build_reference
 
@@ -56,6 +57,9 @@ class RunOptions:
     force_bus_load: bool = False  # run even above 100 % bus load
     dashboard: Callable[[HilLoop], Any] | None = None  # factory of an observer with close()
     faults: tuple[Fault, ...] = ()  # injected faults, after the configuration's [[fault]] tables
+    # real time: how long before each period boundary the pacer stops sleeping and spins (s);
+    # None spins the whole period.  Sleep wake-ups are often 0.3-1 ms late on a VM (docs/PERFORMANCE.md)
+    busy_wait: float | None = None
 
 
 @dataclass
@@ -259,7 +263,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             if lockstep:
                 _lockstep(loop, finished)
             else:
-                _realtime(loop, finished, lateness)
+                _realtime(loop, finished, lateness, opts.busy_wait)
             if loop.stopped:
                 ended_by = f"firmware stop: {firmware.status.stop_reason}"
         except KeyboardInterrupt:
@@ -375,23 +379,16 @@ def _lockstep(loop: HilLoop, finished: Callable[[HilLoop], bool]) -> None:
         loop.step()
 
 
-def _realtime(loop: HilLoop, finished: Callable[[HilLoop], bool], lateness: array) -> None:
-    """Periods paced by the wall clock: sleep until ~0.3 ms before the boundary, then spin.
-
-    A late period is run at once (no catch-up burst beyond that); lateness is measured for each."""
-    ts = loop.period
-    clock = time.perf_counter
-    t0 = clock() + 0.01
+def _realtime(
+    loop: HilLoop, finished: Callable[[HilLoop], bool], lateness: array, busy_wait: float | None
+) -> None:
+    """Periods paced by the wall clock (runners.pacer); the lateness of each period is kept."""
+    pacer = Pacer(loop.period, busy_wait)
+    half = 0.5 * loop.period
     while not finished(loop):
-        due = t0 + loop.n * ts
-        remaining = due - clock()
-        if remaining > 0.0003:
-            time.sleep(remaining - 0.0003)
-        while clock() < due:
-            pass
-        late = clock() - due
+        late = pacer.wait(loop.n)
         lateness.append(late)
-        loop.late = late > 0.5 * ts
+        loop.late = late > half
         if loop.late:
             loop.firmware.note_overrun()
             loop.rig.deadline_missed = True
