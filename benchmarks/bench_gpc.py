@@ -142,8 +142,10 @@ def main() -> None:
         "anti-backlash 1 N·m": {"anti_backlash_preload": 1.0},
     }
     print(f"GPC.step over {len(records)} recorded periods of the reference path, {args.repeat} passes\n")
-    head = f"{'N':>3}  {'mode':<20} {'precision':<9} {'median µs':>9} {'p90 µs':>8}   " \
-           f"{'QP calls':>8} {'DAQP solve µs':>13} {'iters':>5}"
+    head = (
+        f"{'N':>3}  {'mode':<20} {'precision':<9} {'median µs':>9} {'p90 µs':>8}   "
+        f"{'QP calls':>8} {'DAQP solve µs':>13} {'iters':>5}"
+    )
     print(head)
     print("-" * len(head))
     for n in args.horizons:
@@ -153,8 +155,12 @@ def main() -> None:
                 gpc = GPC(mech, GPCSettings(horizon=n, precision=precision, **extra), ts, friction=friction)
                 qp_stats: list[tuple[float, int]] = []
 
-                def step(rec: Record, gpc: GPC = gpc, qp_stats: list[tuple[float, int]] = qp_stats,
-                         previews: list[np.ndarray] = previews) -> None:
+                def step(
+                    rec: Record,
+                    gpc: GPC = gpc,
+                    qp_stats: list[tuple[float, int]] = qp_stats,
+                    previews: list[np.ndarray] = previews,
+                ) -> None:
                     x, v, up, k, bias = rec
                     gpc.step(x, v, up, previews[k], accel_bias=bias)
                     if gpc.last_qp is not None:
@@ -166,14 +172,18 @@ def main() -> None:
                 iters = statistics.median([i for _, i in qp_stats]) if qp_stats else float("nan")
                 dash = f"{'-':>8} {'-':>13} {'-':>5}"
                 qp_col = f"{calls:8.0%} {solve:13.1f} {iters:5.0f}" if extra else dash
-                print(f"{n:>3}  {mode:<20} {precision:<9} {statistics.median(times):9.1f} "
-                      f"{pct(times, 90):8.1f}   {qp_col}")
+                print(
+                    f"{n:>3}  {mode:<20} {precision:<9} {statistics.median(times):9.1f} "
+                    f"{pct(times, 90):8.1f}   {qp_col}"
+                )
         print()
 
     # ---------------------------------------------------------------- friction compensation
     print("friction compensation, µs per period (interleaved; median over all periods):")
-    print(f"  {'precision':<9} {'GPC.step off':>12} {'on':>7} {'update off':>11} {'on':>7}   "
-          f"{'+ per period':>12}")
+    print(
+        f"  {'precision':<9} {'GPC.step off':>12} {'on':>7} {'update off':>11} {'on':>7}   "
+        f"{'+ per period':>12}"
+    )
     previews = [traj.preview(k, 21) for k in range(len(records))]
     for precision in ("float64", "float32"):
         fns: dict[str, Callable[[int], None]] = {}
@@ -194,8 +204,10 @@ def main() -> None:
             fns[f"gpc {label}"], fns[f"est {label}"] = gpc_step, est_update
         med = interleaved(fns, range(1, len(records)), args.repeat)
         extra_us = med["gpc on"] - med["gpc off"] + med["est on"] - med["est off"]
-        print(f"  {precision:<9} {med['gpc off']:12.1f} {med['gpc on']:7.1f} {med['est off']:11.1f} "
-              f"{med['est on']:7.1f}   {extra_us:+12.1f}")
+        print(
+            f"  {precision:<9} {med['gpc off']:12.1f} {med['gpc on']:7.1f} {med['est off']:11.1f} "
+            f"{med['est on']:7.1f}   {extra_us:+12.1f}"
+        )
     print()
 
     # ---------------------------------------------------------------- references
@@ -205,8 +217,10 @@ def main() -> None:
         mech.reduced_dynamics(pose, vx, vy)
         mech.r1(pose)
 
-    print(f"shared mechanism code per step (inverse + reduced_dynamics + r1, in every row above): "
-          f"{statistics.median(time_steps(mechanism_part, records, args.repeat)):.1f} µs")
+    print(
+        f"shared mechanism code per step (inverse + reduced_dynamics + r1, in every row above): "
+        f"{statistics.median(time_steps(mechanism_part, records, args.repeat)):.1f} µs"
+    )
     print("\ntextbook (25) per step, float64: kron(T, B_c) -> G, Cholesky of GᵀG + λI, solve:")
     for n in args.horizons:
         gpc = GPC(mech, GPCSettings(horizon=n), ts)

@@ -107,8 +107,12 @@ def scalar_type(precision: str) -> Callable[[Any], Any]:
 
 
 def kalman_gains(
-    period: float, measurement_noise: float, accel_noise: float, bias_noise: float | None,
-    iterations: int = 20000, tol: float = 1e-15,
+    period: float,
+    measurement_noise: float,
+    accel_noise: float,
+    bias_noise: float | None,
+    iterations: int = 20000,
+    tol: float = 1e-15,
 ) -> tuple[float, float, float]:
     """Steady-state Kalman gains (k_x, k_v, k_b) of the per-axis model described in the module
     docstring (k_b = 0 without the bias state), by fixed-point iteration of the Riccati equation."""
@@ -150,9 +154,16 @@ class ToolStateEstimator:
     since reset).  Call :meth:`reset` at the start, then :meth:`update` once per period."""
 
     def __init__(
-        self, mechanism: Mechanism, period: float, *, measurement_noise: float = 1e-6,
-        accel_noise: float | None = None, bias_noise: float | None = None, bias: bool = True,
-        gains: tuple[float, float, float] | None = None, precision: str = "float64",
+        self,
+        mechanism: Mechanism,
+        period: float,
+        *,
+        measurement_noise: float = 1e-6,
+        accel_noise: float | None = None,
+        bias_noise: float | None = None,
+        bias: bool = True,
+        gains: tuple[float, float, float] | None = None,
+        precision: str = "float64",
         friction: FrictionModel | None = None,
     ):
         if mechanism.masses is None:
@@ -213,8 +224,12 @@ class ToolStateEstimator:
         ax += self.bias[0]
         ay += self.bias[1]
         ts, h2 = self._ts, self._half_ts2
-        return (self.x + ts * self.vx + h2 * ax, self.y + ts * self.vy + h2 * ay,
-                self.vx + ts * ax, self.vy + ts * ay)
+        return (
+            self.x + ts * self.vx + h2 * ax,
+            self.y + ts * self.vy + h2 * ay,
+            self.vx + ts * ax,
+            self.vy + ts * ay,
+        )
 
     def _predict_with_friction(self, tau_applied: Sequence[float]) -> tuple[Any, Any, Any, Any]:
         """`predict` with the drives' friction subtracted from the torque that acted: τ − τ̄_f, τ̄_f the

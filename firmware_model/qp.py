@@ -125,7 +125,8 @@ class QPSolver:
         ``hessian_inverse_factor`` L (n×n, H⁻¹ = L·Lᵀ) replaces H (which may then be None): the
         solver works in z = L⁻¹u, where the Hessian is I, and needs no factorisation."""
         h_s, f_s, a_s, bupper, blower, factor, n, m = _prepare(
-            H, f, lower, upper, A, a_lower, a_upper, hessian_inverse_factor)
+            H, f, lower, upper, A, a_lower, a_upper, hessian_inverse_factor
+        )
         key = (n, m, factor is not None)
         if self._model is None or key != self._key:
             model = daqp.Model()
@@ -148,8 +149,14 @@ class QPSolver:
 
 
 def _prepare(
-    H: np.ndarray | None, f: np.ndarray, lower: Any, upper: Any, A: np.ndarray | None,
-    a_lower: Any, a_upper: Any, hessian_inverse_factor: np.ndarray | None,
+    H: np.ndarray | None,
+    f: np.ndarray,
+    lower: Any,
+    upper: Any,
+    A: np.ndarray | None,
+    a_lower: Any,
+    a_upper: Any,
+    hessian_inverse_factor: np.ndarray | None,
 ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, int, int]:
     """Check shapes and bounds, and form DAQP's data (in z = L⁻¹u when a factor is given)."""
     f = np.ascontiguousarray(f, dtype=float)
@@ -185,14 +192,22 @@ def _prepare(
 
 
 def _result(
-    z: np.ndarray, fval: float, exitflag: int, info: dict[str, Any], factor: np.ndarray | None,
-    n: int, m: int,
+    z: np.ndarray,
+    fval: float,
+    exitflag: int,
+    info: dict[str, Any],
+    factor: np.ndarray | None,
+    n: int,
+    m: int,
 ) -> QPResult:
     if exitflag not in (1, 2):
         text = _EXIT_FLAGS.get(exitflag, "unknown exit flag")
         cls = QPInfeasibleError if exitflag == -1 else QPError
-        raise cls(exitflag, f"QP not solved: DAQP exit flag {exitflag} ({text}), "
-                            f"{info['iterations']} iterations, n = {n}, {n + m} constraints")
+        raise cls(
+            exitflag,
+            f"QP not solved: DAQP exit flag {exitflag} ({text}), "
+            f"{info['iterations']} iterations, n = {n}, {n + m} constraints",
+        )
     u = factor @ z if factor is not None else np.asarray(z)
     return QPResult(
         u=np.asarray(u, dtype=float),
@@ -222,7 +237,8 @@ def solve_qp(
     (multipliers of a similar problem, layout of ``QPResult.multipliers``) warm-starts the active
     set; ``primal_tol`` is the constraint tolerance in u's units."""
     h_s, f_s, a_s, bupper, blower, factor, n, m = _prepare(
-        H, f, lower, upper, A, a_lower, a_upper, hessian_inverse_factor)
+        H, f, lower, upper, A, a_lower, a_upper, hessian_inverse_factor
+    )
     kwargs = {}
     if dual_start is not None:
         ds = np.asarray(dual_start, dtype=float)
@@ -230,7 +246,14 @@ def solve_qp(
             raise ValueError(f"dual_start must have {n + m} entries, got shape {ds.shape}")
         kwargs["dual_start"] = ds
     z, fval, exitflag, info = daqp.solve(
-        np.eye(n) if h_s is None else h_s, f_s, a_s, bupper, blower, np.zeros(n + m, dtype=np.int32),
-        iter_limit=iter_limit, primal_tol=primal_tol, **kwargs,
+        np.eye(n) if h_s is None else h_s,
+        f_s,
+        a_s,
+        bupper,
+        blower,
+        np.zeros(n + m, dtype=np.int32),
+        iter_limit=iter_limit,
+        primal_tol=primal_tol,
+        **kwargs,
     )
     return _result(z, fval, exitflag, info, factor, n, m)

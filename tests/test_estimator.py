@@ -62,8 +62,9 @@ def _run(n: int, precision: str = "float64", friction: FrictionModel | None = No
             s = plant.state
             if k > 50:  # after the start-up transient
                 out["v_est"].append(math.hypot(vx - s.vx, vy - s.vy))
-                out["v_bd"].append(math.hypot((meas[0] - prev_meas[0]) / TS - s.vx,
-                                              (meas[1] - prev_meas[1]) / TS - s.vy))
+                out["v_bd"].append(
+                    math.hypot((meas[0] - prev_meas[0]) / TS - s.vx, (meas[1] - prev_meas[1]) / TS - s.vy)
+                )
                 out["p_est"].append(math.hypot(x - s.x, y - s.y))
                 out["p_meas"].append(math.hypot(meas[0] - s.x, meas[1] - s.y))
                 out["bias"].append(math.hypot(*est.accel_bias))
@@ -172,16 +173,26 @@ def test_friction_mean_is_the_plants_friction_averaged_over_a_linear_rate() -> N
     rng = np.random.default_rng(17)
     band = PLANT_FRICTION.velocity_band
     ev32 = FRICTION.evaluator("float32")
-    cases = [(0.5, 0.52), (-0.3, -0.29), (0.0, 0.0), (0.02, -0.03), (-band, band), (1e-4, 1e-4 + 1e-9),
-             (0.001, 0.0012), (5.0, 5.0), (-0.195, -0.21)]  # saturated, reversing, narrow, at rest
+    cases = [
+        (0.5, 0.52),
+        (-0.3, -0.29),
+        (0.0, 0.0),
+        (0.02, -0.03),
+        (-band, band),
+        (1e-4, 1e-4 + 1e-9),
+        (0.001, 0.0012),
+        (5.0, 5.0),
+        (-0.195, -0.21),
+    ]  # saturated, reversing, narrow, at rest
     for _ in range(300):
         c = rng.normal(0.0, 3 * band)
         d = rng.normal(0.0, 2 * band) * rng.choice([1.0, 1e-2, 1e-5])
         cases.append((c - d, c + d))
     worst64 = worst32 = 0.0
     for w0, w1 in cases:
-        ref = scipy.integrate.quad(lambda s, w0=w0, w1=w1: _plant_friction(w0 + (w1 - w0) * s), 0.0, 1.0,
-                                   epsabs=1e-12, limit=200)[0]
+        ref = scipy.integrate.quad(
+            lambda s, w0=w0, w1=w1: _plant_friction(w0 + (w1 - w0) * s), 0.0, 1.0, epsabs=1e-12, limit=200
+        )[0]
         worst64 = max(worst64, abs(FRICTION.mean_torque(w0, w1) - ref))
         worst32 = max(worst32, abs(float(ev32(np.float32(w0), np.float32(w1))) - ref))
     # measured: 2.4e-5 N·m (the midpoint-tanh branch for |Δq̇| < 0.05 β), float32 the same
@@ -189,7 +200,8 @@ def test_friction_mean_is_the_plants_friction_averaged_over_a_linear_rate() -> N
     assert worst32 < 1e-4 * PLANT_FRICTION.coulomb * 3
     assert FRICTION.torque(0.4) == pytest.approx(_plant_friction(0.4), abs=1e-15)
     assert FRICTION.mean_torques([0.5, -0.5], [0.5, -0.5]) == pytest.approx(
-        [_plant_friction(0.5), _plant_friction(-0.5)], abs=1e-15)
+        [_plant_friction(0.5), _plant_friction(-0.5)], abs=1e-15
+    )
 
 
 def test_friction_model_rejects_bad_parameters() -> None:

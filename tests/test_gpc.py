@@ -61,7 +61,10 @@ def _discrete_model(bc: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 def _simulate(
-    x: Sequence[float], v: Sequence[float], u_prev: Sequence[float], inputs: np.ndarray,
+    x: Sequence[float],
+    v: Sequence[float],
+    u_prev: Sequence[float],
+    inputs: np.ndarray,
     model: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Positions x(k+2) … x(k+N+1) of the discrete model under u_{k−1} (in flight), then `inputs`."""
@@ -98,7 +101,11 @@ def _lstsq(g: np.ndarray, f: np.ndarray, w: np.ndarray, lam: float = LAM) -> np.
 
 
 def _bounded_lstsq(
-    g: np.ndarray, f: np.ndarray, w: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+    g: np.ndarray,
+    f: np.ndarray,
+    w: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
     center: np.ndarray | None = None,
 ) -> np.ndarray:
     """min |G·u + f − w|² + λ|u − center|² within bounds, by SciPy's bounded-variable least squares
@@ -119,7 +126,11 @@ _torque = st.floats(-5.0, 5.0)
 
 
 def _reference(
-    rng: np.random.Generator, x: Sequence[float], v: Sequence[float], rows: int = N + 1, wiggle: float = 5e-6,
+    rng: np.random.Generator,
+    x: Sequence[float],
+    v: Sequence[float],
+    rows: int = N + 1,
+    wiggle: float = 5e-6,
 ) -> np.ndarray:
     """Desired positions near a constant-velocity continuation of the state, with some wiggle (m)."""
     t = TS * np.arange(1, rows + 1)[:, None]
@@ -164,8 +175,9 @@ def test_G_and_f_equal_a_simulation_of_the_discrete_model(
     assert np.allclose(g @ inputs.ravel() + f, simulated.ravel(), rtol=0, atol=1e-13)
     # and the prediction the law reports after a step is the simulation under its own solution
     gpc.step((x, y), (vx, vy), u_prev, _reference(rng, (x, y), (vx, vy)))
-    assert np.allclose(gpc.last_prediction, _simulate((x, y), (vx, vy), u_prev, gpc.last_solution),
-                       rtol=0, atol=1e-13)
+    assert np.allclose(
+        gpc.last_prediction, _simulate((x, y), (vx, vy), u_prev, gpc.last_solution), rtol=0, atol=1e-13
+    )
     # X(k+1): the period already decided by the command in flight
     a, b, e = gpc.discrete_model((x, y), (vx, vy))
     x_next = a @ np.array([x, y, vx, vy]) + b @ np.array(u_prev) + e
@@ -346,8 +358,9 @@ def test_anti_backlash_keeps_every_drive_on_its_side(seed: int) -> None:
     # σ is realisable by internal torque alone: a null-space vector of R1ᵀ with all σ_i·z_i > 0
     r1 = np.array(MECH.r1(MECH.inverse(*x)))
     z = scipy.linalg.null_space(r1.T)
-    lp = scipy.optimize.linprog(np.zeros(2), A_ub=-(sigma[:, None] * z), b_ub=-np.ones(4),
-                                bounds=(None, None))
+    lp = scipy.optimize.linprog(
+        np.zeros(2), A_ub=-(sigma[:, None] * z), b_ub=-np.ones(4), bounds=(None, None)
+    )
     assert lp.status == 0
     # the penalty centre u_pre is pure internal torque meeting the preload
     u_pre = gpc.last_preload_torque
@@ -401,8 +414,11 @@ def test_qp_wrapper_paths_agree_and_infeasibility_is_reported() -> None:
         via_ws = ws.solve(None, f2, -1.0, 1.0, hessian_inverse_factor=factor).u
         assert np.allclose(via_ws, one_shot, atol=1e-9)
         assert np.allclose(ws_h.solve(h2, f2, -1.0, 1.0).u, solve_qp(h2, f2, -1.0, 1.0).u, atol=1e-9)
-        assert np.allclose(ws_a.solve(h2, f2, -1.0, 1.0, a, -0.5, 0.5).u,
-                           solve_qp(h2, f2, -1.0, 1.0, a, -0.5, 0.5).u, atol=1e-9)
+        assert np.allclose(
+            ws_a.solve(h2, f2, -1.0, 1.0, a, -0.5, 0.5).u,
+            solve_qp(h2, f2, -1.0, 1.0, a, -0.5, 0.5).u,
+            atol=1e-9,
+        )
     with pytest.raises(QPInfeasibleError, match="lower bound"):
         solve_qp(h, f, np.full(n, 1.0), np.full(n, 0.5))
     with pytest.raises(QPInfeasibleError, match="infeasible"):  # x0 ≥ 0.8 and x0 + … contradict
@@ -491,8 +507,11 @@ _BEFORE_FRICTION_COMPENSATION = {
 @pytest.fixture(scope="module")
 def reference_runs() -> dict[tuple[str, bool], dict[str, np.ndarray]]:
     traj = reference_trajectory(TS)
-    return {(p, fr): _closed_loop(GPCSettings(precision=p), traj, FRICTION if fr else None)
-            for p in ("float64", "float32") for fr in (False, True)}
+    return {
+        (p, fr): _closed_loop(GPCSettings(precision=p), traj, FRICTION if fr else None)
+        for p in ("float64", "float32")
+        for fr in (False, True)
+    }
 
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
@@ -584,8 +603,10 @@ def test_friction_feedforward_is_the_plants_friction_along_the_reference(precisi
     for k in range(traj.n_samples - N - 2):
         p, v, _ = traj.sample(k)
         gpc.step(p, v, [0.0] * 4, traj.preview(k, N + 1))
-        ends = [np.array(MECH.joint_rates(MECH.inverse(*traj.sample(j)[0]), *traj.sample(j)[1])[0])
-                for j in (k + 1, k + 2)]
+        ends = [
+            np.array(MECH.joint_rates(MECH.inverse(*traj.sample(j)[0]), *traj.sample(j)[1])[0])
+            for j in (k + 1, k + 2)
+        ]
         rates = ends[0][None, :] + (ends[1] - ends[0])[None, :] * s[:, None]
         expected = np.trapezoid(_plant_friction(rates), s, axis=0)
         errors.append(np.abs(np.array(gpc.last_friction_torque) - expected).max())

@@ -146,17 +146,21 @@ class GPCSettings:
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
             raise ValueError(f"horizon must be an integer >= 1, got {self.horizon!r}")
         if not self.penalization > 0:
-            raise ValueError(f"penalization must be > 0 (λ = 0 leaves the redundancy undetermined), "
-                             f"got {self.penalization!r}")
+            raise ValueError(
+                f"penalization must be > 0 (λ = 0 leaves the redundancy undetermined), "
+                f"got {self.penalization!r}"
+            )
         if not self.torque_limit > 0:
             raise ValueError(f"torque_limit must be > 0 N·m, got {self.torque_limit!r}")
         p = self.anti_backlash_preload
         if p is not None and not 0 < p < self.torque_limit:
-            raise ValueError(f"anti_backlash_preload must be in (0, torque_limit = {self.torque_limit}) "
-                             f"N·m, got {p!r}")
+            raise ValueError(
+                f"anti_backlash_preload must be in (0, torque_limit = {self.torque_limit}) N·m, got {p!r}"
+            )
         if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, "
-                             f"got {self.precision!r}")
+            raise ValueError(
+                f"precision must be one of {', '.join(map(repr, PRECISIONS))}, got {self.precision!r}"
+            )
 
     @property
     def uses_qp(self) -> bool:
@@ -176,7 +180,10 @@ class GPC:
     periods includes the feedforward in the command in flight."""
 
     def __init__(
-        self, mechanism: Mechanism, settings: GPCSettings, period: float,
+        self,
+        mechanism: Mechanism,
+        settings: GPCSettings,
+        period: float,
         friction: FrictionModel | None = None,
     ):
         if mechanism.masses is None:
@@ -239,7 +246,9 @@ class GPC:
 
     # ------------------------------------------------------------------ the model
     def linearize(
-        self, x_est: tuple[float, float], v_est: tuple[float, float],
+        self,
+        x_est: tuple[float, float],
+        v_est: tuple[float, float],
         accel_bias: tuple[float, float] | None = None,
     ) -> tuple[list[list[Any]], tuple[Any, Any], Any]:
         """(B_c as two rows of 4, d, pose) at the estimate; B_c = Mr⁻¹R1ᵀ, d = −Mr⁻¹n (+ bias)."""
@@ -247,7 +256,9 @@ class GPC:
         return bc, d, pose
 
     def _linearize(
-        self, x_est: tuple[float, float], v_est: tuple[float, float],
+        self,
+        x_est: tuple[float, float],
+        v_est: tuple[float, float],
         accel_bias: tuple[float, float] | None = None,
     ) -> tuple[list[list[Any]], tuple[Any, Any], Any, list[tuple[Any, Any]]]:
         """`linearize` and R1 (rows (∂q1_i/∂x, ∂q1_i/∂y) in the precision's scalars)."""
@@ -273,7 +284,9 @@ class GPC:
         return [row0, row1], (d0, d1), pose, r1
 
     def discrete_model(
-        self, x_est: tuple[float, float], v_est: tuple[float, float],
+        self,
+        x_est: tuple[float, float],
+        v_est: tuple[float, float],
         accel_bias: tuple[float, float] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(A 4×4, B 4×4, e 4) of eq. (19) at the estimate, X = (x, y, ẋ, ẏ) - for tests and tools."""
@@ -287,7 +300,10 @@ class GPC:
         return A, B, e
 
     def prediction_matrices(
-        self, x_est: tuple[float, float], v_est: tuple[float, float], u_prev: Sequence[float],
+        self,
+        x_est: tuple[float, float],
+        v_est: tuple[float, float],
+        u_prev: Sequence[float],
         accel_bias: tuple[float, float] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """The explicit G (2N×4N) and f (2N) of x̂ = G·u + f, x̂ = (x(k+2), y(k+2), …, y(k+N+1)),
@@ -301,8 +317,13 @@ class GPC:
         return G, F.ravel()
 
     def _next_state(
-        self, x_est: Sequence[float], v_est: Sequence[float], u_prev: Sequence[float],
-        bc: list[list[Any]], d: tuple[Any, Any], friction: Sequence[Any] | None = None,
+        self,
+        x_est: Sequence[float],
+        v_est: Sequence[float],
+        u_prev: Sequence[float],
+        bc: list[list[Any]],
+        d: tuple[Any, Any],
+        friction: Sequence[Any] | None = None,
     ) -> tuple[tuple[Any, Any], tuple[Any, Any]]:
         """X(k+1) = A·X(k) + B·u_{k−1} + e: the period already decided by the command in flight
         (B·(u_{k−1} − friction) when the modelled friction torque during it is given)."""
@@ -318,8 +339,12 @@ class GPC:
 
     # ------------------------------------------------------------------ the law
     def step(
-        self, x_est: tuple[float, float], v_est: tuple[float, float], u_prev: Sequence[float],
-        reference: np.ndarray, accel_bias: tuple[float, float] | None = None,
+        self,
+        x_est: tuple[float, float],
+        v_est: tuple[float, float],
+        u_prev: Sequence[float],
+        reference: np.ndarray,
+        accel_bias: tuple[float, float] | None = None,
     ) -> list[float]:
         """u_k: the four arm-side torques (N·m) to send now; they act from the next SYNC on.
 
@@ -336,8 +361,10 @@ class GPC:
         n = self.horizon
         ref = np.asarray(reference)
         if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] not in (n + 1, n + 2):
-            raise ValueError(f"reference must have shape ({n + 1}, 2) or ({n + 2}, 2) - desired positions "
-                             f"at t_(k+1) … t_(k+N+1) - got {ref.shape}")
+            raise ValueError(
+                f"reference must have shape ({n + 1}, 2) or ({n + 2}, 2) - desired positions "
+                f"at t_(k+1) … t_(k+N+1) - got {ref.shape}"
+            )
         if len(u_prev) != 4:
             raise ValueError(f"u_prev must hold the 4 drive torques, got {len(u_prev)}")
         s = self._s
@@ -364,11 +391,23 @@ class GPC:
         sig2 = np.array((half_sum + rad, max(half_sum - rad, s(0.0))), dtype=dt)  # σ1², σ2²
         theta = self._atan2(g01 * s(2.0), g00 - g11) * s(0.5)
         cs, sn = self._cos(theta), self._sin(theta)  # Y = [[cs, -sn], [sn, cs]]
-        yt_bc = ([cs * b0[j] + sn * b1[j] for j in range(4)],  # Yᵀ·B_c = diag(σ)·Zᵀ
-                 [cs * b1[j] - sn * b0[j] for j in range(4)])
+        yt_bc = (
+            [cs * b0[j] + sn * b1[j] for j in range(4)],  # Yᵀ·B_c = diag(σ)·Zᵀ
+            [cs * b1[j] - sn * b0[j] for j in range(4)],
+        )
 
-        self._last = {"x1": x1, "v1": v1, "d": d, "ref": ref, "bc": bc, "y": (cs, sn),
-                      "sig2": sig2, "yt_bc": yt_bc, "U": None, "ff": ff}
+        self._last = {
+            "x1": x1,
+            "v1": v1,
+            "d": d,
+            "ref": ref,
+            "bc": bc,
+            "y": (cs, sn),
+            "sig2": sig2,
+            "yt_bc": yt_bc,
+            "U": None,
+            "ff": ff,
+        }
         if self.settings.uses_qp:
             return self._constrained(bc, sig2, yt_bc, ff)
 
@@ -431,7 +470,10 @@ class GPC:
         return self._q @ (((self._pt @ e_mat) @ y_mat) * gain) @ np.array(last["yt_bc"], dtype=dt)
 
     def _constrained(
-        self, bc: list[list[Any]], sig2: np.ndarray, yt_bc: tuple[list[Any], list[Any]],
+        self,
+        bc: list[list[Any]],
+        sig2: np.ndarray,
+        yt_bc: tuple[list[Any], list[Any]],
         ff: tuple[Any, ...] | None = None,
     ) -> list[float]:
         U = self._full_solution()  # net of the friction feedforward, as the model's inputs
@@ -472,8 +514,12 @@ class GPC:
         p01, p02, p03 = a[0] * b[1] - a[1] * b[0], a[0] * b[2] - a[2] * b[0], a[0] * b[3] - a[3] * b[0]
         p12, p13, p23 = a[1] * b[2] - a[2] * b[1], a[1] * b[3] - a[3] * b[1], a[2] * b[3] - a[3] * b[2]
         zero = s(0.0)
-        rows = ((zero, p23, -p13, p12), (-p23, zero, p03, -p02),
-                (p13, -p03, zero, p01), (-p12, p02, -p01, zero))
+        rows = (
+            (zero, p23, -p13, p12),
+            (-p23, zero, p03, -p02),
+            (p13, -p03, zero, p01),
+            (-p12, p02, -p01, zero),
+        )
         norms = [r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[3] * r[3] for r in rows]
         order = sorted(range(4), key=lambda i: -float(norms[i]))
         inv1 = s(1.0) / self._sqrt(norms[order[0]])
@@ -547,8 +593,14 @@ class GPC:
         return lower_t, upper_t
 
     def _solve_qp(
-        self, bc: list[list[Any]], sig2: np.ndarray, z_range: np.ndarray,
-        zperp: np.ndarray, lower: np.ndarray, upper: np.ndarray, u_pre: np.ndarray | None = None,
+        self,
+        bc: list[list[Any]],
+        sig2: np.ndarray,
+        z_range: np.ndarray,
+        zperp: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        u_pre: np.ndarray | None = None,
     ) -> np.ndarray:
         """The box-constrained criterion (23) as a QP, scaled by 1/λ (Hessian eigenvalues ≥ 1)."""
         n = self.horizon
@@ -558,14 +610,19 @@ class GPC:
         sig2_full = np.concatenate((sig2, np.zeros(2, dtype=dt)))
         root = np.sqrt((self._sv2[:, None] * sig2_full + lam) / lam)  # √eigenvalues of H/λ, [i, j]
         # (H/λ)⁻¹ = L·Lᵀ, L[4l+b, 4i+j] = Q[l, i]·W[b, j] / root[i, j]  (= kron(Q, W)·diag(1/root))
-        factor = (self._q[:, None, :, None] * (w_full[None, :, None, :] / root[None, None, :, :]))
+        factor = self._q[:, None, :, None] * (w_full[None, :, None, :] / root[None, None, :, :])
         factor = factor.reshape(4 * n, 4 * n)
         e_mat = self._error_matrix()  # W − F
         f_lin = (self._toeplitz_t @ e_mat @ np.array(bc, dtype=dt)).ravel() / -lam  # −Gᵀ(w − f)/λ
         if u_pre is not None:
             f_lin = f_lin - np.tile(u_pre, n)
-        result = self._qp.solve(None, f_lin.astype(float, copy=False), lower.ravel(), upper.ravel(),
-                                hessian_inverse_factor=factor.astype(float, copy=False))
+        result = self._qp.solve(
+            None,
+            f_lin.astype(float, copy=False),
+            lower.ravel(),
+            upper.ravel(),
+            hessian_inverse_factor=factor.astype(float, copy=False),
+        )
         self.last_qp = result
         return result.u.reshape(n, 4)
 

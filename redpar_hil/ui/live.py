@@ -26,11 +26,21 @@ class LiveDashboard:
 
     def __init__(self, cfg: RunConfig, bitrate: int):
         messages = MessageSet.load()
-        load = bus_load(messages, cfg.robot.period, bitrate, telemetry_divider=cfg.firmware.telemetry_divider,
-                        tpdo2_divider=cfg.rig.tpdo2_divider)
+        load = bus_load(
+            messages,
+            cfg.robot.period,
+            bitrate,
+            telemetry_divider=cfg.firmware.telemetry_divider,
+            tpdo2_divider=cfg.rig.tpdo2_divider,
+        )
         self.model = MonitorModel(
-            messages, cfg.robot.period, scaling=cfg.robot.drive, mechanism=cfg.robot.nominal_mechanism(),
-            bus_load=load.load, bitrate=bitrate, telemetry_divider=cfg.firmware.telemetry_divider,
+            messages,
+            cfg.robot.period,
+            scaling=cfg.robot.drive,
+            mechanism=cfg.robot.nominal_mechanism(),
+            bus_load=load.load,
+            bitrate=bitrate,
+            telemetry_divider=cfg.firmware.telemetry_divider,
         )
         self.process = DashboardProcess().start()
 
