@@ -41,7 +41,9 @@ def test_bench_quick_writes_every_section(tmp_path: Path) -> None:
     assert {(r["horizon"], r["constrained"]) for r in gpc} == {(10, False), (10, True)}
 
     rt = results["realtime"]
-    assert [(r["period"], r["dashboard"]) for r in rt] == [(0.002, False), (0.001, False)]
+    assert [(r["period"], r["controller"], r["dashboard"], r["busy_wait"]) for r in rt] == [
+        (ts, who, False, None) for ts in (0.002, 0.001) for who in ("pacer alone", "decentralized")
+    ]
     for r in rt:
         assert r["periods"] > 0 and 0 <= r["late_periods"] <= r["periods"]
         assert set(r["lateness_us"]) == {"p50", "p99", "p99.9", "max"}
@@ -54,6 +56,12 @@ def test_bench_quick_writes_every_section(tmp_path: Path) -> None:
 def test_unknown_section_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "--only", "lockstep,nonsense"]) == 2
     assert "valid: lockstep" in capsys.readouterr().err
+
+
+def test_busy_wait_list_is_parsed_and_checked(capsys: pytest.CaptureFixture[str]) -> None:
+    assert bench._busy_waits("spin, 0.0003") == (None, 0.0003)
+    assert main(["bench", "--only", "realtime", "--busy-wait", "spin,soon"]) == 2
+    assert "expected spin or seconds, got 'soon'" in capsys.readouterr().err
 
 
 def test_piece_timers_count_exclusive_time_of_nested_pieces(monkeypatch: pytest.MonkeyPatch) -> None:

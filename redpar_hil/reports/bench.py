@@ -82,6 +82,7 @@ class BenchSettings:
     dashboard: bool = True
     long_seconds: float = 600.0
     rt_priority: int | None = None  # SCHED_FIFO priority for the real-time runs (Linux, privileged)
+    busy_waits: tuple[float | None, ...] = (None,)  # real-time pacers: None spins the whole period
 
     @classmethod
     def quick(cls, **changes: Any) -> BenchSettings:
@@ -494,7 +495,22 @@ def _isolated_gpc(module: Any, settings: BenchSettings) -> Any:
 
 
 # ---------------------------------------------------------------------------- real time
-def realtime_once(law: str, period: float, seconds: float, dashboard: bool) -> dict[str, Any]:
+def _lateness_figures(lateness: Sequence[float], period: float) -> dict[str, Any]:
+    from ..runners.pacer import lateness_percentiles
+
+    n = len(lateness)
+    late = sum(1 for x in lateness if x > 0.5 * period)
+    return {
+        "periods": n,
+        "late_periods": late,
+        "late_fraction": late / n if n else math.nan,
+        "lateness_us": {k: v * 1e6 for k, v in lateness_percentiles(lateness).items()},
+    }
+
+
+def realtime_once(
+    law: str, period: float, seconds: float, dashboard: bool, busy_wait: float | None = None
+) -> dict[str, Any]:
     """One real-time run: lateness percentiles and late periods (> Ts/2)."""
     from ..runners.run import RunOptions, run
 
@@ -502,30 +518,29 @@ def realtime_once(law: str, period: float, seconds: float, dashboard: bool) -> d
     periods = max(1, round(seconds / period))
     bus = _bus()
     factory = None
-    note = ""
+    head = {"period": period, "dashboard": dashboard, "busy_wait": busy_wait, "controller": law}
     if dashboard:
         try:
             from ..ui.live import dashboard_observer
         except ImportError as exc:
-            return {"period": period, "dashboard": True, "skipped": f"no dashboard: {exc}"}
+            return head | {"skipped": f"no dashboard: {exc}"}
         factory = dashboard_observer(cfg, bus)  # the runner closes it
-    opts = RunOptions(mode="realtime", periods=periods, repeat=True, bus=bus, dashboard=factory)
+    opts = RunOptions(
+        mode="realtime", periods=periods, repeat=True, bus=bus, dashboard=factory, busy_wait=busy_wait
+    )
     result = run(cfg, opts)
-    if result.ended_by != "completed":
-        note = result.ended_by
-    pct = result.lateness_percentiles()
-    n = len(result.lateness)
-    return {
-        "period": period,
-        "dashboard": dashboard,
-        "controller": law,
-        "periods": n,
-        "late_periods": result.late_periods,
-        "late_fraction": result.late_periods / n if n else math.nan,
-        "lateness_us": {k: v * 1e6 for k, v in pct.items()},
-        "speed": result.speed,
-        "note": note,
-    }
+    note = result.ended_by if result.ended_by != "completed" else ""
+    return head | _lateness_figures(result.lateness, period) | {"speed": result.speed, "note": note}
+
+
+def pacer_alone(period: float, seconds: float, busy_wait: float | None) -> dict[str, Any]:
+    """The real-time pacer with no loop behind it: the machine's own wake-up and pause latency."""
+    from ..runners.pacer import Pacer
+
+    pacer = Pacer(period, busy_wait)
+    lateness = [pacer.wait(n) for n in range(max(1, round(seconds / period)))]
+    head = {"period": period, "dashboard": False, "busy_wait": busy_wait, "controller": "pacer alone"}
+    return head | _lateness_figures(lateness, period) | {"note": ""}
 
 
 @contextlib.contextmanager
@@ -543,16 +558,27 @@ def _fifo(priority: int | None) -> Iterator[None]:
 
 
 def realtime_runs(settings: BenchSettings, progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
-    """Every real-time case (period × dashboard), optionally under SCHED_FIFO."""
+    """Every real-time case (period × pacer × dashboard, plus the pacer alone), optionally under
+    SCHED_FIFO."""
     out = []
     for period in settings.realtime_periods_s:
-        for dash in (False, True) if settings.dashboard else (False,):
-            progress(f"real time Ts={period * 1e3:g} ms dashboard={'on' if dash else 'off'}")
+        for busy_wait in settings.busy_waits:
+            pacer = _pacer_name(busy_wait)
             with _fifo(settings.rt_priority):
-                r = realtime_once(settings.realtime_controller, period, settings.realtime_seconds, dash)
-            r["rt_priority"] = settings.rt_priority
-            out.append(r)
+                progress(f"real time Ts={period * 1e3:g} ms, {pacer}, pacer alone")
+                cases = [pacer_alone(period, min(10.0, settings.realtime_seconds), busy_wait)]
+                for dash in (False, True) if settings.dashboard else (False,):
+                    progress(f"real time Ts={period * 1e3:g} ms, {pacer}, dashboard {('off', 'on')[dash]}")
+                    law = settings.realtime_controller
+                    cases.append(realtime_once(law, period, settings.realtime_seconds, dash, busy_wait))
+            for r in cases:
+                r["rt_priority"] = settings.rt_priority
+            out.extend(cases)
     return out
+
+
+def _pacer_name(busy_wait: float | None) -> str:
+    return "spin" if busy_wait is None else f"sleep to {busy_wait * 1e3:g} ms"
 
 
 # ---------------------------------------------------------------------------- memory
@@ -727,6 +753,8 @@ def tables(results: dict[str, Any]) -> list[Table]:
         t = Table(title=f"real time: lateness of the period start ({sched})")
         for h in (
             "Ts ms",
+            "pacer",
+            "loop",
             "dashboard",
             "periods",
             "late > Ts/2",
@@ -738,12 +766,15 @@ def tables(results: dict[str, Any]) -> list[Table]:
         ):
             t.add_column(h, justify="right")
         for r in results["realtime"]:
+            ts, pacer = f"{r['period'] * 1e3:g}", _pacer_name(r.get("busy_wait"))
             if "skipped" in r:
-                t.add_row(f"{r['period'] * 1e3:g}", "on", r["skipped"], "", "", "", "", "", "")
+                t.add_row(ts, pacer, r["controller"], "on", r["skipped"], "", "", "", "", "", "")
                 continue
             lat = r["lateness_us"]
             t.add_row(
-                f"{r['period'] * 1e3:g}",
+                ts,
+                pacer,
+                r["controller"],
                 "on" if r["dashboard"] else "off",
                 str(r["periods"]),
                 str(r["late_periods"]),
@@ -776,6 +807,19 @@ def _sections(text: str) -> tuple[str, ...]:
     return names
 
 
+def _busy_waits(text: str) -> tuple[float | None, ...]:
+    out: list[float | None] = []
+    for item in (s.strip() for s in text.split(",")):
+        try:
+            value = None if item == "spin" else float(item)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected spin or seconds, got {item!r}") from None
+        if value is not None and not 0 <= value <= 1:
+            raise argparse.ArgumentTypeError(f"busy-wait must be between 0 and 1 s, got {item}")
+        out.append(value)
+    return tuple(out)
+
+
 def _names(valid: tuple[str, ...]) -> Callable[[str], tuple[str, ...]]:
     def parse(text: str) -> tuple[str, ...]:
         names = tuple(s.strip() for s in text.split(",") if s.strip())
@@ -801,6 +845,8 @@ def settings_from_args(args: argparse.Namespace) -> BenchSettings:
         changes["dashboard"] = False
     if args.rt_priority is not None:
         changes["rt_priority"] = args.rt_priority
+    if args.busy_wait is not None:
+        changes["busy_waits"] = args.busy_wait
     return replace(s, **changes)
 
 
@@ -841,6 +887,13 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
         type=int,
         metavar="N",
         help="run the real-time cases under SCHED_FIFO priority N (Linux; needs CAP_SYS_NICE)",
+    )
+    p.add_argument(
+        "--busy-wait",
+        type=_busy_waits,
+        metavar="LIST",
+        help="real-time pacers to compare, comma-separated: spin (the default: spin the whole period) "
+        "or seconds to sleep until before each boundary, e.g. spin,0.0003",
     )
     p.add_argument(
         "--json",

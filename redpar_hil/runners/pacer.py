@@ -9,6 +9,7 @@ pacer alone met every 2 ms boundary within 0.6 ms (docs/PERFORMANCE.md, `redpar-
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable
 
 
 class Pacer:
@@ -37,3 +38,13 @@ class Pacer:
         while clock() < due:
             pass
         return clock() - due
+
+
+def lateness_percentiles(lateness: Iterable[float]) -> dict[str, float]:
+    """p50, p99, p99.9 and max of per-period lateness (s); empty for no periods."""
+    data = sorted(lateness)
+    if not data:
+        return {}
+    n = len(data)
+    pick = {name: data[min(n - 1, int(q * n))] for name, q in (("p50", 0.5), ("p99", 0.99), ("p99.9", 0.999))}
+    return pick | {"max": data[-1]}

@@ -36,7 +36,7 @@ from ..settings import RunConfig
 from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
 from ..wire.busload import bus_load
 from .loop import HilLoop, LoopStats
-from .pacer import Pacer
+from .pacer import Pacer, lateness_percentiles
 from .recorder import Recorder, RecorderError, check_writable
 from .session import build_firmware, build_reference
 
@@ -92,11 +92,7 @@ class RunResult:
         return self.sim_time / self.wall_time if self.wall_time > 0 else math.inf
 
     def lateness_percentiles(self) -> dict[str, float]:
-        if not self.lateness:
-            return {}
-        data = sorted(self.lateness)
-        pick = lambda q: data[min(len(data) - 1, int(q * len(data)))]  # noqa: E731
-        return {"p50": pick(0.5), "p99": pick(0.99), "p99.9": pick(0.999), "max": data[-1]}
+        return lateness_percentiles(self.lateness)
 
 
 def run_meta(cfg: RunConfig, opts: RunOptions, bus: BusSettings) -> dict[str, Any]:
