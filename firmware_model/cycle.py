@@ -121,6 +121,7 @@ class Firmware:
         self.counter = counter if counter is not None else OverflowCounter()
         # friction: the drives' nominal friction, subtracted in the estimator's prediction (GPC)
         self.estimator = ToolStateEstimator(mechanism, period, precision=precision, friction=friction)
+        self._estimate = getattr(law, "uses_estimate", True)  # a law that does not say gets one
         self.status = FirmwareStatus()
         self._sync_counter = 0
         self._q_age = 1  # periods between the last valid positions and the next ones
@@ -271,9 +272,10 @@ class Firmware:
                 self.quick_stop(f"drive {worst + 1}: TPDO1 missing for {st.missing[worst]} periods")
                 return self._stopped_frames()
             # hold the last command: nothing is computed from stale or missing data; the estimate
-            # follows the model over the period, with the torque that acted during it
+            # (if the law uses one) follows the model over the period, with the torque that acted
             if st.q_inc is not None:
                 self._q_age += 1
+            if st.q_inc is not None and self._estimate:
                 try:
                     self._propagate_estimate()
                 except WorkspaceError as exc:
@@ -324,8 +326,11 @@ class Firmware:
         if st.q_inc is None:
             self.estimator.reset(x_meas)
             x_est = (x_meas[0], x_meas[1], 0.0, 0.0)
-        else:
+        elif self._estimate:
             x_est = self.estimator.update(x_meas, self._applied_prev)
+        else:  # the law needs no model-based estimate: the measurement and its backward difference
+            dt = self._q_age * self.period
+            x_est = (x_meas[0], x_meas[1], (x_meas[0] - st.x_meas[0]) / dt, (x_meas[1] - st.x_meas[1]) / dt)
         u_next = tuple(c * self._nm_per_permille for c in st.command)
         try:
             inp = LawInput(st.k, q_inc, x_meas, pose, x_est, u_next, self.estimator.accel_bias)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Iterator
 
 import can
@@ -117,3 +118,30 @@ def test_emcy_from_a_drive_quick_stops_and_names_the_code(loop) -> None:
         hil.step()
     assert hil.firmware.status.mode is Mode.FAULT
     assert "drive 2" in hil.firmware.status.stop_reason and "7300" in hil.firmware.status.stop_reason
+
+
+@pytest.mark.parametrize("law", ["decentralized", "centralized", "gpc"])
+def test_the_state_estimator_runs_only_for_a_law_that_uses_it(message_set: MessageSet, law: str) -> None:
+    """PSD laws act on the measurement: the cycle spends no estimator work on them and reports the
+    measured tool point with its backward-difference velocity; GPC gets the model-based estimate."""
+    cfg = load_run_config().with_law(law)
+    name = f"cycle-{next(_channel)}"
+    with (
+        can.Bus(interface="virtual", channel=name) as rig_bus,
+        can.Bus(interface="virtual", channel=name) as ctrl_bus,
+    ):
+        _, reference = build_reference(cfg, None, False)
+        fw = build_firmware(cfg, message_set, reference)
+        hil = HilLoop(fw, Rig(cfg.robot, rig_bus, message_set), ctrl_bus)
+        while fw.status.mode is not Mode.RUNNING:
+            hil.step()
+        for _ in range(200):
+            before = fw.status.x_meas
+            hil.step()
+        st = fw.status
+        if law == "gpc":
+            assert fw.estimator.k == 200 and st.x_est[:2] != st.x_meas
+        else:
+            assert fw.estimator.k == 0
+            velocity = tuple((a - b) / cfg.robot.period for a, b in zip(st.x_meas, before, strict=True))
+            assert st.x_est == (*st.x_meas, *velocity) and math.hypot(*velocity) > 0.01

@@ -36,7 +36,9 @@ class LawInput:
     q_inc: tuple[int, ...]  # the four encoder counts (increments, 655 360 per arm turn)
     x_meas: tuple[float, float]  # tool point from the nominal forward kinematics (m)
     pose: Pose  # nominal configuration at x_meas (R1 for the projection/redistribution)
-    x_est: tuple[float, float, float, float]  # model-based estimate (x, y, ẋ, ẏ)
+    # model-based estimate (x, y, ẋ, ẏ); for a law with uses_estimate False, x_meas and its backward
+    # difference (the cycle does not run the estimator for a law that ignores it)
+    x_est: tuple[float, float, float, float]
     u_next: tuple[float, ...]  # the torque that acts during this period (sent last period), N·m
     accel_bias: tuple[float, float] = (0.0, 0.0)  # m/s² the estimator sees the model miss (friction, ...)
 
@@ -56,6 +58,7 @@ class ControlLaw(Protocol):
 
     name: str
     n_tuning_parameters: int
+    uses_estimate: bool  # whether the cycle must run its state estimator for this law
 
     def reset(self) -> None: ...
 

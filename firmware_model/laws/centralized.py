@@ -46,6 +46,7 @@ class CentralizedPSD:
 
     name = "centralized"
     n_tuning_parameters = 6
+    uses_estimate = False  # PSD on the measured tool point
 
     def __init__(
         self,

@@ -46,6 +46,7 @@ class DecentralizedPSD:
     """Four PSD channels on drive-angle errors, S-channels projected with eq. (11)."""
 
     n_tuning_parameters = 3
+    uses_estimate = False  # PSD on the encoder counts
 
     def __init__(
         self,

@@ -688,6 +688,7 @@ class GPCLaw:
 
     name = "gpc"
     n_tuning_parameters = 2
+    uses_estimate = True  # predicts from the estimated state
 
     def __init__(self, gpc: GPC, soft_start_periods: int = 50):
         self.gpc = gpc
