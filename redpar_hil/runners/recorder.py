@@ -20,7 +20,7 @@ COLUMNS: dict[str, tuple[int, Any]] = {
     "t": (0, np.float64),  # s, simulated time of the period's SYNC
     "x_des": (2, np.float64),  # m, desired tool point
     "x_true": (2, np.float64),  # m, the plant's tool point
-    "x_est": (2, np.float64),  # m, the controller's estimate
+    "x_est": (2, np.float64),  # m, the controller's view: GPC its estimator, PSD the measured point
     "q_enc": (4, np.float64),  # rad at the arm, as the controller decoded it
     "torque_cmd": (4, np.float64),  # N·m at the arm, as sent
     "i_channel": (4, np.float64),  # N·m, S-channels (zeros for laws without)
