@@ -263,7 +263,7 @@ class Firmware:
 
     def _run(self, positions: list[int | None]) -> list[Frame]:
         st = self.status
-        if any(p is None for p in positions):
+        if None in positions:
             st.missing_total += 1
             for i, p in enumerate(positions):
                 st.missing[i] = 0 if p is not None else st.missing[i] + 1
@@ -306,10 +306,11 @@ class Firmware:
         fwd = self.mechanism.forward([(q + 0.5) * rpi for q in q_inc], guess)
         x_meas = (fwd.x, fwd.y)
         max_res = self.settings.max_forward_residual
-        if max_res and not fwd.residual_norm <= max_res:
+        residual = fwd.residual_norm
+        if max_res and not residual <= max_res:
             worst = max(range(4), key=lambda i: abs(fwd.residual[i]))
             self.quick_stop(
-                f"encoder fault: the four positions disagree by {fwd.residual_norm * 1e3:.2f} mm "
+                f"encoder fault: the four positions disagree by {residual * 1e3:.2f} mm "
                 f"(forward-kinematics residual; limit {max_res * 1e3:.2f} mm, largest on arm {worst + 1}): "
                 "a stuck or slipping encoder"
             )
@@ -331,7 +332,8 @@ class Firmware:
         else:  # the law needs no model-based estimate: the measurement and its backward difference
             dt = self._q_age * self.period
             x_est = (x_meas[0], x_meas[1], (x_meas[0] - st.x_meas[0]) / dt, (x_meas[1] - st.x_meas[1]) / dt)
-        u_next = tuple(c * self._nm_per_permille for c in st.command)
+        nm = self._nm_per_permille
+        u_next = tuple([c * nm for c in st.command])
         try:
             inp = LawInput(st.k, q_inc, x_meas, pose, x_est, u_next, self.estimator.accel_bias)
             output = self.law.step(inp, self.reference)
@@ -339,12 +341,12 @@ class Firmware:
             self.quick_stop(f"reference unreachable: {exc}")
             return self._stopped_frames()
         lim_pm = self._limit
-        command = tuple(max(-lim_pm, min(lim_pm, round(t / self._nm_per_permille))) for t in output.torque)
+        command = tuple([max(-lim_pm, min(lim_pm, round(t / nm))) for t in output.torque])
         st.q_inc = q_inc
         self._q_age = 1
         st.x_meas = x_meas
         st.x_est = x_est
-        st.forward_residual = fwd.residual_norm
+        st.forward_residual = residual
         st.last_output = output
         self._applied_prev = u_next
         st.command = command
