@@ -29,6 +29,7 @@ def test_bench_quick_writes_every_section(tmp_path: Path) -> None:
     }
     for r in lock:
         assert r["periods"] > 0 and r["speed_median"] > 0 and math.isfinite(r["period_us_median"])
+        assert r["reference_ms_median"] > 0
 
     for b in results["breakdown"]:
         assert set(b["parts"]) == {key for key, _ in PARTS}

@@ -204,15 +204,38 @@ def lockstep_once(law: str, arithmetic: str, periods: int | None = None, cfg: An
     }
 
 
+def reference_work_ms(repeats: int = 3) -> float:
+    """Wall time of a fixed pure-Python workload (float math, calls, small tuples), best of `repeats`, ms.
+
+    A yardstick of how fast the machine runs Python at the moment: on a shared VM it moved by 2×
+    within minutes, so lockstep speeds are only comparable next to it (or side by side, bench_ab.py)."""
+
+    def work() -> float:
+        acc = 0.0
+        for i in range(20000):
+            acc += math.sqrt(i * 0.5) * 1.0001
+            pair = (acc, i)
+            acc = max(pair[0], 0.0)
+        return acc
+
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        work()
+        best = min(best, time.perf_counter() - t0)
+    return best * 1e3
+
+
 def lockstep_speeds(settings: BenchSettings, progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
     """Median lockstep figures of every controller × arithmetic (runs interleaved across cases, so a
-    slow spell of the machine spreads over all of them)."""
+    slow spell of the machine spreads over all of them), each run next to `reference_work_ms`."""
     cases = [(law, a) for law in settings.controllers for a in settings.arithmetics]
     runs: dict[tuple[str, str], list[dict[str, float]]] = defaultdict(list)
     for r in range(settings.repeats):
         for law, a in cases:
             progress(f"lockstep {law}/{a} run {r + 1}/{settings.repeats}")
-            runs[(law, a)].append(lockstep_once(law, a, settings.periods))
+            reference = reference_work_ms()
+            runs[(law, a)].append(lockstep_once(law, a, settings.periods) | {"reference_ms": reference})
     out = []
     for law, a in cases:
         rs = runs[(law, a)]
@@ -227,6 +250,7 @@ def lockstep_speeds(settings: BenchSettings, progress: Callable[[str], None] = p
                 "cpu_speed_median": _median([x["cpu_speed"] for x in rs]),
                 "period_us_median": _median([x["period_us_median"] for x in rs]),
                 "period_us_p99": _median([x["period_us_p99"] for x in rs]),
+                "reference_ms_median": _median([x["reference_ms"] for x in rs]),
             }
         )
     return out
@@ -685,8 +709,10 @@ def tables(results: dict[str, Any]) -> list[Table]:
             "period µs",
             "p99 µs",
             "runs ×",
+            "ref. work ms",
         ):
             t.add_column(h, justify="right")
+        t.caption = "ref. work: a fixed pure-Python workload timed before each run (lower = faster machine)"
         for r in results["lockstep"]:
             t.add_row(
                 r["controller"],
@@ -697,6 +723,7 @@ def tables(results: dict[str, Any]) -> list[Table]:
                 f"{r['period_us_median']:.0f}",
                 f"{r['period_us_p99']:.0f}",
                 " ".join(f"{v:.2f}" for v in r["speed_runs"]),
+                f"{r['reference_ms_median']:.2f}",
             )
         out.append(t)
     if "breakdown" in results:
