@@ -90,7 +90,7 @@ def _positive_float(text: str) -> float:
     return v
 
 
-def _nonneg_float(text: str) -> float:
+def _busy_wait_seconds(text: str) -> float:
     try:
         v = float(text)
     except ValueError:
@@ -164,7 +164,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--repeat", action="store_true", help="loop the trajectory until interrupted (Ctrl-C)")
     g.add_argument(
         "--busy-wait",
-        type=_nonneg_float,
+        type=_busy_wait_seconds,
         metavar="SECONDS",
         help="real time: sleep until this long before each period boundary, then spin (default: spin "
         "the whole period - one CPU busy, but on time even where the kernel wakes sleepers late)",

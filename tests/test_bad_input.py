@@ -48,6 +48,7 @@ def cfg_file(tmp_path: Path):
         (["--duration", "abc"], "expected a number of seconds"),
         (["--duration", "1e9"], "use --repeat for longer runs"),
         (["--seed", "-3"], "argument --seed: must be >= 0"),
+        (["--busy-wait", "-0.001"], "argument --busy-wait: must be between 0 and 1 s"),
         (["--bitrate", "5"], "argument --bitrate: 5 bit/s is outside"),
         (["--controller", "pid"], "invalid choice: 'pid'"),
         (["--mode", "fast"], "argument --mode"),
