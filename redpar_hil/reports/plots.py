@@ -17,7 +17,8 @@ from firmware_model.projection import project
 
 
 def productive_i_channels(arrays: dict[str, np.ndarray], mechanism: Mechanism) -> np.ndarray:
-    """The productive part (eq. 11) of the recorded S-channels, at the controller's estimate."""
+    """The productive part (eq. 11) of the recorded S-channels at the recorded `x_est` (for the PSD laws
+    the measured tool point: where the law itself projected)."""
     out = np.zeros_like(arrays["i_channel"])
     for k, (x, s) in enumerate(zip(arrays["x_est"], arrays["i_channel"], strict=True)):
         try:
