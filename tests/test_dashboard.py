@@ -355,8 +355,9 @@ def test_dashboard_process_smoke(
     dash = DashboardProcess(width=100, join_timeout=10.0)
     assert not dash.due() and dash.update(snap) is False  # not started: nothing sent
     start = time.monotonic()
+    assert not dash.ready
     with dash:
-        assert dash.running
+        assert dash.running and dash.ready  # start() returned once the child had drawn its first frame
         assert dash.due()
         t0 = time.perf_counter()
         assert dash.update(snap) is True

@@ -331,13 +331,17 @@ def _pipe_state(fd: int) -> tuple[int, int] | None:
     return queued, capacity
 
 
-def _child_main(conn: Connection, refresh_per_second: float, width: int | None) -> None:
-    """Child process: draw the newest snapshot received at ``refresh_per_second`` until EOF."""
+def _child_main(conn: Connection, refresh_per_second: float, width: int | None, ready: Any = None) -> None:
+    """Child process: draw the newest snapshot received at ``refresh_per_second`` until EOF.
+
+    ``ready`` (an Event) is set once the imports and the first frame are done."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it stops us
     console = Console(width=width) if width else Console()
     latest: MonitorSnapshot | None = None
     interval = 1.0 / refresh_per_second
     with Live(render(None), console=console, auto_refresh=False, screen=False, transient=False) as live:
+        if ready is not None:
+            ready.set()
         running = True
         while running:
             deadline = time.monotonic() + interval
@@ -374,6 +378,7 @@ class DashboardProcess:
         max_rate: float = 10.0,
         width: int | None = None,
         join_timeout: float = 5.0,
+        ready_timeout: float = 10.0,
     ) -> None:
         if not refresh_per_second > 0 or not max_rate > 0:
             raise ValueError("refresh_per_second and max_rate must be > 0")
@@ -381,8 +386,10 @@ class DashboardProcess:
         self.min_interval = 1.0 / max_rate
         self.width = width
         self.join_timeout = join_timeout
+        self.ready_timeout = ready_timeout
         self._process: Any = None
         self._conn: Connection | None = None
+        self._ready: Any = None  # the child's "imports done, first frame drawn" Event
         self._last_sent = -math.inf
         self.sent = 0
         self.dropped = 0
@@ -393,21 +400,34 @@ class DashboardProcess:
         return self._process is not None and self._process.is_alive()
 
     def start(self) -> DashboardProcess:
-        """Spawn the render process (no-op if already started)."""
+        """Spawn the render process and wait (up to ``ready_timeout`` s) until it has imported its
+        modules and drawn its first frame (no-op if already started).
+
+        Waiting keeps the child's start-up - ~0.5 s of CPU - out of the run: on a 2-CPU VM it made
+        the first periods of a real-time run late.  A child that is not ready in time is used anyway."""
         if self._process is not None:
             return self
         ctx = multiprocessing.get_context("spawn")
         reader, writer = ctx.Pipe(duplex=False)
+        ready = ctx.Event()
         process = ctx.Process(
             target=_child_main,
-            args=(reader, self.refresh_per_second, self.width),
+            args=(reader, self.refresh_per_second, self.width, ready),
             name="redpar-hil-dashboard",
             daemon=True,
         )
         process.start()
         reader.close()  # the child holds its own copy; ours would keep the pipe open after it dies
-        self._process, self._conn = process, writer
+        self._process, self._conn, self._ready = process, writer, ready
+        deadline = time.monotonic() + self.ready_timeout
+        while not ready.wait(0.05) and process.is_alive() and time.monotonic() < deadline:
+            pass
         return self
+
+    @property
+    def ready(self) -> bool:
+        """Whether the child has reported its start-up done."""
+        return self._ready is not None and self._ready.is_set()
 
     def due(self) -> bool:
         """Whether update() would send now (started, alive pipe, rate limit passed)."""
