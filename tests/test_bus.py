@@ -107,6 +107,8 @@ def test_fast_virtual_bus_delivers_what_python_cans_deep_copy_delivers(channel: 
             assert {f: getattr(a, f) for f in FIELDS} == {f: getattr(b, f) for f in FIELDS}
             assert a.data is not sent.data
         assert via_fast[0].is_rx is False and via_fast[1].is_rx is True  # own echo vs received
+        for name in can.Message.__slots__:  # every slot set, also one a newer python-can adds
+            assert name == "__weakref__" or hasattr(via_fast[1], name)
 
 
 def test_fast_virtual_bus_keeps_filters_bounded_queues_and_blocking_recv(channel: str) -> None:
@@ -152,6 +154,8 @@ def test_data_frame_is_the_message_python_can_builds(data: bytes) -> None:
         f: getattr(stock, f) for f in (*FIELDS, "timestamp")
     }
     assert type(fast.data) is bytearray
+    slots = [name for name in can.Message.__slots__ if name != "__weakref__"]
+    assert all(hasattr(fast, name) for name in slots)  # a slot a newer python-can adds would be unset
 
 
 def test_receive_own_messages(channel: str) -> None:

@@ -24,13 +24,17 @@ class Pacer:
         self.busy_wait = busy_wait
         self.t0 = time.perf_counter() + start_delay
 
+    def boundary(self, n: int) -> float:
+        """Time of boundary n on ``time.perf_counter`` (s)."""
+        return self.t0 + n * self.period
+
     def wait(self, n: int) -> float:
         """Return at boundary n (at once if it has passed) with its lateness in s.
 
         A late boundary does not move the grid: the periods after it follow as fast as they run
         until the loop is back on time, so simulated and wall time stay locked together."""
         clock = time.perf_counter
-        due = self.t0 + n * self.period
+        due = self.boundary(n)
         if self.busy_wait is not None:
             remaining = due - clock()
             if remaining > self.busy_wait:

@@ -70,7 +70,7 @@ def _controller(
     while total is None or n < total:
         if pacer.wait(n) > 0.5 * ts:
             fw.note_overrun()
-        due = pacer.t0 + n * ts
+        due = pacer.boundary(n)
         for fid, data in fw.start_period():
             bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
         frames = []
