@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import random
 import time
 
 import pytest
 
-from redpar_hil.runners.pacer import Pacer, lateness_percentiles
+from redpar_hil.runners.pacer import LatenessHistogram, Pacer
 
 
 def test_a_boundary_in_the_past_returns_at_once_with_its_lateness() -> None:
@@ -31,8 +32,39 @@ def test_bad_settings_are_refused(period: float, busy_wait: float | None) -> Non
         Pacer(period, busy_wait)
 
 
-def test_lateness_percentiles_pick_from_the_sorted_values() -> None:
-    values = [i * 1e-6 for i in range(1000, 0, -1)]  # 1 … 1000 µs, reversed
-    pct = lateness_percentiles(values)
-    assert pct == {"p50": 501 * 1e-6, "p99": 991 * 1e-6, "p99.9": 1000 * 1e-6, "max": 1000 * 1e-6}
-    assert lateness_percentiles([]) == {}
+def _exact(values: list[float]) -> dict[str, float]:
+    data = sorted(values)
+    pick = {k: data[min(len(data) - 1, int(q * len(data)))] for k, q in LatenessHistogram.PERCENTILES}
+    return pick | {"max": data[-1]}
+
+
+def test_histogram_percentiles_are_the_exact_ones_floored_to_the_bin() -> None:
+    """Against sorting every value: p50/p99/p99.9 within one 1 µs bin below, max, min and the late
+    count exact; a percentile beyond the binned span reports the exact max."""
+    rng = random.Random(3)
+    values = [rng.expovariate(1 / 40e-6) for _ in range(20_000)]  # a loop's usual µs of lateness
+    values += [rng.uniform(2e-3, 9e-3) for _ in range(30)]  # and a few host pauses
+    hist = LatenessHistogram(late_threshold=1e-3, span=0.02)
+    for v in values:
+        hist.add(v)
+    exact = _exact(values)
+    got = hist.percentiles()
+    assert set(got) == set(exact) and got["max"] == exact["max"] == hist.max
+    for name, _ in LatenessHistogram.PERCENTILES:
+        assert exact[name] - 1e-6 < got[name] <= exact[name] + 1e-15, name  # (rounding of the bin edge)
+    assert len(hist) == len(values) and hist.min == min(values)
+    assert hist.late == sum(1 for v in values if v > 1e-3)
+
+    short = LatenessHistogram(late_threshold=1e-3, span=1e-3)  # p99.9 lies beyond the span
+    for v in values:
+        short.add(v)
+    assert short.percentiles()["p99.9"] == max(values)
+    assert LatenessHistogram(1e-3).percentiles() == {}
+
+
+def test_histogram_memory_does_not_grow_with_the_run() -> None:
+    hist = LatenessHistogram(late_threshold=1e-3)
+    size = hist._bins.buffer_info()[1]
+    for n in range(100_000):
+        hist.add((n % 997) * 1e-6)
+    assert hist._bins.buffer_info()[1] == size and len(hist) == 100_000

@@ -62,8 +62,8 @@ def test_realtime_runner_paces_every_period_by_the_wall_clock(busy_wait: float |
     result = run(cfg, opts)
     assert result.ended_by == "completed" and result.stats.running_periods == periods
     n = result.stats.periods  # the cyclic periods and the few of the enable sequence before them
-    assert len(result.lateness) == n and min(result.lateness) >= 0.0
-    assert result.late_periods == sum(1 for x in result.lateness if x > 0.5 * cfg.robot.period)
+    assert len(result.lateness) == n and result.lateness.min >= 0.0
+    assert result.late_periods == result.lateness.late <= n
     assert result.wall_time >= (n - 1) * cfg.robot.period
 
 

@@ -519,16 +519,14 @@ def _isolated_gpc(module: Any, settings: BenchSettings) -> Any:
 
 
 # ---------------------------------------------------------------------------- real time
-def _lateness_figures(lateness: Sequence[float], period: float) -> dict[str, Any]:
-    from ..runners.pacer import lateness_percentiles
-
+def _lateness_figures(lateness: Any) -> dict[str, Any]:
+    """Figures of a runners.pacer.LatenessHistogram."""
     n = len(lateness)
-    late = sum(1 for x in lateness if x > 0.5 * period)
     return {
         "periods": n,
-        "late_periods": late,
-        "late_fraction": late / n if n else math.nan,
-        "lateness_us": {k: v * 1e6 for k, v in lateness_percentiles(lateness).items()},
+        "late_periods": lateness.late,
+        "late_fraction": lateness.late / n if n else math.nan,
+        "lateness_us": {k: v * 1e6 for k, v in lateness.percentiles().items()},
     }
 
 
@@ -554,17 +552,19 @@ def realtime_once(
     )
     result = run(cfg, opts)
     note = result.ended_by if result.ended_by != "completed" else ""
-    return head | _lateness_figures(result.lateness, period) | {"speed": result.speed, "note": note}
+    return head | _lateness_figures(result.lateness) | {"speed": result.speed, "note": note}
 
 
 def pacer_alone(period: float, seconds: float, busy_wait: float | None) -> dict[str, Any]:
     """The real-time pacer with no loop behind it: the machine's own wake-up and pause latency."""
-    from ..runners.pacer import Pacer
+    from ..runners.pacer import LatenessHistogram, Pacer
 
     pacer = Pacer(period, busy_wait)
-    lateness = [pacer.wait(n) for n in range(max(1, round(seconds / period)))]
+    lateness = LatenessHistogram(late_threshold=0.5 * period)
+    for n in range(max(1, round(seconds / period))):
+        lateness.add(pacer.wait(n))
     head = {"period": period, "dashboard": False, "busy_wait": busy_wait, "controller": "pacer alone"}
-    return head | _lateness_figures(lateness, period) | {"note": ""}
+    return head | _lateness_figures(lateness) | {"note": ""}
 
 
 @contextlib.contextmanager

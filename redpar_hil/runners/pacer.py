@@ -8,8 +8,9 @@ pacer alone met every 2 ms boundary within 0.6 ms (docs/PERFORMANCE.md, `redpar-
 
 from __future__ import annotations
 
+import math
 import time
-from collections.abc import Iterable
+from array import array
 
 
 class Pacer:
@@ -44,11 +45,54 @@ class Pacer:
         return clock() - due
 
 
-def lateness_percentiles(lateness: Iterable[float]) -> dict[str, float]:
-    """p50, p99, p99.9 and max of per-period lateness (s); empty for no periods."""
-    data = sorted(lateness)
-    if not data:
-        return {}
-    n = len(data)
-    pick = {name: data[min(n - 1, int(q * n))] for name, q in (("p50", 0.5), ("p99", 0.99), ("p99.9", 0.999))}
-    return pick | {"max": data[-1]}
+class LatenessHistogram:
+    """The lateness of every real-time period in 1 µs bins up to `span` s: memory stays ≈ 160 KiB
+    however long the run (a list of floats grew by 8 B a period, 14 MB an hour at 2 ms).
+
+    Exact: the count, the periods later than `late_threshold`, min and max.  Percentiles are read
+    from the bins: the lower edge of the bin the exact percentile falls in (≤ it, by < 1 µs); one
+    beyond `span` reports the exact max (an upper bound)."""
+
+    PERCENTILES = (("p50", 0.5), ("p99", 0.99), ("p99.9", 0.999))
+
+    def __init__(self, late_threshold: float, span: float = 0.02, resolution: float = 1e-6) -> None:
+        if not (span > 0 and resolution > 0):
+            raise ValueError(f"span and resolution must be > 0 s, got {span}, {resolution}")
+        self.late_threshold = late_threshold
+        self.resolution = resolution
+        self._last = round(span / resolution)  # bins 0 .. last-1 cover [0, span); bin last: beyond
+        self._bins = array("q", bytes(8 * (self._last + 1)))
+        self.count = 0
+        self.late = 0
+        self.min = math.inf
+        self.max = 0.0
+
+    def add(self, lateness: float) -> None:
+        """Count one period that started `lateness` s after its boundary (≥ 0)."""
+        self.count += 1
+        if lateness > self.late_threshold:
+            self.late += 1
+        if lateness < self.min:
+            self.min = lateness
+        if lateness > self.max:
+            self.max = lateness
+        i = int(lateness / self.resolution) if lateness > 0 else 0
+        self._bins[i if i < self._last else self._last] += 1
+
+    def __len__(self) -> int:
+        return self.count
+
+    def percentiles(self) -> dict[str, float]:
+        """p50, p99, p99.9 (s, to the bin) and max (exact); empty for no periods."""
+        if not self.count:
+            return {}
+        ranks = [(name, min(self.count - 1, int(q * self.count))) for name, q in self.PERCENTILES]
+        out: dict[str, float] = {}
+        seen = 0
+        for i, c in enumerate(self._bins):
+            seen += c
+            while ranks and ranks[0][1] < seen:
+                out[ranks.pop(0)[0]] = self.max if i == self._last else i * self.resolution
+            if not ranks:
+                break
+        return out | {"max": self.max}

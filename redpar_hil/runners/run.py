@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 import platform
 import time
-from array import array
 from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
@@ -36,7 +35,7 @@ from ..settings import RunConfig
 from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
 from ..wire.busload import bus_load
 from .loop import HilLoop, LoopStats
-from .pacer import Pacer, lateness_percentiles
+from .pacer import LatenessHistogram, Pacer
 from .recorder import Recorder, RecorderError, check_writable
 from .session import build_firmware, build_reference
 
@@ -77,7 +76,8 @@ class RunResult:
     rejected_by_rig: int
     final_unproductive: float
     final_internal_torque: float
-    lateness: array = field(default_factory=lambda: array("d"))  # s per period, real time only (8 B each)
+    # real time only: the lateness of every period, binned (bounded memory however long the run)
+    lateness: LatenessHistogram = field(default_factory=lambda: LatenessHistogram(math.inf))
     late_periods: int = 0
     record: Path | None = None
     can_log: Path | None = None
@@ -92,7 +92,7 @@ class RunResult:
         return self.sim_time / self.wall_time if self.wall_time > 0 else math.inf
 
     def lateness_percentiles(self) -> dict[str, float]:
-        return lateness_percentiles(self.lateness)
+        return self.lateness.percentiles()
 
 
 def run_meta(cfg: RunConfig, opts: RunOptions, bus: BusSettings) -> dict[str, Any]:
@@ -250,7 +250,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         if dashboard is not None:
             loop.observers.append(dashboard)
 
-        lateness = array("d")
+        lateness = LatenessHistogram(late_threshold=0.5 * cfg.robot.period)
         ended_by = "completed"
         failed = False
         finished = _Finished(periods, should_stop, opts.stop_on_fault, cfg.rig)
@@ -311,7 +311,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             final_unproductive=out.i_unproductive if out else 0.0,
             final_internal_torque=loop.internal_torque,
             lateness=lateness,
-            late_periods=sum(1 for x in lateness if x > 0.5 * cfg.robot.period),
+            late_periods=lateness.late,
             record=opts.record,
             can_log=opts.can_log,
             faults=injector.summary() if injector else {},
@@ -376,14 +376,14 @@ def _lockstep(loop: HilLoop, finished: Callable[[HilLoop], bool]) -> None:
 
 
 def _realtime(
-    loop: HilLoop, finished: Callable[[HilLoop], bool], lateness: array, busy_wait: float | None
+    loop: HilLoop, finished: Callable[[HilLoop], bool], lateness: LatenessHistogram, busy_wait: float | None
 ) -> None:
     """Periods paced by the wall clock (runners.pacer); the lateness of each period is kept."""
     pacer = Pacer(loop.period, busy_wait)
     half = 0.5 * loop.period
     while not finished(loop):
         late = pacer.wait(loop.n)
-        lateness.append(late)
+        lateness.add(late)
         loop.late = late > half
         if loop.late:
             loop.firmware.note_overrun()
