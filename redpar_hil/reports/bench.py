@@ -4,7 +4,8 @@ Sections (``--only`` picks some; every figure is a median over ``--repeats`` run
 
 - **lockstep**: simulated seconds per wall second of each controller on the reference trajectory, the
   full CAN path over python-can's ``virtual`` bus, fixed and float arithmetic.  Also the speed on the
-  process's CPU time (less sensitive to other programs on a shared machine) and the median period.
+  process's CPU time (less sensitive to other programs on a shared machine), the median period, and a
+  fixed pure-Python workload timed before each run (how fast the machine was at that moment).
 - **breakdown**: one instrumented lockstep run per controller: every piece of a period is timed where it
   is called (bus transfer, codec, plant step, control law, state estimate, kinematics, drives,
   recording, ...) by wrappers installed on the run's own objects - they only read the clock, so the run
@@ -14,7 +15,8 @@ Sections (``--only`` picks some; every figure is a median over ``--repeats`` run
   measured the same way inside the loop; plus ``benchmarks/bench_gpc.py``'s isolated figures when that
   file is there (source tree).
 - **realtime**: late periods (> Ts/2) and lateness percentiles at Ts = 2 ms and 1 ms, with and without
-  the live dashboard.
+  the live dashboard, for each pacer of ``--busy-wait`` (spin, or sleep until S before the boundary),
+  and the pacer alone with no loop behind it (the machine's own wake-up and pause latency).
 - **memory**: peak RSS (``resource.getrusage``) and current RSS early in and at the end of a long
   lockstep run (``--long-seconds`` simulated, trajectory looped, nothing recorded), in a fresh process.
 
