@@ -586,6 +586,11 @@ def _fifo(priority: int | None) -> Iterator[None]:
 def realtime_runs(settings: BenchSettings, progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
     """Every real-time case (period × pacer × dashboard, plus the pacer alone), optionally under
     SCHED_FIFO."""
+    if settings.rt_priority is not None and None in settings.busy_waits:
+        progress(
+            "note: SCHED_FIFO with a pacer that spins the whole period: the kernel's RT throttling "
+            "(sched_rt_runtime_us) stops it for tens of ms a second; --busy-wait 0.0003 avoids that"
+        )
     out = []
     for period in settings.realtime_periods_s:
         for busy_wait in settings.busy_waits:
@@ -915,7 +920,8 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
         "--rt-priority",
         type=int,
         metavar="N",
-        help="run the real-time cases under SCHED_FIFO priority N (Linux; needs CAP_SYS_NICE)",
+        help="run the real-time cases under SCHED_FIFO priority N (Linux; needs CAP_SYS_NICE); use a "
+        "sleeping pacer with it (--busy-wait 0.0003): the kernel throttles a FIFO task that spins 100 %%",
     )
     p.add_argument(
         "--busy-wait",
