@@ -76,9 +76,8 @@ class RunResult:
     rejected_by_rig: int
     final_unproductive: float
     final_internal_torque: float
-    # real time only: the lateness of every period, binned (bounded memory however long the run)
-    lateness: LatenessHistogram = field(default_factory=lambda: LatenessHistogram(math.inf))
-    late_periods: int = 0
+    # real time only (empty in lockstep): the lateness of every period, binned (bounded memory)
+    lateness: LatenessHistogram
     record: Path | None = None
     can_log: Path | None = None
     faults: dict[str, Any] = field(default_factory=dict)  # FaultInjector.summary() (empty: none)
@@ -90,6 +89,11 @@ class RunResult:
     def speed(self) -> float:
         """Simulated seconds per wall second."""
         return self.sim_time / self.wall_time if self.wall_time > 0 else math.inf
+
+    @property
+    def late_periods(self) -> int:
+        """Real-time periods that started more than Ts/2 after their boundary."""
+        return self.lateness.late
 
     def lateness_percentiles(self) -> dict[str, float]:
         return self.lateness.percentiles()
@@ -311,7 +315,6 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             final_unproductive=out.i_unproductive if out else 0.0,
             final_internal_torque=loop.internal_torque,
             lateness=lateness,
-            late_periods=lateness.late,
             record=opts.record,
             can_log=opts.can_log,
             faults=injector.summary() if injector else {},
