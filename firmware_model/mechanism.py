@@ -243,6 +243,13 @@ class Mechanism:
         """ODE (2) in x:  Mr·ẍ + n = R1ᵀ·τ,  with Mr = RᵀMR, n = RᵀMṘẋ + Rᵀh (velocity terms).
 
         Returns (Mr as (m11, m12, m22), n as (n1, n2), q1') - friction is the caller's (drive side)."""
+        m11, m12, m22, n1, n2, _r1x, _r1y, q1d = self._pose_terms(pose, vx, vy)
+        return (m11, m12, m22), (n1, n2), q1d
+
+    def _pose_terms(
+        self, pose: Pose, vx: float, vy: float
+    ) -> tuple[float, float, float, float, float, list[float], list[float], list[float]]:
+        """`_reduced_terms` at a Pose: (m11, m12, m22, n1, n2, R1[:, 0], R1[:, 1], q1')."""
         if self._dyn is None or self.masses is None:
             raise ValueError("reduced_dynamics needs the mechanism's MassModel")
         arms = [
@@ -251,8 +258,7 @@ class Mechanism:
                 self._dyn, pose.c1, pose.s1, pose.c2, pose.s2, pose.sin_elbow, strict=True
             )
         ]
-        m11, m12, m22, n1, n2, _r1x, _r1y, q1d = _reduced_terms(self.masses.end_effector_mass, arms, vx, vy)
-        return (m11, m12, m22), (n1, n2), q1d
+        return _reduced_terms(self.masses.end_effector_mass, arms, vx, vy)
 
     def model_terms(
         self, x: float, y: float, vx: float, vy: float
@@ -265,8 +271,8 @@ class Mechanism:
         if key == self._model_key:
             return self._model_terms
         pose = self.inverse(x, y)
-        mr, n, _ = self.reduced_dynamics(pose, vx, vy)
-        terms = (pose, mr, n, self.r1(pose))
+        m11, m12, m22, n1, n2, r1x, r1y, _ = self._pose_terms(pose, vx, vy)  # R1 as `r1(pose)` has it
+        terms = (pose, (m11, m12, m22), (n1, n2), tuple(zip(r1x, r1y, strict=True)))
         self._model_key, self._model_terms = key, terms
         return terms
 
@@ -308,12 +314,11 @@ class Mechanism:
         self, x: float, y: float, vx: float, vy: float, tau: tuple[float, ...] | list[float]
     ) -> tuple[float, float]:
         """Tool acceleration under arm-side drive torques τ (N·m), ODE form (2)."""
-        pose = self.inverse(x, y)
-        (m11, m12, m22), (n1, n2), _ = self.reduced_dynamics(pose, vx, vy)
+        m11, m12, m22, n1, n2, r1x, r1y, _ = self._pose_terms(self.inverse(x, y), vx, vy)
         f1, f2 = -n1, -n2
-        for i, row in enumerate(self.r1(pose)):
-            f1 += row[0] * tau[i]
-            f2 += row[1] * tau[i]
+        for i in range(N_ARMS):
+            f1 += r1x[i] * tau[i]
+            f2 += r1y[i] * tau[i]
         det = m11 * m22 - m12 * m12
         return (m22 * f1 - m12 * f2) / det, (m11 * f2 - m12 * f1) / det
 
