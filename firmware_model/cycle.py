@@ -300,10 +300,9 @@ class Firmware:
                         f"{self._max_jump * age:.0f})"
                     )
                     return self._stopped_frames()
-        rpi = self.scaling.rad_per_increment
         guess = st.x_meas if st.q_inc is not None else (0.0, 0.0)
-        # an incremental count n means an angle in [n, n+1) increments: read it at the middle
-        fwd = self.mechanism.forward([(q + 0.5) * rpi for q in q_inc], guess)
+        angle = self.scaling.arm_angle  # each count read at the middle of its increment
+        fwd = self.mechanism.forward([angle(q) for q in q_inc], guess)
         x_meas = (fwd.x, fwd.y)
         max_res = self.settings.max_forward_residual
         residual = fwd.residual_norm

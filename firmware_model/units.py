@@ -44,4 +44,6 @@ class DriveScaling:
         return math.floor(arm_angle / self.rad_per_increment)
 
     def arm_angle(self, increments: int) -> float:
-        return increments * self.rad_per_increment
+        """Arm angle a count stands for: a count n means an angle in [n, n+1) increments, so it is
+        read at the middle of that increment (rad)."""
+        return (increments + 0.5) * self.rad_per_increment

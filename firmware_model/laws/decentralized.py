@@ -97,13 +97,13 @@ class DecentralizedPSD:
     def step(self, inp: LawInput, reference: Reference) -> LawOutput:
         (xd, yd), _, _ = reference.sample(inp.k)
         q_des = self.mechanism.inverse(xd, yd).q1
-        rpi = self.scaling.rad_per_increment
+        scaling = self.scaling
         first = self._first
         self._first = False
         if self.fixed:
             torque = []
             for i in range(4):
-                error = math.floor(q_des[i] / rpi) - inp.q_inc[i]  # count against count, as the encoder
+                error = scaling.increments(q_des[i]) - inp.q_inc[i]  # count against count, as the encoder
                 if first:  # bumpless start: no derivative kick from a zero previous error
                     self.states[i].prev_error = error
                 out = psd_step_fixed(self.coefficients, self.states[i], error, self.counter)
@@ -111,7 +111,7 @@ class DecentralizedPSD:
         else:
             torque = []
             for i in range(4):
-                error_rad = q_des[i] - (inp.q_inc[i] + 0.5) * rpi
+                error_rad = q_des[i] - scaling.arm_angle(inp.q_inc[i])
                 if first:
                     self.states_float[i].prev_error = error_rad
                 torque.append(psd_step_float(self.gains, self.states_float[i], error_rad).u)
