@@ -44,6 +44,7 @@ SW_SWITCH_ON_DISABLED = 1 << 6
 SW_WARNING = 1 << 7
 SW_REMOTE = 1 << 9
 SW_TARGET_REACHED = 1 << 10
+SW_INTERNAL_LIMIT = 1 << 11  # internal limit active (the drive clamped the target torque this period)
 
 # (mask, value) that identify each state in the statusword, per CiA 402
 STATE_PATTERNS: tuple[tuple[PowerState, int, int], ...] = (

@@ -31,7 +31,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import IntEnum
 
-from .cia402 import Controlword, NmtCommand, NmtState, PowerState, decode_statusword
+from .cia402 import SW_INTERNAL_LIMIT, Controlword, NmtCommand, NmtState, PowerState, decode_statusword
 from .codec import FrameCodec, FrameError, MessageSet
 from .estimator import ToolStateEstimator
 from .fixed_point import OverflowCounter
@@ -41,7 +41,6 @@ from .mechanism import Mechanism, WorkspaceError
 from .units import DriveScaling
 
 Frame = tuple[int, bytes]
-_SW_INTERNAL_LIMIT = 1 << 11  # CiA 402 statusword bit 11: internal limit active
 
 
 class Mode(IntEnum):
@@ -203,7 +202,7 @@ class Firmware:
         for i, sw in enumerate(statuswords):
             if sw is not None:
                 st.drive_states[i] = decode_statusword(sw)
-                if sw & _SW_INTERNAL_LIMIT:
+                if sw & SW_INTERNAL_LIMIT:
                     st.torque_limited[i] += 1
 
         if st.mode is Mode.ENABLING:

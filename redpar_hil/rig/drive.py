@@ -60,6 +60,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 
 from firmware_model.cia402 import (
+    SW_INTERNAL_LIMIT,
     SW_REMOTE,
     SW_TARGET_REACHED,
     SW_WARNING,
@@ -87,8 +88,6 @@ __all__ = [
 Frame = tuple[int, bytes]
 """A frame to send: (arbitration ID, payload)."""
 
-SW_INTERNAL_LIMIT = 1 << 11
-"""Statusword bit 11: internal limit active (the target torque was clamped this period)."""
 SW_FOLLOWS_TARGET = 1 << 12
 """Statusword bit 12 in the cyclic synchronous modes: the drive follows the command value."""
 
