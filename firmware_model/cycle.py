@@ -42,6 +42,14 @@ from .units import DriveScaling
 
 Frame = tuple[int, bytes]
 
+# the controlword that moves a drive in each power state one step towards operation enabled
+_ENABLE_STEP = {
+    PowerState.SWITCH_ON_DISABLED: Controlword.SHUTDOWN,
+    PowerState.READY_TO_SWITCH_ON: Controlword.SWITCH_ON,
+    PowerState.SWITCHED_ON: Controlword.ENABLE_OPERATION,
+    PowerState.OPERATION_ENABLED: Controlword.ENABLE_OPERATION,
+}
+
 
 class Mode(IntEnum):
     """Controller state, as CTRL_STATUS.state carries it."""
@@ -219,24 +227,18 @@ class Firmware:
     def _enable(self, statuswords: list[int | None]) -> list[Frame]:
         st = self.status
         st.enable_periods += 1
+        # this period's states (finish_period decoded them into drive_states); None: no TPDO1
+        states = [st.drive_states[i] if sw is not None else None for i, sw in enumerate(statuswords)]
         words = []
-        for sw in statuswords:
-            state = decode_statusword(sw) if sw is not None else None
+        for state in states:
             if state is PowerState.FAULT and self._fault_reset_pending:
                 # bit 7 acts on its rising edge: pulse it (every other period) until the drive
                 # leaves fault - its cause may outlast the first edge - or the enable timeout
                 odd = st.enable_periods % 2
                 words.append(Controlword.FAULT_RESET if odd else Controlword.DISABLE_VOLTAGE)
                 continue
-            words.append(
-                {
-                    PowerState.SWITCH_ON_DISABLED: Controlword.SHUTDOWN,
-                    PowerState.READY_TO_SWITCH_ON: Controlword.SWITCH_ON,
-                    PowerState.SWITCHED_ON: Controlword.ENABLE_OPERATION,
-                    PowerState.OPERATION_ENABLED: Controlword.ENABLE_OPERATION,
-                }.get(state, Controlword.SHUTDOWN)
-            )  # type: ignore[arg-type]
-        if all(s is not None and decode_statusword(s) is PowerState.OPERATION_ENABLED for s in statuswords):
+            words.append(_ENABLE_STEP.get(state, Controlword.SHUTDOWN))  # type: ignore[arg-type]
+        if all(s is PowerState.OPERATION_ENABLED for s in states):
             self._fault_reset_pending = False
             self._begin_cyclic()
         elif st.enable_periods >= self.settings.enable_timeout:
@@ -276,7 +278,7 @@ class Firmware:
                 self._q_age += 1
             if st.q_inc is not None and self._estimate:
                 try:
-                    self._propagate_estimate()
+                    st.x_est = self.estimator.propagate(self._applied_prev)
                 except WorkspaceError as exc:
                     self.quick_stop(f"predicted tool state leaves the workspace: {exc}")
                     return self._stopped_frames()
@@ -353,12 +355,6 @@ class Firmware:
             out.extend(self._telemetry_frames(output))
         st.k += 1
         return out
-
-    def _propagate_estimate(self) -> None:
-        """A period without positions: the estimate moves on with the model and the applied torque."""
-        est = self.estimator
-        est.x, est.y, est.vx, est.vy = est.predict(self._applied_prev)
-        self.status.x_est = est.state
 
     # ------------------------------------------------------------------ encoding
     def _rpdo_frames(self, command: tuple[int, ...]) -> list[Frame]:

@@ -290,6 +290,12 @@ class ToolStateEstimator:
         self.k += 1
         return self.state
 
+    def propagate(self, tau_applied: Sequence[float]) -> tuple[float, float, float, float]:
+        """A period without a measurement: the estimate moves on with the model alone (the a-priori
+        state of `predict`).  Returns (x, y, ẋ, ẏ)."""
+        self.x, self.y, self.vx, self.vy = self.predict(tau_applied)
+        return self.state
+
     @property
     def state(self) -> tuple[float, float, float, float]:
         """(x, y, ẋ, ẏ) as Python floats."""
