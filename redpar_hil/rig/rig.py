@@ -382,32 +382,14 @@ class Rig:
         drives = self.drives
         angles = plant.drive_angles()
         out: list[Frame] = []
-        if self._offline_rx:  # a drive in bus-off latches nothing and answers nothing
-            rates = plant.drive_rates() if any(d.needs_velocity for d in drives) else None
-            for i, (d, a) in enumerate(zip(drives, angles, strict=True)):
-                if not d.hooks.offline:
-                    d.on_sync(a, rates[i] if rates is not None and d.needs_velocity else None, now, out)
-        elif (
-            drives[0].needs_velocity
-            or drives[1].needs_velocity
-            or drives[2].needs_velocity
-            or drives[3].needs_velocity
-        ):
-            rates = plant.drive_rates()
-            for d, a, r in zip(drives, angles, rates, strict=True):
+        # the arm rates only when a drive sends TPDO2 now (Drive.on_sync reads its rate only then)
+        rates = plant.drive_rates() if any(d.needs_velocity for d in drives) else _NO_RATES
+        offline = bool(self._offline_rx)  # a drive in bus-off latches nothing and answers nothing
+        for d, a, r in zip(drives, angles, rates, strict=True):
+            if not (offline and d.hooks.offline):
                 d.on_sync(a, r, now, out)
-        else:
-            for d, a in zip(drives, angles, strict=True):
-                d.on_sync(a, None, now, out)
-        k = self._nm_per_permille
-        torques = [d.state.active_torque * k for d in drives]
-        limited = (
-            drives[0].state.limited
-            or drives[1].state.limited
-            or drives[2].state.limited
-            or drives[3].state.limited
-        )
-        if limited:
+        torques = self.arm_torques()
+        if any(d.state.limited for d in drives):
             self._limited_since_telemetry = True
         if (self._syncs - 1) % self.telemetry_every == 0:
             self._telemetry(t_sync, out)
@@ -476,6 +458,9 @@ class Rig:
                 st.send_errors += 1
             else:
                 st.sent += 1
+
+
+_NO_RATES = (None, None, None, None)
 
 
 class _Scaler:
