@@ -117,9 +117,7 @@ class Plant:
                 k = self._kernel = plant_kernel.PlantKernel(self.mechanism, self.friction)
             status, nx, ny, nvx, nvy = k.step(x, y, vx, vy, self.applied, h, self.substeps)
             if status == 0:  # else: the Python path below meets the same state and raises
-                s.x, s.y, s.vx, s.vy = nx, ny, nvx, nvy
-                s.t += self.period
-                self._pose = self.mechanism.inverse(nx, ny)
+                self._advance_to(nx, ny, nvx, nvy)
                 return
         acc = self._accel_function()
         for _ in range(self.substeps):
@@ -134,9 +132,16 @@ class Plant:
             y += h / 6.0 * (vy + 2 * v2y + 2 * v3y + v4y)
             vx += h / 6.0 * (a1x + 2 * a2x + 2 * a3x + a4x)
             vy += h / 6.0 * (a1y + 2 * a2y + 2 * a3y + a4y)
+        self._advance_to(x, y, vx, vy)
+
+    def _advance_to(self, x: float, y: float, vx: float, vy: float) -> None:
+        """Take the integrated state, its pose computed first: a tool point out of reach or not
+        finite raises WorkspaceError and leaves the plant where it was (state and pose agree)."""
+        pose = self.mechanism.inverse(x, y)
+        s = self.state
         s.x, s.y, s.vx, s.vy = x, y, vx, vy
         s.t += self.period
-        self._pose = self.mechanism.inverse(x, y)
+        self._pose = pose
 
     # ------------------------------------------------------------------ what the rig reads
     @property

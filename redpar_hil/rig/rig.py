@@ -403,14 +403,9 @@ class Rig:
         """One plant period from ``t`` holding ``torques``; a failure faults every drive."""
         if not self._plant_alive:
             return
-        s = self.plant.state
-        before = (s.x, s.y, s.vx, s.vy, s.t)
         try:
-            self.plant.step(torques)
-            if not (math.isfinite(s.x) and math.isfinite(s.y)):
-                raise ArithmeticError(f"non-finite tool point ({s.x}, {s.y})")
+            self.plant.step(torques)  # a failed step leaves the plant at its last valid state
         except (ValueError, ArithmeticError) as exc:  # WorkspaceError is a ValueError
-            s.x, s.y, s.vx, s.vy, s.t = before  # back to the last valid state (matches plant.pose)
             self._plant_failed(exc, t)
 
     # ------------------------------------------------------------------ internals
