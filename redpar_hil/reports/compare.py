@@ -50,9 +50,9 @@ class Case:
     periods: int | None = None  # None: the reference trajectory with its hold
 
     @property
-    def label(self) -> str:
-        geom = "ideal" if self.tolerance == 0 else f"±{self.tolerance * 1e3:g} mm"
-        return f"{self.controller} / {geom} / {self.arithmetic}"
+    def geometry(self) -> str:
+        """The robot as the tables name it: ideal or the ± tolerance."""
+        return "ideal" if self.tolerance == 0 else f"±{self.tolerance * 1e3:g} mm"
 
 
 @dataclass(frozen=True)
@@ -184,7 +184,7 @@ def table_rows(results: Sequence[CaseResult]) -> list[tuple[str, ...]]:
         rows.append(
             (
                 c.controller,
-                "ideal" if c.tolerance == 0 else f"±{c.tolerance * 1e3:g} mm",
+                c.geometry,
                 c.arithmetic,
                 f"{r.max_error * 1e6:.1f}",
                 f"{r.rms_error * 1e6:.1f}",

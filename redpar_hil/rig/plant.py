@@ -78,13 +78,10 @@ class Plant:
         )
 
     # ------------------------------------------------------------------ integration
-    def _accel(self, x: float, y: float, vx: float, vy: float) -> tuple[float, float]:
-        """Tool acceleration at (x, y, ẋ, ẏ): ẍ = Mr⁻¹(R1ᵀτ − n) with the applied torques less the
-        drive friction, τ = applied − viscous·q1' − Coulomb·tanh(q1'/band) per drive."""
-        return self._accel_function()(x, y, vx, vy)
-
     def _accel_function(self) -> Callable[[float, float, float, float], tuple[float, float]]:
-        """`_accel` with the mechanism, friction and applied torques bound (one closure per step)."""
+        """Tool acceleration at (x, y, ẋ, ẏ): ẍ = Mr⁻¹(R1ᵀτ − n) with the applied torques less the
+        drive friction, τ = applied − viscous·q1' − Coulomb·tanh(q1'/band) per drive; the mechanism,
+        friction and torques bound (one closure per step)."""
         terms = self.mechanism.dynamics_terms
         fr = self.friction
         visc, coul, band = fr.viscous, fr.coulomb, fr.velocity_band

@@ -55,7 +55,6 @@ class Recorder:
         self.path = check_writable(path)
         self.meta = meta
         self.rows: dict[str, list[Any]] = {name: [] for name in COLUMNS}
-        self.saved = False
 
     def add(self, **values: Any) -> None:
         """One period's row; every column must be given."""
@@ -86,7 +85,6 @@ class Recorder:
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
-        self.saved = True
         return self.path
 
 

@@ -209,7 +209,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
     load = bus_load(
         messages,
         cfg.robot.period,
-        bus_settings.bitrate or 1_000_000,
+        bus_settings.bitrate,  # resolve_bus_settings fills in DEFAULT_BITRATE
         telemetry_divider=cfg.firmware.telemetry_divider,
         tpdo2_divider=cfg.rig.tpdo2_divider,
     )

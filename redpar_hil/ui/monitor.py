@@ -160,11 +160,6 @@ class MonitorSnapshot:
     trend_seconds: float
     trend_period: float  # s between raw trend samples (the telemetry period)
 
-    @property
-    def tracking_error_um(self) -> float | None:
-        """The error to show: the true one where the rig reports it, else the controller's."""
-        return self.err_true_um if self.err_true_um is not None else self.err_ctrl_um
-
 
 class _ErrStats:
     """Now / max / RMS of an error norm over the run, and its trend."""

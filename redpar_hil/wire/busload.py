@@ -189,7 +189,7 @@ def bus_load(
     events = tuple(f.name for f in message_set.frames if not f.cycle_time)
     if not cyclic:
         return BusLoadReport(bitrate, period_s, (), events)
-    base_cycle = min(f.cycle_time for f in cyclic if f.cycle_time)
+    base_cycle = min(f.cycle_time for f in cyclic)
     rows = []
     for f in cyclic:
         fps, how = _rate(f, base_cycle, period_s, telemetry_divider, tpdo2_divider)
