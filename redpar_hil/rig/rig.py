@@ -149,7 +149,6 @@ class Rig:
         self._closed = False
         self._plant_alive = True
         self._now = 0.0
-        self._syncs = 0
         self._plant_periods = 0  # SYNCs received + periods coasted: t_k = this · Ts
         self._coast_from = 0.0  # rig time of the last SYNC (coasting counts missing SYNCs from it)
         self._coasted_since_sync = 0
@@ -265,7 +264,7 @@ class Rig:
         if self._closed or t <= self._now:
             return
         self._now = t
-        if self._syncs:
+        if self.stats.syncs:
             missing = math.floor((t - self._coast_from) / self.period - 0.5 + 1e-9)
             while self._coasted_since_sync < missing:
                 self._coasted_since_sync += 1
@@ -372,7 +371,6 @@ class Rig:
         plant = self.plant
         t_sync = self._plant_periods * self.period
         self._plant_periods += 1
-        self._syncs += 1
         self.stats.syncs += 1
         now = self._now
         if t_sync > now:
@@ -391,7 +389,7 @@ class Rig:
         torques = self.arm_torques()
         if any(d.state.limited for d in drives):
             self._limited_since_telemetry = True
-        if (self._syncs - 1) % self.telemetry_every == 0:
+        if (self.stats.syncs - 1) % self.telemetry_every == 0:
             self._telemetry(t_sync, out)
         if now >= self._next_heartbeat:
             self._rig_heartbeat(now, out)
@@ -431,7 +429,7 @@ class Rig:
         self.stats.plant_fault_time = t
         out: list[Frame] = []
         for d in self.drives:
-            out += d.fault(EmcyCode.DEVICE_HARDWARE, FaultDetail.PLANT, self._syncs, persistent=True)
+            out += d.fault(EmcyCode.DEVICE_HARDWARE, FaultDetail.PLANT, self.stats.syncs, persistent=True)
         self._send(out)
 
     def _send(self, frames: list[Frame]) -> None:
