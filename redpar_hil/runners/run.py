@@ -26,6 +26,7 @@ import can
 
 from firmware_model.codec import MessageSet
 from firmware_model.cycle import Mode
+from firmware_model.units import DriveScaling
 
 from .. import __version__
 from ..faults import Fault, FaultInjector
@@ -159,15 +160,15 @@ class _CanLog:
         self.logger.stop()
 
 
-def _recorder_observer(recorder: Recorder) -> Callable[[HilLoop, int], None]:
+def _recorder_observer(recorder: Recorder, scaling: DriveScaling) -> Callable[[HilLoop, int], None]:
+    nm, rpi = scaling.nm_per_permille, scaling.rad_per_increment
+
     def observe(loop: HilLoop, n: int) -> None:
         st = loop.firmware.status
         out = st.last_output
-        nm = loop.firmware.scaling.nm_per_permille
-        rpi = loop.firmware.scaling.rad_per_increment
         q = st.q_inc or (0, 0, 0, 0)
         recorder.add(
-            t=n * loop.period,
+            t=loop.t,
             x_des=out.x_des if out else (math.nan, math.nan),
             x_true=loop.x_true,
             x_est=st.x_est[:2],
@@ -247,7 +248,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         recorder = Recorder(opts.record, run_meta(cfg, opts, bus_settings)) if opts.record else None
         canlog = _CanLog(opts.can_log, lockstep, cfg.robot.period) if opts.can_log else None
         if recorder is not None:
-            loop.observers.append(_recorder_observer(recorder))
+            loop.observers.append(_recorder_observer(recorder, firmware.scaling))
         if canlog is not None:
             loop.observers.append(canlog)
         dashboard = opts.dashboard(loop) if opts.dashboard else None
