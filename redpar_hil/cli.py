@@ -286,16 +286,10 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
 def cmd_busload(args: argparse.Namespace, console: Console) -> int:
     from firmware_model.codec import MessageSet
 
-    from .wire.busload import bus_load
+    from .runners.session import configured_bus_load
 
     cfg = load_run_config(args.config)
-    report = bus_load(
-        MessageSet.load(),
-        cfg.robot.period,
-        args.bitrate or cfg.bus.bitrate,
-        telemetry_divider=cfg.firmware.telemetry_divider,
-        tpdo2_divider=cfg.rig.tpdo2_divider,
-    )
+    report = configured_bus_load(cfg, MessageSet.load(), args.bitrate or cfg.bus.bitrate)
     console.print(report.format_table(per_frame=True))
     if report.warning:
         console.print(f"[yellow]{report.warning}[/]")

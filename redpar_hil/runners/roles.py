@@ -20,12 +20,10 @@ from rich.console import Console
 
 from firmware_model.codec import MessageSet
 
-from ..rig.drive import DriveConfig
-from ..rig.rig import Rig
 from ..settings import RunConfig
 from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
 from .pacer import Pacer
-from .session import build_firmware, build_reference
+from .session import build_firmware, build_reference, build_rig
 
 
 class RoleError(ValueError):
@@ -87,14 +85,7 @@ def _controller(
 
 
 def _rig(cfg: RunConfig, messages: MessageSet, bus: can.BusABC, console: Console) -> None:
-    drive_config = DriveConfig(
-        tpdo2_every=cfg.rig.tpdo2_divider,
-        rpdo_timeout_periods=cfg.rig.rpdo_timeout,
-        sync_timeout_periods=cfg.rig.sync_timeout,
-    )
-    with Rig(
-        cfg.robot, bus, messages, drive_config=drive_config, telemetry_every=cfg.rig.telemetry_divider
-    ) as rig:
+    with build_rig(cfg, bus, messages) as rig:
         rig.realtime = True
         console.print(f"rig: serving drives 1-4 on {bus.channel_info}; Ctrl-C stops")
         t0 = time.perf_counter()

@@ -30,15 +30,12 @@ from firmware_model.units import DriveScaling
 
 from .. import __version__
 from ..faults import Fault, FaultInjector
-from ..rig.drive import DriveConfig
-from ..rig.rig import Rig
 from ..settings import RunConfig
 from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
-from ..wire.busload import bus_load
 from .loop import HilLoop, LoopStats
 from .pacer import LatenessHistogram, Pacer
 from .recorder import Recorder, RecorderError, check_writable
-from .session import build_firmware, build_reference
+from .session import build_firmware, build_reference, build_rig, configured_bus_load
 
 MODES = ("lockstep", "realtime")
 
@@ -207,13 +204,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
     messages = MessageSet.load()
     faults = (*cfg.faults, *opts.faults)
     injector = FaultInjector(faults, messages) if faults else None
-    load = bus_load(
-        messages,
-        cfg.robot.period,
-        bus_settings.bitrate,  # resolve_bus_settings fills in DEFAULT_BITRATE
-        telemetry_divider=cfg.firmware.telemetry_divider,
-        tpdo2_divider=cfg.rig.tpdo2_divider,
-    )
+    load = configured_bus_load(cfg, messages, bus_settings.bitrate)  # bitrate resolved: never None
     load.check(force=opts.force_bus_load)
     traj, reference = build_reference(cfg, opts.periods, opts.repeat)
     periods = opts.periods if opts.periods is not None else (None if opts.repeat else traj.n_samples)
@@ -222,19 +213,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
     with ExitStack() as stack:
         rig_bus = stack.enter_context(open_bus(bus_settings))
         ctrl_bus = stack.enter_context(open_bus(bus_settings))
-        rig = stack.enter_context(
-            Rig(
-                cfg.robot,
-                rig_bus,
-                messages,
-                drive_config=DriveConfig(
-                    tpdo2_every=cfg.rig.tpdo2_divider,
-                    rpdo_timeout_periods=cfg.rig.rpdo_timeout,
-                    sync_timeout_periods=cfg.rig.sync_timeout,
-                ),
-                telemetry_every=cfg.rig.telemetry_divider,
-            )
-        )
+        rig = stack.enter_context(build_rig(cfg, rig_bus, messages))
         rig.realtime = not lockstep
         firmware = build_firmware(cfg, messages, reference)
         real_bus = bus_settings.interface != "virtual"

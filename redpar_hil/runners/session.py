@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
+import can
 import numpy as np
 
 from firmware_model.codec import MessageSet
@@ -20,8 +21,11 @@ from firmware_model.laws.centralized import CentralizedPSD
 from firmware_model.laws.decentralized import DecentralizedPSD
 from firmware_model.mechanism import Mechanism
 
+from ..rig.drive import DriveConfig
+from ..rig.rig import Rig
 from ..settings import RunConfig
 from ..trajectory import MotionLimits, Trajectory, load_path, reference_path
+from ..wire.busload import BusLoadReport, bus_load
 
 
 class LapReference:
@@ -117,4 +121,25 @@ def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -
         precision="float32" if cfg.arithmetic == "fixed" else "float64",
         counter=counter,
         friction=controller_friction(cfg),
+    )
+
+
+def build_rig(cfg: RunConfig, bus: can.BusABC, messages: MessageSet) -> Rig:
+    """The four drives and the plant on `bus`, with the configuration's [rig] settings."""
+    drive_config = DriveConfig(
+        tpdo2_every=cfg.rig.tpdo2_divider,
+        rpdo_timeout_periods=cfg.rig.rpdo_timeout,
+        sync_timeout_periods=cfg.rig.sync_timeout,
+    )
+    return Rig(cfg.robot, bus, messages, drive_config=drive_config, telemetry_every=cfg.rig.telemetry_divider)
+
+
+def configured_bus_load(cfg: RunConfig, messages: MessageSet, bitrate: int) -> BusLoadReport:
+    """The worst-case bus load of the message set at this configuration's period and dividers."""
+    return bus_load(
+        messages,
+        cfg.robot.period,
+        bitrate,
+        telemetry_divider=cfg.firmware.telemetry_divider,
+        tpdo2_divider=cfg.rig.tpdo2_divider,
     )

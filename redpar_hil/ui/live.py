@@ -14,9 +14,9 @@ from collections.abc import Callable
 from firmware_model.codec import MessageSet
 
 from ..runners.loop import HilLoop
+from ..runners.session import configured_bus_load
 from ..settings import RunConfig
 from ..wire.bus import BusSettings
-from ..wire.busload import bus_load
 from .dashboard import DashboardProcess
 from .monitor import MonitorModel
 
@@ -24,15 +24,8 @@ from .monitor import MonitorModel
 class LiveDashboard:
     """Observer of a HilLoop: feeds every frame of each period to the monitor model."""
 
-    def __init__(self, cfg: RunConfig, bitrate: int):
-        messages = MessageSet.load()
-        load = bus_load(
-            messages,
-            cfg.robot.period,
-            bitrate,
-            telemetry_divider=cfg.firmware.telemetry_divider,
-            tpdo2_divider=cfg.rig.tpdo2_divider,
-        )
+    def __init__(self, cfg: RunConfig, bitrate: int, messages: MessageSet):
+        load = configured_bus_load(cfg, messages, bitrate)
         self.model = MonitorModel(
             messages,
             cfg.robot.period,
@@ -63,6 +56,6 @@ def dashboard_observer(cfg: RunConfig, bus: BusSettings) -> Callable[[HilLoop], 
     bitrate = bus.bitrate or cfg.bus.bitrate
 
     def start(loop: HilLoop) -> LiveDashboard:
-        return LiveDashboard(cfg, bitrate)
+        return LiveDashboard(cfg, bitrate, loop.rig.message_set)  # the DBC the run loaded
 
     return start
