@@ -49,6 +49,8 @@ from firmware_model.mechanism import Mechanism, WorkspaceError
 from firmware_model.projection import project
 from firmware_model.units import DriveScaling
 
+from ..wire.busload import frame_bits_worst_case
+
 __all__ = [
     "EXTENDED_FLAG",
     "N_DRIVES",
@@ -67,16 +69,6 @@ the 11-bit frame of the same number."""
 _WINDOW_S = 1.0  # frames/s, bus load and real-time factor are measured over this much time
 _WINDOW_MAXLEN = 1 << 15  # > 1 s of the densest classic bus (~18 000 frames/s at 1 Mbit/s)
 _UNKNOWN_IDS_KEPT = 16
-
-
-def frame_bits_worst_case(data_bytes: int, extended: bool = False) -> int:
-    """Worst-case bits of one data frame with ``data_bytes`` bytes, stuffing and interframe space included.
-
-    The classic-CAN formula of DESIGN.md §4 (``redpar_hil.wire.busload.frame_bits``); applied as is to
-    longer (CAN FD) payloads, where it is only a rough figure.
-    """
-    fixed, stuffable = (67, 54) if extended else (47, 34)
-    return fixed + 8 * data_bytes + (stuffable + 8 * data_bytes - 1) // 4
 
 
 @dataclass(frozen=True)

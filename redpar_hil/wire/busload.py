@@ -41,6 +41,12 @@ def frame_bits(data_bytes: int, *, extended: bool = False) -> int:
     """
     if not 0 <= data_bytes <= 8:
         raise ValueError(f"a classic CAN frame carries 0..8 data bytes, not {data_bytes}")
+    return frame_bits_worst_case(data_bytes, extended)
+
+
+def frame_bits_worst_case(data_bytes: int, extended: bool = False) -> int:
+    """`frame_bits` without the range check: the bus monitor applies it as is to longer (CAN FD)
+    payloads, where it is only a rough figure."""
     fixed, stuffable = (67, 54) if extended else (47, 34)
     return fixed + 8 * data_bytes + (stuffable + 8 * data_bytes - 1) // 4
 
