@@ -24,7 +24,7 @@ from .config import ConfigError
 from .faults import KINDS, parse_fault
 from .runners.recorder import RecorderError
 from .runners.roles import RoleError
-from .settings import RunConfig, load_run_config
+from .settings import ARITHMETICS, LAWS, RunConfig, load_run_config
 from .trajectory import TrajectoryError
 from .wire.bus import BusOpenError, BusSettings
 from .wire.busload import BusLoadError
@@ -125,7 +125,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("controller")
     g.add_argument(
         "--controller",
-        choices=("decentralized", "centralized", "gpc"),
+        choices=LAWS,
         help="control law (default: decentralized, or the config file's)",
     )
     g.add_argument(
@@ -135,7 +135,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--arith",
-        choices=("fixed", "float"),
+        choices=ARITHMETICS,
         help="fixed: integer PSD, float32 matrix work (the MCU); float: float64 reference",
     )
     g = p.add_argument_group("robot and run")

@@ -47,9 +47,10 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from ..settings import ARITHMETICS, LAWS
+
 SECTIONS = ("lockstep", "breakdown", "gpc", "realtime", "memory")
-CONTROLLERS = ("decentralized", "centralized", "gpc")
-ARITHMETICS = ("fixed", "float")
+CONTROLLERS = LAWS
 GPC_HORIZONS = (10, 20, 40)
 DEFAULT_JSON = Path("runs/bench.json")  # runs/ is git-ignored: figures of one machine
 
