@@ -71,6 +71,7 @@ class CaseResult:
     final_internal: float
     ended_by: str
     periods: int
+    period: float  # s, the control period (Ts)
     t: tuple[float, ...] = ()  # series for the figures (every period of the run)
     torque: tuple[tuple[float, ...], ...] = ()
     i_channel_1: tuple[float, ...] = ()
@@ -79,7 +80,7 @@ class CaseResult:
 
 def run_case(case: Case, keep_series: bool = False) -> CaseResult:
     """One lockstep run of a case (picklable: runs in a worker process)."""
-    from ..runners.recorder import load_recording
+    from ..runners.recorder import load_recording, running_rows
     from ..runners.run import RunOptions, run
     from ..settings import load_run_config
     from ..wire.bus import BusSettings
@@ -101,7 +102,7 @@ def run_case(case: Case, keep_series: bool = False) -> CaseResult:
         )
         result = run(cfg, opts)
         arrays, _ = load_recording(rec)
-    running = arrays["mode"] == 2
+    running = running_rows(arrays)
     unprod = arrays["i_unproductive"][running]
     n = len(unprod)
     series = {}
@@ -126,6 +127,7 @@ def run_case(case: Case, keep_series: bool = False) -> CaseResult:
         final_internal=result.final_internal_torque,
         ended_by=result.ended_by,
         periods=st.running_periods,
+        period=cfg.robot.period,
         **series,
     )
 
@@ -313,7 +315,7 @@ def write_tolerance_figure(results: Sequence[CaseResult], out_dir: Path) -> Path
 
 def _growth_rate(r: CaseResult) -> float:
     """Unproductive I growth from a quarter of the run to its end (N·m/s)."""
-    dt = 0.75 * r.periods * 0.002
+    dt = 0.75 * r.periods * r.period
     return (r.final_unproductive - r.unproductive_quarter) / dt if dt > 0 else math.nan
 
 

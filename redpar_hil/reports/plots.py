@@ -15,6 +15,8 @@ import numpy as np
 from firmware_model.mechanism import Mechanism, WorkspaceError
 from firmware_model.projection import project
 
+from ..runners.recorder import running_rows
+
 
 def productive_i_channels(arrays: dict[str, np.ndarray], mechanism: Mechanism) -> np.ndarray:
     """The productive part (eq. 11) of the recorded S-channels at the recorded `x_est` (for the PSD laws
@@ -28,17 +30,13 @@ def productive_i_channels(arrays: dict[str, np.ndarray], mechanism: Mechanism) -
     return out
 
 
-def _running(arrays: dict[str, np.ndarray]) -> np.ndarray:
-    return arrays["mode"] == 2  # firmware_model.cycle.Mode.RUNNING
-
-
 def write_run_plots(
     arrays: dict[str, np.ndarray], meta: dict[str, Any], mechanism: Mechanism, out_dir: str | Path
 ) -> list[Path]:
     """Write the four figures into out_dir; returns their paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    run = _running(arrays)
+    run = running_rows(arrays)
     t = arrays["t"][run]
     label = f"{meta.get('law', '')} ({meta.get('arithmetic', '')})"
     files = []

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from firmware_model.cycle import Mode
+
 # name -> (per-row width or 0 for a scalar, dtype)
 COLUMNS: dict[str, tuple[int, Any]] = {
     "t": (0, np.float64),  # s, simulated time of the period's SYNC
@@ -86,6 +88,11 @@ class Recorder:
             Path(tmp).unlink(missing_ok=True)
             raise
         return self.path
+
+
+def running_rows(arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """The rows of a recording in which the firmware ran its law (mode RUNNING)."""
+    return arrays["mode"] == int(Mode.RUNNING)
 
 
 def load_recording(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
