@@ -115,6 +115,12 @@ _FAULTED = (_P.FAULT_REACTION_ACTIVE, _P.FAULT)
 _EMCY_STATES = (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL)
 
 
+def missed_syncs(now: float, last_sync: float, period: float) -> int:
+    """SYNC periods that have passed without a SYNC since one at ``last_sync`` (s): a SYNC counts
+    as missing half a period after it was due (the 1e-9 keeps exact multiples on the right side)."""
+    return math.floor((now - last_sync) / period - 0.5 + 1e-9)
+
+
 class FaultDetail(IntEnum):
     """EMCY manufacturer_info byte: which simulated fault it is (0 = none)."""
 
@@ -560,7 +566,7 @@ class Drive:
         s.now = now
         limit = self.config.sync_timeout_periods
         if limit and s.sync_armed and s.nmt is NmtState.OPERATIONAL:
-            missed = math.floor((now - s.last_sync) / self.period - 0.5 + 1e-9)
+            missed = missed_syncs(now, s.last_sync, self.period)
             if missed >= limit:
                 s.sync_armed = False
                 s.counters.sync_timeouts += 1

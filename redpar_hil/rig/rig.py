@@ -63,7 +63,7 @@ from firmware_model.codec import FrameError, MessageSet, SignalSpec
 
 from ..config import RobotConfig
 from ..wire.bus import data_frame
-from .drive import Drive, DriveConfig, FaultDetail, Frame
+from .drive import Drive, DriveConfig, FaultDetail, Frame, missed_syncs
 from .plant import Plant
 
 __all__ = ["REJECTION_LOG_LENGTH", "RIG_FLAG_BITS", "Rejection", "Rig", "RigStats"]
@@ -265,7 +265,7 @@ class Rig:
             return
         self._now = t
         if self.stats.syncs:
-            missing = math.floor((t - self._coast_from) / self.period - 0.5 + 1e-9)
+            missing = missed_syncs(t, self._coast_from, self.period)
             while self._coasted_since_sync < missing:
                 self._coasted_since_sync += 1
                 self._plant_periods += 1
