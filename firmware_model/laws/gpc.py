@@ -459,13 +459,15 @@ class GPC:
         w_rel = np.asarray(last["ref"])[1 : self.horizon + 1].astype(dt) - np.array(last["x1"], dtype=dt)
         return w_rel - self._free_basis_dt @ np.array([last["v1"], last["d"]], dtype=dt)
 
-    def _full_solution(self) -> np.ndarray:
-        """The unconstrained U (N×4) of the last step: Q·[Pᵀ(W − F)·Y ⊙ s/(s²σ²+λ)]·(Yᵀ·B_c)."""
+    def _full_solution(self, e_mat: np.ndarray | None = None) -> np.ndarray:
+        """The unconstrained U (N×4) of the last step: Q·[Pᵀ(W − F)·Y ⊙ s/(s²σ²+λ)]·(Yᵀ·B_c);
+        ``e_mat`` is W − F when the caller has it already."""
         last = self._last
         dt = self._dtype
         cs, sn = last["y"]
         y_mat = np.array([[cs, -sn], [sn, cs]], dtype=dt)
-        e_mat = self._error_matrix()
+        if e_mat is None:
+            e_mat = self._error_matrix()
         gain = self._sv[:, None] / (self._sv2[:, None] * last["sig2"] + self._lam)
         return self._q @ (((self._pt @ e_mat) @ y_mat) * gain) @ np.array(last["yt_bc"], dtype=dt)
 
@@ -476,8 +478,8 @@ class GPC:
         yt_bc: tuple[list[Any], list[Any]],
         ff: tuple[Any, ...] | None = None,
     ) -> list[float]:
-        U = self._full_solution()  # net of the friction feedforward, as the model's inputs
-        z_range = self._range_basis(sig2, yt_bc)
+        e_mat = self._error_matrix()  # W − F, for the unconstrained optimum and the QP
+        U = self._full_solution(e_mat)  # net of the friction feedforward, as the model's inputs
         zperp = self._null_space(bc) if self.settings.anti_backlash_preload is not None else None
         lower, upper = self._bounds(zperp)
         if ff is not None:  # the limits are on the command: net torque + the feedforward (held)
@@ -493,7 +495,8 @@ class GPC:
         else:
             if zperp is None:
                 zperp = self._null_space(bc)
-            U = self._solve_qp(bc, sig2, z_range, zperp, lower, upper, u_pre)
+            z_range = self._range_basis(sig2, yt_bc)
+            U = self._solve_qp(bc, sig2, z_range, zperp, e_mat, lower, upper, u_pre)
         self._last["U"] = U
         if ff is not None:
             return [float(v + f) for v, f in zip(U[0], ff, strict=True)]
@@ -598,11 +601,13 @@ class GPC:
         sig2: np.ndarray,
         z_range: np.ndarray,
         zperp: np.ndarray,
+        e_mat: np.ndarray,
         lower: np.ndarray,
         upper: np.ndarray,
         u_pre: np.ndarray | None = None,
     ) -> np.ndarray:
-        """The box-constrained criterion (23) as a QP, scaled by 1/λ (Hessian eigenvalues ≥ 1)."""
+        """The box-constrained criterion (23) as a QP, scaled by 1/λ (Hessian eigenvalues ≥ 1);
+        ``e_mat`` = W − F."""
         n = self.horizon
         dt = self._dtype
         lam = self._lam
@@ -612,7 +617,6 @@ class GPC:
         # (H/λ)⁻¹ = L·Lᵀ, L[4l+b, 4i+j] = Q[l, i]·W[b, j] / root[i, j]  (= kron(Q, W)·diag(1/root))
         factor = self._q[:, None, :, None] * (w_full[None, :, None, :] / root[None, None, :, :])
         factor = factor.reshape(4 * n, 4 * n)
-        e_mat = self._error_matrix()  # W − F
         f_lin = (self._toeplitz_t @ e_mat @ np.array(bc, dtype=dt)).ravel() / -lam  # −Gᵀ(w − f)/λ
         if u_pre is not None:
             f_lin = f_lin - np.tile(u_pre, n)
