@@ -199,20 +199,28 @@ class ToolStateEstimator:
         self._friction_force = (s(0.0), s(0.0))  # R1ᵀ·last_friction
         self.k = 0
 
-    def model_acceleration(self, tau: Sequence[float]) -> tuple[Any, Any]:
-        """Nominal ẍ = Mr⁻¹(R1ᵀτ − n) at the current estimate (without the bias), m/s²."""
+    def _model_forces(
+        self, tau: Sequence[float]
+    ) -> tuple[Any, Any, Any, Any, Any, Any, list[tuple[Any, Any]]]:
+        """The nominal model at the current estimate in the estimator's precision: (R1ᵀτ − n) as
+        (f1, f2), Mr as (a, b, c) with det = ac − b², and the rows of R1."""
         s = self._s
-        mech = self.mechanism
-        _, (m11, m12, m22), (n1, n2), r1 = mech.model_terms(
+        _, (m11, m12, m22), (n1, n2), r1_rows = self.mechanism.model_terms(
             float(self.x), float(self.y), float(self.vx), float(self.vy)
         )
         f1, f2 = -s(n1), -s(n2)
-        for (ra, rb), t in zip(r1, tau, strict=True):
-            st = s(t)
-            f1 += s(ra) * st
-            f2 += s(rb) * st
+        r1 = []
+        for (ra, rb), t in zip(r1_rows, tau, strict=True):
+            ra, rb, st = s(ra), s(rb), s(t)
+            f1 += ra * st
+            f2 += rb * st
+            r1.append((ra, rb))
         a, b, c = s(m11), s(m12), s(m22)
-        det = a * c - b * b
+        return f1, f2, a, b, c, a * c - b * b, r1
+
+    def model_acceleration(self, tau: Sequence[float]) -> tuple[Any, Any]:
+        """Nominal ẍ = Mr⁻¹(R1ᵀτ − n) at the current estimate (without the bias), m/s²."""
+        f1, f2, a, b, c, det, _ = self._model_forces(tau)
         return (c * f1 - b * f2) / det, (a * f2 - b * f1) / det
 
     def predict(self, tau_applied: Sequence[float]) -> tuple[Any, Any, Any, Any]:
@@ -238,18 +246,8 @@ class ToolStateEstimator:
         with last period's friction force R1ᵀτ̄_f gives q̇1 (friction changes ẋ by ~1 mm/s per
         period, a few ‰ rad/s at the joints).  R1 and Mr are those of the start pose."""
         s = self._s
-        mech = self.mechanism
         x, y, vx, vy = self.x, self.y, self.vx, self.vy
-        _, (m11, m12, m22), (n1, n2), r1_rows = mech.model_terms(float(x), float(y), float(vx), float(vy))
-        f1, f2 = -s(n1), -s(n2)
-        r1 = []
-        for (ra, rb), t in zip(r1_rows, tau_applied, strict=True):
-            ra, rb, st = s(ra), s(rb), s(t)
-            f1 += ra * st
-            f2 += rb * st
-            r1.append((ra, rb))
-        a, b, c = s(m11), s(m12), s(m22)
-        det = a * c - b * b
+        f1, f2, a, b, c, det, r1 = self._model_forces(tau_applied)
         ia, ib, ic = c / det, -b / det, a / det  # Mr⁻¹
         bx, by = self.bias
         ts, h2 = self._ts, self._half_ts2
