@@ -146,6 +146,8 @@ class Firmware:
             for kind, name in (("tpdo1", "TPDO1"), ("tpdo2", "TPDO2"), ("emcy", "EMCY"), ("hb", "HEARTBEAT")):
                 codec = m.frame(f"{name}_DRIVE{i + 1}")
                 self._dispatch[codec.frame_id] = (kind, i, codec)
+        # the COB-IDs of the four TPDO1 the cycle waits for each period (for the driver side)
+        self.feedback_ids = frozenset(fid for fid, entry in self._dispatch.items() if entry[0] == "tpdo1")
         self._max_jump = self.settings.max_joint_speed * period / scaling.rad_per_increment
         self._limit = scaling.limit_permille
         self._nm_per_permille = scaling.nm_per_permille

@@ -71,6 +71,7 @@ import can
 from firmware_model.codec import MessageSet
 
 from .config import ConfigError, Table
+from .rig.drive import tx_codecs
 
 if TYPE_CHECKING:
     from .runners.loop import HilLoop
@@ -404,8 +405,7 @@ class _Route:
 
 
 def _drive_ids(messages: MessageSet, index: int) -> frozenset[int]:
-    node = f"DRIVE{index + 1}"
-    return frozenset(messages.frame(f"{k}_{node}").frame_id for k in ("TPDO1", "TPDO2", "EMCY", "HEARTBEAT"))
+    return frozenset(c.frame_id for c in tx_codecs(messages, f"DRIVE{index + 1}"))
 
 
 def resolve_frames(target: str, messages: MessageSet) -> _Route:

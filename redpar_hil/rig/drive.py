@@ -69,7 +69,7 @@ from firmware_model.cia402 import (
     NmtState,
     PowerState,
 )
-from firmware_model.codec import FrameError, MessageSet
+from firmware_model.codec import FrameCodec, FrameError, MessageSet
 from firmware_model.units import DriveScaling
 
 __all__ = [
@@ -113,6 +113,15 @@ _STATE_WORD: dict[PowerState, int] = {
 _POWER_ON = (_P.OPERATION_ENABLED, _P.QUICK_STOP_ACTIVE)
 _FAULTED = (_P.FAULT_REACTION_ACTIVE, _P.FAULT)
 _EMCY_STATES = (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL)
+
+
+TX_FRAMES = ("TPDO1", "TPDO2", "EMCY", "HEARTBEAT")
+"""The frames a drive sends, by DBC name prefix (the name is prefix_NODE, e.g. TPDO1_DRIVE2)."""
+
+
+def tx_codecs(messages: MessageSet, node: str) -> tuple[FrameCodec, ...]:
+    """The codecs of the frames the drive `node` (e.g. "DRIVE2") sends, in TX_FRAMES order."""
+    return tuple(messages.frame(f"{kind}_{node}") for kind in TX_FRAMES)
 
 
 def missed_syncs(now: float, last_sync: float, period: float) -> int:

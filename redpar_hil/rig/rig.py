@@ -63,7 +63,7 @@ from firmware_model.codec import FrameError, MessageSet, SignalSpec
 
 from ..config import RobotConfig
 from ..wire.bus import data_frame
-from .drive import Drive, DriveConfig, FaultDetail, Frame, missed_syncs
+from .drive import Drive, DriveConfig, FaultDetail, Frame, missed_syncs, tx_codecs
 from .plant import Plant
 
 __all__ = ["REJECTION_LOG_LENGTH", "RIG_FLAG_BITS", "Rejection", "Rig", "RigStats"]
@@ -170,8 +170,7 @@ class Rig:
         self._node_ids = {d.node_id: d for d in self.drives}
         self._nm_per_permille = scaling.nm_per_permille
         self._drive_tx_ids = tuple(
-            frozenset(message_set.frame(f"{k}_{n}").frame_id for k in ("TPDO1", "TPDO2", "EMCY", "HEARTBEAT"))
-            for n in DRIVE_NODES
+            frozenset(c.frame_id for c in tx_codecs(message_set, node)) for node in DRIVE_NODES
         )
 
         nmt = message_set.frame("NMT")
@@ -191,11 +190,7 @@ class Rig:
             pos,
             internal,
             heartbeat,
-            *(
-                message_set.frame(f"{k}_{n}")
-                for n in DRIVE_NODES
-                for k in ("TPDO1", "TPDO2", "EMCY", "HEARTBEAT")
-            ),
+            *(c for n in DRIVE_NODES for c in tx_codecs(message_set, n)),
         ):
             if codec.is_extended_frame:
                 raise ValueError(f"frame {codec.name}: the rig sends standard (11-bit) CANopen IDs only")

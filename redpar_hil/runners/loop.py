@@ -80,9 +80,7 @@ class HilLoop:
         self.feedback_timeout = feedback_timeout  # s to wait for the 4th TPDO1 (0 on `virtual`)
         self.stats = LoopStats()
         self.observers: list[Observer] = []
-        self._tpdo1_ids = frozenset(
-            fid for fid, (kind, _i, _c) in firmware._dispatch.items() if kind == "tpdo1"
-        )
+        self._tpdo1_ids = firmware.feedback_ids
         self.n = 0  # periods done
         self.received: list[tuple[int, bytes]] = []  # this period's frames to the controller
         self.sent_before_rig: list[tuple[int, bytes]] = []  # SYNC (+ NMT, heartbeat)
