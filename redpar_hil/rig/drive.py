@@ -216,7 +216,7 @@ class DriveHooks:
 
     @property
     def active(self) -> bool:
-        """Whether any hook changes the drive's behaviour (the cyclic fast path checks this)."""
+        """Whether any hook changes the drive's behaviour (for inspection: the cycle reads each hook)."""
         return bool(
             self.encoder_offset
             or self.encoder_stuck
