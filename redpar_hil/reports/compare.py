@@ -200,19 +200,29 @@ def table_rows(results: Sequence[CaseResult]) -> list[tuple[str, ...]]:
     return rows
 
 
-def rich_table(results: Sequence[CaseResult], title: str) -> Table:
+def _rich(
+    title: str, headers: Sequence[str], rows: Sequence[Sequence[str]], left: Sequence[str] = ()
+) -> Table:
     t = Table(title=title)
-    for h in HEADERS:
-        t.add_column(h, justify="left" if h in ("controller", "geometry", "arith") else "right")
-    for row in table_rows(results):
+    for h in headers:
+        t.add_column(h, justify="left" if h in left else "right")
+    for row in rows:
         t.add_row(*row)
     return t
 
 
-def markdown_table(results: Sequence[CaseResult]) -> str:
-    lines = ["| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]
-    lines += ["| " + " | ".join(row) + " |" for row in table_rows(results)]
+def _markdown(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
     return "\n".join(lines) + "\n"
+
+
+def rich_table(results: Sequence[CaseResult], title: str) -> Table:
+    return _rich(title, HEADERS, table_rows(results), left=("controller", "geometry", "arith"))
+
+
+def markdown_table(results: Sequence[CaseResult]) -> str:
+    return _markdown(HEADERS, table_rows(results))
 
 
 def write_results_markdown(results: Sequence[CaseResult], path: Path, command: str) -> None:
@@ -370,26 +380,18 @@ def cmd_tolerance(args: argparse.Namespace, console: Console) -> int:
     console = _wide(console)
     cases = [Case(c, tol * 1e-3, "fixed") for c, tol in itertools.product(CONTROLLERS, args.tolerances)]
     results = run_cases(cases, args.jobs, console=console)
-    t = Table(title="tolerance study (fixed arithmetic, reference trajectory)")
-    for h in TOLERANCE_HEADERS:
-        t.add_column(h, justify="right")
     rows = tolerance_rows(results)
-    for row in rows:
-        t.add_row(*row)
-    console.print(t)
+    console.print(_rich("tolerance study (fixed arithmetic, reference trajectory)", TOLERANCE_HEADERS, rows))
     figure = write_tolerance_figure(results, args.plot) if args.plot else None
     if figure:
         console.print(f"figure: {figure}")
     if args.markdown:
-        lines = ["| " + " | ".join(TOLERANCE_HEADERS) + " |", "|" + "---|" * len(TOLERANCE_HEADERS)]
-        lines += ["| " + " | ".join(row) + " |" for row in rows]
         text = (
             "# Tolerance study (lockstep, reference trajectory, fixed arithmetic, full CAN path)\n\n"
             "Regenerate with `redpar-hil tolerance --markdown docs/TOLERANCE.md --plot docs/figures`.\n"
             "Each inaccuracy is a uniform ±tolerance draw on every base coordinate and link length\n"
             "(the shipped seed). Unproductive I growth is measured from a quarter of the run to its end.\n\n"
-            + "\n".join(lines)
-            + "\n"
+            + _markdown(TOLERANCE_HEADERS, rows)
         )
         if figure:
             text += f"\n![tolerance study]({Path('figures') / figure.name})\n"
