@@ -13,10 +13,11 @@ import itertools
 import math
 import os
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 from rich.console import Console
@@ -37,6 +38,9 @@ TUNING_PARAMETERS = {
     "centralized": CentralizedPSD.n_tuning_parameters,
     "gpc": GPCLaw.n_tuning_parameters,
 }
+
+
+R = TypeVar("R")
 
 
 @dataclass(frozen=True)
@@ -139,21 +143,33 @@ def run_cases(
     console: Console | None = None,
 ) -> list[CaseResult]:
     """All cases on a process pool (one worker per core), with a progress bar."""
+    return map_on_pool(run_case, [(c, keep_series) for c in cases], workers, "lockstep runs", console)
+
+
+def map_on_pool(
+    fn: Callable[..., R],
+    arguments: Sequence[tuple[Any, ...]],
+    workers: int | None = None,
+    label: str = "runs",
+    console: Console | None = None,
+) -> list[R]:
+    """``fn(*a)`` for every ``a`` of ``arguments`` on a process pool (one worker per core; in this
+    process for one), with a progress bar; the results in the order of ``arguments``."""
     workers = workers or os.cpu_count() or 1
-    results: dict[Case, CaseResult] = {}
+    results: dict[int, R] = {}
     with Progress(console=console, transient=True) as progress:
-        task = progress.add_task("lockstep runs", total=len(cases))
+        task = progress.add_task(label, total=len(arguments))
         if workers == 1:
-            for c in cases:
-                results[c] = run_case(c, keep_series)
+            for i, a in enumerate(arguments):
+                results[i] = fn(*a)
                 progress.advance(task)
         else:
             with ProcessPoolExecutor(max_workers=workers) as pool:
-                futures = {pool.submit(run_case, c, keep_series): c for c in cases}
+                futures = {pool.submit(fn, *a): i for i, a in enumerate(arguments)}
                 for fut in as_completed(futures):
                     results[futures[fut]] = fut.result()
                     progress.advance(task)
-    return [results[c] for c in cases]
+    return [results[i] for i in range(len(arguments))]
 
 
 def comparison_cases(

@@ -12,14 +12,14 @@ from __future__ import annotations
 import argparse
 import itertools
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
 
 from rich.console import Console
-from rich.progress import Progress
 from rich.table import Table
 
 from firmware_model.laws.centralized import AxisGains
+
+from .compare import map_on_pool
 
 GRIDS = {
     "decentralized": {
@@ -49,20 +49,14 @@ def tune_case(law: str, kp: float, ki: float, kd: float) -> tuple[str, float, fl
         cfg = replace(cfg, centralized=replace(cfg.centralized, x=g, y=g))
     cfg = replace(cfg, robot=cfg.robot.ideal())
     result = run(cfg, RunOptions(mode="lockstep", bus=BusSettings("virtual", f"tune-{os.getpid()}")))
-    return law, kp, ki, kd, result.stats.max_error, result.ended_by
+    return kp, ki, kd, result.stats.max_error, result.ended_by
 
 
 def cmd_tune(args: argparse.Namespace, console: Console) -> int:
     grid = GRIDS[args.law]
-    combos = list(itertools.product(grid["kp"], grid["ki"], grid["kd"]))
-    results = []
-    with Progress(console=console, transient=True) as progress, ProcessPoolExecutor(args.jobs) as pool:
-        task = progress.add_task(f"tuning {args.law}", total=len(combos))
-        futures = [pool.submit(tune_case, args.law, *c) for c in combos]
-        for fut in as_completed(futures):
-            results.append(fut.result())
-            progress.advance(task)
-    results.sort(key=lambda r: (r[5] != "completed", r[4]))
+    cases = [(args.law, *gains) for gains in itertools.product(grid["kp"], grid["ki"], grid["kd"])]
+    results = map_on_pool(tune_case, cases, args.jobs, f"tuning {args.law}", console)
+    results.sort(key=lambda r: (r[4] != "completed", r[3]))
     units = (
         ("N·m/rad", "N·m/(rad·s)", "N·m·s/rad")
         if args.law == "decentralized"
@@ -71,7 +65,7 @@ def cmd_tune(args: argparse.Namespace, console: Console) -> int:
     t = Table(title=f"{args.law} PSD gain search (ideal geometry, lockstep, reference trajectory)")
     for h in (f"Kp [{units[0]}]", f"Ki [{units[1]}]", f"Kd [{units[2]}]", "max err [µm]", "ended by"):
         t.add_column(h, justify="right")
-    for _law, kp, ki, kd, err, ended in results[: args.top]:
+    for kp, ki, kd, err, ended in results[: args.top]:
         t.add_row(f"{kp:g}", f"{ki:g}", f"{kd:g}", f"{err * 1e6:.1f}", ended)
     console.print(t)
     return 0
