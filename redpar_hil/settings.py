@@ -155,7 +155,7 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         constrained=g.boolean("constrained"),
         anti_backlash_preload=g.number("anti_backlash_preload", low=0.0, high=robot.drive.arm_torque_limit),
         friction_compensation=g.boolean("friction_compensation"),
-        soft_start=g.number("soft_start", 0.1, low=0.0, high=10.0),
+        soft_start=g.number("soft_start", GPCConfig.soft_start, low=0.0, high=10.0),
     )
     g.finish()
     c.finish()
@@ -207,9 +207,11 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         path = str(Path(source).parent / path)
     traj = TrajectoryConfig(
         path=path,
-        peak_speed=t.number("peak_speed", 0.2, low=0.0, low_open=True, high=2.0),
-        peak_acceleration=t.number("peak_acceleration", 2.0, low=0.0, low_open=True, high=50.0),
-        hold=t.number("hold", 1.0, low=0.0, high=3600.0),
+        peak_speed=t.number("peak_speed", TrajectoryConfig.peak_speed, low=0.0, low_open=True, high=2.0),
+        peak_acceleration=t.number(
+            "peak_acceleration", TrajectoryConfig.peak_acceleration, low=0.0, low_open=True, high=50.0
+        ),
+        hold=t.number("hold", TrajectoryConfig.hold, low=0.0, high=3600.0),
     )
     t.finish()
     faults = faults_from_toml(top.value("fault", None), robot.period, source)
