@@ -1,19 +1,28 @@
 # Two entry points for a fresh machine (Python >= 3.11): `make run` and `make test`.
-# Each creates or refreshes the project's virtual environment in .venv first, with the optional
-# compiled plant (numba, extra 'fast': same results, ~1.3x faster lockstep) where it installs.
+# Each creates or refreshes the project's virtual environment in .venv first, from the committed lock
+# (requirements/lock.txt: every package at the exact version and hash the suite passes with). Where the
+# optional compiled plant (numba, extra 'fast': same results, ~1.3x faster lockstep) has no wheel, the
+# same lock without numba/llvmlite (requirements/lock-pure.txt) is installed instead.
+# `make lock` refreshes both lock files on purpose from pyproject.toml's ranges.
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+LOCK      := requirements/lock.txt
+LOCK_PURE := requirements/lock-pure.txt
+UV_COMPILE = $(PY) -m uv pip compile pyproject.toml requirements/build.in --all-extras --universal \
+	--generate-hashes --python-version 3.11 --no-header --custom-compile-command "make lock" --quiet
 
-.PHONY: run test lint bench clean
+.PHONY: run test lint bench lock clean
 
-$(STAMP): pyproject.toml Makefile
+$(STAMP): pyproject.toml Makefile $(LOCK) $(LOCK_PURE)
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,fast]' || { \
+	$(PY) -m pip install --quiet --upgrade 'pip>=24'
+	$(PY) -m pip install --quiet --require-hashes --no-deps -r $(LOCK) || { \
 	  echo "note: the optional numba plant kernel (extra 'fast') did not install here; using pure Python"; \
-	  $(PY) -m pip install --quiet -e '.[test]'; }
+	  $(PY) -m pip uninstall --quiet --yes numba llvmlite 2>/dev/null; \
+	  $(PY) -m pip install --quiet --require-hashes --no-deps -r $(LOCK_PURE); }
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
 run: $(STAMP)
@@ -29,6 +38,13 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m redpar_hil.cli bench $(ARGS)
+
+# Refresh the lock on purpose (newest releases within pyproject.toml's ranges), then `make test`.
+lock:
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet uv
+	$(UV_COMPILE) -o $(LOCK)
+	$(UV_COMPILE) --constraint $(LOCK) --no-emit-package numba --no-emit-package llvmlite -o $(LOCK_PURE)
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info

@@ -495,13 +495,20 @@ def test_closed_loop_float32_firmware_mode() -> None:
 
 
 # Recorded with the law and estimator as they were before friction compensation existed (commit
-# 594ea23): max error, RMS error and Σ|u| of the closed loop below on the reference path.  Without a
-# FrictionModel the code must reproduce them bit for bit (rel 1e-12 allows for nothing but the
-# printing of the last digit).
+# 594ea23), on one machine: max error [m], RMS error [m] and Σ|u| [N·m] of the closed loop below on the
+# reference path. Another CPU or numpy/BLAS build rounds the float path differently in the last bits, and
+# through the encoder floor and the per-mille rounding such a difference can flip a quantisation step now
+# and then (1 ‰ = 0.02 N·m; one increment ≈ 3 µm at the tool). The loop is stable, so flips do not
+# accumulate: the figures stay within GOLDEN_TOLERANCE, far below what a change of the law shows (the
+# friction compensation below moves them by tens of per cent). Bit-identity is a property of one machine
+# and install: the test after this one checks it by running twice.
 _BEFORE_FRICTION_COMPENSATION = {
     "float64": (8.90461270533012e-06, 2.3182392845282672e-06, 5059.822955183681),
     "float32": (8.824844225097646e-06, 2.3385238086195763e-06, 5172.071857352625),
 }
+# (max error, RMS error, Σ|u|): one encoder increment at the tool; 2 % of RMS; 100 flipped ‰ steps of
+# Σ|u| ≈ 5000 N·m over 2851 periods × 4 drives.
+GOLDEN_TOLERANCE = (3e-6, 0.02 * 2.3e-6, 100 * 0.02)
 
 
 @pytest.fixture(scope="module")
@@ -523,7 +530,21 @@ def test_closed_loop_reference_path_without_friction_compensation_is_unchanged(
     e = run["error"]
     assert e.max() < 20e-6 and float(np.sqrt(np.mean(e**2))) < 4e-6
     figures = (float(e.max()), float(np.sqrt(np.mean(e**2))), float(np.abs(run["torque"]).sum()))
-    assert figures == pytest.approx(_BEFORE_FRICTION_COMPENSATION[precision], rel=1e-12, abs=0)
+    for got, want, tol in zip(
+        figures, _BEFORE_FRICTION_COMPENSATION[precision], GOLDEN_TOLERANCE, strict=True
+    ):
+        assert abs(got - want) <= tol, (figures, _BEFORE_FRICTION_COMPENSATION[precision])
+
+
+def test_closed_loop_is_bit_identical_when_run_twice(
+    reference_runs: dict[tuple[str, bool], dict[str, np.ndarray]],
+) -> None:
+    """Same machine, same install: the float32 loop (the one most sensitive to vector paths) repeats
+    to the last bit."""
+    again = _closed_loop(GPCSettings(precision="float32"), reference_trajectory(TS), None)
+    first = reference_runs["float32", False]
+    for key in ("error", "torque", "sigma"):
+        assert np.array_equal(first[key], again[key]), key
 
 
 def _torque_noise(torque: np.ndarray) -> float:

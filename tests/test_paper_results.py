@@ -3,11 +3,12 @@ fixed-point firmware on CAN with quantisation and the one-period delay.
 
 All comparison cases run once per session (a process pool, ~20 s); the tests pin the figures
 with margins that would catch a regression, and check that docs/RESULTS.md is what
-`redpar-hil compare --markdown docs/RESULTS.md` prints.
+`redpar-hil compare --markdown docs/RESULTS.md` prints (to the printed digit: see below).
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -66,6 +67,33 @@ def test_fixed_and_float_arithmetic_agree_within_ten_percent(
     assert abs(fixed - flt) <= 0.1 * max(fixed, flt)
 
 
+_NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
+NOISE_FLOOR = 1e-6  # N·m: "final unprod. I" of the laws without S-channels is rounding noise (0 … 1e-12)
+
+
+def _last_digit_unit(token: str) -> float:
+    """One unit in the last printed digit of ``token`` ("167.0" → 0.1, "3.07e-19" → 1e-21)."""
+    mantissa, _, exponent = token.lower().partition("e")
+    decimals = len(mantissa.partition(".")[2])
+    return 10.0 ** (int(exponent or 0) - decimals)
+
+
 def test_docs_table_is_what_the_command_prints(results) -> None:
+    """Same rows, same text cells, every number within one unit of its last printed digit (another CPU or
+    numpy build rounds the float paths in the last bits, which can move a value across a printing
+    boundary) or below the noise floor. A real change of a figure moves it by far more."""
     ordered = [results[c.controller, c.tolerance > 0, c.arithmetic] for c in comparison_cases()]
-    assert markdown_table(ordered) in RESULTS_MD.read_text()
+    fresh = markdown_table(ordered).strip().splitlines()
+    doc_lines = RESULTS_MD.read_text().splitlines()
+    start = doc_lines.index(fresh[0])  # the header row
+    documented = doc_lines[start : start + len(fresh)]
+    assert len(documented) == len(fresh)
+    for doc_row, new_row in zip(documented, fresh, strict=True):
+        assert _NUMBER.sub("#", doc_row) == _NUMBER.sub("#", new_row), (doc_row, new_row)
+        for a, b in zip(_NUMBER.findall(doc_row), _NUMBER.findall(new_row), strict=True):
+            tol = max(_last_digit_unit(a), _last_digit_unit(b)) * 1.000001
+            assert abs(float(a) - float(b)) <= tol or max(abs(float(a)), abs(float(b))) < NOISE_FLOOR, (
+                a,
+                b,
+                doc_row,
+            )
