@@ -353,7 +353,9 @@ class Firmware:
         self._applied_prev = u_next
         st.command = command
         out = self._rpdo_frames(command)
-        if st.k % self.settings.telemetry_divider == 0:
+        # on the period (SYNC) count, as the status frame when stopped and the rig's telemetry: the
+        # tracking frame and the rig's true position then describe the same SYNC (a monitor pairs them)
+        if st.period % self.settings.telemetry_divider == 0:
             out.extend(self._telemetry_frames(output))
         st.k += 1
         return out

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import can
+import numpy as np
 from rich.console import Console
 
 from firmware_model.codec import MessageSet
@@ -38,10 +39,10 @@ def test_replayed_can_log_shows_the_runs_torques_i_channels_and_error(tmp_path: 
     # the last command of the run (the recording's last row) is what the dashboard shows
     last_cmd = arrays["torque_cmd"][-1]
     assert [d.torque_nm for d in snap.drives] == [round(v / 0.02) * 0.02 for v in last_cmd]
-    # I-channels: the last telemetry period (every 20th cyclic period), within the 2 mN·m wire LSB
-    running = arrays["mode"] == 2
-    k_last_telemetry = (running.sum() - 1) // 20 * 20
-    i_sent = arrays["i_channel"][running][k_last_telemetry]
+    # I-channels: the last telemetry period (every 20th period, on the SYNC count, while running),
+    # within the 2 mN·m wire LSB
+    rows = np.flatnonzero((arrays["mode"] == 2) & (np.arange(len(arrays["mode"])) % 20 == 0))
+    i_sent = arrays["i_channel"][rows[-1]]
     for d, v in zip(snap.drives, i_sent, strict=True):
         assert abs(d.i_channel - v) <= 0.001 + 1e-12
     text = _rendered(snap)

@@ -24,8 +24,12 @@ What is computed, and from what:
   timestamps (and since the first one): the runner feeds wall-clock timestamps.
 - controller tracking error = CTRL_TRACKING ``err_x, err_y`` (desired − the controller's estimate);
   the controller's estimate = desired − that error.  True tracking error = desired − RIG_POSITION
-  true point, paired as each new desired point with the next new true point (one sample per
-  telemetry period when both streams run at the same divider); max and RMS of its norm over the run.
+  true point *of the same SYNC period* (each frame belongs to the period of the last SYNC before
+  it; the firmware and the rig send their telemetry on the same SYNC count): the quantity the
+  recording and the run summary have, |x_des(t_k) − x_true(t_k)|, sampled at the telemetry periods
+  and exact to the wire's 10 µm x_des LSB; max and RMS of its norm over those samples.  CTRL_TRACKING
+  comes only from periods in which the law ran, so after a stop no new sample is formed, and while
+  CTRL_STATUS reports the controller not running there is no "now" error (no desired point).
 - per-drive productive/unproductive split of the I-channels: the telemetry carries only the four
   I values and the norm of their unproductive part.  The split is eq. (11) recomputed here: A = R1ᵀ
   of the *nominal* mechanism (what the controller knows) at the controller's estimated tool point,
@@ -321,7 +325,9 @@ class MonitorModel:
         self._ctrl = _ErrStats(n, p)
         self._true_pt = (nan, nan)
         self._true = _ErrStats(n, p)
-        self._des_new = self._true_new = False
+        self._des_sync = self._true_sync = -1  # SYNC count of the newest desired / true point
+        self._paired_sync = -1  # SYNC count of the newest (desired, true) pair
+        self._running: bool | None = None  # CTRL_STATUS: the controller runs its law
         # rig telemetry
         self._internal = nan
         self._internal_trend = Trend(n, p)
@@ -456,8 +462,12 @@ class MonitorModel:
         s = c.signals[iu]
         scale, offset = s.scale, s.offset
 
+        running = self._idx(c, "state")
+        running_raw = next((raw for raw, name in c.signal("state").choices.items() if name == "running"), 2)
+
         def handler(timestamp: float, raw: tuple[int, ...]) -> None:
             self._status = raw
+            self._running = raw[running] == running_raw
             v = raw[iu] * scale + offset
             self._unprod = v
             self._unprod_trend.append(v)
@@ -478,8 +488,8 @@ class MonitorModel:
             ex, ey = raw[jex] * sex + oex, raw[jey] * sey + oey
             self._err = (ex, ey)
             self._ctrl.add(ex * 1e6, ey * 1e6)
-            self._des_new = True
-            if self._true_new:
+            self._des_sync = self._syncs
+            if self._true_sync == self._syncs:
                 self._pair()
 
         return handler
@@ -492,15 +502,17 @@ class MonitorModel:
 
         def handler(timestamp: float, raw: tuple[int, ...]) -> None:
             self._true_pt = (raw[jx] * sx + ox, raw[jy] * sy + oy)
-            self._true_new = True
-            if self._des_new:
+            self._true_sync = self._syncs
+            if self._des_sync == self._syncs:
                 self._pair()
 
         return handler
 
     def _pair(self) -> None:
-        """One true-error sample from the newest desired point and the newest true point."""
-        self._des_new = self._true_new = False
+        """One true-error sample from the desired and the true point of this SYNC period (once)."""
+        if self._paired_sync == self._syncs:
+            return
+        self._paired_sync = self._syncs
         (xd, yd), (xt, yt) = self._des, self._true_pt
         self._true.add((xd - xt) * 1e6, (yd - yt) * 1e6)
 
@@ -681,6 +693,7 @@ class MonitorModel:
         des, err, true_pt = self._des, self._err, self._true_pt
         have_est = des[0] == des[0] and err[0] == err[0]
         ctrl, true = self._ctrl, self._true
+        now_err = self._running is not False  # stopped: no desired point, so no error "now"
         return MonitorSnapshot(
             wall_time=now,
             frames_total=self._frames,
@@ -708,15 +721,15 @@ class MonitorModel:
             y_est=des[1] - err[1] if have_est else None,
             x_true=_opt(true_pt[0]),
             y_true=_opt(true_pt[1]),
-            err_ctrl_x_um=_opt(ctrl.ex),
-            err_ctrl_y_um=_opt(ctrl.ey),
-            err_ctrl_um=_opt(ctrl.norm),
+            err_ctrl_x_um=_opt(ctrl.ex) if now_err else None,
+            err_ctrl_y_um=_opt(ctrl.ey) if now_err else None,
+            err_ctrl_um=_opt(ctrl.norm) if now_err else None,
             err_ctrl_max_um=ctrl.max if ctrl.count else None,
             err_ctrl_rms_um=ctrl.rms(),
             err_ctrl_trend_um=ctrl.trend.points(),
-            err_true_x_um=_opt(true.ex),
-            err_true_y_um=_opt(true.ey),
-            err_true_um=_opt(true.norm),
+            err_true_x_um=_opt(true.ex) if now_err else None,
+            err_true_y_um=_opt(true.ey) if now_err else None,
+            err_true_um=_opt(true.norm) if now_err else None,
             err_true_max_um=true.max if true.count else None,
             err_true_rms_um=true.rms(),
             err_true_samples=true.count,
