@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import replace
@@ -20,16 +21,18 @@ from rich.markup import escape
 from firmware_model.codec import FrameError
 from firmware_model.mechanism import WorkspaceError
 
+from . import exit_codes
 from .config import ConfigError
 from .faults import KINDS, parse_fault
 from .runners.recorder import RecorderError
 from .runners.roles import RoleError
+from .runners.signals import stop_on_signals
 from .settings import ARITHMETICS, LAWS, RunConfig, load_run_config
 from .trajectory import TrajectoryError
 from .wire.bus import BusOpenError, BusSettings
 from .wire.busload import BusLoadError
 
-EXIT_USAGE = 2
+EXIT_USAGE = exit_codes.USAGE
 USER_ERRORS = (
     ConfigError,
     BusOpenError,
@@ -264,23 +267,27 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         faults=faults,
         busy_wait=args.busy_wait,
     )
-    result = run(cfg, opts)
-    console.print(summary_table(result, title=f"{cfg.law_name} ({cfg.arithmetic}, {args.mode})"))
-    if args.plot:
-        from .reports.plots import write_run_plots
+    with stop_on_signals() as stop:  # SIGINT/SIGTERM/SIGHUP: the run ends cleanly, the rest is done
+        result = run(cfg, opts)
+        console.print(summary_table(result, title=f"{cfg.law_name} ({cfg.arithmetic}, {args.mode})"))
+        if args.plot:
+            from .reports.plots import write_run_plots
 
-        arrays, meta = load_recording(record)
-        files = write_run_plots(arrays, meta, cfg.robot.nominal_mechanism(), args.plot)
-        console.print("figures: " + ", ".join(str(f) for f in files))
-    summary = result.faults
-    for spec, reached, done in zip(
-        summary.get("faults", ()), summary.get("reached", ()), summary.get("per_fault", ()), strict=True
-    ):
-        what = ", ".join(f"{k} {v}" for k, v in done.items()) or ("active" if reached else "not reached")
-        console.print(f"fault {escape(spec)}: {what}")
-    if result.ended_by.startswith("firmware stop"):
-        console.print(f"[yellow]the firmware stopped the drives: {escape(result.stop_reason)}[/]")
-    return 0
+            arrays, meta = load_recording(record)
+            files = write_run_plots(arrays, meta, cfg.robot.nominal_mechanism(), args.plot)
+            console.print("figures: " + ", ".join(str(f) for f in files))
+        summary = result.faults
+        for spec, reached, done in zip(
+            summary.get("faults", ()), summary.get("reached", ()), summary.get("per_fault", ()), strict=True
+        ):
+            what = ", ".join(f"{k} {v}" for k, v in done.items()) or ("active" if reached else "not reached")
+            console.print(f"fault {escape(spec)}: {what}")
+        if result.ended_by.startswith("firmware stop"):
+            console.print(f"[yellow]the firmware stopped the drives: {escape(result.stop_reason)}[/]")
+    code = result.exit_code
+    if code == exit_codes.COMPLETED and stop():  # a signal after the run ended (e.g. while plotting)
+        code = stop.exit_code or code
+    return code
 
 
 def cmd_busload(args: argparse.Namespace, console: Console) -> int:
@@ -338,7 +345,7 @@ def main(argv: Sequence[str] | None = None, default_command: str | None = None) 
         return EXIT_USAGE
     except KeyboardInterrupt:
         err.print("redpar-hil: interrupted")
-        return 130
+        return exit_codes.interrupted(signal.SIGINT)
 
 
 if __name__ == "__main__":

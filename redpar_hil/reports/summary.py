@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import signal
+
 from rich.table import Table
 
 from ..runners.run import RunResult
@@ -15,7 +17,7 @@ def summary_table(result: RunResult, title: str = "run summary") -> Table:
     t.add_column("value", justify="right")
     t.add_column("unit")
     rows: list[tuple[str, str, str]] = [
-        ("ended by", result.ended_by, ""),
+        ("ended by", _ended_by(result), ""),
         ("simulated time", f"{result.sim_time:.3f}", "s"),
         ("wall time", f"{result.wall_time:.3f}", "s"),
         ("speed (simulated / wall)", f"{result.speed:.2f}", "×"),
@@ -52,3 +54,10 @@ def summary_table(result: RunResult, title: str = "run summary") -> Table:
     for row in rows:
         t.add_row(*row)
     return t
+
+
+def _ended_by(result: RunResult) -> str:
+    """ended_by, with the signal that interrupted the run (interrupted (SIGTERM))."""
+    if result.signal is None:
+        return result.ended_by
+    return f"{result.ended_by} ({signal.Signals(result.signal).name})"

@@ -3,6 +3,9 @@
 
 Everything opened here is closed on every exit path - normal end, Ctrl-C, a fault stop, an
 exception inside the loop - and the recording and the CAN log are written completely first.
+SIGINT, SIGTERM and SIGHUP end a run as Ctrl-C does (runners.signals): the loop stops at the next
+period boundary, so the periods counted, the recording's rows, the CAN log's SYNCs and the
+lateness samples are one number; RunResult.signal says which signal it was.
 
 Faults (RunOptions.faults after the configuration's [[fault]] tables) are applied by one
 FaultInjector inside the loop; what it did is in RunResult.faults and the recording's metadata.
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import math
 import platform
+import signal
 import time
 from collections.abc import Callable
 from contextlib import ExitStack
@@ -28,7 +32,7 @@ from firmware_model.codec import MessageSet
 from firmware_model.cycle import Mode
 from firmware_model.units import DriveScaling
 
-from .. import __version__
+from .. import __version__, exit_codes
 from ..faults import Fault, FaultInjector
 from ..settings import RunConfig
 from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
@@ -36,6 +40,7 @@ from .loop import HilLoop, LoopStats
 from .pacer import LatenessHistogram, Pacer
 from .recorder import Recorder, RecorderError, check_writable
 from .session import build_firmware, build_reference, build_rig, configured_bus_load
+from .signals import stop_on_signals
 
 MODES = ("lockstep", "realtime")
 
@@ -82,6 +87,15 @@ class RunResult:
     filtered_frames: int = 0  # extended/remote/error frames the controller's driver dropped
     foreign_frames: int = 0  # frames with IDs the controller does not take (or its own, from others)
     rig_rejections: list[str] = field(default_factory=list)  # the rig's rejection log, oldest first
+    signal: int | None = None  # the signal that interrupted the run (SIGINT for a KeyboardInterrupt)
+
+    @property
+    def exit_code(self) -> int:
+        """How the command line ends for this run (redpar_hil.exit_codes): 128 + signal if a signal
+        interrupted it, else COMPLETED."""
+        if self.signal is not None:
+            return exit_codes.interrupted(self.signal)
+        return exit_codes.COMPLETED
 
     @property
     def speed(self) -> float:
@@ -185,7 +199,9 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
     """Run the `all` role (firmware and rig in this process) and return the result.
 
     Raises BusOpenError / RecorderError / BusLoadError before anything runs if the setup is bad.
-    KeyboardInterrupt ends the run cleanly (result.ended_by == "interrupted")."""
+    SIGINT, SIGTERM, SIGHUP (in the main thread) and a KeyboardInterrupt end the run cleanly
+    (result.ended_by == "interrupted", result.signal); a stop signal takes precedence over a
+    firmware stop in ended_by (the stop reason is kept)."""
     if opts.mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {opts.mode!r}")
     if opts.record is not None:
@@ -211,6 +227,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
     lockstep = opts.mode == "lockstep"
 
     with ExitStack() as stack:
+        stop = stack.enter_context(stop_on_signals())  # from here on a signal is a clean stop
         rig_bus = stack.enter_context(open_bus(bus_settings))
         ctrl_bus = stack.enter_context(open_bus(bus_settings))
         rig = stack.enter_context(build_rig(cfg, rig_bus, messages))
@@ -237,16 +254,22 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         lateness = LatenessHistogram(late_threshold=0.5 * cfg.robot.period)
         ended_by = "completed"
         failed = False
-        finished = _Finished(periods, should_stop, opts.stop_on_fault, cfg.rig)
+        finished = _Finished(
+            periods, lambda: stop() or bool(should_stop and should_stop()), opts.stop_on_fault, cfg.rig
+        )
         wall0 = time.perf_counter()
         try:
             if lockstep:
                 _lockstep(loop, finished)
             else:
                 _realtime(loop, finished, lateness, opts.busy_wait)
-            if loop.stopped:
+            if stop():
+                ended_by = "interrupted"
+            elif loop.stopped:
                 ended_by = f"firmware stop: {firmware.status.stop_reason}"
         except KeyboardInterrupt:
+            if not stop():
+                stop.note(signal.SIGINT)
             ended_by = "interrupted"
         except Exception as exc:  # the loop died: keep what was recorded, then report it
             ended_by = f"error: {type(exc).__name__}: {exc}"
@@ -262,6 +285,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
                 closers.append(
                     lambda: recorder.save(
                         ended_by=ended_by,
+                        signal=stop.name if ended_by == "interrupted" else None,
                         periods=loop.stats.periods,
                         faults=injector.summary() if injector else {},
                         rig_rejected=dict(rig.stats.rejected),
@@ -274,11 +298,12 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             if dashboard is not None:
                 closers.append(dashboard.close)
             errors = []
-            for close in closers:
-                try:
-                    close()
-                except Exception as exc:
-                    errors.append(exc)
+            with stop.shield():  # a signal now must not cut a file short
+                for close in closers:
+                    try:
+                        close()
+                    except Exception as exc:
+                        errors.append(exc)
             if errors and not failed:
                 raise errors[0]
         out = firmware.status.last_output
@@ -301,6 +326,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             filtered_frames=loop.stats.filtered_frames,
             foreign_frames=firmware.status.foreign_frames,
             rig_rejections=[str(r) for r in rig.stats.rejection_log],
+            signal=stop.signum if ended_by == "interrupted" else None,
         )
     raise AssertionError("unreachable")  # pragma: no cover
 

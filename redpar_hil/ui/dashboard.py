@@ -335,7 +335,10 @@ def _child_main(conn: Connection, refresh_per_second: float, width: int | None, 
     """Child process: draw the newest snapshot received at ``refresh_per_second`` until EOF.
 
     ``ready`` (an Event) is set once the imports and the first frame are done."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it stops us
+    # Ctrl-C, SIGTERM, SIGHUP (to the whole process group) are the parent's to handle; it stops us
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), signal.SIG_IGN)
     console = Console(width=width) if width else Console()
     latest: MonitorSnapshot | None = None
     interval = 1.0 / refresh_per_second
