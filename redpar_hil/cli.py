@@ -60,6 +60,17 @@ FAULT_HELP = (
 )
 
 
+EXIT_CODES_HELP = f"""exit codes:
+  {exit_codes.COMPLETED}    completed: the trajectory and its hold, or --duration, ran to the end
+  {exit_codes.INTERNAL_ERROR}    internal error (a bug: the traceback is printed)
+  {exit_codes.USAGE}    bad input: option, config file, path, bus, fault spec (one line on stderr)
+  {exit_codes.FIRMWARE_STOP}    the firmware stopped the drives: drive fault / EMCY, missing TPDO1,
+       encoder fault, workspace, ... (the reason is in the summary and the recording)
+  128+N interrupted by signal N: Ctrl-C {exit_codes.interrupted(signal.SIGINT)}, SIGTERM \
+{exit_codes.interrupted(signal.SIGTERM)}, SIGHUP {exit_codes.interrupted(signal.SIGHUP)}
+       (the period in progress completes; recording, CAN log and summary are complete)"""
+
+
 # subcommands that live in redpar_hil.reports.<module>, each with register(subparsers, name)
 REPORT_COMMANDS = (("compare", "compare"), ("tolerance", "compare"), ("tune", "tune"), ("bench", "bench"))
 
@@ -306,7 +317,12 @@ def cmd_busload(args: argparse.Namespace, console: Console) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="redpar-hil", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    r = sub.add_parser("run", help="run the HIL simulation (the default command)")
+    r = sub.add_parser(
+        "run",
+        help="run the HIL simulation (the default command)",
+        epilog=EXIT_CODES_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_run_options(r)
     r.set_defaults(func=cmd_run)
     b = sub.add_parser("busload", help="worst-case bus load of the configured message set")

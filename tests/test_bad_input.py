@@ -196,11 +196,12 @@ def test_tools_hil_sim_in_a_subprocess(args: list[str], expect: str) -> None:
     assert len(proc.stderr.strip().splitlines()) == 1 and expect in proc.stderr
 
 
-def test_a_good_run_with_a_fault_still_exits_0(capsys, tmp_path: Path) -> None:
-    """The checks above refuse bad input only: a valid --fault runs and reports the stop."""
+def test_a_good_run_with_a_fault_runs_and_exits_with_the_firmware_stop_code(capsys, tmp_path: Path) -> None:
+    """The checks above refuse bad input only: a valid --fault runs and reports the stop (exit code
+    3, the firmware stopped the drives: not 2, not a usage error)."""
     code = main(
         [*RUN[:-1], "0.2", "--fault", "emcy:drive1@50,code=0x7300", "--record", str(tmp_path / "r.npz")]
     )
     out = capsys.readouterr().out
-    assert code == 0
+    assert code == 3
     assert "drive 1 reported EMCY 0x7300" in out and (tmp_path / "r.npz").exists()

@@ -92,9 +92,11 @@ class RunResult:
     @property
     def exit_code(self) -> int:
         """How the command line ends for this run (redpar_hil.exit_codes): 128 + signal if a signal
-        interrupted it, else COMPLETED."""
+        interrupted it, FIRMWARE_STOP if the firmware stopped the drives, else COMPLETED."""
         if self.signal is not None:
             return exit_codes.interrupted(self.signal)
+        if self.ended_by.startswith("firmware stop"):
+            return exit_codes.FIRMWARE_STOP
         return exit_codes.COMPLETED
 
     @property
