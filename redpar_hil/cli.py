@@ -315,7 +315,12 @@ def cmd_busload(args: argparse.Namespace, console: Console) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="redpar-hil", description=__doc__.splitlines()[0])
+    p = _Parser(
+        prog="redpar-hil",
+        description=__doc__.splitlines()[0],
+        epilog="Without a COMMAND, run is run: `redpar-hil --mode lockstep` is `redpar-hil run --mode "
+        "lockstep` (see redpar-hil run --help).",
+    )
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     r = sub.add_parser(
         "run",
@@ -337,11 +342,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None, default_command: str | None = None) -> int:
-    """Entry point; returns the exit code (0 ok, 2 bad input, 1 internal error)."""
+    """Entry point; returns the exit code (redpar_hil.exit_codes).
+
+    Arguments that do not start with a subcommand are `run`'s (`redpar-hil --mode lockstep`); only
+    a bare -h/--help shows the top-level help, unless ``default_command`` is given
+    (tools/hil_sim.py: everything, --help too, is `run`)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    if default_command and (not argv or argv[0] not in parser._subparsers._group_actions[0].choices):
-        argv = [default_command, *argv]
+    commands = parser._subparsers._group_actions[0].choices
+    if not argv or argv[0] not in commands:
+        if default_command:
+            argv = [default_command, *argv]
+        elif argv[:1] not in (["-h"], ["--help"]):
+            argv = ["run", *argv]
     err = Console(stderr=True)
     try:
         args = parser.parse_args(argv)
