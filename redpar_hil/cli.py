@@ -209,7 +209,10 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         help="log every frame; format by suffix: .asc .blf .log .csv .trc",
     )
     g.add_argument(
-        "--no-dashboard", action="store_true", help="no live dashboard; print a summary at the end"
+        "--no-dashboard",
+        action="store_true",
+        help="no live dashboard (also when standard output is not a terminal); the summary is printed "
+        "at the end either way",
     )
     g.add_argument("--plot", type=Path, metavar="DIR", help="write PNG figures of the run into DIR")
 
@@ -262,7 +265,9 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         record = args.plot / "recording.npz"
     periods = round(args.duration / cfg.robot.period) if args.duration else None
     dashboard = None
-    if not args.no_dashboard:
+    from .ui.dashboard import stdout_is_terminal
+
+    if not args.no_dashboard and stdout_is_terminal():  # through a pipe: the summary only
         from .ui.live import dashboard_observer
 
         dashboard = dashboard_observer(cfg, bus)

@@ -352,7 +352,7 @@ def test_dashboard_process_smoke(
     model_fed: tuple[MonitorModel, MonitorSnapshot], capfd: pytest.CaptureFixture[str]
 ) -> None:
     _, snap = model_fed
-    dash = DashboardProcess(width=100, join_timeout=10.0)
+    dash = DashboardProcess(width=100, join_timeout=10.0, terminal_only=False)  # frames into capfd
     assert not dash.due() and dash.update(snap) is False  # not started: nothing sent
     start = time.monotonic()
     assert not dash.ready

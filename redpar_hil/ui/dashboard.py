@@ -16,10 +16,12 @@ from __future__ import annotations
 import contextlib
 import math
 import multiprocessing
+import os
 import pickle
 import select
 import signal
 import struct
+import sys
 import time
 from collections.abc import Sequence
 from multiprocessing.connection import Connection
@@ -34,7 +36,7 @@ from firmware_model.codec import MessageSet
 
 from .monitor import EXTENDED_FLAG, MonitorModel, MonitorSnapshot
 
-__all__ = ["DashboardProcess", "render", "run_monitor", "sparkline", "torque_bar"]
+__all__ = ["DashboardProcess", "render", "run_monitor", "sparkline", "stdout_is_terminal", "torque_bar"]
 
 _BLOCKS = "▁▂▃▄▅▆▇█"
 _DASH = "—"
@@ -315,6 +317,17 @@ def render(snapshot: MonitorSnapshot | None) -> RenderableType:
 
 
 # ------------------------------------------------------------------------------ render process
+def stdout_is_terminal() -> bool:
+    """Whether standard output is a terminal (not a pipe, a file, CI's log): live frames only go there.
+
+    The file descriptor itself, not rich's guess (FORCE_COLOR, TTY_COMPATIBLE make rich treat a pipe
+    as a terminal)."""
+    try:
+        return os.isatty(sys.stdout.fileno())
+    except (AttributeError, OSError, ValueError):  # no stdout, or one without a descriptor
+        return False
+
+
 _F_GETPIPE_SZ = 1032  # Linux fcntl: capacity of a pipe
 
 
@@ -331,15 +344,26 @@ def _pipe_state(fd: int) -> tuple[int, int] | None:
     return queued, capacity
 
 
-def _child_main(conn: Connection, refresh_per_second: float, width: int | None, ready: Any = None) -> None:
+def _child_main(
+    conn: Connection,
+    refresh_per_second: float,
+    width: int | None,
+    ready: Any = None,
+    to_terminal: bool = True,
+) -> None:
     """Child process: draw the newest snapshot received at ``refresh_per_second`` until EOF.
 
-    ``ready`` (an Event) is set once the imports and the first frame are done."""
+    ``ready`` (an Event) is set once the imports and the first frame are done.  ``to_terminal``
+    False: every frame is drawn as on a terminal, into the null device (the same work, no output)."""
     # Ctrl-C, SIGTERM, SIGHUP (to the whole process group) are the parent's to handle; it stops us
     for name in ("SIGINT", "SIGTERM", "SIGHUP"):
         if hasattr(signal, name):
             signal.signal(getattr(signal, name), signal.SIG_IGN)
-    console = Console(width=width) if width else Console()
+    sink = None if to_terminal else open(os.devnull, "w")  # noqa: SIM115 - closed below
+    if sink is not None:
+        console = Console(file=sink, force_terminal=True, width=width or _WIDTH)
+    else:
+        console = Console(width=width) if width else Console()
     latest: MonitorSnapshot | None = None
     interval = 1.0 / refresh_per_second
     with Live(render(None), console=console, auto_refresh=False, screen=False, transient=False) as live:
@@ -363,6 +387,8 @@ def _child_main(conn: Connection, refresh_per_second: float, width: int | None, 
             if fresh or not running:
                 live.update(render(latest), refresh=True)
     conn.close()
+    if sink is not None:
+        sink.close()
 
 
 class DashboardProcess:
@@ -382,7 +408,10 @@ class DashboardProcess:
         width: int | None = None,
         join_timeout: float = 5.0,
         ready_timeout: float = 10.0,
+        terminal_only: bool = True,
     ) -> None:
+        """``terminal_only``: frames go to standard output only when it is a terminal; otherwise
+        (a pipe, a file, CI) the child renders them into the null device."""
         if not refresh_per_second > 0 or not max_rate > 0:
             raise ValueError("refresh_per_second and max_rate must be > 0")
         self.refresh_per_second = refresh_per_second
@@ -390,6 +419,8 @@ class DashboardProcess:
         self.width = width
         self.join_timeout = join_timeout
         self.ready_timeout = ready_timeout
+        self.terminal_only = terminal_only
+        self.to_terminal = False  # set by start(): whether the frames go to standard output
         self._process: Any = None
         self._conn: Connection | None = None
         self._ready: Any = None  # the child's "imports done, first frame drawn" Event
@@ -413,9 +444,10 @@ class DashboardProcess:
         ctx = multiprocessing.get_context("spawn")
         reader, writer = ctx.Pipe(duplex=False)
         ready = ctx.Event()
+        self.to_terminal = not self.terminal_only or stdout_is_terminal()
         process = ctx.Process(
             target=_child_main,
-            args=(reader, self.refresh_per_second, self.width, ready),
+            args=(reader, self.refresh_per_second, self.width, ready, self.to_terminal),
             name="redpar-hil-dashboard",
             daemon=True,
         )
