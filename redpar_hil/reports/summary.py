@@ -22,8 +22,9 @@ def summary_table(result: RunResult, title: str = "run summary") -> Table:
         ("wall time", f"{result.wall_time:.3f}", "s"),
         ("speed (simulated / wall)", f"{result.speed:.2f}", "×"),
         ("periods (cyclic)", f"{st.periods} ({st.running_periods})", ""),
-        ("max tracking error (true)", f"{st.max_error * 1e6:.1f}", "µm"),
-        ("RMS tracking error (true)", f"{st.rms_error * 1e6:.1f}", "µm"),
+        ("max true tracking error, running", f"{st.max_error * 1e6:.1f}", "µm"),
+        ("RMS true tracking error, running", f"{st.rms_error * 1e6:.1f}", "µm"),
+        *_stop_rows(result),
         ("peak torque per drive", " ".join(f"{v:.2f}" for v in st.peak_torque), "N·m"),
         ("RMS torque per drive", " ".join(f"{v:.2f}" for v in st.rms_torque()), "N·m"),
         ("final unproductive I norm", f"{result.final_unproductive:.4g}", "N·m"),
@@ -61,3 +62,16 @@ def _ended_by(result: RunResult) -> str:
     if result.signal is None:
         return result.ended_by
     return f"{result.ended_by} ({signal.Signals(result.signal).name})"
+
+
+def _stop_rows(result: RunResult) -> list[tuple[str, str, str]]:
+    """The stop phase (the firmware stopped the drives), apart from the running phase; none if none."""
+    st = result.stats
+    if not st.stop_periods:
+        return []
+    return [
+        ("stop phase: periods", f"{st.stop_periods}", ""),
+        ("stop phase: tool moved (max)", f"{st.stop_max_drift * 1e6:.1f}", "µm"),
+        ("stop phase: to last x_des (max)", f"{st.stop_max_error * 1e6:.1f}", "µm"),
+        ("tool speed at the end", f"{result.final_tool_speed * 1e3:.1f}", "mm/s"),
+    ]

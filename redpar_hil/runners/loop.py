@@ -40,12 +40,21 @@ Observer = Callable[["HilLoop", int], None]
 
 @dataclass
 class LoopStats:
-    """Running figures of a run (true tracking error from the plant, drive torques as sent)."""
+    """Running figures of a run (true tracking error from the plant, drive torques as sent).
+
+    The tracking error and the torques are those of the running phase (the law ran); the stop phase
+    (the firmware stopped the drives: quick stop or fault) is reported on its own, as the distance the
+    tool moved from where it was at the SYNC of the stop period and its distance to the last desired
+    point (the x_des the recording keeps in those rows)."""
 
     periods: int = 0
     running_periods: int = 0
     max_error: float = 0.0
     sum_sq_error: float = 0.0
+    stop_periods: int = 0  # periods with the firmware stopped (quick stop or fault)
+    stop_max_drift: float = 0.0  # m, max |x_true - x_true at the stop|, over every stop
+    stop_max_error: float = 0.0  # m, max |last x_des - x_true| while stopped
+    stop_origin: tuple[float, float] | None = None  # the true point at the current stop, if stopped
     peak_torque: list[float] = field(default_factory=lambda: [0.0] * 4)
     sum_sq_torque: list[float] = field(default_factory=lambda: [0.0] * 4)
     peak_internal: float = 0.0
@@ -163,7 +172,12 @@ class HilLoop:
         st = self.stats
         st.periods += 1
         fw = self.firmware
-        if fw.status.mode is not Mode.RUNNING or fw.status.last_output is None:
+        mode = fw.status.mode
+        if mode is Mode.QUICK_STOP or mode is Mode.FAULT:
+            self._account_stop()
+            return
+        st.stop_origin = None
+        if mode is not Mode.RUNNING or fw.status.last_output is None:
             return
         st.running_periods += 1
         err = math.dist(fw.status.last_output.x_des, self.x_true)
@@ -175,6 +189,16 @@ class HilLoop:
             st.peak_torque[i] = max(st.peak_torque[i], abs(tq))
             st.sum_sq_torque[i] += tq * tq
         st.peak_internal = max(st.peak_internal, self.internal_torque)
+
+    def _account_stop(self) -> None:
+        st = self.stats
+        st.stop_periods += 1
+        if st.stop_origin is None:
+            st.stop_origin = self.x_true
+        st.stop_max_drift = max(st.stop_max_drift, math.dist(self.x_true, st.stop_origin))
+        out = self.firmware.status.last_output
+        if out is not None:
+            st.stop_max_error = max(st.stop_max_error, math.dist(out.x_des, self.x_true))
 
     @property
     def stopped(self) -> bool:

@@ -88,6 +88,7 @@ class RunResult:
     foreign_frames: int = 0  # frames with IDs the controller does not take (or its own, from others)
     rig_rejections: list[str] = field(default_factory=list)  # the rig's rejection log, oldest first
     signal: int | None = None  # the signal that interrupted the run (SIGINT for a KeyboardInterrupt)
+    final_tool_speed: float = 0.0  # m/s, the true tool's speed when the run ended (still moving?)
 
     @property
     def exit_code(self) -> int:
@@ -329,6 +330,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             foreign_frames=firmware.status.foreign_frames,
             rig_rejections=[str(r) for r in rig.stats.rejection_log],
             signal=stop.signum if ended_by == "interrupted" else None,
+            final_tool_speed=math.hypot(rig.plant.state.vx, rig.plant.state.vy),
         )
     raise AssertionError("unreachable")  # pragma: no cover
 
