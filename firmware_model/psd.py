@@ -31,15 +31,25 @@ Word lengths and Q formats (as on a 32-bit MCU with a 32×32→64 multiplier, SS
 quantity           format       meaning / range
 =================  ===========  ==================================================================
 e, e − e_prev      Q31.0        int32 encoder increments (saturated on entry)
-Kp                 Q7.24        ‰ per increment, < 128 (Kp ≤ ~2.7e5 N·m/rad with the reference robot)
-Ki·Ts              Q0.31        ‰ per increment per period, < 1
+Kp                 Q7.24 (*)    ‰ per increment, < 128 (Kp ≤ ~2.7e5 N·m/rad with the reference robot)
+Ki·Ts              Q0.31 (*)    ‰ per increment per period, < 1
 a                  Q0.31        derivative-filter pole, 0 ≤ a < 1
-b                  Q7.24        ‰ per increment of error change, < 128
+b                  Q7.24 (*)    ‰ per increment of error change, < 128
 p, s, d states     Q15.16       ‰, ±32768 ‰ (≥ 16× the 2000 ‰ reference limit); 1 LSB = 1.5e-5 ‰
 u                  Q15.0        int16 ‰, clamped to ±U (U ≤ 16383 so that the Q15.16 Sum
                                 state holds ±2U)
 products           64-bit       Q7.24·Q31.0 → Q39.24; Q0.31·Q31.0 → Q31.31; Q0.31·Q15.16 → Q15.47
 =================  ===========  ==================================================================
+
+(*) The default format of the coefficient. A coefficient too large for it (a direct drive: one
+increment is 40× coarser than behind the reference gear, so Kp = 3000 N·m/rad is 2301 ‰/inc) is
+held with fewer fraction bits instead — the most with which it fits an int32, Q7.24 → Q8.23 → … →
+Q15.16 — and its product is shifted by that many bits less (:func:`coefficient_format`). Q15.16 is
+the limit: a coefficient of 32768 ‰ per increment or more would make a single increment of error
+(or of error change) fill the whole Q15.16 state range on its own. :func:`coefficient_limits`
+gives that limit in SI units, and the configuration refuses gains beyond it at load time. A
+coefficient moved to Qm.n is at least 2^(m−1) (it did not fit Q(m−1).(n+1)), so its relative
+quantisation is at most 2^-(n+1) / 2^(m−1) = 2^-31; default formats and results are unchanged.
 
 With the reference robot (1 inc = 2π/655360 rad, 1 ‰ = 0.02 N·m, so 1 N·m/rad = 4.79e-4 ‰/inc)
 the relative quantisation of the coefficients (≤ 0.5 LSB each) is below 1.3e-6 for Kp ≥ 50 N·m/rad,
@@ -74,7 +84,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any, TypeVar
 
 from firmware_model.fixed_point import OverflowCounter, QFormat, saturate
@@ -88,12 +98,15 @@ __all__ = [
     "OUTPUT_Q",
     "SITES",
     "STATE_Q",
+    "CoefficientRange",
     "PSDCoefficients",
     "PSDGains",
     "PSDOutput",
     "PSDOutputFloat",
     "PSDState",
     "PSDStateFloat",
+    "coefficient_format",
+    "coefficient_limits",
     "psd_step_fixed",
     "psd_step_float",
 ]
@@ -118,16 +131,85 @@ SITES: dict[str, str] = {
 }
 
 # Shifts that bring each 64-bit product to Q15.16 (fraction bits of the product − 16).
-_SH_P = KP_Q.frac_bits + ERROR_Q.frac_bits - STATE_Q.frac_bits  # 8
-_SH_I = KI_Q.frac_bits + ERROR_Q.frac_bits - STATE_Q.frac_bits  # 15
+# (kp, ki_ts and kd_b in their default formats: 8, 15, 8; a coefficient held in a format with
+# fewer fraction bits carries its own shift, PSDCoefficients.sh_p/sh_i/sh_b)
 _SH_A = KD_A_Q.frac_bits  # 31 (Q0.31 · Q15.16 → Q15.47 → Q15.16)
-_SH_B = KD_B_Q.frac_bits + ERROR_Q.frac_bits - STATE_Q.frac_bits  # 8
 _SH_U = STATE_Q.frac_bits  # 16 (Q15.16 → integer ‰)
-_H_P, _H_I, _H_A, _H_B, _H_U = (1 << (n - 1) for n in (_SH_P, _SH_I, _SH_A, _SH_B, _SH_U))
+_H_A, _H_U = (1 << (n - 1) for n in (_SH_A, _SH_U))
 _I32_MIN, _I32_MAX = ERROR_Q.min_raw, ERROR_Q.max_raw
 _Q_MIN, _Q_MAX = STATE_Q.min_raw, STATE_Q.max_raw
 _OUT_MAX = OUTPUT_Q.max_raw
 _MAX_LIMIT_PERMILLE = (STATE_Q.max_raw >> STATE_Q.frac_bits) // 2  # 16383: Sum holds ±2U
+#: A coefficient is held with at least the state's fraction bits (its product then needs no left
+#: shift): at most Q15.16, i.e. below 32768 ‰ per increment.
+_MIN_COEF_FRAC = STATE_Q.frac_bits
+_DEFAULT_Q = {"kp": KP_Q, "ki_ts": KI_Q, "kd_b": KD_B_Q}
+
+
+def _half(shift: int) -> int:
+    """The rounding offset of a right shift by ``shift`` (0 for no shift)."""
+    return 1 << (shift - 1) if shift > 0 else 0
+
+
+def coefficient_format(value: float, default: QFormat) -> QFormat | None:
+    """The Q format a coefficient of real ``value`` (≥ 0, drive units) is held in.
+
+    Scaling and overflow: ``default`` if ``value`` rounds into it; otherwise the 32-bit format with
+    the most fraction bits (between ``default.frac_bits`` and 16) that holds ``round(value · 2^n)``,
+    so the relative quantisation stays ≤ 2^-31. ``None`` when not even Q15.16 holds it (value ≥
+    32768 − 2^-17): then one increment of error alone would exceed the Q15.16 state range.
+    """
+    for frac in range(default.frac_bits, _MIN_COEF_FRAC - 1, -1):
+        fmt = default if frac == default.frac_bits else QFormat(default.word_bits, frac)
+        c = OverflowCounter()
+        fmt.from_float(value, c)
+        if not c.total:
+            return fmt
+    return None
+
+
+@dataclass(frozen=True, slots=True)
+class CoefficientRange:
+    """How large one gain may be for the fixed-point datapath: ``limit`` in the gain's SI unit
+    (exclusive), the coefficient it becomes (``coefficient``, drive units) and its format."""
+
+    gain: str  # "kp", "ki" or "kd"
+    value: float  # the gain, SI
+    coefficient: str  # "kp", "ki_ts" or "kd_b"
+    coefficient_value: float  # drive units: ‰/inc (kp, kd_b) or ‰/inc per period (ki_ts)
+    limit: float  # the gain at which the coefficient reaches 32768 (SI)
+    fmt: QFormat | None  # the format it is held in; None: it does not fit
+
+    @property
+    def fits(self) -> bool:
+        return self.fmt is not None
+
+
+def coefficient_limits(gains: PSDGains) -> list[CoefficientRange]:
+    """For kp, ki and kd: the coefficient each becomes, its Q format and the largest gain the
+    datapath holds (coefficient < 32768 in Q15.16), so a configuration can refuse a gain naming
+    the limit. kd_a = Tf/(Tf+Ts) < 1 always fits Q0.31 and is not listed."""
+    real = PSDCoefficients.real_values(gains)
+    c = gains.rad_per_increment / gains.nm_per_permille  # (‰/inc) per (N·m/rad)
+    top = STATE_Q.to_float(STATE_Q.max_raw) + 0.5 * STATE_Q.lsb  # rounds to 2^31 raw: does not fit
+    per_gain = {  # drive-unit coefficient per unit of the SI gain
+        "kp": ("kp", c),
+        "ki": ("ki_ts", c * gains.ts),
+        "kd": ("kd_b", c / (gains.tf + gains.ts)),
+    }
+    out = []
+    for gain, (name, factor) in per_gain.items():
+        out.append(
+            CoefficientRange(
+                gain,
+                getattr(gains, gain),
+                name,
+                real[name],
+                top / factor,
+                coefficient_format(real[name], _DEFAULT_Q[name]),
+            )
+        )
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -165,6 +247,8 @@ class PSDCoefficients:
 
     kp: Q7.24 ‰/inc; ki_ts: Q0.31 ‰/inc per period; kd_a: Q0.31 (a = Tf/(Tf+Ts));
     kd_b: Q7.24 ‰/inc (b = Kd/(Tf+Ts)); limit: U in integer ‰; limit_raw: U in Q15.16.
+    kp_q, ki_q, kd_b_q: the formats kp, ki_ts and kd_b are actually held in — the defaults above,
+    or fewer fraction bits for a coefficient too large for them (:func:`coefficient_format`).
     nm_per_permille is kept only for the S-state conversion helpers (not used by the step).
     """
 
@@ -175,6 +259,24 @@ class PSDCoefficients:
     limit: int
     limit_raw: int
     nm_per_permille: float
+    kp_q: QFormat = KP_Q  # the formats kp, ki_ts and kd_b are held in (coefficient_format)
+    ki_q: QFormat = KI_Q
+    kd_b_q: QFormat = KD_B_Q
+    # the right shifts that bring each product to Q15.16, and their rounding offsets
+    sh_p: int = field(init=False, repr=False, compare=False)
+    sh_i: int = field(init=False, repr=False, compare=False)
+    sh_b: int = field(init=False, repr=False, compare=False)
+    h_p: int = field(init=False, repr=False, compare=False)
+    h_i: int = field(init=False, repr=False, compare=False)
+    h_b: int = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for name, fmt in (("sh_p", self.kp_q), ("sh_i", self.ki_q), ("sh_b", self.kd_b_q)):
+            shift = fmt.frac_bits + ERROR_Q.frac_bits - STATE_Q.frac_bits
+            if shift < 0:
+                raise ValueError(f"coefficient format {fmt} has fewer fraction bits than {STATE_Q}")
+            object.__setattr__(self, name, shift)
+            object.__setattr__(self, "h" + name[2:], _half(shift))
 
     @staticmethod
     def real_values(gains: PSDGains) -> dict[str, float]:
@@ -198,16 +300,16 @@ class PSDCoefficients:
         1e-9 of an integer counts as that integer (40 N·m / 0.02 N·m = 2000 ‰).
         """
         real = cls.real_values(gains)
-        fmts = {"kp": KP_Q, "ki_ts": KI_Q, "kd_a": KD_A_Q, "kd_b": KD_B_Q}
-        raw: dict[str, int] = {}
-        for name, fmt in fmts.items():
-            c = OverflowCounter()
-            raw[name] = fmt.from_float(real[name], c)
-            if c.total:
+        fmts: dict[str, QFormat] = {"kd_a": KD_A_Q}
+        for r in coefficient_limits(gains):
+            if r.fmt is None:
                 raise ValueError(
-                    f"PSD coefficient {name} = {real[name]:.6g} does not fit {fmt} "
-                    f"(max {fmt.to_float(fmt.max_raw):.6g}); check the gains {gains}"
+                    f"PSD gain {r.gain} = {r.value:.6g} gives {r.coefficient} = {r.coefficient_value:.6g}, "
+                    f"which does not fit Q15.16 (below 32768; {r.gain} < {r.limit:.6g}); "
+                    f"check the gains {gains}"
                 )
+            fmts[r.coefficient] = r.fmt
+        raw = {name: fmt.from_float(real[name]) for name, fmt in fmts.items()}  # all fit
         q = gains.torque_limit / gains.nm_per_permille
         limit = round(q) if abs(q - round(q)) <= 1e-9 * max(1.0, q) else math.floor(q)
         if not 1 <= limit <= _MAX_LIMIT_PERMILLE:
@@ -222,6 +324,9 @@ class PSDCoefficients:
             limit=limit,
             limit_raw=limit << STATE_Q.frac_bits,
             nm_per_permille=gains.nm_per_permille,
+            kp_q=fmts["kp"],
+            ki_q=fmts["ki_ts"],
+            kd_b_q=fmts["kd_b"],
         )
 
     def relative_quantisation(self, gains: PSDGains) -> dict[str, float]:
@@ -231,7 +336,7 @@ class PSDCoefficients:
         (Tf ≪ Ts) has a meaningless relative error but no effect on the dynamics.
         """
         real = self.real_values(gains)
-        fmts = {"kp": KP_Q, "ki_ts": KI_Q, "kd_a": KD_A_Q, "kd_b": KD_B_Q}
+        fmts = {"kp": self.kp_q, "ki_ts": self.ki_q, "kd_a": KD_A_Q, "kd_b": self.kd_b_q}
         out: dict[str, float] = {}
         for name, fmt in fmts.items():
             err = abs(fmt.to_float(getattr(self, name)) - real[name])
@@ -351,7 +456,9 @@ def psd_step_fixed(
 
     Scaling and overflow: e is saturated to int32 (site ``psd.error``) and so is e − e_{k−1}
     (``psd.delta_error``). The three products are exact 64-bit values (Q39.24, Q31.31, Q15.47,
-    Q39.24), each rounded half away from zero to Q15.16 (≤ 0.5 LSB = 7.6e-6 ‰ each) and
+    Q39.24 with the default coefficient formats; a coefficient held in Qm.n, n ≥ 16, gives
+    Q(m+31).n and is shifted by n − 16: int32 · int32 always fits 64 bits), each rounded half away
+    from zero to Q15.16 (≤ 0.5 LSB = 7.6e-6 ‰ each) and
     saturated to Q15.16 (``psd.p``, ``psd.s_increment``, ``psd.d``; the D sum a·d + b·Δe is
     saturated again at ``psd.d``). a·d cannot overflow because a < 1. The candidate Sum and
     p + s + d are formed in a 64-bit accumulator (three Q15.16 terms cannot overflow it). The
@@ -372,17 +479,19 @@ def psd_step_fixed(
     if de > _I32_MAX or de < _I32_MIN:
         de = saturate(de, ERROR_Q, counter, "psd.delta_error")
 
-    # P: Q7.24 · Q31.0 → Q39.24 → Q15.16
+    # P: Q7.24 · Q31.0 → Q39.24 → Q15.16 (or kp's own format, shifted by coef.sh_p)
+    sh, h = coef.sh_p, coef.h_p
     x = coef.kp * e
-    p = (x + _H_P) >> _SH_P if x >= 0 else -((_H_P - x) >> _SH_P)
+    p = (x + h) >> sh if x >= 0 else -((h - x) >> sh)
     if p > _Q_MAX or p < _Q_MIN:
         p = saturate(p, STATE_Q, counter, "psd.p")
 
     # D: a·d (Q0.31 · Q15.16 → Q15.47 → Q15.16) + b·Δe (Q7.24 · Q31.0 → Q39.24 → Q15.16)
     x = coef.kd_a * state.d_state
     d = (x + _H_A) >> _SH_A if x >= 0 else -((_H_A - x) >> _SH_A)
+    sh, h = coef.sh_b, coef.h_b
     x = coef.kd_b * de
-    db = (x + _H_B) >> _SH_B if x >= 0 else -((_H_B - x) >> _SH_B)
+    db = (x + h) >> sh if x >= 0 else -((h - x) >> sh)
     if db > _Q_MAX or db < _Q_MIN:
         db = saturate(db, STATE_Q, counter, "psd.d")
     d += db
@@ -390,8 +499,9 @@ def psd_step_fixed(
         d = saturate(d, STATE_Q, counter, "psd.d")
 
     # S: Q0.31 · Q31.0 → Q31.31 → Q15.16, conditional integration, clamp to ±U
+    sh, h = coef.sh_i, coef.h_i
     x = coef.ki_ts * e
-    inc = (x + _H_I) >> _SH_I if x >= 0 else -((_H_I - x) >> _SH_I)
+    inc = (x + h) >> sh if x >= 0 else -((h - x) >> sh)
     if inc > _Q_MAX or inc < _Q_MIN:
         inc = saturate(inc, STATE_Q, counter, "psd.s_increment")
     lim = coef.limit_raw

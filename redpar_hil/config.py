@@ -302,11 +302,12 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot config") -> Robot
     band = d.number("coulomb_velocity_band", 0.01, low=0.0, low_open=True)
     rated = d.number("rated_torque", low=0.0, low_open=True)
     limit = d.number("torque_limit", low=0.0, low_open=True)
-    if limit / rated * 1000 > 32767:
+    if limit / rated * 1000 > 16383:
         raise d.error(
             "torque_limit",
-            f"{limit} N·m is over 32.767 × rated torque: the int16 target "
-            "torque (per-mille of rated) cannot carry it",
+            f"{limit} N·m is over 16.383 × rated torque: the firmware's PSD keeps its Sum state "
+            "in Q15.16 per-mille of rated torque, which must hold ±2 × the limit (and the int16 "
+            "target torque carries ±32.767 × rated)",
         )
     enc = d.number("encoder_increments", integer=True, low=4, high=1 << 24)
     d.finish()

@@ -28,6 +28,7 @@ from typing import Any
 from firmware_model.cycle import FirmwareSettings
 from firmware_model.laws.centralized import AxisGains, CentralizedSettings
 from firmware_model.laws.decentralized import DecentralizedSettings
+from firmware_model.psd import PSDGains, coefficient_limits
 
 from .config import ConfigError, RobotConfig, Table, deep_merge, packaged_toml, read_toml, robot_from_dict
 from .faults import Fault, faults_from_toml
@@ -148,6 +149,7 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         force_limit=z.number("force_limit", low=0.0, low_open=True, high=327.0),
     )
     z.finish()
+    _check_fixed_point_gains(d, z, robot, dec, cen)
     g = c.table("gpc")
     gpc = GPCConfig(
         horizon=g.number("horizon", integer=True, low=1, high=200),
@@ -217,6 +219,56 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
     faults = faults_from_toml(top.value("fault", None), robot.period, source)
     top.finish()
     return RunConfig(robot, law, arith, dec, cen, gpc, fw, rig, bus, traj, faults, residual_auto, source)
+
+
+def _check_fixed_point_gains(
+    dec_table: Table,
+    cen_table: Table,
+    robot: RobotConfig,
+    dec: DecentralizedSettings,
+    cen: CentralizedSettings,
+) -> None:
+    """Refuse PSD gains the firmware's integer datapath cannot hold (psd.coefficient_limits): a
+    coefficient of 32768 ‰ per count or more does not fit Q15.16, the widest format it may take —
+    one count of error would alone fill the Q15.16 state. Smaller ones always fit (a direct drive's
+    coefficients are held with fewer fraction bits)."""
+    from firmware_model.laws.centralized import FORCE_LSB, POSITION_LSB
+
+    drive = robot.drive
+    units = {"kp": "N·m/rad", "ki": "N·m/(rad·s)", "kd": "N·m·s/rad"}
+    dec_gains = PSDGains(
+        dec.kp,
+        dec.ki,
+        dec.kd,
+        dec.derivative_filter,
+        robot.period,
+        drive.arm_torque_limit,
+        drive.rad_per_increment,
+        drive.nm_per_permille,
+    )
+    for r in coefficient_limits(dec_gains):
+        if not r.fits:
+            raise dec_table.error(
+                r.gain,
+                f"{r.value:g} {units[r.gain]} is too large for the fixed-point PSD: it must be below "
+                f"{r.limit:.4g} {units[r.gain]} with this robot and period ({r.coefficient} = "
+                f"{r.coefficient_value:.4g} ‰ per increment{' per period' if r.gain == 'ki' else ''}, "
+                "and Q15.16 holds below 32768)",
+            )
+    cart = {"kp": "N/m", "ki": "N/(m·s)", "kd": "N·s/m"}
+    for axis, a in (("x", cen.x), ("y", cen.y)):
+        gains = PSDGains(
+            a.kp, a.ki, a.kd, cen.derivative_filter, robot.period, cen.force_limit, POSITION_LSB, FORCE_LSB
+        )
+        for r in coefficient_limits(gains):
+            if not r.fits:
+                raise cen_table.error(
+                    r.gain,
+                    f"{r.value:g} {cart[r.gain]} ({axis}) is too large for the fixed-point PSD: it must be "
+                    f"below {r.limit:.4g} {cart[r.gain]} at this period ({r.coefficient} = "
+                    f"{r.coefficient_value:.4g} ‰ of {FORCE_LSB} N per {POSITION_LSB:g} m count, and "
+                    "Q15.16 holds below 32768)",
+                )
 
 
 def load_run_config(path: str | Path | None = None) -> RunConfig:

@@ -109,6 +109,28 @@ def test_user_trajectory_leaving_the_workspace(capsys, cfg_file) -> None:
     refused(capsys, "--config", path, expect="leaves the workspace |x|, |y| <= 0.08 m")
 
 
+@pytest.mark.parametrize(
+    ("text", "expect"),
+    [
+        ("[controller.decentralized]\nkd = 1e6\n", "controller.decentralized.kd: 1e+06 N·m·s/rad is too"),
+        ("[controller.decentralized]\nkp = 1e9\n", "controller.decentralized.kp: 1e+09 N·m/rad is too large"),
+        ("[controller.decentralized]\nki = 1e14\n", "controller.decentralized.ki: 1e+14"),
+        ("[controller.centralized]\nkp = [1e12, 1e12]\n", "controller.centralized.kp: 1e+12 N/m (x)"),
+        ("[controller.centralized]\nkd = [0.0, 1e9]\n", "controller.centralized.kd: 1e+09 N·s/m (y)"),
+        ("[robot.drive]\ntorque_limit = 10.0\n", "drive.torque_limit: 10.0 N·m is over 16.383 × rated"),
+        ("[robot.drive]\ntorque_limit = 2.0\n", "drive.torque_limit = 2.0 N·m is beyond the DBC's"),
+        ("[robot.drive]\nrated_torque = 0.4\ntorque_limit = 0.8\n", "drive.rated_torque = 0.4 N·m does not"),
+        ("[robot.drive]\nencoder_increments = 4096\n", "drive.encoder_increments = 4096 increments"),
+    ],
+)
+def test_values_the_fixed_point_datapath_or_the_wire_cannot_hold(
+    capsys, cfg_file, text: str, expect: str
+) -> None:
+    """Issue 12.4: these passed validation and ended in a traceback (exit 1)."""
+    line = refused(capsys, "--config", cfg_file(text), expect=expect)
+    assert "Q15.16" in line or "DBC" in line  # the limit and why
+
+
 def test_user_trajectory_that_does_not_exist(capsys, cfg_file) -> None:
     path = cfg_file('[trajectory]\npath = "missing.toml"\n')
     refused(capsys, "--config", path, expect="cannot read path file")

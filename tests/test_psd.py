@@ -52,6 +52,8 @@ from firmware_model.psd import (
     PSDOutput,
     PSDState,
     PSDStateFloat,
+    coefficient_format,
+    coefficient_limits,
     psd_step_fixed,
     psd_step_float,
 )
@@ -275,10 +277,10 @@ def step_by_primitives(
     """The documented datapath written with fixed_point helpers (independent of the fast path)."""
     e = saturate(e, ERROR_Q, c, "psd.error")
     de = saturate(e - state.prev_error, ERROR_Q, c, "psd.delta_error")
-    p = mul_q(coef.kp, KP_Q, e, ERROR_Q, STATE_Q, c, "psd.p")
+    p = mul_q(coef.kp, coef.kp_q, e, ERROR_Q, STATE_Q, c, "psd.p")
     d = mul_q(coef.kd_a, KD_A_Q, state.d_state, STATE_Q, STATE_Q, c, "psd.d")
-    d = add_sat(d, mul_q(coef.kd_b, KD_B_Q, de, ERROR_Q, STATE_Q, c, "psd.d"), STATE_Q, c, "psd.d")
-    inc = mul_q(coef.ki_ts, KI_Q, e, ERROR_Q, STATE_Q, c, "psd.s_increment")
+    d = add_sat(d, mul_q(coef.kd_b, coef.kd_b_q, de, ERROR_Q, STATE_Q, c, "psd.d"), STATE_Q, c, "psd.d")
+    inc = mul_q(coef.ki_ts, coef.ki_q, e, ERROR_Q, STATE_Q, c, "psd.s_increment")
     lim = coef.limit_raw
     s = state.s_channel
     v = p + s + inc + d
@@ -636,8 +638,8 @@ def test_one_increment_integrates_visibly_at_ki_2000() -> None:
         ({"kp": -1.0}, "kp"),
         ({"ki": float("nan")}, "ki"),
         ({"ts": 0.0}, "ts"),
-        ({"kp": 1e6}, "kp"),  # 479 ‰/inc does not fit Q7.24
-        ({"kd": 50.0, "tf": 0.0, "ts": 1e-4}, "kd_b"),  # Kd/Ts = 5e5 N·m/rad
+        ({"kp": 1e8}, "kp"),  # 47 937 ‰/inc does not fit even Q15.16
+        ({"kd": 1e4, "tf": 0.0, "ts": 1e-4}, "kd_b"),  # Kd/Ts = 1e8 N·m/rad: 47 937 ‰/inc
         ({"torque_limit": 1000.0}, "torque limit"),  # 50 000 ‰ > 16383
     ],
 )
@@ -650,3 +652,61 @@ def test_limit_rounds_down_to_whole_permille() -> None:
     assert PSDCoefficients.from_gains(make_gains(torque_limit=40.0)).limit == 2000
     assert PSDCoefficients.from_gains(make_gains(torque_limit=40.019)).limit == 2000
     assert PSDCoefficients.from_gains(make_gains(torque_limit=20.0)).limit == 1000
+
+
+# --------------------------------------------------------------------------------------------
+# Coefficients beyond their default formats (a direct drive: one increment is 40× coarser)
+
+
+def test_a_coefficient_that_fits_keeps_its_default_format() -> None:
+    coef = PSDCoefficients.from_gains(make_gains())
+    assert (coef.kp_q, coef.ki_q, coef.kd_b_q) == (KP_Q, KI_Q, KD_B_Q)
+    assert (coef.sh_p, coef.sh_i, coef.sh_b) == (8, 15, 8)
+
+
+@pytest.mark.parametrize("value", [127.99, 128.0, 143.811, 2300.97, 10228.0, 32767.99])
+def test_a_large_coefficient_takes_the_most_fraction_bits_that_hold_it(value: float) -> None:
+    fmt = coefficient_format(value, KP_Q)
+    assert fmt is not None and fmt.word_bits == 32 and 16 <= fmt.frac_bits <= 24
+    raw = fmt.from_float(value)
+    assert raw <= fmt.max_raw
+    if fmt.frac_bits < 24:  # one more fraction bit would not hold it
+        assert round(value * 2 ** (fmt.frac_bits + 1)) > fmt.max_raw
+        assert abs(fmt.to_float(raw) - value) / value <= 2.0**-31
+    assert coefficient_format(32768.0, KP_Q) is None
+    assert coefficient_format(0.5, KI_Q) == KI_Q and coefficient_format(958.7, KI_Q).frac_bits == 21
+
+
+def test_direct_drive_gains_run_the_datapath_exactly_in_their_wider_formats() -> None:
+    """Gear 1 (1 inc = 2π/16384 rad, 1 ‰ = 0.5 mN·m) with the shipped gains: kp = 2301 ‰/inc, the
+    Sum step 12.3 ‰/inc, b = 10 228 ‰/inc — none fits its default format, all fit Q15.16."""
+    gains = PSDGains(3000.0, 8000.0, 40.0, 0.001, 0.002, 1.0, 2 * math.pi / 16384, 0.0005)
+    coef = PSDCoefficients.from_gains(gains)
+    assert (coef.kp_q.frac_bits, coef.ki_q.frac_bits, coef.kd_b_q.frac_bits) == (19, 27, 17)
+    assert all(r.fits for r in coefficient_limits(gains))
+    assert max(coef.relative_quantisation(gains)[k] for k in ("kp", "ki_ts", "kd_b")) <= 2.0**-31
+    # every product exact, then one rounding: the P component against exact rational arithmetic
+    state = PSDState()
+    out = psd_step_fixed(coef, state, 1)
+    p_exact = round_half_away(Fraction(coef.kp * 1, 2 ** (coef.kp_q.frac_bits - 16)))
+    assert out.p == round_half_away(Fraction(p_exact, 2**16)) == 2301
+    assert out.saturated and out.u == coef.limit == 2000  # one increment saturates 1 N·m: physics
+    # and the fast path equals the primitives on a random sequence
+    rng = random.Random(4)
+    fast, slow = PSDState(), PSDState()
+    cf, cs = OverflowCounter(), OverflowCounter()
+    for _ in range(200):
+        e = rng.randint(-3, 3)
+        o = psd_step_fixed(coef, fast, e, cf)
+        assert (o.p, o.s, o.d, o.u, o.saturated) == step_by_primitives(coef, slow, e, cs)
+    assert fast == slow and cf.snapshot() == cs.snapshot()
+
+
+def test_coefficient_limits_are_where_q15_16_ends() -> None:
+    gains = make_gains()
+    for r in coefficient_limits(gains):
+        below = dataclasses.replace(gains, **{r.gain: r.limit * (1 - 1e-9)})
+        above = dataclasses.replace(gains, **{r.gain: r.limit * (1 + 1e-9)})
+        assert PSDCoefficients.from_gains(below)  # fits
+        with pytest.raises(ValueError, match=f"PSD gain {r.gain} "):
+            PSDCoefficients.from_gains(above)

@@ -61,7 +61,7 @@ import can
 from firmware_model.cia402 import EmcyCode, NmtState
 from firmware_model.codec import FrameError, MessageSet, SignalSpec
 
-from ..config import RobotConfig
+from ..config import ConfigError, RobotConfig
 from ..wire.bus import data_frame
 from .drive import Drive, DriveConfig, FaultDetail, Frame, missed_syncs, tx_codecs
 from .plant import Plant
@@ -469,20 +469,51 @@ class _Scaler:
 
 
 def _check_scaling(message_set: MessageSet, robot: RobotConfig) -> None:
-    """The DBC's raw scalings must be the robot's drive units (encoder increments, ‰ of rated)."""
+    """The DBC's raw scalings must be the robot's drive units (encoder increments, ‰ of rated), and
+    its target-torque range must carry the torque limit: otherwise a ConfigError naming the key."""
     d = robot.drive
+    where = robot.source or "the robot config"
     checks = (
-        ("TPDO1_DRIVE1", "position_actual", 2.0 * math.pi / d.encoder_increments, "rad/increment (motor)"),
-        ("RPDO1_DRIVE1", "target_torque", d.rated_torque * 1e-3, "N·m per ‰ (motor)"),
-        ("TPDO2_DRIVE1", "torque_actual", d.rated_torque * 1e-3, "N·m per ‰ (motor)"),
+        (
+            "TPDO1_DRIVE1",
+            "position_actual",
+            2.0 * math.pi / d.encoder_increments,
+            "encoder_increments",
+            "rad/increment (motor)",
+            f"{d.encoder_increments} increments per turn",
+        ),
+        (
+            "RPDO1_DRIVE1",
+            "target_torque",
+            d.rated_torque * 1e-3,
+            "rated_torque",
+            "N·m per ‰ (motor)",
+            f"{d.rated_torque} N·m",
+        ),
+        (
+            "TPDO2_DRIVE1",
+            "torque_actual",
+            d.rated_torque * 1e-3,
+            "rated_torque",
+            "N·m per ‰ (motor)",
+            f"{d.rated_torque} N·m",
+        ),
     )
-    for frame, signal, expected, what in checks:
+    for frame, signal, expected, key, what, value in checks:
         scale = message_set.frame(frame).signal(signal).scale
         if not math.isclose(scale, expected, rel_tol=1e-9):
-            raise ValueError(
-                f"DBC {frame}.{signal} scale {scale} does not match the robot's drive "
-                f"({expected} {what} from {robot.source or 'the robot config'})"
+            raise ConfigError(
+                f"{where}: drive.{key} = {value} does not match the DBC {message_set.path}: "
+                f"{frame}.{signal} is {scale:.10g} {what}, the key gives {expected:.10g}; "
+                "the wire format fixes it (change both, or set REDPAR_HIL_DBC to a DBC that matches)"
             )
+    spec = message_set.frame("RPDO1_DRIVE1").signal("target_torque")
+    if spec.maximum is not None and d.torque_limit > spec.maximum * (1 + 1e-9):
+        raise ConfigError(
+            f"{where}: drive.torque_limit = {d.torque_limit} N·m is beyond the DBC's target torque range "
+            f"(RPDO1 target_torque up to {spec.maximum:g} N·m in {message_set.path}); the drives would "
+            "refuse every larger command"
+        )
 
 
 def _is_ideal(robot: RobotConfig) -> bool:
