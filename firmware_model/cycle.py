@@ -15,8 +15,10 @@ Reactions: a missing TPDO1 is never replaced by stale data - the command is held
 with the model alone, then all drives quick-stop; a drive fault (statusword or EMCY), an encoder
 jump beyond what the mechanism can move in the periods since the last position, four encoder
 readings that no tool point explains (forward-kinematics residual above `max_forward_residual`:
-a stuck or slipping encoder), or a tool estimate outside the workspace or near a singularity
-quick-stops all drives.  Only an explicit `fault_reset()` leaves the stopped state.  Frames with
+a stuck or slipping encoder), a tool estimate outside the workspace or near a singularity, or a
+following error (the measured tool point beyond `following_error_window` of the reference for
+more than `following_error_periods` periods, supervision.py) quick-stops all drives.  Only an
+explicit `fault_reset()` leaves the stopped state.  Frames with
 an unknown COB-ID - or with one of the controller's own, which only another party can have sent -
 are counted in `foreign_frames`, undecodable ones in `rejected_frames`; a drive reporting its
 internal torque limit (statusword bit 11) is counted per drive in `torque_limited`.
@@ -38,6 +40,7 @@ from .fixed_point import OverflowCounter
 from .friction import FrictionModel
 from .laws.base import ControlLaw, LawInput, LawOutput, Reference
 from .mechanism import Mechanism, WorkspaceError
+from .supervision import FollowingErrorMonitor
 from .units import DriveScaling
 
 Frame = tuple[int, bytes]
@@ -77,6 +80,8 @@ class FirmwareSettings:
     workspace_half_width: float = 0.08  # m: an estimate outside |x|,|y| <= this (plus margin) stops
     workspace_margin: float = 0.01  # m
     max_forward_residual: float = 0.0  # m: encoders no tool point explains -> encoder fault (0 = off)
+    following_error_window: float = 0.005  # m: |x_des - x_meas| beyond this ... (0 = off; supervision.py)
+    following_error_periods: int = 10  # ... for more than this many periods (20 ms at 2 ms) -> quick stop
 
 
 @dataclass
@@ -151,6 +156,9 @@ class Firmware:
         self._max_jump = self.settings.max_joint_speed * period / scaling.rad_per_increment
         self._limit = scaling.limit_permille
         self._nm_per_permille = scaling.nm_per_permille
+        self.following = FollowingErrorMonitor(
+            self.settings.following_error_window, self.settings.following_error_periods, period
+        )
 
     # ------------------------------------------------------------------ operator actions
     def fault_reset(self) -> None:
@@ -263,6 +271,7 @@ class Firmware:
         st.command = (0, 0, 0, 0)
         self._applied_prev = (0.0, 0.0, 0.0, 0.0)
         self.law.reset()
+        self.following.reset()
 
     def _run(self, positions: list[int | None]) -> list[Frame]:
         st = self.status
@@ -341,6 +350,10 @@ class Firmware:
             output = self.law.step(inp, self.reference)
         except WorkspaceError as exc:
             self.quick_stop(f"reference unreachable: {exc}")
+            return self._stopped_frames()
+        following = self.following.check(output.x_des, x_meas)
+        if following is not None:
+            self.quick_stop(following)
             return self._stopped_frames()
         lim_pm = self._limit
         command = tuple([max(-lim_pm, min(lim_pm, round(t / nm))) for t in output.torque])

@@ -34,6 +34,7 @@ from .config import ConfigError, RobotConfig, Table, deep_merge, packaged_toml, 
 from .faults import Fault, faults_from_toml
 
 LAWS = ("decentralized", "centralized", "gpc")
+FOLLOWING_ERROR_TIME = 0.02  # s: [firmware] following_error_time default (FirmwareSettings counts periods)
 ARITHMETICS = ("fixed", "float")
 
 
@@ -178,6 +179,12 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         workspace_half_width=robot.workspace_half_width,
         heartbeat_periods=max(1, round(1.0 / robot.period)),
         max_forward_residual=residual,
+        following_error_window=f.number(
+            "following_error_window", FirmwareSettings.following_error_window, low=0.0, high=1.0
+        ),
+        following_error_periods=round(
+            f.number("following_error_time", FOLLOWING_ERROR_TIME, low=0.0, high=60.0) / robot.period
+        ),
     )
     f.finish()
     r = top.table("rig")

@@ -52,3 +52,19 @@ def test_a_direct_drive_follows_a_trajectory_within_its_torque(tmp_path: Path, l
     )
     assert result.ended_by == "completed", result.stop_reason
     assert err.size > 3000 and err.max() < 2e-3
+
+
+@pytest.mark.parametrize("law", LAWS)
+def test_a_direct_drive_on_the_reference_trajectory_runs_until_the_following_error_stops_it(
+    tmp_path: Path, law: str
+) -> None:
+    """At the reference's 2 m/s² the 1 N·m drives saturate (the geared robot has 40 N·m at the arm)
+    and the tool falls behind: the run goes through start-up and the cyclic phase with the law's
+    wider coefficient formats, and the following-error supervision stops it (a drive engineer's
+    expectation), not an exception. Without the supervision it runs to the end, 18-21 mm behind."""
+    result, err = _direct_drive_run(tmp_path, law, periods=600)
+    assert result.ended_by.startswith("firmware stop: following error"), result.ended_by
+    assert err.size > 50 and err.max() > 0.004  # 0.1 s into the path: the tool lags from the start
+    result, err = _direct_drive_run(tmp_path, law, "[firmware]\nfollowing_error_window = 0.0\n", 600)
+    assert result.ended_by == "completed", result.stop_reason
+    assert err.max() > 0.005
