@@ -63,6 +63,7 @@ class Mode(IntEnum):
 
 
 LAW_IDS = {"decentralized": 0, "decentralized_no_projection": 1, "centralized": 2, "gpc": 3}
+OTHER_LAW_ID = 255  # CTRL_STATUS.law of a law the DBC does not list (a user's own: docs/LAWS.md)
 
 
 @dataclass(frozen=True)
@@ -375,7 +376,7 @@ class Firmware:
     def _status_frame(self) -> Frame:
         st = self.status
         out = st.last_output
-        law_id = LAW_IDS.get(self.law.name, 0)
+        law_id = LAW_IDS.get(self.law.name, OTHER_LAW_ID)
         unprod = out.i_unproductive if out else 0.0
         return _encode_clamped(
             self._telemetry[2],

@@ -31,6 +31,7 @@ from firmware_model.laws.decentralized import DecentralizedSettings
 
 from .config import ConfigError, RobotConfig, Table, deep_merge, packaged_toml, read_toml, robot_from_dict
 from .faults import Fault, faults_from_toml
+from .laws import CustomLaw, custom_law
 
 LAWS = ("decentralized", "centralized", "gpc")
 ARITHMETICS = ("fixed", "float")
@@ -86,6 +87,7 @@ class RunConfig:
     faults: tuple[Fault, ...] = ()
     forward_residual_auto: bool = True  # firmware.max_forward_residual follows the robot's tolerance
     source: str = field(default="defaults", compare=False)
+    custom_law: CustomLaw | None = None  # a user's own law (law = its name; docs/LAWS.md)
 
     @property
     def law_name(self) -> str:
@@ -125,7 +127,19 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
     )
 
     c = top.table("controller")
-    law = c.choice("law", LAWS)
+    law_spec = c.value("law")
+    custom = None
+    if not isinstance(law_spec, str):
+        raise c.error(
+            "law",
+            f"{law_spec!r} is not one of {', '.join(map(repr, LAWS))} "
+            '(or your own: "file.py:Class", "module:Class", an entry point; docs/LAWS.md)',
+        )
+    if law_spec in LAWS:
+        law = law_spec
+    else:  # a user's own: "package.module:ClassName" or an entry point of redpar_hil.laws
+        custom = custom_law(law_spec, c, None if source == "defaults" else Path(source).parent)
+        law = custom.name
     arith = c.choice("arithmetic", ARITHMETICS)
     d = c.table("decentralized")
     dec = DecentralizedSettings(
@@ -216,7 +230,9 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
     t.finish()
     faults = faults_from_toml(top.value("fault", None), robot.period, source)
     top.finish()
-    return RunConfig(robot, law, arith, dec, cen, gpc, fw, rig, bus, traj, faults, residual_auto, source)
+    return RunConfig(
+        robot, law, arith, dec, cen, gpc, fw, rig, bus, traj, faults, residual_auto, source, custom
+    )
 
 
 def load_run_config(path: str | Path | None = None) -> RunConfig:

@@ -13,7 +13,10 @@ from typing import Protocol
 
 import numpy as np
 
-from ..mechanism import Pose
+from ..fixed_point import OverflowCounter
+from ..friction import FrictionModel
+from ..mechanism import Mechanism, Pose
+from ..units import DriveScaling
 
 
 class Reference(Protocol):
@@ -63,3 +66,18 @@ class ControlLaw(Protocol):
     def reset(self) -> None: ...
 
     def step(self, inp: LawInput, reference: Reference) -> LawOutput: ...
+
+
+@dataclass(frozen=True)
+class LawContext:
+    """What the firmware hands a law when it builds it: the robot as the controller knows it.
+
+    A user law (`docs/LAWS.md`) is constructed as ``Law(context, settings)``; the shipped laws take
+    the same values as separate arguments."""
+
+    mechanism: Mechanism  # the nominal mechanism: kinematics, R1, Mr and n (ODE (2))
+    scaling: DriveScaling  # gear, encoder and torque constants: increments ↔ rad, ‰ ↔ N·m
+    period: float  # s, the control period Ts (one `step` per period)
+    arithmetic: str  # "fixed" (the target's datapath) or "float" (float64 reference)
+    counter: OverflowCounter  # where saturating fixed-point operations count their overflows
+    friction: FrictionModel  # the drives' nominal friction (arm side), for a feedforward

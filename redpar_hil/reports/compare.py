@@ -53,6 +53,7 @@ class Case:
     arithmetic: str = "fixed"
     seed: int | None = None  # None: the shipped seed
     periods: int | None = None  # None: the reference trajectory with its hold
+    config: str | None = None  # a run file laid over the defaults (a user's own law: docs/LAWS.md)
 
     @property
     def geometry(self) -> str:
@@ -77,6 +78,7 @@ class CaseResult:
     ended_by: str
     periods: int
     period: float  # s, the control period (Ts)
+    tuning_parameters: int = 0  # as the law declares it (the paper counts 3, 12 and 2)
     t: tuple[float, ...] = ()  # series for the figures (every period of the run)
     torque: tuple[tuple[float, ...], ...] = ()
     i_channel_1: tuple[float, ...] = ()
@@ -90,10 +92,17 @@ def run_case(case: Case, keep_series: bool = False) -> CaseResult:
     from ..settings import load_run_config
     from ..wire.bus import BusSettings
 
-    cfg = load_run_config()
-    projection = case.controller != "decentralized_no_projection"
-    law = "decentralized" if case.controller.startswith("decentralized") else case.controller
-    cfg = replace(cfg.with_law(law, projection), arithmetic=case.arithmetic)
+    cfg = load_run_config(case.config)
+    if case.controller in CONTROLLERS:
+        projection = case.controller != "decentralized_no_projection"
+        law = "decentralized" if case.controller.startswith("decentralized") else case.controller
+        cfg = cfg.with_law(law, projection)
+        n_params = TUNING_PARAMETERS[case.controller]
+    elif cfg.custom_law is not None and cfg.law == case.controller:
+        n_params = cfg.custom_law.n_tuning_parameters
+    else:
+        raise ValueError(f"case {case.controller!r} is neither a shipped law nor the law of {case.config}")
+    cfg = replace(cfg, arithmetic=case.arithmetic)
     robot = cfg.robot.ideal() if case.tolerance == 0 else cfg.robot.with_inaccuracy(case.tolerance, case.seed)
     cfg = replace(cfg, robot=robot)
     with tempfile.TemporaryDirectory() as tmp:
@@ -133,6 +142,7 @@ def run_case(case: Case, keep_series: bool = False) -> CaseResult:
         ended_by=result.ended_by,
         periods=st.running_periods,
         period=cfg.robot.period,
+        tuning_parameters=n_params,
         **series,
     )
 
@@ -174,12 +184,27 @@ def map_on_pool(
 
 
 def comparison_cases(
-    tolerance: float = 0.0005, arithmetics: Sequence[str] = ("fixed", "float"), periods: int | None = None
+    tolerance: float = 0.0005,
+    arithmetics: Sequence[str] = ("fixed", "float"),
+    periods: int | None = None,
+    config: str | None = None,
+    extra: Sequence[str] = (),
 ) -> list[Case]:
+    """Every shipped controller (and ``extra``: a run file's own law), ideal and inaccurate."""
     return [
-        Case(c, tol, a, periods=periods)
-        for c, tol, a in itertools.product(CONTROLLERS, (0.0, tolerance), arithmetics)
+        Case(c, tol, a, periods=periods, config=config)
+        for c, tol, a in itertools.product((*CONTROLLERS, *extra), (0.0, tolerance), arithmetics)
     ]
+
+
+def configured_extra(config: Path | None) -> tuple[str, ...]:
+    """The run file's own law as an extra comparison row (none for a shipped law)."""
+    if config is None:
+        return ()
+    from ..settings import load_run_config
+
+    cfg = load_run_config(config)
+    return (cfg.law,) if cfg.custom_law is not None else ()
 
 
 HEADERS = (
@@ -211,7 +236,7 @@ def table_rows(results: Sequence[CaseResult]) -> list[tuple[str, ...]]:
                 "/".join(f"{v:.2f}" for v in r.rms_torque),
                 f"{r.final_unproductive:.3g}",
                 f"{r.peak_internal:.2f} / {r.final_internal:.2f}",
-                str(TUNING_PARAMETERS[c.controller]),
+                str(r.tuning_parameters),
             )
         )
     return rows
@@ -326,7 +351,7 @@ def write_tolerance_figure(results: Sequence[CaseResult], out_dir: Path) -> Path
 
     out_dir.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
-    for ctrl in CONTROLLERS:
+    for ctrl in dict.fromkeys(r.case.controller for r in results):
         rs = sorted((r for r in results if r.case.controller == ctrl), key=lambda r: r.case.tolerance)
         if not rs:
             continue
@@ -356,7 +381,8 @@ def _wide(console: Console) -> Console:
 def cmd_compare(args: argparse.Namespace, console: Console) -> int:
     console = _wide(console)
     arith = ("fixed", "float") if args.arith == "both" else (args.arith,)
-    cases = comparison_cases(args.tolerance, arith)
+    config = str(args.config) if args.config else None
+    cases = comparison_cases(args.tolerance, arith, config=config, extra=configured_extra(args.config))
     results = run_cases(cases, args.jobs, keep_series=bool(args.plot), console=console)
     console.print(rich_table(results, "controller comparison (lockstep, reference trajectory)"))
     if args.markdown:
@@ -396,7 +422,12 @@ def tolerance_rows(results: Sequence[CaseResult]) -> list[tuple[str, ...]]:
 
 def cmd_tolerance(args: argparse.Namespace, console: Console) -> int:
     console = _wide(console)
-    cases = [Case(c, tol * 1e-3, "fixed") for c, tol in itertools.product(CONTROLLERS, args.tolerances)]
+    config = str(args.config) if args.config else None
+    controllers = (*CONTROLLERS, *configured_extra(args.config))
+    cases = [
+        Case(c, tol * 1e-3, "fixed", config=config)
+        for c, tol in itertools.product(controllers, args.tolerances)
+    ]
     results = run_cases(cases, args.jobs, console=console)
     rows = tolerance_rows(results)
     console.print(_rich("tolerance study (fixed arithmetic, reference trajectory)", TOLERANCE_HEADERS, rows))
@@ -427,6 +458,12 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
             "--tolerance", type=float, default=0.0005, help="inaccuracy of the 'inaccurate' case (m)"
         )
         p.add_argument("--arith", choices=("fixed", "float", "both"), default="both")
+        p.add_argument(
+            "--config",
+            type=Path,
+            metavar="FILE.toml",
+            help="run file laid over the defaults for every case; its own law (docs/LAWS.md) joins as a row",
+        )
         p.add_argument("--markdown", type=Path, metavar="FILE.md", help="also write the table as Markdown")
         p.add_argument("--plot", type=Path, metavar="DIR", help="write the paper's Figures 3, 6 and 8")
         p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
@@ -442,6 +479,12 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
             help="inaccuracies in mm (default: 0 0.1 0.5 1 2)",
         )
         p.add_argument("--plot", type=Path, metavar="DIR", help="write the scaling figure")
+        p.add_argument(
+            "--config",
+            type=Path,
+            metavar="FILE.toml",
+            help="run file laid over the defaults for every case; its own law (docs/LAWS.md) joins as a row",
+        )
         p.add_argument("--markdown", type=Path, metavar="FILE.md", help="also write the table as Markdown")
         p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
         p.set_defaults(func=cmd_tolerance)

@@ -122,7 +122,16 @@ def run_meta(cfg: RunConfig, opts: RunOptions, bus: BusSettings) -> dict[str, An
         "trajectory": asdict(cfg.trajectory),
         "faults": [f.spec() for f in (*cfg.faults, *opts.faults)],
         "python": platform.python_version(),
+        **_custom_law_meta(cfg),
     }
+
+
+def _custom_law_meta(cfg: RunConfig) -> dict[str, Any]:
+    """A user's own law: how the run file named it and its settings (docs/LAWS.md)."""
+    custom = cfg.custom_law
+    if custom is None:
+        return {}
+    return {"law_spec": custom.spec, "law_settings": asdict(custom.settings)}
 
 
 class _CanLog:

@@ -16,7 +16,7 @@ from firmware_model.codec import MessageSet
 from firmware_model.cycle import Firmware
 from firmware_model.fixed_point import OverflowCounter
 from firmware_model.friction import FrictionModel
-from firmware_model.laws.base import ControlLaw, Reference
+from firmware_model.laws.base import ControlLaw, LawContext, Reference
 from firmware_model.laws.centralized import CentralizedPSD
 from firmware_model.laws.decentralized import DecentralizedPSD
 from firmware_model.mechanism import Mechanism
@@ -86,6 +86,18 @@ def build_law(cfg: RunConfig, counter: OverflowCounter, mechanism: Mechanism | N
     """The configured law on the nominal mechanism (the firmware's own, when it passes it)."""
     robot = cfg.robot
     mech = mechanism or robot.nominal_mechanism()
+    custom = cfg.custom_law
+    if custom is not None and cfg.law == custom.name:  # a user's own law (docs/LAWS.md)
+        fr = robot.friction
+        context = LawContext(
+            mech,
+            robot.drive,
+            robot.period,
+            cfg.arithmetic,
+            counter,
+            FrictionModel(fr.viscous, fr.coulomb, fr.velocity_band),
+        )
+        return custom.factory(context, custom.settings)
     if cfg.law == "decentralized":
         return DecentralizedPSD(mech, robot.drive, cfg.decentralized, robot.period, cfg.arithmetic, counter)
     if cfg.law == "centralized":

@@ -34,6 +34,7 @@ class LiveDashboard:
             bus_load=load.load,
             bitrate=bitrate,
             telemetry_divider=cfg.firmware.telemetry_divider,
+            law_name=cfg.law_name if cfg.custom_law else None,
         )
         self.process = DashboardProcess().start()
 

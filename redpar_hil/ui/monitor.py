@@ -230,6 +230,7 @@ class MonitorModel:
         bus_load: float | None = None,
         bitrate: int = 1_000_000,
         telemetry_divider: int | None = None,
+        law_name: str | None = None,
     ) -> None:
         """Resolve every frame of ``message_set`` once.
 
@@ -238,6 +239,7 @@ class MonitorModel:
         ``bus_load``: precomputed worst-case load fraction to show. ``telemetry_divider``: telemetry
         every n-th period (default: the DBC's CTRL_ICHANNEL / SYNC cycle-time ratio), sets the trend length.
         ``trend_points``: how many block means of each trend a snapshot carries.
+        ``law_name``: what to show for a law CTRL_STATUS calls "other" (a user's own law, by its name).
         """
         if not period > 0:
             raise ValueError(f"period must be > 0 s, got {period}")
@@ -253,6 +255,7 @@ class MonitorModel:
             if split and mechanism is None:
                 mechanism = robot.nominal_mechanism()
         self.message_set = message_set
+        self.law_name = law_name
         self.period = period
         self.trend_seconds = trend_seconds
         self.scaling = scaling
@@ -677,6 +680,8 @@ class MonitorModel:
             raw = dict(zip(c.signal_names, self._status, strict=True))
             state = c.signal("state").choices.get(raw["state"], str(raw["state"]))
             law = c.signal("law").choices.get(raw["law"], str(raw["law"]))
+            if law == "other" and self.law_name:
+                law = self.law_name
             overruns, cycle = raw["overruns"], raw["cycle"]
         des, err, true_pt = self._des, self._err, self._true_pt
         have_est = des[0] == des[0] and err[0] == err[0]
