@@ -58,6 +58,7 @@ __all__ = [
     "Segment",
     "Trajectory",
     "TrajectoryError",
+    "check_start",
     "load_path",
     "reference_path",
     "reference_trajectory",
@@ -69,6 +70,11 @@ JUNCTION_ANGLE_TOLERANCE = 1e-6
 """Largest allowed tangent turn (rad) at a junction that is not a stop."""
 WORKSPACE_HALF_WIDTH = 0.08
 """Default workspace: |x|, |y| ≤ this (m), DESIGN.md §2."""
+TOOL_START: tuple[float, float] = (0.0, 0.0)
+"""Where the tool is when a run starts (m): the rig powers the mechanism up there (DESIGN.md §2)."""
+START_TOLERANCE = 1e-6
+"""Largest distance (m) between a path's first point and TOOL_START: a third of an encoder
+increment at the tool of the reference robot, so a path that starts there starts there."""
 
 _S_TOLERANCE = 1e-12  # how far (m) outside [0, length] an arc-length argument may stray
 
@@ -814,6 +820,20 @@ def load_path(
     except TrajectoryError as exc:
         raise TrajectoryError(f"{where}: {exc}") from None
     return path
+
+
+def check_start(path: Path, where: str = "path", start: Sequence[float] = TOOL_START) -> None:
+    """Refuse a path that does not begin where the tool is (``start``, m): the first reference
+    sample would be a step the drives can only answer saturated. No approach is planned: the
+    message says which segment to put first."""
+    (x0, y0), (sx, sy) = path.start, start
+    gap = math.hypot(x0 - sx, y0 - sy)
+    if gap > START_TOLERANCE:
+        raise TrajectoryError(
+            f"{where}: the path starts at {_fmt(path.start)} m, {gap * 1e3:.3g} mm from where the tool "
+            f"is when a run starts, {_fmt(start)} m; begin it there, e.g. with a first segment "
+            f'type = "line", start = [{sx:g}, {sy:g}], end = [{x0:g}, {y0:g}], stop_at_end = true'
+        )
 
 
 def reference_path(*, workspace_half_width: float = WORKSPACE_HALF_WIDTH) -> Path:

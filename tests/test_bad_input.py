@@ -131,6 +131,19 @@ def test_values_the_fixed_point_datapath_or_the_wire_cannot_hold(
     assert "Q15.16" in line or "DBC" in line  # the limit and why
 
 
+def test_user_trajectory_that_does_not_start_where_the_tool_is(capsys, cfg_file) -> None:
+    """Issue 12.11: it ran 'completed' with a 10 mm reference step and saturated drives."""
+    cfg_file('[[segment]]\ntype = "line"\nstart = [0.01, 0.0]\nend = [0.05, 0.0]\n', "path.toml")
+    path = cfg_file('[trajectory]\npath = "path.toml"\n')
+    line = refused(capsys, "--config", path, expect="the path starts at (0.01, 0) m, 10 mm from where")
+    assert "start = [0, 0], end = [0.01, 0]" in line  # the segment to put first
+
+
+def test_user_trajectory_that_starts_where_the_tool_is_runs(capsys, cfg_file) -> None:
+    cfg_file('[[segment]]\ntype = "line"\nstart = [0.0, 0.0]\nend = [0.01, 0.0]\n', "path.toml")
+    assert main([*RUN, "--config", cfg_file('[trajectory]\npath = "path.toml"\n')]) == 0
+
+
 def test_user_trajectory_that_does_not_exist(capsys, cfg_file) -> None:
     path = cfg_file('[trajectory]\npath = "missing.toml"\n')
     refused(capsys, "--config", path, expect="cannot read path file")

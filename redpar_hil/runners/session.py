@@ -24,7 +24,7 @@ from firmware_model.mechanism import Mechanism
 from ..rig.drive import DriveConfig
 from ..rig.rig import Rig
 from ..settings import RunConfig
-from ..trajectory import MotionLimits, Trajectory, load_path, reference_path
+from ..trajectory import TOOL_START, MotionLimits, Trajectory, check_start, load_path, reference_path
 from ..wire.busload import BusLoadReport, bus_load
 
 
@@ -58,6 +58,7 @@ def build_trajectory(cfg: RunConfig) -> Trajectory:
     path = (
         load_path(t.path, workspace_half_width=half) if t.path else reference_path(workspace_half_width=half)
     )
+    check_start(path, t.path or "reference path")  # the rig starts the tool at TOOL_START
     limits = MotionLimits(peak_speed=t.peak_speed, peak_acceleration=t.peak_acceleration, hold=t.hold)
     return Trajectory.from_path(path, limits, cfg.robot.period)
 
@@ -131,7 +132,14 @@ def build_rig(cfg: RunConfig, bus: can.BusABC, messages: MessageSet) -> Rig:
         rpdo_timeout_periods=cfg.rig.rpdo_timeout,
         sync_timeout_periods=cfg.rig.sync_timeout,
     )
-    return Rig(cfg.robot, bus, messages, drive_config=drive_config, telemetry_every=cfg.rig.telemetry_divider)
+    return Rig(
+        cfg.robot,
+        bus,
+        messages,
+        drive_config=drive_config,
+        telemetry_every=cfg.rig.telemetry_divider,
+        start=TOOL_START,  # where every path must begin (check_start)
+    )
 
 
 def configured_bus_load(cfg: RunConfig, messages: MessageSet, bitrate: int) -> BusLoadReport:
