@@ -23,6 +23,8 @@ from typing import Any
 import cantools
 from cantools.database.can import Database, Message, Signal
 
+from .resources import data_file
+
 __all__ = [
     "DBC_ENV_VAR",
     "FrameCodec",
@@ -52,11 +54,12 @@ class UnknownFrameError(FrameError, KeyError):
 
 
 def default_dbc_path() -> Path:
-    """The project's DBC (``dbc/redpar_hil.dbc`` next to this package), or ``$REDPAR_HIL_DBC`` if set."""
+    """The project's DBC (``dbc/redpar_hil.dbc``: the checkout's, or the copy an installed wheel
+    carries, see resources.py), or ``$REDPAR_HIL_DBC`` if set."""
     override = os.environ.get(DBC_ENV_VAR)
     if override:
         return Path(override).expanduser()
-    return Path(__file__).resolve().parents[1] / "dbc" / "redpar_hil.dbc"
+    return data_file("dbc", "redpar_hil.dbc")  # the checkout's dbc/, or the copy inside a wheel
 
 
 @dataclass(frozen=True)
