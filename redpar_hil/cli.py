@@ -180,11 +180,18 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--bitrate", type=_bitrate, help="bit rate in bit/s (for the bus load; default 1000000)")
     g.add_argument(
         "--role",
-        choices=("all", "controller", "rig", "monitor"),
+        choices=("all", "split", "controller", "rig", "monitor"),
         default="all",
-        help="all: firmware and rig here (the only role on virtual); controller / rig: one party "
-        "on a shared bus (SocketCAN); monitor: listen, decode, show",
+        help="all: firmware and rig here (the only role on virtual); split: controller, rig and "
+        "monitor (dashboard) as three processes on one shared bus (SocketCAN vcan0 if present, else a "
+        "loopback bus server it starts); controller / rig: one party on a shared bus; monitor: "
+        "listen, decode, show",
     )
+    # internal, for --role split: the parties' start-up handshake and their parts of the outputs
+    g.add_argument("--ready-file", type=Path, help=argparse.SUPPRESS)
+    g.add_argument("--frames-file", type=Path, help=argparse.SUPPRESS)
+    g.add_argument("--wait-boot", action="store_true", help=argparse.SUPPRESS)
+    g.add_argument("--split-dir", type=Path, help=argparse.SUPPRESS)
     g.add_argument("--force", action="store_true", help="run even if the bus load exceeds 100 %%")
     g = p.add_argument_group("output")
     g.add_argument("--record", type=Path, metavar="FILE.npz", help="record one row per period")
