@@ -195,7 +195,9 @@ def test_split_real_time_runs_and_reports_lateness(tmp_path: Path) -> None:
     """Real time across processes: the periods are paced by the controller's wall clock and the
     lateness and missed deadlines are reported.  The loopback bus server is not a real-time bus
     (docs/HARDWARE.md): on a busy machine the TPDO1 can come later than the period allows, and
-    then the firmware quick-stops on the missing feedback - never on feedback from an old period."""
+    then the firmware quick-stops on the missing feedback, or a SYNC comes later than the drives'
+    watchdog allows and they stop with EMCY 0x8100 (communication) - never on feedback from an old
+    period."""
     record = tmp_path / "rt.npz"
     res = _split(
         tmp_path, "--mode", "realtime", "--duration", "1", "--busy-wait", "0.0005", "--record", str(record)
@@ -208,7 +210,8 @@ def test_split_real_time_runs_and_reports_lateness(tmp_path: Path) -> None:
     assert int(arrays["late"].sum()) == meta["late_periods"]
     assert f"{meta['late_periods']} of {meta['periods']} periods late" in line
     if res.returncode == exit_codes.FIRMWARE_STOP:
-        assert "TPDO1 missing" in meta["ended_by"], meta["ended_by"]
+        late_bus = ("TPDO1 missing", "EMCY 0x8100")
+        assert any(r in meta["ended_by"] for r in late_bus), meta["ended_by"]
     else:
         assert (arrays["mode"][-10:] == int(Mode.RUNNING)).all()
 

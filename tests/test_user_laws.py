@@ -186,7 +186,11 @@ def test_a_law_in_a_separate_package_is_found_by_entry_point_and_by_module(tmp_p
     env = {**os.environ, "PYTHONPATH": str(site)}
     for spec in ("acme", "acme_laws:Zero"):
         run_file = tmp_path / f"{spec.replace(':', '_')}.toml"
-        run_file.write_text(f'[controller]\nlaw = "{spec}"\n[controller.acme_zero]\ngain = 0.5\n')
+        # a constant torque does not track: the following-error supervision is switched off here
+        run_file.write_text(
+            f'[controller]\nlaw = "{spec}"\n[controller.acme_zero]\ngain = 0.5\n'
+            "[firmware]\nfollowing_error_window = 0.0\n"
+        )
         rec = tmp_path / f"{spec.replace(':', '_')}.npz"
         proc = subprocess.run(
             [
