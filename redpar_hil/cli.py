@@ -7,6 +7,7 @@ exit code 2, never a traceback; what was being recorded is written first.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import importlib.util
 import signal
@@ -378,15 +379,19 @@ def main(argv: Sequence[str] | None = None, default_command: str | None = None) 
         return EXIT_USAGE
     console = Console()
     func: Callable[[argparse.Namespace, Console], int] = args.func
+    # `run` takes a signal at a period boundary (cmd_run); a command of many runs (bench, compare,
+    # tune) stops on SIGTERM / SIGHUP as on Ctrl-C, at once, instead of going on with its next run
+    stop = None
     try:
-        return func(args, console)
+        with contextlib.nullcontext() if func is cmd_run else stop_on_signals(defer=False) as stop:
+            return func(args, console)
     except (UsageError, *USER_ERRORS) as exc:
         line = escape(" ".join(str(exc).split()))  # one line, and brackets are text, not markup
         err.print(f"[bold red]redpar-hil: error:[/] {line}", highlight=False, soft_wrap=True)
         return EXIT_USAGE
     except KeyboardInterrupt:
         err.print("redpar-hil: interrupted")
-        return exit_codes.interrupted(signal.SIGINT)
+        return exit_codes.interrupted(getattr(stop, "signum", None) or signal.SIGINT)
 
 
 if __name__ == "__main__":

@@ -197,3 +197,43 @@ def test_sigterm_and_sighup_end_a_run_as_ctrl_c_does(tmp_path: Path, signum: int
     rows = summary_rows(out)
     assert rows["ended by"] == f"interrupted ({name})", out
     assert re.fullmatch(rf"{n} \(\d+\)", rows["periods (cyclic)"]), out
+
+
+def test_a_command_of_many_runs_stops_on_a_signal_instead_of_going_on(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`compare` runs its cases one after another here (--jobs 1): a signal inside the first run
+    ends the command (exit 128 + signal), it does not go on with the next case."""
+    from redpar_hil.cli import main
+
+    steps = itertools.count(1)
+    step = HilLoop.step
+
+    def step_and_signal(self: HilLoop) -> None:
+        if next(steps) == 100:
+            signal.raise_signal(signal.SIGINT)
+        step(self)
+
+    monkeypatch.setattr(HilLoop, "step", step_and_signal)
+    code = main(["compare", "--jobs", "1", "--arith", "fixed"])
+    assert code == 130, capsys.readouterr().out
+    assert next(steps) <= 101  # the period the signal came in, no other, no further run
+    assert "interrupted" in capsys.readouterr().err
+
+
+def test_under_a_non_deferring_request_run_writes_its_outputs_then_raises(tmp_path: Path) -> None:
+    rec, log = tmp_path / "r.npz", tmp_path / "r.log"
+    opts = RunOptions(
+        mode="lockstep",
+        periods=400,
+        record=rec,
+        can_log=log,
+        bus=BusSettings("virtual", f"run-end-{next(_channel)}"),
+        dashboard=_signal_in_period(50, "after accounting"),
+    )
+    with stop_on_signals(defer=False) as stop, pytest.raises(KeyboardInterrupt):
+        run(CFG, opts)
+    assert stop.signum == signal.SIGINT
+    arrays, meta = load_recording(rec)
+    assert meta["ended_by"] == "interrupted" and set(arrays) == set(COLUMNS)
+    assert all(len(a) == len(arrays["t"]) for a in arrays.values())

@@ -213,7 +213,9 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
     Raises BusOpenError / RecorderError / BusLoadError before anything runs if the setup is bad.
     SIGINT, SIGTERM, SIGHUP (in the main thread) and a KeyboardInterrupt end the run cleanly
     (result.ended_by == "interrupted", result.signal); a stop signal takes precedence over a
-    firmware stop in ended_by (the stop reason is kept)."""
+    firmware stop in ended_by (the stop reason is kept).  Inside a caller's
+    ``stop_on_signals(defer=False)`` (a command of many runs) the KeyboardInterrupt is raised again
+    once the outputs are written, so the caller stops too."""
     if opts.mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {opts.mode!r}")
     if opts.record is not None:
@@ -266,6 +268,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         lateness = LatenessHistogram(late_threshold=0.5 * cfg.robot.period)
         ended_by = "completed"
         failed = False
+        reraise = False
         finished = _Finished(
             periods, lambda: stop() or bool(should_stop and should_stop()), opts.stop_on_fault, cfg.rig
         )
@@ -283,6 +286,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             if not stop():
                 stop.note(signal.SIGINT)
             ended_by = "interrupted"
+            reraise = not stop.defer  # the caller takes signals as KeyboardInterrupt: pass it on
         except Exception as exc:  # the loop died: keep what was recorded, then report it
             ended_by = f"error: {type(exc).__name__}: {exc}"
             failed = True
@@ -318,6 +322,8 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
                         errors.append(exc)
             if errors and not failed:
                 raise errors[0]
+        if reraise:
+            raise KeyboardInterrupt
         out = firmware.status.last_output
         return RunResult(
             stats=loop.stats,
