@@ -161,7 +161,7 @@ def _proc_catches(pid: int, signum: int) -> bool:
 
 
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
 def test_sigterm_and_sighup_end_a_run_as_ctrl_c_does(tmp_path: Path, signum: int) -> None:
     rec, log = tmp_path / "term.npz", tmp_path / "term.log"
     args = ["--mode", "lockstep", "--duration", "120", "--no-dashboard", "--record", str(rec)]
