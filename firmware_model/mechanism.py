@@ -49,6 +49,29 @@ class Geometry:
                 raise ValueError(f"arm {i + 1}: link lengths must be positive, got l1={l1}, l2={l2}")
 
 
+def geometry_vector(geometry: Geometry) -> np.ndarray:
+    """The 16 geometric parameters as one vector (m): B_1x, B_1y, ..., B_4y, l1_1..4, l2_1..4."""
+    return np.array(
+        [*(v for b in geometry.base_points for v in b), *geometry.proximal_lengths, *geometry.distal_lengths]
+    )
+
+
+def geometry_from_vector(p: np.ndarray | list[float], elbow: int = 1) -> Geometry:
+    """The inverse of `geometry_vector`."""
+    v = [float(a) for a in p]
+    n = N_ARMS
+    base = tuple((v[2 * i], v[2 * i + 1]) for i in range(n))
+    return Geometry(base, tuple(v[2 * n : 3 * n]), tuple(v[3 * n : 4 * n]), elbow)
+
+
+GEOMETRY_PARAMETERS = (
+    *(f"B{i + 1}{c}" for i in range(N_ARMS) for c in "xy"),
+    *(f"l1_{i + 1}" for i in range(N_ARMS)),
+    *(f"l2_{i + 1}" for i in range(N_ARMS)),
+)
+"""Names of the entries of `geometry_vector`."""
+
+
 @dataclass(frozen=True)
 class MassModel:
     """Mass properties at the arm side (kg, m, kg·m²).  Inertias are about each link's centre of mass."""
@@ -226,6 +249,26 @@ class Mechanism:
         hypot = math.hypot
         res = [hypot(x - ex, y - ey) - l2 for ex, ey, l2 in elbows]
         return ForwardResult(x, y, tuple(res), it)
+
+    def closure_jacobians(
+        self, q1: tuple[float, ...] | list[float], x: float, y: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Derivatives of `forward`'s arm residuals r_i = |P - E_i| - l2_i at tool point P = (x, y):
+        (∂r/∂P, 4×2; ∂r/∂geometry, 4×16) with the geometry ordered as `geometry_vector`
+        (B_1x, B_1y, ..., B_4y, l1_1..l1_4, l2_1..l2_4).  Kinematic calibration identifies the
+        geometry from these loop-closure residuals; the drive angles q1 are held fixed."""
+        jp = np.zeros((N_ARMS, 2))
+        jg = np.zeros((N_ARMS, 4 * N_ARMS))
+        for i, ((bx, by, l1, _l2), q) in enumerate(zip(self._arms, q1, strict=True)):
+            c, s = math.cos(q), math.sin(q)
+            dx, dy = x - (bx + l1 * c), y - (by + l1 * s)
+            d = math.hypot(dx, dy)
+            ux, uy = dx / d, dy / d
+            jp[i] = (ux, uy)
+            jg[i, 2 * i : 2 * i + 2] = (-ux, -uy)  # moving B_i moves E_i
+            jg[i, 2 * N_ARMS + i] = -(ux * c + uy * s)  # a longer l1 moves E_i along u(q1)
+            jg[i, 3 * N_ARMS + i] = -1.0
+        return jp, jg
 
     # ------------------------------------------------------------------ dynamics (per-cycle forms)
     def joint_rates(self, pose: Pose, vx: float, vy: float) -> tuple[list[float], list[float]]:

@@ -58,7 +58,13 @@ FAULT_HELP = (
 
 
 # subcommands that live in redpar_hil.reports.<module>, each with register(subparsers, name)
-REPORT_COMMANDS = (("compare", "compare"), ("tolerance", "compare"), ("tune", "tune"), ("bench", "bench"))
+REPORT_COMMANDS = (
+    ("compare", "compare"),
+    ("tolerance", "compare"),
+    ("tune", "tune"),
+    ("bench", "bench"),
+    ("calibrate", "calibrate"),
+)
 
 
 class UsageError(Exception):
@@ -270,7 +276,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         from .reports.plots import write_run_plots
 
         arrays, meta = load_recording(record)
-        files = write_run_plots(arrays, meta, cfg.robot.nominal_mechanism(), args.plot)
+        files = write_run_plots(arrays, meta, cfg.robot.controller_mechanism(), args.plot)
         console.print("figures: " + ", ".join(str(f) for f in files))
     summary = result.faults
     for spec, reached, done in zip(

@@ -241,14 +241,26 @@ class RobotConfig:
     workspace_half_width: float
     min_sin_elbow: float
     inaccuracy: Inaccuracy
+    # the geometry the firmware is given instead of the nominal one (a kinematic calibration,
+    # redpar_hil.calibration; the [calibrated] table); the plant keeps the true geometry
+    calibrated: Geometry | None = None
     source: str = field(default="", compare=False)
 
     @property
     def true_geometry(self) -> Geometry:
         return self.inaccuracy.apply(self.nominal)
 
+    @property
+    def controller_geometry(self) -> Geometry:
+        """What the firmware knows: the calibrated geometry if configured, else the nominal one."""
+        return self.calibrated or self.nominal
+
     def nominal_mechanism(self) -> Mechanism:
         return Mechanism(self.nominal, self.masses, self.min_sin_elbow)
+
+    def controller_mechanism(self) -> Mechanism:
+        """The firmware's model: `controller_geometry` with the nominal masses."""
+        return Mechanism(self.controller_geometry, self.masses, self.min_sin_elbow)
 
     def true_mechanism(self) -> Mechanism:
         # the plant may move slightly closer to a singularity than the controller allows itself
@@ -322,6 +334,7 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot config") -> Robot
     w.finish()
 
     inac = _inaccuracy(top.table("inaccuracy", required=False))
+    calibrated = _calibrated(top.table("calibrated"), elbow) if top.has("calibrated") else None
     top.finish()
 
     robot = RobotConfig(
@@ -334,6 +347,7 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot config") -> Robot
         workspace_half_width=half,
         min_sin_elbow=min_sin,
         inaccuracy=inac,
+        calibrated=calibrated,
         source=source,
     )
     _check_reach(robot, source)
@@ -362,9 +376,25 @@ def _inaccuracy(t: Table) -> Inaccuracy:
     return Inaccuracy(mode, tol, seed)
 
 
+def _calibrated(t: Table, elbow: int) -> Geometry:
+    """The [calibrated] table: a full geometry per arm (what `redpar-hil calibrate` writes)."""
+    base = t.points("base_points", 4)
+    prox = t.vector("proximal_lengths", 4)
+    dist = t.vector("distal_lengths", 4)
+    for key, values in (("proximal_lengths", prox), ("distal_lengths", dist)):
+        if not all(0.0 < v <= 10.0 for v in values):
+            raise t.error(key, f"{list(values)}: every length must be in (0, 10] m")
+    t.finish()
+    return Geometry(base, prox, dist, elbow)
+
+
 def _check_reach(robot: RobotConfig, source: str) -> None:
-    """Every arm, nominal and true, must reach the whole workspace square away from singularities."""
-    for label, mech in (("nominal", robot.nominal_mechanism()), ("true", robot.true_mechanism())):
+    """Every arm, nominal, true and calibrated, must reach the whole workspace square away from
+    singularities."""
+    models = [("nominal", robot.nominal_mechanism()), ("true", robot.true_mechanism())]
+    if robot.calibrated is not None:
+        models.append(("calibrated", robot.controller_mechanism()))
+    for label, mech in models:
         for x, y in robot.workspace_corners():
             try:
                 mech.inverse(x, y)

@@ -28,6 +28,7 @@ from rich.table import Table
 from firmware_model.laws.centralized import CentralizedPSD
 from firmware_model.laws.decentralized import DecentralizedPSD
 from firmware_model.laws.gpc import GPCLaw
+from firmware_model.mechanism import Geometry
 
 from .plots import save_figure
 
@@ -53,6 +54,7 @@ class Case:
     arithmetic: str = "fixed"
     seed: int | None = None  # None: the shipped seed
     periods: int | None = None  # None: the reference trajectory with its hold
+    calibrated: Geometry | None = None  # the firmware's geometry instead of the nominal (calibrate)
 
     @property
     def geometry(self) -> str:
@@ -95,7 +97,7 @@ def run_case(case: Case, keep_series: bool = False) -> CaseResult:
     law = "decentralized" if case.controller.startswith("decentralized") else case.controller
     cfg = replace(cfg.with_law(law, projection), arithmetic=case.arithmetic)
     robot = cfg.robot.ideal() if case.tolerance == 0 else cfg.robot.with_inaccuracy(case.tolerance, case.seed)
-    cfg = replace(cfg, robot=robot)
+    cfg = replace(cfg, robot=replace(robot, calibrated=case.calibrated))
     with tempfile.TemporaryDirectory() as tmp:
         rec = Path(tmp) / "case.npz"
         opts = RunOptions(

@@ -83,9 +83,10 @@ def controller_friction(cfg: RunConfig) -> FrictionModel | None:
 
 
 def build_law(cfg: RunConfig, counter: OverflowCounter, mechanism: Mechanism | None = None) -> ControlLaw:
-    """The configured law on the nominal mechanism (the firmware's own, when it passes it)."""
+    """The configured law on the controller's model (the firmware's own, when it passes it): the
+    nominal geometry, or the calibrated one where the robot configuration names it."""
     robot = cfg.robot
-    mech = mechanism or robot.nominal_mechanism()
+    mech = mechanism or robot.controller_mechanism()
     if cfg.law == "decentralized":
         return DecentralizedPSD(mech, robot.drive, cfg.decentralized, robot.period, cfg.arithmetic, counter)
     if cfg.law == "centralized":
@@ -107,7 +108,7 @@ def build_law(cfg: RunConfig, counter: OverflowCounter, mechanism: Mechanism | N
 
 def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -> Firmware:
     counter = OverflowCounter()
-    mechanism = cfg.robot.nominal_mechanism()  # one model for the cycle, the estimator and the law
+    mechanism = cfg.robot.controller_mechanism()  # one model for the cycle, the estimator and the law
     law = build_law(cfg, counter, mechanism)
     fw_settings = replace(cfg.firmware, workspace_half_width=cfg.robot.workspace_half_width)
     return Firmware(

@@ -30,7 +30,7 @@ class LiveDashboard:
             messages,
             cfg.robot.period,
             scaling=cfg.robot.drive,
-            mechanism=cfg.robot.nominal_mechanism(),
+            mechanism=cfg.robot.controller_mechanism(),
             bus_load=load.load,
             bitrate=bitrate,
             telemetry_divider=cfg.firmware.telemetry_divider,

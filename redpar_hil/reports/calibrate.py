@@ -1,0 +1,458 @@
+"""`redpar-hil calibrate`: identify the robot's geometry from its redundant encoders (docs/CALIBRATION.md).
+
+    redpar-hil calibrate --run-poses --out calibrated.toml     calibration run over the wire + identification
+    redpar-hil calibrate RUN.npz --out calibrated.toml         identification from an existing recording
+    redpar-hil calibrate --study --seeds 2002 1 2              every law on the nominal and calibrated models
+
+The written file is a run configuration: `tools/hil_sim.py --config calibrated.toml` runs the same
+simulated robot with the calibrated geometry in the firmware.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.markup import escape
+
+from firmware_model.mechanism import GEOMETRY_PARAMETERS, geometry_vector
+
+from ..calibration import (
+    CalibrationError,
+    CalibrationPlan,
+    Identification,
+    Measurements,
+    calibrated_config_text,
+    calibration_run,
+    identifiability_by_external,
+    identify,
+    measurements_from_recording,
+    tool_point_error,
+)
+from ..settings import RunConfig, load_run_config
+from .compare import CONTROLLERS, Case, CaseResult, _markdown, _rich, _wide, map_on_pool, run_cases
+from .plots import save_figure
+
+BOUND_SIGMAS = 4.0  # the stated bound: |seen error - predicted bias| <= 4 σ of the propagated quantisation
+
+
+# ---------------------------------------------------------------------------- report of one identification
+def summary_rows(ident: Identification, half_width: float) -> list[tuple[str, str]]:
+    rows = [
+        ("poses", str(ident.n_poses)),
+        ("external tool points", f"{ident.n_external} (σ = {ident.tracker_sigma * 1e6:g} µm)"),
+        ("encoder LSB at the arm", f"{ident.lsb * 1e6:.3f} µrad"),
+        (
+            "loop-closure RMS nominal → calibrated",
+            f"{ident.loop_rms_before * 1e6:.3f} → {ident.loop_rms_after * 1e6:.3f} µm",
+        ),
+    ]
+    if ident.n_external:
+        rows.append(
+            (
+                "tracker RMS nominal → calibrated",
+                f"{ident.tracker_rms_before * 1e6:.2f} → {ident.tracker_rms_after * 1e6:.2f} µm",
+            )
+        )
+    unseen = [n for n, share in ident.unseen.items() if share > 0.5]
+    rows.append(("directions the data cannot see", ", ".join(unseen) or "none"))
+    if unseen:
+        rows.append(("kept at", "the nominal values (not identified: add external points)"))
+    sv = ident.singular_values / ident.singular_values[0]
+    rows.append(("singular values / largest", " ".join(f"{v:.2g}" for v in sv)))
+    if ident.true is not None:
+        before = tool_point_error(ident.nominal, ident.true, half_width)
+        after = tool_point_error(ident.estimate, ident.true, half_width)
+        rows.append(
+            (
+                "static tool-point error max / RMS, nominal → calibrated",
+                f"{before[0] * 1e6:.1f} / {before[1] * 1e6:.1f} → "
+                f"{after[0] * 1e6:.2f} / {after[1] * 1e6:.2f} µm",
+            )
+        )
+        ok = ident.within_bound(BOUND_SIGMAS)
+        rows.append(
+            (
+                f"seen parameters within bias ± {BOUND_SIGMAS:g}σ of the quantisation",
+                f"{int(ok.sum())} of {len(ok)}",
+            )
+        )
+    return rows
+
+
+PARAMETER_HEADERS = (
+    "parameter",
+    "nominal [mm]",
+    "calibrated [mm]",
+    "true − nominal [µm]",
+    "error [µm]",
+    "seen error [µm]",
+    "predicted bias [µm]",
+    "predicted σ [µm]",
+)
+
+
+def parameter_rows(ident: Identification) -> list[tuple[str, ...]]:
+    nom, est = geometry_vector(ident.nominal), geometry_vector(ident.estimate)
+    true = geometry_vector(ident.true) if ident.true is not None else None
+    err, seen = ident.error, ident.seen_error
+    rows = []
+    for i, name in enumerate(GEOMETRY_PARAMETERS):
+        rows.append(
+            (
+                name,
+                f"{nom[i] * 1e3:.3f}",
+                f"{est[i] * 1e3:.6f}",
+                "" if true is None else f"{(true[i] - nom[i]) * 1e6:.1f}",
+                "" if err is None else f"{err[i] * 1e6:.2f}",
+                "" if seen is None else f"{seen[i] * 1e6:.2f}",
+                f"{ident.predicted_bias[i] * 1e6:.2f}",
+                f"{ident.predicted_std[i] * 1e6:.2f}",
+            )
+        )
+    return rows
+
+
+IDENTIFIABILITY_HEADERS = (
+    "external points",
+    "unseen directions",
+    "smallest seen σ / largest",
+    "loop-closure RMS [µm]",
+    "static tool error max [µm]",
+)
+
+
+def identifiability_rows(m: Measurements, half_width: float, counts: Sequence[int]) -> list[tuple[str, ...]]:
+    rows = []
+    for row in identifiability_by_external(m, tuple(counts)):
+        ident: Identification = row["identification"]
+        tool = (
+            f"{tool_point_error(ident.estimate, ident.true, half_width)[0] * 1e6:.1f}"
+            if ident.true is not None
+            else ""
+        )
+        rows.append(
+            (
+                str(row["external"]),
+                ", ".join(row["unseen"]) or "none",
+                f"{row['smallest_seen']:.2g}",
+                f"{row['loop_rms_after'] * 1e6:.3f}",
+                tool,
+            )
+        )
+    return rows
+
+
+def print_identification(
+    console: Console, m: Measurements, ident: Identification, half_width: float, counts: Sequence[int]
+) -> None:
+    console.print(
+        _rich("kinematic calibration", ("quantity", "value"), summary_rows(ident, half_width), ("quantity",))
+    )
+    console.print(_rich("identified geometry", PARAMETER_HEADERS, parameter_rows(ident), ("parameter",)))
+    console.print(
+        _rich(
+            "identifiability by external points",
+            IDENTIFIABILITY_HEADERS,
+            identifiability_rows(m, half_width, counts),
+            ("unseen directions",),
+        )
+    )
+
+
+# ---------------------------------------------------------------------------- the study
+@dataclass(frozen=True)
+class SeedCalibration:
+    """One robot's calibration: the encoders-only and the encoders + K points identification."""
+
+    seed: int
+    encoders: Identification
+    external: Identification
+
+
+def calibrate_seed(cfg: RunConfig, plan: CalibrationPlan, seed: int) -> SeedCalibration:
+    """The calibration run and both identifications for the robot of `seed` (runs in a worker)."""
+    robot = cfg.robot.with_inaccuracy(cfg.robot.inaccuracy.tolerance or 0.0005, seed)
+    cfg = replace(cfg, robot=robot)
+    with tempfile.TemporaryDirectory() as tmp:
+        run_file = calibration_run(cfg, plan, Path(tmp) / "cal.npz")
+        m = measurements_from_recording(run_file)
+    return SeedCalibration(seed, identify(m.with_external(0)), identify(m))
+
+
+STUDY_HEADERS = (
+    "seed",
+    "controller",
+    "firmware model",
+    "max err [µm]",
+    "RMS err [µm]",
+    "unprod. I growth [N·m/s]",
+    "growth in the hold [N·m/s]",
+    "final unprod. I [N·m]",
+    "internal peak / final [N·m]",
+)
+
+
+def hold_growth(r: CaseResult, hold: float) -> float:
+    """Growth of the unproductive I part through the final hold (N·m/s)."""
+    n = round(hold / r.period)
+    u = r.i_unproductive
+    if n < 1 or len(u) <= n:
+        return math.nan
+    return (u[-1] - u[-1 - n]) / hold
+
+
+def study_rows(results: Sequence[tuple[int, str, CaseResult]], hold: float) -> list[tuple[str, ...]]:
+    from .compare import _growth_rate
+
+    return [
+        (
+            str(seed),
+            r.case.controller,
+            model,
+            f"{r.max_error * 1e6:.1f}",
+            f"{r.rms_error * 1e6:.1f}",
+            f"{_growth_rate(r):.3g}",
+            f"{hold_growth(r, hold):.3g}",
+            f"{r.final_unproductive:.3g}",
+            f"{r.peak_internal:.2f} / {r.final_internal:.2f}",
+        )
+        for seed, model, r in results
+    ]
+
+
+DISTRIBUTION_HEADERS = ("controller", "firmware model", "robots", "max err median [µm]", "max err worst [µm]")
+
+
+def distribution_rows(results: Sequence[tuple[int, str, CaseResult]]) -> list[tuple[str, ...]]:
+    groups: dict[tuple[str, str], list[float]] = {}
+    for _seed, model, r in results:
+        groups.setdefault((r.case.controller, model), []).append(r.max_error)
+    return [
+        (c, model, str(len(v)), f"{np.median(v) * 1e6:.1f}", f"{max(v) * 1e6:.1f}")
+        for (c, model), v in groups.items()
+    ]
+
+
+def run_study(
+    cfg: RunConfig, plan: CalibrationPlan, seeds: Sequence[int], jobs: int | None, console: Console
+) -> tuple[list[SeedCalibration], list[tuple[int, str, CaseResult]]]:
+    """Calibrate each robot, then every law on the ideal robot, and on each robot with the nominal,
+    the encoders-only and the encoders + K points model."""
+    cals = map_on_pool(calibrate_seed, [(cfg, plan, s) for s in seeds], jobs, "calibration runs", console)
+    tol = cfg.robot.inaccuracy.tolerance or 0.0005
+    labelled: list[tuple[int, str, Case]] = [(0, "ideal robot", Case(c, 0.0)) for c in CONTROLLERS]
+    k = plan.external
+    for cal in cals:
+        for c in CONTROLLERS:
+            labelled += [
+                (cal.seed, "nominal", Case(c, tol, seed=cal.seed)),
+                (cal.seed, "encoders only", Case(c, tol, seed=cal.seed, calibrated=cal.encoders.estimate)),
+                (
+                    cal.seed,
+                    f"encoders + {k} points",
+                    Case(c, tol, seed=cal.seed, calibrated=cal.external.estimate),
+                ),
+            ]
+    results = run_cases([case for _, _, case in labelled], jobs, keep_series=True, console=console)
+    return cals, [(s, model, r) for (s, model, _), r in zip(labelled, results, strict=True)]
+
+
+def write_study_figure(results: Sequence[tuple[int, str, CaseResult]], out_dir: Path) -> Path:
+    """Max tracking error per law for each firmware model (log scale), every robot a marker."""
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    models = list(dict.fromkeys(model for _, model, _ in results))
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    width = 0.8 / len(models)
+    for j, model in enumerate(models):
+        for i, c in enumerate(CONTROLLERS):
+            v = [r.max_error * 1e6 for _, mo, r in results if mo == model and r.case.controller == c]
+            x = i + (j - (len(models) - 1) / 2) * width
+            ax.bar(x, float(np.median(v)), width, color=f"C{j}", label=model if i == 0 else None, alpha=0.7)
+            ax.plot([x] * len(v), v, "k.", ms=3)
+    ax.set_xticks(range(len(CONTROLLERS)), [c.replace("_", "\n") for c in CONTROLLERS])
+    ax.set(yscale="log", ylabel="max tracking error [µm]", title="before/after calibration (bars: median)")
+    ax.legend(fontsize=8)
+    return save_figure(fig, out_dir / "calibration_errors.png")
+
+
+def write_singular_value_figure(cal: SeedCalibration, out_dir: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for ident, label in (
+        (cal.encoders, "encoders only"),
+        (cal.external, f"+ {cal.external.n_external} points"),
+    ):
+        s = ident.singular_values / ident.singular_values[0]
+        ax.semilogy(range(1, 17), np.maximum(s, 1e-18), "o-", label=label)
+    ax.set(xlabel="index", ylabel="singular value / largest", title="identification Jacobian")
+    ax.legend()
+    return save_figure(fig, out_dir / "calibration_singular_values.png")
+
+
+# ---------------------------------------------------------------------------- CLI
+def _plan(args: argparse.Namespace) -> CalibrationPlan:
+    return CalibrationPlan(
+        poses=args.poses,
+        grid=args.grid,
+        samples=args.samples,
+        external=4 if args.external is None else args.external,
+        tracker_sigma=args.tracker_sigma * 1e-6,
+        tracker_seed=args.tracker_seed,
+    )
+
+
+def _config(args: argparse.Namespace) -> RunConfig:
+    cfg = load_run_config(args.config)
+    if args.controller:
+        cfg = replace(cfg, law=args.controller)
+    if args.seed is not None:
+        cfg = replace(
+            cfg, robot=cfg.robot.with_inaccuracy(cfg.robot.inaccuracy.tolerance or 0.0005, args.seed)
+        )
+    return cfg
+
+
+def cmd_calibrate(args: argparse.Namespace, console: Console) -> int:
+    from ..cli import UsageError
+
+    console = _wide(console)
+    try:
+        if args.study:
+            return _study(args, console)
+        if (args.run is None) == (not args.run_poses):
+            raise UsageError("give a recording (calibrate RUN.npz) or --run-poses, not both and not neither")
+        cfg = _config(args)
+        plan = _plan(args)
+        if args.run_poses:
+            with tempfile.TemporaryDirectory() as tmp:
+                run_file = args.record or Path(tmp) / "calibration_run.npz"
+                calibration_run(cfg, plan, run_file)
+                m = measurements_from_recording(run_file)
+            if args.record:
+                console.print(f"calibration run: {escape(str(args.record))}")
+        else:
+            m = measurements_from_recording(
+                args.run,
+                samples=args.samples,
+                external=args.external,
+                tracker_sigma=args.tracker_sigma * 1e-6,
+                tracker_seed=args.tracker_seed,
+            )
+        ident = identify(m)
+        half = float(m.meta.get("robot", {}).get("workspace_half_width", cfg.robot.workspace_half_width))
+        print_identification(console, m, ident, half, range(len(m.ext_rows) + 1))
+        if args.out:
+            args.out.write_text(calibrated_config_text(ident, m.meta))
+            console.print(
+                f"wrote {escape(str(args.out))} (run it: tools/hil_sim.py --config {escape(str(args.out))})"
+            )
+    except CalibrationError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise UsageError(f"{getattr(exc, 'filename', '') or ''}: {exc.strerror or exc}") from None
+    return 0
+
+
+def _study(args: argparse.Namespace, console: Console) -> int:
+    cfg = _config(args)
+    plan = _plan(args)
+    seeds = args.seeds or [cfg.robot.inaccuracy.seed]
+    cals, results = run_study(cfg, plan, seeds, args.jobs, console)
+    hold = cfg.trajectory.hold
+    rows = study_rows(results, hold)
+    console.print(
+        _rich(
+            "calibrated vs nominal model (lockstep, reference trajectory)",
+            STUDY_HEADERS,
+            rows,
+            ("controller", "firmware model"),
+        )
+    )
+    dist = distribution_rows(results)
+    if len(seeds) > 1:
+        console.print(_rich("over the robots", DISTRIBUTION_HEADERS, dist, ("controller", "firmware model")))
+    figures = []
+    if args.plot:
+        figures = [write_study_figure(results, args.plot), write_singular_value_figure(cals[0], args.plot)]
+        console.print("figures: " + ", ".join(map(str, figures)))
+    if args.markdown:
+        text = _markdown(STUDY_HEADERS, rows)
+        if len(seeds) > 1:
+            text += "\n" + _markdown(DISTRIBUTION_HEADERS, dist)
+        args.markdown.write_text(text)
+        console.print(f"wrote {escape(str(args.markdown))}")
+    return 0
+
+
+def _um(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected micrometres, got {text!r}") from None
+    if not 0 <= v <= 1000:
+        raise argparse.ArgumentTypeError(f"must be in 0 .. 1000 µm, got {text}")
+    return v
+
+
+def _count(low: int, high: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if not low <= v <= high:
+            raise argparse.ArgumentTypeError(f"must be in {low} .. {high}, got {text}")
+        return v
+
+    return parse
+
+
+def register(sub: argparse._SubParsersAction, name: str) -> None:
+    from ..settings import LAWS
+
+    p = sub.add_parser(
+        name, help="identify the geometry from the redundant encoders; write a calibrated configuration"
+    )
+    p.add_argument("run", nargs="?", type=Path, metavar="RUN.npz", help="a recording to identify from")
+    p.add_argument("--run-poses", action="store_true", help="make the calibration run over the wire first")
+    p.add_argument("--out", type=Path, metavar="FILE.toml", help="write the calibrated run configuration")
+    p.add_argument("--record", type=Path, metavar="RUN.npz", help="--run-poses: keep the calibration run")
+    p.add_argument(
+        "--config", type=Path, metavar="FILE.toml", help="the robot and controller (docs/CONFIG.md)"
+    )
+    p.add_argument("--seed", type=_count(0, 2**31), help="seed of the robot's inaccuracy draw")
+    p.add_argument("--controller", choices=LAWS, help="the law that moves the robot in the calibration run")
+    p.add_argument(
+        "--poses", choices=("grid", "path"), default="grid", help="grid of stops, or rows along the path"
+    )
+    p.add_argument("--grid", type=_count(2, 30), default=7, help="stops per side of the grid (default 7)")
+    p.add_argument("--samples", type=_count(4, 100000), default=60, help="rows along a path (default 60)")
+    p.add_argument(
+        "--external",
+        type=_count(0, 1000),
+        help="tool-point measurements (simulated laser tracker) at this many poses (default 4; for a "
+        "plain recording: 0)",
+    )
+    p.add_argument(
+        "--tracker-sigma", type=_um, default=5.0, metavar="UM", help="tracker noise σ in µm (default 5)"
+    )
+    p.add_argument(
+        "--tracker-seed", type=_count(0, 2**31), help="tracker noise seed (default: the robot's seed)"
+    )
+    p.add_argument("--study", action="store_true", help="every law on the nominal and the calibrated models")
+    p.add_argument("--seeds", type=_count(0, 2**31), nargs="+", metavar="SEED", help="--study: the robots")
+    p.add_argument("--markdown", type=Path, metavar="FILE.md", help="--study: also write the tables")
+    p.add_argument("--plot", type=Path, metavar="DIR", help="--study: write the figures")
+    p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
+    p.set_defaults(func=cmd_calibrate)
