@@ -318,7 +318,8 @@ class _Problem:
 
     def evaluate(self, p: np.ndarray, derivatives: bool = True) -> dict[str, np.ndarray]:
         """Residuals r (weighted), Jacobian J = dr/dp, and the noise maps G = dr/dq (per angle),
-        H = dr/dm (per tracker coordinate), all weighted."""
+        H = dr/dm (per tracker coordinate), all weighted.  The derivatives of the eliminated tool
+        point are Gauss-Newton's (Kaufman's variable projection): exact where the arms close."""
         m = self.m
         mech = Mechanism(geometry_from_vector(p, m.nominal.elbow), min_sin_elbow=m.min_sin_elbow)
         n_pose, n_ext = len(m.q1), len(m.ext_rows)
@@ -440,8 +441,11 @@ def identify(m: Measurements, max_nfev: int = 50) -> Identification:
     at_est = prob.evaluate(p)
     jw = at_est["J"]
     s = np.linalg.svd(jw, compute_uv=False)
-    fixed = np.linalg.qr(_similarity_matrix(p0) @ mix)[0] if mix.size else np.zeros((16, 0))
-    unseen = {k: float(np.linalg.norm(fixed.T @ b)) for k, b in similarity_basis(p0).items()}
+    # what stays unseen, taken at the estimate: there the tracker points' tool points are the
+    # measured ones, so e.g. "scale about the one tracker point" is exact, not the nominal's guess
+    _, mix = _gauge(jw, len(m.q1), p)
+    fixed = np.linalg.qr(_similarity_matrix(p) @ mix)[0] if mix.size else np.zeros((16, 0))
+    unseen = {k: float(np.linalg.norm(fixed.T @ b)) for k, b in similarity_basis(p).items()}
     # linear propagation into the estimate: δp = -V (J V)⁺ (G δq + H δm)
     pinv = -v @ np.linalg.pinv(jw @ v)
     bias = pinv @ (at_est["G"] @ np.full(at_est["G"].shape[1], -0.5 * m.lsb))
@@ -495,9 +499,13 @@ def _gauge(jw: np.ndarray, n_pose: int, p0: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def _similarity_matrix(p: np.ndarray) -> np.ndarray:
-    """16 × 3: the x translation, y translation and scale directions at p."""
-    basis = similarity_basis(p)
-    return np.column_stack([basis[k] for k in ("x translation", "y translation", "scale")])
+    """16 × 3: the x translation, y translation and scale directions at p, unnormalised (a unit move
+    of every base point; p itself), so that a combination means the same at any p: scaling about a
+    point c is p - c_x·t_x - c_y·t_y wherever p is."""
+    tx, ty = np.zeros(16), np.zeros(16)
+    tx[0:8:2] = 1.0
+    ty[1:8:2] = 1.0
+    return np.column_stack([tx, ty, p])
 
 
 def _project_cov(ident: Identification, cov: np.ndarray) -> np.ndarray:
@@ -611,9 +619,9 @@ def calibrated_config(ident: Identification, meta: dict[str, Any]) -> dict[str, 
     }
     robot_tables["inaccuracy"] = inaccuracy
     robot_tables["calibrated"] = {
-        "base_points": [[round(v, 12) for v in b] for b in est.base_points],
-        "proximal_lengths": [round(v, 12) for v in est.proximal_lengths],
-        "distal_lengths": [round(v, 12) for v in est.distal_lengths],
+        "base_points": [list(b) for b in est.base_points],  # repr: the floats round-trip exactly
+        "proximal_lengths": list(est.proximal_lengths),
+        "distal_lengths": list(est.distal_lengths),
     }
     out = dict(base)
     out["robot"] = robot_tables
