@@ -61,7 +61,7 @@ class CalibrationPlan:
     grid: int = 7  # grid × grid stops
     extent: float = 0.9  # grid half width as a fraction of the workspace half width
     samples: int = 60  # "path": this many rows, evenly spaced over the run
-    external: int = 4  # tool-point measurements (laser tracker) at this many of the poses
+    external: int = 6  # tool-point measurements (laser tracker) at this many of the poses
     tracker_sigma: float = 5e-6  # m, standard deviation per coordinate of the tracker
     tracker_seed: int | None = None  # None: the robot's inaccuracy seed
 

@@ -223,7 +223,7 @@ def test_cli_identifies_from_a_plain_recording(tmp_path: Path, capsys) -> None:
 
 @pytest.mark.slow
 def test_closed_loop_on_the_calibrated_model_meets_the_figures(tmp_path: Path) -> None:
-    """The default calibration (7 × 7 stops, 4 tracker points, σ = 5 µm) on the ±0.5 mm robot: GPC
+    """The default calibration (7 × 7 stops, 6 tracker points, σ = 5 µm) on the ±0.5 mm robot: GPC
     within 10 µm, the PSDs within 1.5 × their ideal-robot error, and without projection the
     unproductive I part does not grow through the hold as it does on the nominal model."""
     from redpar_hil.reports.calibrate import hold_growth

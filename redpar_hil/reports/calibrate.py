@@ -150,20 +150,28 @@ def identifiability_rows(m: Measurements, half_width: float, counts: Sequence[in
 
 
 def print_identification(
-    console: Console, m: Measurements, ident: Identification, half_width: float, counts: Sequence[int]
+    console: Console,
+    m: Measurements,
+    ident: Identification,
+    half_width: float,
+    counts: Sequence[int],
+    markdown: Path | None = None,
 ) -> None:
-    console.print(
-        _rich("kinematic calibration", ("quantity", "value"), summary_rows(ident, half_width), ("quantity",))
-    )
-    console.print(_rich("identified geometry", PARAMETER_HEADERS, parameter_rows(ident), ("parameter",)))
-    console.print(
-        _rich(
+    """The three tables (summary, parameters, identifiability by external points); Markdown too."""
+    tables = (
+        ("kinematic calibration", ("quantity", "value"), summary_rows(ident, half_width), ("quantity",)),
+        ("identified geometry", PARAMETER_HEADERS, parameter_rows(ident), ("parameter",)),
+        (
             "identifiability by external points",
             IDENTIFIABILITY_HEADERS,
             identifiability_rows(m, half_width, counts),
             ("unseen directions",),
-        )
+        ),
     )
+    for title, headers, rows, left in tables:
+        console.print(_rich(title, headers, rows, left))
+    if markdown:
+        markdown.write_text("\n".join(f"**{t}**\n\n" + _markdown(h, r) for t, h, r, _ in tables))
 
 
 # ---------------------------------------------------------------------------- the study
@@ -213,7 +221,7 @@ def study_rows(results: Sequence[tuple[int, str, CaseResult]], hold: float) -> l
 
     return [
         (
-            str(seed),
+            "—" if r.case.tolerance == 0 else str(seed),
             r.case.controller,
             model,
             f"{r.max_error * 1e6:.1f}",
@@ -306,7 +314,7 @@ def _plan(args: argparse.Namespace) -> CalibrationPlan:
         poses=args.poses,
         grid=args.grid,
         samples=args.samples,
-        external=4 if args.external is None else args.external,
+        external=CalibrationPlan.external if args.external is None else args.external,
         tracker_sigma=args.tracker_sigma * 1e-6,
         tracker_seed=args.tracker_seed,
     )
@@ -351,7 +359,7 @@ def cmd_calibrate(args: argparse.Namespace, console: Console) -> int:
             )
         ident = identify(m)
         half = float(m.meta.get("robot", {}).get("workspace_half_width", cfg.robot.workspace_half_width))
-        print_identification(console, m, ident, half, range(len(m.ext_rows) + 1))
+        print_identification(console, m, ident, half, range(len(m.ext_rows) + 1), args.markdown)
         if args.out:
             args.out.write_text(calibrated_config_text(ident, m.meta))
             console.print(
@@ -441,8 +449,8 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
     p.add_argument(
         "--external",
         type=_count(0, 1000),
-        help="tool-point measurements (simulated laser tracker) at this many poses (default 4; for a "
-        "plain recording: 0)",
+        help=f"tool-point measurements (simulated laser tracker) at this many poses (default "
+        f"{CalibrationPlan.external}; for a plain recording: 0)",
     )
     p.add_argument(
         "--tracker-sigma", type=_um, default=5.0, metavar="UM", help="tracker noise σ in µm (default 5)"
@@ -452,7 +460,7 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
     )
     p.add_argument("--study", action="store_true", help="every law on the nominal and the calibrated models")
     p.add_argument("--seeds", type=_count(0, 2**31), nargs="+", metavar="SEED", help="--study: the robots")
-    p.add_argument("--markdown", type=Path, metavar="FILE.md", help="--study: also write the tables")
+    p.add_argument("--markdown", type=Path, metavar="FILE.md", help="also write the tables as Markdown")
     p.add_argument("--plot", type=Path, metavar="DIR", help="--study: write the figures")
     p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
     p.set_defaults(func=cmd_calibrate)
