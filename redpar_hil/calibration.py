@@ -577,6 +577,8 @@ def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
         if isinstance(v, dict):
             if any(not isinstance(x, dict) and not _is_table_list(x) for x in v.values()) or not v:
                 lines += ["", f"[{name}]"]
+            else:
+                lines.append("")  # only sub-tables: they bring their own headers
             lines.append(dump_toml(v, name).rstrip("\n"))
         elif _is_table_list(v):
             for item in v:
