@@ -28,11 +28,14 @@ from typing import Any
 from firmware_model.cycle import FirmwareSettings
 from firmware_model.laws.centralized import AxisGains, CentralizedSettings
 from firmware_model.laws.decentralized import DecentralizedSettings
+from firmware_model.psd import PSDGains, coefficient_limits
 
 from .config import ConfigError, RobotConfig, Table, deep_merge, packaged_toml, read_toml, robot_from_dict
 from .faults import Fault, faults_from_toml
+from .laws import CustomLaw, custom_law
 
 LAWS = ("decentralized", "centralized", "gpc")
+FOLLOWING_ERROR_TIME = 0.02  # s: [firmware] following_error_time default (FirmwareSettings counts periods)
 ARITHMETICS = ("fixed", "float")
 
 
@@ -86,6 +89,7 @@ class RunConfig:
     faults: tuple[Fault, ...] = ()
     forward_residual_auto: bool = True  # firmware.max_forward_residual follows the robot's tolerance
     source: str = field(default="defaults", compare=False)
+    custom_law: CustomLaw | None = None  # a user's own law (law = its name; docs/LAWS.md)
 
     @property
     def law_name(self) -> str:
@@ -125,7 +129,19 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
     )
 
     c = top.table("controller")
-    law = c.choice("law", LAWS)
+    law_spec = c.value("law")
+    custom = None
+    if not isinstance(law_spec, str):
+        raise c.error(
+            "law",
+            f"{law_spec!r} is not one of {', '.join(map(repr, LAWS))} "
+            '(or your own: "file.py:Class", "module:Class", an entry point; docs/LAWS.md)',
+        )
+    if law_spec in LAWS:
+        law = law_spec
+    else:  # a user's own: "package.module:ClassName" or an entry point of redpar_hil.laws
+        custom = custom_law(law_spec, c, None if source == "defaults" else Path(source).parent)
+        law = custom.name
     arith = c.choice("arithmetic", ARITHMETICS)
     d = c.table("decentralized")
     dec = DecentralizedSettings(
@@ -148,6 +164,7 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         force_limit=z.number("force_limit", low=0.0, low_open=True, high=327.0),
     )
     z.finish()
+    _check_fixed_point_gains(d, z, robot, dec, cen)
     g = c.table("gpc")
     gpc = GPCConfig(
         horizon=g.number("horizon", integer=True, low=1, high=200),
@@ -176,6 +193,12 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         workspace_half_width=robot.workspace_half_width,
         heartbeat_periods=max(1, round(1.0 / robot.period)),
         max_forward_residual=residual,
+        following_error_window=f.number(
+            "following_error_window", FirmwareSettings.following_error_window, low=0.0, high=1.0
+        ),
+        following_error_periods=round(
+            f.number("following_error_time", FOLLOWING_ERROR_TIME, low=0.0, high=60.0) / robot.period
+        ),
     )
     f.finish()
     r = top.table("rig")
@@ -216,7 +239,59 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
     t.finish()
     faults = faults_from_toml(top.value("fault", None), robot.period, source)
     top.finish()
-    return RunConfig(robot, law, arith, dec, cen, gpc, fw, rig, bus, traj, faults, residual_auto, source)
+    return RunConfig(
+        robot, law, arith, dec, cen, gpc, fw, rig, bus, traj, faults, residual_auto, source, custom
+    )
+
+
+def _check_fixed_point_gains(
+    dec_table: Table,
+    cen_table: Table,
+    robot: RobotConfig,
+    dec: DecentralizedSettings,
+    cen: CentralizedSettings,
+) -> None:
+    """Refuse PSD gains the firmware's integer datapath cannot hold (psd.coefficient_limits): a
+    coefficient of 32768 ‰ per count or more does not fit Q15.16, the widest format it may take —
+    one count of error would alone fill the Q15.16 state. Smaller ones always fit (a direct drive's
+    coefficients are held with fewer fraction bits)."""
+    from firmware_model.laws.centralized import FORCE_LSB, POSITION_LSB
+
+    drive = robot.drive
+    units = {"kp": "N·m/rad", "ki": "N·m/(rad·s)", "kd": "N·m·s/rad"}
+    dec_gains = PSDGains(
+        dec.kp,
+        dec.ki,
+        dec.kd,
+        dec.derivative_filter,
+        robot.period,
+        drive.arm_torque_limit,
+        drive.rad_per_increment,
+        drive.nm_per_permille,
+    )
+    for r in coefficient_limits(dec_gains):
+        if not r.fits:
+            raise dec_table.error(
+                r.gain,
+                f"{r.value:g} {units[r.gain]} is too large for the fixed-point PSD: it must be below "
+                f"{r.limit:.4g} {units[r.gain]} with this robot and period ({r.coefficient} = "
+                f"{r.coefficient_value:.4g} ‰ per increment{' per period' if r.gain == 'ki' else ''}, "
+                "and Q15.16 holds below 32768)",
+            )
+    cart = {"kp": "N/m", "ki": "N/(m·s)", "kd": "N·s/m"}
+    for axis, a in (("x", cen.x), ("y", cen.y)):
+        gains = PSDGains(
+            a.kp, a.ki, a.kd, cen.derivative_filter, robot.period, cen.force_limit, POSITION_LSB, FORCE_LSB
+        )
+        for r in coefficient_limits(gains):
+            if not r.fits:
+                raise cen_table.error(
+                    r.gain,
+                    f"{r.value:g} {cart[r.gain]} ({axis}) is too large for the fixed-point PSD: it must be "
+                    f"below {r.limit:.4g} {cart[r.gain]} at this period ({r.coefficient} = "
+                    f"{r.coefficient_value:.4g} ‰ of {FORCE_LSB} N per {POSITION_LSB:g} m count, and "
+                    "Q15.16 holds below 32768)",
+                )
 
 
 def load_run_config(path: str | Path | None = None) -> RunConfig:
