@@ -331,8 +331,11 @@ class _Problem:
         tool = np.zeros((n_pose, 2))
         wr, wt = 1.0 / self.sigma_r, 1.0 / self.sigma_t
         for k, q in enumerate(m.q1.tolist()):
-            fr = mech.forward(q, self.guess[k])
-            if not all(math.isfinite(v) for v in (fr.x, fr.y, *fr.residual)):
+            try:
+                fr = mech.forward(q, self.guess[k])
+            except (ZeroDivisionError, ValueError, OverflowError):
+                fr = None
+            if fr is None or not all(math.isfinite(v) for v in (fr.x, fr.y, *fr.residual)):
                 raise CalibrationError(f"pose {k}: the forward kinematics do not converge on this geometry")
             self.guess[k] = (fr.x, fr.y)
             tool[k] = (fr.x, fr.y)
@@ -597,7 +600,7 @@ def calibrated_config(ident: Identification, meta: dict[str, Any]) -> dict[str, 
     base: dict[str, Any] = {}
     source = meta.get("config_source", "defaults")
     if source not in ("defaults", "") and Path(source).is_file():
-        base = read_toml(source)
+        base = _absolute_paths(read_toml(source), Path(source).resolve().parent)
     robot = meta["robot"]
     nominal = robot["nominal"]
     inac = robot["inaccuracy"]
@@ -627,6 +630,20 @@ def calibrated_config(ident: Identification, meta: dict[str, Any]) -> dict[str, 
     }
     out = dict(base)
     out["robot"] = robot_tables
+    return out
+
+
+def _absolute_paths(data: dict[str, Any], base_dir: Path) -> dict[str, Any]:
+    """A run file's relative file names (trajectory path, a law's .py file) made absolute, so that
+    the calibrated file works from wherever it is written."""
+    out = dict(data)
+    traj = out.get("trajectory")
+    if isinstance(traj, dict) and isinstance(traj.get("path"), str) and not Path(traj["path"]).is_absolute():
+        out["trajectory"] = {**traj, "path": str(base_dir / traj["path"])}
+    ctrl = out.get("controller")
+    law = ctrl.get("law") if isinstance(ctrl, dict) else None
+    if isinstance(law, str) and ".py:" in law and not Path(law.split(".py:")[0] + ".py").is_absolute():
+        out["controller"] = {**ctrl, "law": str(base_dir / law)}
     return out
 
 

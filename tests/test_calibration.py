@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +21,7 @@ from redpar_hil.calibration import (
     calibrated_config_text,
     calibration_run,
     dump_toml,
+    grid_path_toml,
     grid_points,
     identify,
     measurements_from_recording,
@@ -155,6 +157,36 @@ def test_calibrated_table_is_the_firmware_geometry_and_validated(tmp_path: Path,
         load_run_config(f)
 
 
+def test_calibrated_file_keeps_the_run_file_and_its_relative_paths(tmp_path: Path) -> None:
+    """The tables of the --config file the run was made with are kept; a relative trajectory path
+    still names the same file when the calibrated file is written somewhere else."""
+    from redpar_hil.calibration import calibrated_config
+
+    src = tmp_path / "a"
+    src.mkdir()
+    path_file = src / "p.toml"
+    path_file.write_text(grid_path_toml([(0.02, 0.0), (0.02, 0.02)]))
+    base = src / "base.toml"
+    base.write_text('[controller]\nlaw = "gpc"\n\n[trajectory]\npath = "p.toml"\n')
+    ident = identify(synthetic(quantise=False, external=2))
+    meta = {"config_source": str(base), "robot": json_robot(load_run_config(base).robot)}
+    out = tmp_path / "b" / "calibrated.toml"
+    out.parent.mkdir()
+    out.write_text(dump_toml(calibrated_config(ident, meta)))
+    cfg = load_run_config(out)
+    assert cfg.law == "gpc"
+    assert Path(cfg.trajectory.path) == path_file
+    assert cfg.robot.calibrated == ident.estimate
+
+
+def json_robot(robot) -> dict:
+    """The robot as a recording's meta holds it (asdict through JSON)."""
+    import json
+    from dataclasses import asdict
+
+    return json.loads(json.dumps(asdict(robot), default=str))
+
+
 def test_dump_toml_round_trips() -> None:
     data = {
         "robot": {"inaccuracy": {"mode": "random", "seed": 3}, "calibrated": {"base_points": [[0.1, -2e-7]]}},
@@ -194,6 +226,19 @@ def test_calibration_run_over_the_wire_and_its_config(tmp_path: Path) -> None:
     run_cfg = load_run_config(f)
     assert run_cfg.robot.calibrated == ident.estimate
     assert run_cfg.robot.true_geometry == ROBOT.true_geometry
+
+
+def test_calibration_run_along_the_path(tmp_path: Path) -> None:
+    """--poses path: rows evenly along the configured trajectory (moving poses: the encoders are
+    latched at the SYNC, the kinematics are static); no tracker: placement and scale unseen."""
+    cfg = load_run_config()
+    cfg = replace(cfg, trajectory=replace(cfg.trajectory, hold=0.0))
+    run_file = calibration_run(cfg, CalibrationPlan(poses="path", samples=30, external=0), tmp_path / "p.npz")
+    m = measurements_from_recording(run_file)
+    assert len(m.q1) == 30 and len(m.ext_rows) == 0
+    ident = identify(m)
+    assert ident.null_rank == 3
+    assert ident.loop_rms_after < 0.01 * ident.loop_rms_before
 
 
 def test_cli_bad_input_is_one_line_and_exit_2(tmp_path: Path, capsys) -> None:
