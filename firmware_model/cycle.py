@@ -76,7 +76,7 @@ class FirmwareSettings:
     telemetry_divider: int = 20  # telemetry frames every n-th period
     heartbeat_periods: int = 500  # controller heartbeat every n periods (1 s at 2 ms)
     enable_timeout: int = 250  # periods to reach "operation enabled" on all drives
-    max_missing: int = 1  # consecutive periods a TPDO1 may be missing (command held) before quick stop
+    max_missing: int = 2  # consecutive periods a TPDO1 may be missing (command held) before quick stop
     max_joint_speed: float = 20.0  # rad/s at the arm: a larger jump between two TPDO1 is an encoder fault
     workspace_half_width: float = 0.08  # m: an estimate outside |x|,|y| <= this (plus margin) stops
     workspace_margin: float = 0.01  # m

@@ -38,6 +38,7 @@ MESSAGES = MessageSet.load()
 CFG = load_run_config()
 TS = CFG.robot.period
 T = 300  # fault start: the tool is moving along the path (enabling takes periods 0..3)
+M = CFG.firmware.max_missing  # periods a missing TPDO1 is held (2 by default) before the quick stop
 _channel = itertools.count()
 
 
@@ -246,20 +247,21 @@ def test_a_fault_schedule_is_deterministic_under_its_seed() -> None:
 
 
 def test_missing_tpdo1_is_held_for_max_missing_periods_then_quick_stop() -> None:
-    with hil([Fault("drop", "TPDO1_DRIVE2", T, 1)]) as (loop, trace):
+    assert M >= 1
+    with hil([Fault("drop", "TPDO1_DRIVE2", T, M)]) as (loop, trace):
         run_to(loop, T)
         steps: list[int] = []
         law_step = loop.firmware.law.step
         loop.firmware.law.step = lambda inp, ref: (steps.append(inp.k), law_step(inp, ref))[1]  # type: ignore[method-assign]
-        run_to(loop, T + 1)
-        assert steps == []  # one period held: nothing computed from missing data
-        assert trace.rows[T].command == trace.rows[T - 1].command
+        run_to(loop, T + M)
+        assert steps == []  # M periods held: nothing computed from missing data
+        assert all(trace.rows[T + i].command == trace.rows[T - 1].command for i in range(M))
         run_to(loop, T + 50)
-        assert trace.stop is None and len(steps) == 49
-    with hil([Fault("drop", "TPDO1_DRIVE2", T, 2)]) as (loop, trace):  # max_missing = 1
-        run_to(loop, T + 5)
-        assert trace.stop == T + 1
-        assert "drive 2: TPDO1 missing for 2 periods" in trace.rows[-1].reason
+        assert trace.stop is None and len(steps) == 50 - M
+    with hil([Fault("drop", "TPDO1_DRIVE2", T, M + 1)]) as (loop, trace):
+        run_to(loop, T + M + 4)
+        assert trace.stop == T + M
+        assert f"drive 2: TPDO1 missing for {M + 1} periods" in trace.rows[-1].reason
         assert_safe_after_stop(trace)
 
 
@@ -293,9 +295,9 @@ def test_delayed_feedback_arrives_a_period_late_and_the_fresh_one_wins() -> None
         assert inj is not None and (inj.counters.delayed, inj.counters.released) == (1, 1)
         run_to(loop, T + 20)
         assert trace.stop is None
-    with hil([Fault("delay", "TPDO1_DRIVE3", T, 10, n=3)]) as (loop, trace):
-        run_to(loop, T + 5)
-        assert trace.stop == T + 1  # late is missing: held once, then stopped
+    with hil([Fault("delay", "TPDO1_DRIVE3", T, 10, n=M + 2)]) as (loop, trace):
+        run_to(loop, T + M + 4)
+        assert trace.stop == T + M  # late is missing: held M periods, then stopped
         assert_safe_after_stop(trace)
 
 
@@ -352,8 +354,8 @@ def test_commands_with_a_wrong_dlc_are_rejected_logged_and_the_drive_watchdog_tr
 
 def test_a_drive_that_stops_answering_is_stopped_with_the_others() -> None:
     with hil([Fault("silent", "drive4", T)]) as (loop, trace):
-        run_to(loop, T + 5)
-        assert trace.stop == T + 1
+        run_to(loop, T + M + 4)
+        assert trace.stop == T + M
         assert "drive 4: TPDO1 missing" in trace.rows[-1].reason
         assert_safe_after_stop(trace)  # it still hears the quick stop
 
@@ -467,7 +469,7 @@ def test_torque_saturation_is_clamped_flagged_and_the_loop_stays_stable() -> Non
 def test_sync_stall_stops_the_firmware_and_the_quick_stop_acts_at_the_first_sync_back() -> None:
     with hil([Fault("sync_stall", start=T, duration=3)]) as (loop, trace):
         run_to(loop, T + 6)
-        assert trace.stop == T + 1  # no SYNC, no TPDO1
+        assert trace.stop == T + M  # no SYNC, no TPDO1 (held M periods)
         assert loop.rig.stats.coasted == 3  # the mechanism kept moving meanwhile
         assert trace.safe_from() == T + 3  # the quick stop is applied at the first SYNC back
         assert_safe_after_stop(trace, within=2)
@@ -477,7 +479,7 @@ def test_permanent_sync_stall_is_ended_by_the_drives_sync_watchdog() -> None:
     timeout = CFG.rig.sync_timeout
     with hil([Fault("sync_stall", start=T)]) as (loop, trace):
         run_to(loop, T + timeout + 3)
-        assert trace.stop == T + 1
+        assert trace.stop == T + M
         assert trace.safe_from() == T + timeout  # watchdog: torque off without any SYNC
         assert all(d.state.counters.sync_timeouts == 1 for d in loop.rig.drives)
         assert_safe_after_stop(trace, within=timeout)
@@ -486,7 +488,7 @@ def test_permanent_sync_stall_is_ended_by_the_drives_sync_watchdog() -> None:
 def test_rig_bus_off_for_a_while() -> None:
     with hil([Fault("bus_off", "rig", T, 3)]) as (loop, trace):
         run_to(loop, T + 6)
-        assert trace.stop == T + 1
+        assert trace.stop == T + M
         assert loop.rig.stats.rx_blocked > 0 and loop.injector.counters.blocked_tx == 0  # type: ignore[union-attr]
         assert trace.safe_from() == T + 3  # back on the bus: SYNC and the quick stop
         assert_safe_after_stop(trace, within=2)
@@ -496,7 +498,7 @@ def test_controller_bus_off_is_ended_by_the_drives_watchdogs() -> None:
     timeout = CFG.rig.sync_timeout
     with hil([Fault("bus_off", "controller", T)]) as (loop, trace):
         run_to(loop, T + timeout + 3)
-        assert trace.stop == T + 1
+        assert trace.stop == T + M
         assert loop.injector.counters.blocked_tx > 0 and loop.injector.counters.blocked_rx > 0  # type: ignore[union-attr]
         assert trace.safe_from() == T + timeout
         assert_safe_after_stop(trace, within=timeout)
@@ -506,9 +508,9 @@ def test_one_drive_bus_off_the_others_stop_at_once_it_stops_by_its_own_watchdog(
     timeout = CFG.rig.sync_timeout
     with hil([Fault("bus_off", "drive2", T)]) as (loop, trace):
         run_to(loop, T + timeout + 3)
-        assert trace.stop == T + 1
+        assert trace.stop == T + M
         others = [trace.safe_from(i) for i in (0, 2, 3)]
-        assert others == [T + 2] * 3
+        assert others == [T + M + 1] * 3
         assert trace.safe_from(1) == T + timeout
         assert loop.rig.drives[1].state.counters.sync_timeouts == 1
         assert_safe_after_stop(trace, within=timeout)

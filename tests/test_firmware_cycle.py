@@ -52,7 +52,7 @@ def test_enable_sequence_reaches_operation_enabled_on_all_drives(loop) -> None:
     assert any(c != 0 for c in hil.firmware.status.command)
 
 
-def test_a_drive_that_stops_answering_quick_stops_all_within_two_periods(loop, message_set) -> None:
+def test_a_drive_that_stops_answering_quick_stops_all_after_max_missing_periods(loop, message_set) -> None:
     hil, other = loop
     while hil.firmware.status.mode is not Mode.RUNNING:
         hil.step()
@@ -71,7 +71,7 @@ def test_a_drive_that_stops_answering_quick_stops_all_within_two_periods(loop, m
         hil.step()
         periods += 1
     assert hil.firmware.status.mode is Mode.FAULT
-    assert periods <= 2
+    assert periods <= hil.firmware.settings.max_missing + 1  # held max_missing periods, then stopped
     assert "drive 3" in hil.firmware.status.stop_reason and "TPDO1 missing" in hil.firmware.status.stop_reason
     hil.step()  # the quick stop reaches the drives at the next SYNC
     hil.step()
