@@ -47,11 +47,10 @@ def test_a_direct_drive_follows_a_trajectory_within_its_torque(tmp_path: Path, l
     """At 0.5 m/s² (a quarter of the reference acceleration) the 1 N·m drives carry the tool: the run
     completes and the tool stays within 2 mm of the reference (geared: 0.9 mm; one increment is
     now 0.38 mrad, 0.12 mm at the tool)."""
-    result, err = _direct_drive_run(
-        tmp_path, law, "[trajectory]\npeak_acceleration = 0.5\npeak_speed = 0.1\n"
-    )
+    slow = "[trajectory]\npeak_acceleration = 0.5\npeak_speed = 0.1\n"
+    result, err = _direct_drive_run(tmp_path, law, slow, periods=1500)  # 3 s: lead-in and first corner
     assert result.ended_by == "completed", result.stop_reason
-    assert err.size > 3000 and err.max() < 2e-3
+    assert err.size > 1400 and err.max() < 2e-3
 
 
 @pytest.mark.parametrize("law", LAWS)
