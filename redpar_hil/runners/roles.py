@@ -29,15 +29,11 @@ are refused with a hint.  `--role split` (runners/split.py) starts all three.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
 import signal
-import sys
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import can
@@ -56,6 +52,7 @@ from .pacer import LatenessHistogram, Pacer
 from .recorder import Recorder, RecorderError
 from .run import CAN_LOG_SUFFIXES, RunOptions, _CanLog, _check_output, _recorder_observer, run_meta
 from .session import build_firmware, build_reference, build_rig
+from .signals import StopRequest, stop_on_signals
 
 LOCKSTEP_FEEDBACK_TIMEOUT = 2.0  # s of wall time the lockstep controller waits for the four TPDO1
 LOCKSTEP_QUIET_WAIT = 0.02  # s: after a timeout, until TPDO1 come again (a dead rig costs little)
@@ -77,30 +74,6 @@ class RoleError(ValueError):
     """A role that cannot work on the chosen bus."""
 
 
-class Stopped(KeyboardInterrupt):
-    """SIGTERM / SIGHUP (or SIGINT) asked this party to stop; ``signum`` for the exit code."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-
-@contextlib.contextmanager
-def stop_signals() -> Iterator[None]:
-    """SIGTERM and SIGHUP raise Stopped (a KeyboardInterrupt) like Ctrl-C, so every party ends
-    through its normal exit path (files written); the previous handlers come back afterwards."""
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        raise Stopped(signum)
-
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGHUP)}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-
-
 def run_role(role: str, cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, console: Console) -> int:
     """Run one party (or, for `split`, all three as processes); its exit code."""
     if role == "split":
@@ -118,19 +91,21 @@ def run_role(role: str, cfg: RunConfig, bus: BusSettings, args: argparse.Namespa
     outputs = _Outputs.check(args, role)
     messages = MessageSet.load()
     ready = getattr(args, "ready_file", None)
-    with stop_signals():
+    # SIGINT/SIGTERM/SIGHUP: a stop request the party takes at its next period (runners.signals);
+    # the monitor's loop ends on KeyboardInterrupt, so there every signal raises it at once
+    with stop_on_signals(defer=role != "monitor") as stop:
         try:
             handle = open_bus(settings)
-        except Stopped as stop:
-            return exit_codes.interrupted(stop.signum)
+        except KeyboardInterrupt:
+            return stop.exit_code or exit_codes.interrupted(signal.SIGINT)
         try:
             if ready:
                 Path(ready).touch()  # for `--role split`: this party is on the bus
             if role == "controller":
-                return ControllerRole(cfg, messages, handle, settings, args, outputs, console).run()
+                return ControllerRole(cfg, messages, handle, settings, args, outputs, console).run(stop)
             if role == "rig":
-                return RigRole(cfg, messages, handle, args, outputs, console).run()
-            return _monitor(cfg, messages, handle, args, console)
+                return RigRole(cfg, messages, handle, args, outputs, console).run(stop)
+            return _monitor(messages, handle, args, console, stop)
         finally:
             shutdown_quietly(handle)
 
@@ -256,7 +231,8 @@ class ControllerRole:
         self.sent_after_rig: list[tuple[int, bytes]] = []
         self.stale_feedback = 0  # TPDO1 that arrived after their period: dropped
         self.filtered_frames = 0
-        self.feedback_timeouts = 0  # lockstep periods in which the four TPDO1 did not come
+        # periods in which the four TPDO1 did not come (lockstep: timeout; real time: by 0.6 Ts)
+        self.feedback_timeouts = 0
         self.feedback_lost_at: int | None = None  # the first period without all four TPDO1
         self.lateness = LatenessHistogram(late_threshold=0.5 * self.period)
         self.frames = FrameList()
@@ -333,13 +309,13 @@ class ControllerRole:
             self._take(msg, frames)
         return frames, len(seen) == 4
 
-    def _await_boot(self) -> None:
+    def _await_boot(self, stop: StopRequest) -> None:
         """Lockstep: the rig answers SYNC 0 only once it is there; wait for the four boot-ups
         (kept: the firmware gets them in period 0, as in the `all` role)."""
         booted: set[int] = set()
         deadline = time.monotonic() + BOOT_TIMEOUT
         recv = self.bus.recv
-        while len(booted) < 4:
+        while len(booted) < 4 and not stop():
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise _BootTimeout(4 - len(booted))
@@ -387,7 +363,7 @@ class ControllerRole:
         self.late = False
         return complete
 
-    def run(self) -> int:
+    def run(self, stop: StopRequest) -> int:
         console, fw = self.console, self.firmware
         ended_by = "completed"
         code = exit_codes.COMPLETED
@@ -395,67 +371,66 @@ class ControllerRole:
         wall0 = time.perf_counter()
         try:
             if self.wait_boot:
-                self._await_boot()
+                self._await_boot(stop)
             pacer = None if self.lockstep else Pacer(self.period, self.busy_wait, start_delay=0.05)
             wait = LOCKSTEP_FEEDBACK_TIMEOUT
             wall0 = time.perf_counter()
-            while not finished(self):
+            while not stop() and not finished(self):
                 complete = self._period(pacer, wait)
-                if self.lockstep:
-                    if not complete:
-                        self.feedback_timeouts += 1
-                    wait = LOCKSTEP_FEEDBACK_TIMEOUT if complete else LOCKSTEP_QUIET_WAIT
-            if self.stopped:
+                self.feedback_timeouts += not complete
+                wait = LOCKSTEP_FEEDBACK_TIMEOUT if complete else LOCKSTEP_QUIET_WAIT
+            if stop():
+                ended_by, code = "interrupted", stop.exit_code or code
+            elif self.stopped:
                 ended_by = f"firmware stop: {fw.status.stop_reason}"
                 code = exit_codes.FIRMWARE_STOP
         except _BootTimeout as exc:
             ended_by = f"firmware stop: {exc}"
             code = exit_codes.FIRMWARE_STOP
-        except Stopped as stop:
-            ended_by = "interrupted"
-            code = exit_codes.interrupted(stop.signum)
-        except KeyboardInterrupt:
-            ended_by = "interrupted"
-            code = exit_codes.interrupted(signal.SIGINT)
+        except KeyboardInterrupt:  # a second signal: the loop did not come round in time
+            if not stop():
+                stop.note(signal.SIGINT)
+            ended_by, code = "interrupted", stop.exit_code or exit_codes.interrupted(signal.SIGINT)
         except BUS_ERRORS as exc:
             ended_by = f"bus lost: {describe_bus_error(exc)}"
             code = exit_codes.BUS_LOST
         wall = time.perf_counter() - wall0
-        saved = self._save(ended_by)
+        with stop.shield():  # a signal now must not cut a file short
+            saved = self._save(ended_by, stop)
         if code == exit_codes.BUS_LOST:
             return _bus_lost("controller", _Reason(ended_by[len("bus lost: ") :]), console, saved)
-        self._summary(ended_by, wall, saved)
+        self._summary(ended_by if ended_by != "interrupted" else f"interrupted ({stop.name})", wall, saved)
         return code
 
     @property
     def stopped(self) -> bool:
         return self.firmware.status.mode in (Mode.QUICK_STOP, Mode.FAULT)
 
-    def _save(self, ended_by: str) -> str:
-        """Write what was recorded, each file on its own; a note for the last line."""
+    def _save(self, ended_by: str, stop: StopRequest) -> str:
+        """Write what was recorded; a note for the last line."""
         fw = self.firmware
         written = []
-        with _signals_held():
-            if self.canlog is not None:
-                self.canlog.close()
-                written.append(str(self.outputs.can_log))
-            if self.recorder is not None:
-                self.recorder.save(
-                    ended_by=ended_by,
-                    periods=self.n,
-                    faults={},
-                    controller_rejected=fw.status.rejected_frames,
-                    controller_foreign=fw.status.foreign_frames,
-                    controller_filtered=self.filtered_frames,
-                    controller_stale_feedback=self.stale_feedback,
-                    controller_feedback_timeouts=self.feedback_timeouts,
-                    controller_feedback_lost_at=self.feedback_lost_at,
-                    lateness=self.lateness.percentiles() if len(self.lateness) else {},
-                    late_periods=self.lateness.late,
-                )
-                written.append(str(self.outputs.record))
-            if self.outputs.frames is not None:
-                self.frames.save(self.outputs.frames)
+        if self.canlog is not None:
+            self.canlog.close()
+            written.append(str(self.outputs.can_log))
+        if self.recorder is not None:
+            self.recorder.save(
+                ended_by=ended_by,
+                periods=self.n,
+                faults={},
+                controller_rejected=fw.status.rejected_frames,
+                controller_foreign=fw.status.foreign_frames,
+                controller_filtered=self.filtered_frames,
+                controller_stale_feedback=self.stale_feedback,
+                controller_feedback_timeouts=self.feedback_timeouts,
+                controller_feedback_lost_at=self.feedback_lost_at,
+                lateness=self.lateness.percentiles() if len(self.lateness) else {},
+                late_periods=self.lateness.late,
+                signal=stop.name if ended_by == "interrupted" else None,
+            )
+            written.append(str(self.outputs.record))
+        if self.outputs.frames is not None:
+            self.frames.save(self.outputs.frames)
         return f"; written: {', '.join(written)}" if written else ""
 
     def _summary(self, ended_by: str, wall: float, saved: str) -> None:
@@ -470,7 +445,8 @@ class ControllerRole:
             p = self.lateness.percentiles()
             parts.append(
                 f"lateness p50/p99/max {p['p50'] * 1e6:.0f}/{p['p99'] * 1e6:.0f}/{p['max'] * 1e6:.0f} µs, "
-                f"{self.lateness.late} of {len(self.lateness)} periods late (> Ts/2)"
+                f"{self.lateness.late} of {len(self.lateness)} periods late (> Ts/2), "
+                f"{self.feedback_timeouts} without the four TPDO1 by {REALTIME_FEEDBACK_WINDOW:g} Ts"
             )
         if self.stale_feedback:
             parts.append(f"{self.stale_feedback} stale TPDO1 dropped")
@@ -490,17 +466,6 @@ class _BootTimeout(Exception):
             f"{missing} of 4 drives sent no boot-up within {BOOT_TIMEOUT:g} s (lockstep starts at the "
             "drives' boot-up: start the rig after the controller, or use --mode realtime)"
         )
-
-
-@contextlib.contextmanager
-def _signals_held() -> Iterator[None]:
-    """While the files are written a second SIGTERM/SIGINT waits (it would cut a save short)."""
-    held = (signal.SIGTERM, signal.SIGHUP, signal.SIGINT)
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 class _ControllerFinished:
@@ -574,7 +539,7 @@ class RigRole:
         self.meta: dict[str, Any] = {"role": "rig", "mode": args.mode, "period": self.period}
         self.messages = messages
 
-    def run(self) -> int:
+    def run(self, stop: StopRequest) -> int:
         console = self.console
         ended_by, code, error = "interrupted", exit_codes.COMPLETED, None
         rig = None
@@ -586,21 +551,23 @@ class RigRole:
                 highlight=False,
                 soft_wrap=True,
             )
-            self._serve(rig)
-        except Stopped as stop:
-            code = exit_codes.interrupted(stop.signum)
+            self._serve(rig, stop)
         except KeyboardInterrupt:
-            code = exit_codes.interrupted(signal.SIGINT)
+            if not stop():
+                stop.note(signal.SIGINT)
         except BUS_ERRORS as exc:
             ended_by, code, error = f"bus lost: {describe_bus_error(exc)}", exit_codes.BUS_LOST, exc
-        saved = self._save(rig, ended_by)
+        if error is None:
+            code = stop.exit_code or code
+        with stop.shield():
+            saved = self._save(rig, ended_by)
         if error is not None:
             return _bus_lost("rig", error, console, saved)
         syncs = rig.stats.syncs if rig is not None else 0
         console.print(f"rig: stopped after {syncs} SYNCs{saved}", highlight=False, soft_wrap=True)
         return code
 
-    def _serve(self, rig: Any) -> None:
+    def _serve(self, rig: Any, stop: StopRequest) -> None:
         recv = self.bus.recv
         period, sync_id, bus = self.period, self.sync_id, self.bus
         rows = self.rows
@@ -608,7 +575,7 @@ class RigRole:
         faulted = [False] * 4
         t0 = time.perf_counter()
         last_sync = time.monotonic()
-        while True:
+        while not stop():
             msg = recv(0.05 if self.lockstep else 0.001)
             if msg is not None:
                 bus.period = rig.stats.syncs
@@ -648,12 +615,11 @@ class RigRole:
 
     def _save(self, rig: Any, ended_by: str) -> str:
         written = []
-        with _signals_held():
-            if self.outputs.record is not None:
-                self._save_record(rig, ended_by)
-                written.append(str(self.outputs.record))
-            if self.frames is not None and self.outputs.frames is not None:
-                self.frames.save(self.outputs.frames)
+        if self.outputs.record is not None:
+            self._save_record(rig, ended_by)
+            written.append(str(self.outputs.record))
+        if self.frames is not None and self.outputs.frames is not None:
+            self.frames.save(self.outputs.frames)
         return f"; written: {', '.join(written)}" if written else ""
 
     def _save_record(self, rig: Any, ended_by: str) -> None:
@@ -681,32 +647,13 @@ class RigRole:
 
 # ---------------------------------------------------------------------------------- monitor
 def _monitor(
-    cfg: RunConfig, messages: MessageSet, bus: can.BusABC, args: argparse.Namespace, console: Console
+    messages: MessageSet, bus: can.BusABC, args: argparse.Namespace, console: Console, stop: StopRequest
 ) -> int:
     from ..ui.dashboard import run_monitor
 
-    stopped: list[int] = []
     try:
-        with _catch_stop(stopped):
-            snap = run_monitor(bus, messages, dashboard=not args.no_dashboard)
+        snap = run_monitor(bus, messages, dashboard=not args.no_dashboard)
     except BUS_ERRORS as exc:
         return _bus_lost("monitor", exc, console, "")
-    out = Console(file=sys.stdout) if args.no_dashboard else console
-    out.print(f"monitor: {snap.frames_total} frames seen", highlight=False)
-    return exit_codes.interrupted(stopped[0]) if stopped else exit_codes.COMPLETED
-
-
-@contextlib.contextmanager
-def _catch_stop(stopped: list[int]) -> Iterator[None]:
-    """run_monitor ends on KeyboardInterrupt; remember which signal it was."""
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        stopped.append(signum)
-        raise KeyboardInterrupt
-
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT)}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+    console.print(f"monitor: {snap.frames_total} frames seen", highlight=False)
+    return stop.exit_code or exit_codes.COMPLETED

@@ -45,15 +45,8 @@ from ..settings import RunConfig
 from ..wire.bus import BusSettings, resolve_bus_settings, socketcan_available
 from ..wire.remote import BusServer, BusServerError, die_with_parent
 from .recorder import Recorder, RecorderError, load_recording, running_rows
-from .roles import (
-    CAN_LOG_SUFFIXES,
-    LOCKSTEP_SYNC_SILENCE,
-    FrameList,
-    RoleError,
-    Stopped,
-    _check_output,
-    stop_signals,
-)
+from .roles import CAN_LOG_SUFFIXES, LOCKSTEP_SYNC_SILENCE, FrameList, RoleError, _check_output
+from .signals import StopRequest, stop_on_signals
 
 READY_TIMEOUT = 60.0  # s for a party to start and open the bus (imports on a busy machine)
 STOP_TIMEOUT = 10.0  # s a party has to end after SIGTERM before it is killed
@@ -168,22 +161,24 @@ def run_split(cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, consol
     server: BusServer | None = None
     parties: dict[str, Party] = {}
     code = exit_codes.COMPLETED
-    with stop_signals():
+    # Ctrl-C / SIGTERM / SIGHUP: a stop request; the parties are then stopped in order (finally)
+    with stop_on_signals() as stop:
         try:
             if shared is None:
                 server = BusServer(log=work / "bus-server.log").start()
                 shared = BusSettings("remote", server.channel, bus.bitrate or cfg.bus.bitrate)
             console.print(f"split: {', '.join(PARTIES)} on {shared}", highlight=False, soft_wrap=True)
-            parties = _start(args, shared, work, server)
-            code = _supervise(parties, server, console)
-        except Stopped as stop:
-            code = exit_codes.interrupted(stop.signum)
-        except KeyboardInterrupt:
-            code = exit_codes.interrupted(signal.SIGINT)
+            parties = _start(args, shared, work, server, stop)
+            code = _supervise(parties, server, console, stop)
+        except KeyboardInterrupt:  # a second signal while a step did not come round
+            code = stop.exit_code or exit_codes.interrupted(signal.SIGINT)
         except BusServerError as exc:
             raise SplitError(str(exc)) from None
         finally:
-            _stop_all(parties, server)
+            with stop.shield():
+                _stop_all(parties, server)
+        if stop():
+            code = stop.exit_code or code
     for role in ("controller", "rig", "monitor"):
         party = parties.get(role)
         if party is None:
@@ -213,7 +208,7 @@ def run_split(cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, consol
 
 
 def _start(
-    args: argparse.Namespace, shared: BusSettings, work: Path, server: BusServer | None
+    args: argparse.Namespace, shared: BusSettings, work: Path, server: BusServer | None, stop: StopRequest
 ) -> dict[str, Party]:
     base = [sys.executable, "-m", "redpar_hil.cli", "run", *_forward(args)]
     base += ["--interface", str(shared.interface), "--channel", str(shared.channel)]
@@ -249,14 +244,14 @@ def _start(
     if args.can_log:
         ctrl += ["--frames-file", str(work / "controller-frames.npz")]
     spawn("controller", ctrl, terminal=False)
-    _await_ready(parties, ("monitor", "controller"), server)
+    _await_ready(parties, ("monitor", "controller"), server, stop)
     rig = ["--no-dashboard"]
     if args.record:
         rig += ["--record", str(work / "rig.npz")]
     if args.can_log:
         rig += ["--frames-file", str(work / "rig-frames.npz")]
     spawn("rig", rig, terminal=False)
-    _await_ready(parties, ("rig",), server)
+    _await_ready(parties, ("rig",), server, stop)
     (work / "parties.json").write_text(
         json.dumps(
             {
@@ -270,9 +265,11 @@ def _start(
     return parties
 
 
-def _await_ready(parties: dict[str, Party], roles: tuple[str, ...], server: BusServer | None) -> None:
+def _await_ready(
+    parties: dict[str, Party], roles: tuple[str, ...], server: BusServer | None, stop: StopRequest
+) -> None:
     deadline = time.monotonic() + READY_TIMEOUT
-    while not all(parties[r].ready.exists() for r in roles):
+    while not all(parties[r].ready.exists() for r in roles) and not stop():
         for r in roles:
             if not parties[r].alive:
                 lines = parties[r].lines(3)
@@ -285,11 +282,13 @@ def _await_ready(parties: dict[str, Party], roles: tuple[str, ...], server: BusS
         time.sleep(0.02)
 
 
-def _supervise(parties: dict[str, Party], server: BusServer | None, console: Console) -> int:
+def _supervise(
+    parties: dict[str, Party], server: BusServer | None, console: Console, stop: StopRequest
+) -> int:
     """Until the controller ends (or the bus server dies); the command's exit code."""
     ctrl = parties["controller"]
     server_lost: float | None = None
-    while True:
+    while not stop():
         if not ctrl.alive:
             code = ctrl.process.returncode
             if server_lost is not None:
@@ -312,6 +311,7 @@ def _supervise(parties: dict[str, Party], server: BusServer | None, console: Con
         if server_lost is not None and time.monotonic() - server_lost > BUS_LOSS_TIMEOUT:
             return exit_codes.BUS_LOST
         time.sleep(0.02)
+    return stop.exit_code or exit_codes.interrupted(signal.SIGINT)
 
 
 def _stop_all(parties: dict[str, Party], server: BusServer | None) -> None:
