@@ -83,11 +83,19 @@ class Recorder:
         try:
             with os.fdopen(fd, "wb") as fh:
                 np.savez(fh, meta=np.array(json.dumps(meta, default=str)), **arrays)
+            os.chmod(tmp, _new_file_mode())  # mkstemp makes it 0600; the other outputs get the umask's
             os.replace(tmp, self.path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
         return self.path
+
+
+def _new_file_mode() -> int:
+    """The permissions a newly created file gets here (0666 less the umask), as open() gives them."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
 
 
 def running_rows(arrays: dict[str, np.ndarray]) -> np.ndarray:

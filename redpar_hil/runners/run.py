@@ -135,7 +135,13 @@ def _custom_law_meta(cfg: RunConfig) -> dict[str, Any]:
 
 
 class _CanLog:
-    """Every frame of the run into a can.Logger, stamped with simulated time in lockstep."""
+    """Every frame of the run into a can.Logger, stamped with simulated time in lockstep.
+
+    The log is the controller's view: its own frames are Tx, the rig's Rx (where the format has a
+    direction: .asc, .blf).  An .asc stores times relative to its trigger block, whose date is the
+    first frame's stamp: in lockstep the frames are stamped from the run's wall-clock start plus
+    simulated time, so the file shows 0.000, 0.002, ... under the date the run was made (the other
+    formats keep simulated time from 0, which is what lockstep comparisons read back)."""
 
     def __init__(self, path: Path, lockstep: bool, period: float):
         try:
@@ -145,19 +151,26 @@ class _CanLog:
         self.lockstep = lockstep
         self.period = period
         self.frames = 0
+        self.origin = time.time() if lockstep and path.suffix.lower() == ".asc" else 0.0
 
     def __call__(self, loop: HilLoop, n: int) -> None:
-        stamp = n * self.period if self.lockstep else time.time()
+        stamp = self.origin + n * self.period if self.lockstep else time.time()
         log = self.logger
         for frames, sender in (
             (loop.sent_before_rig, "controller"),
             (loop.received, "rig"),
             (loop.sent_after_rig, "controller"),
         ):
+            rx = sender != "controller"
             for fid, data in frames:
                 log(
                     can.Message(
-                        timestamp=stamp, arbitration_id=fid, data=data, is_extended_id=False, channel=sender
+                        timestamp=stamp,
+                        arbitration_id=fid,
+                        data=data,
+                        is_extended_id=False,
+                        channel=sender,
+                        is_rx=rx,
                     )
                 )
         self.frames += len(loop.sent_before_rig) + len(loop.received) + len(loop.sent_after_rig)
