@@ -77,10 +77,43 @@ class _ArgumentError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse without the usage dump on errors: one line on stderr, exit code 2 (from main)."""
+    """argparse without the usage dump on errors: one line on stderr, exit code 2 (from main), with a
+    "did you mean" for a misspelled option or choice."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        raise _ArgumentError(f"{self.prog}: error: {message} (see {self.prog} --help)")
+        hint = _did_you_mean(self, message)
+        raise _ArgumentError(f"{self.prog}: error: {message}{hint} (see {self.prog} --help)")
+
+
+def _option_strings(parser: argparse.ArgumentParser) -> list[str]:
+    """Every --option of a parser and of its subcommands."""
+    out = []
+    for action in parser._actions:
+        out += [o for o in action.option_strings if o.startswith("--")]
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                out += _option_strings(sub)
+    return out
+
+
+def _did_you_mean(parser: argparse.ArgumentParser, message: str) -> str:
+    """'; did you mean --duration?' for an unknown option or choice close to a valid one, else ''."""
+    import difflib
+    import re
+
+    if m := re.match(r"unrecognized arguments: (.*)", message):
+        known = sorted(set(_option_strings(parser)))
+        hints = []
+        for word in m.group(1).split():
+            option = word.split("=", 1)[0]
+            if option.startswith("-") and (close := difflib.get_close_matches(option, known, n=1)):
+                hints.append(close[0])
+        return f"; did you mean {', '.join(hints)}?" if hints else ""
+    if m := re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message):
+        choices = re.findall(r"'([^']*)'", m.group(2))
+        close = difflib.get_close_matches(m.group(1), choices, n=1)
+        return f"; did you mean {close[0]!r}?" if close else ""
+    return ""
 
 
 def _positive_float(text: str) -> float:
@@ -309,9 +342,25 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run the HIL simulation (the default command)")
     add_run_options(r)
     r.set_defaults(func=cmd_run)
-    b = sub.add_parser("busload", help="worst-case bus load of the configured message set")
-    b.add_argument("--config", type=Path, metavar="FILE.toml")
-    b.add_argument("--bitrate", type=_bitrate)
+    b = sub.add_parser(
+        "busload",
+        help="worst-case bus load of the configured message set",
+        description="Worst-case bus load of the message set per frame and in total: bits per frame "
+        "with worst-case bit stuffing (DESIGN.md §4), at the configured period, dividers and bit rate.",
+    )
+    b.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE.toml",
+        help="run configuration laid over the shipped defaults: its [robot.timing] period, "
+        "[firmware] telemetry_divider, [rig] tpdo2_divider and [bus] bitrate set the load",
+    )
+    b.add_argument(
+        "--bitrate",
+        type=_bitrate,
+        metavar="BIT/S",
+        help="bit rate in bit/s (default: the config's [bus] bitrate, 1000000)",
+    )
     b.set_defaults(func=cmd_busload)
     for name, module in REPORT_COMMANDS:
         if importlib.util.find_spec(f"redpar_hil.reports.{module}") is None:

@@ -7,6 +7,7 @@ base point from which no arm reaches the workspace) are refused with the valid r
 
 from __future__ import annotations
 
+import difflib
 import random
 import tomllib
 from collections.abc import Iterator
@@ -135,9 +136,11 @@ class Table:
         if unknown:
             valid = ", ".join(sorted(set(self._seen)))
             where = f"[{self._path}]" if self._path else "the top level"
+            close = [m for k in unknown for m in difflib.get_close_matches(k, sorted(set(self._seen)), n=1)]
+            hint = f"; did you mean {', '.join(map(repr, close))}?" if close else ""
             raise ConfigError(
                 f"{self._source}: unknown key(s) {', '.join(map(repr, unknown))} in {where}; "
-                f"valid keys: {valid}"
+                f"valid keys: {valid}{hint}"
             )
 
 

@@ -21,15 +21,17 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+from rich import box
 from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
+from rich.text import Text
 
 from firmware_model.laws.centralized import CentralizedPSD
 from firmware_model.laws.decentralized import DecentralizedPSD
 from firmware_model.laws.gpc import GPCLaw
 
-from .plots import save_figure
+from .plots import _figure_legend, save_figure
 
 CONTROLLERS = ("decentralized", "decentralized_no_projection", "centralized", "gpc")
 # as each law declares it (the paper counts 3, 12 and 2)
@@ -242,12 +244,34 @@ def table_rows(results: Sequence[CaseResult]) -> list[tuple[str, ...]]:
     return rows
 
 
+NAME_WIDTH = 16  # the controller column of a terminal table: the shipped names fit, longer ones fold
+
+
 def _rich(
-    title: str, headers: Sequence[str], rows: Sequence[Sequence[str]], left: Sequence[str] = ()
+    title: str,
+    headers: Sequence[str],
+    rows: Sequence[Sequence[str]],
+    left: Sequence[str] = (),
+    caption: str | None = None,
 ) -> Table:
-    t = Table(title=title)
+    """A terminal table that reads at 100 columns: headers on several lines (the unit on its own),
+    no cell wrapped or cut (a name too long for its column folds onto the next line), no vertical
+    rules, the caption under it."""
+    t = Table(
+        title=title,
+        caption=caption,
+        box=box.SIMPLE_HEAD,  # its column separator is a space: with no padding, one space between columns
+        padding=0,
+        caption_justify="left",
+    )
     for h in headers:
-        t.add_column(h, justify="left" if h in left else "right")
+        t.add_column(
+            Text(h),
+            justify="left" if h in left else "right",
+            no_wrap=h != "controller",
+            overflow="fold",
+            max_width=NAME_WIDTH if h == "controller" else None,  # a longer (user law) name folds
+        )
     for row in rows:
         t.add_row(*row)
     return t
@@ -259,8 +283,62 @@ def _markdown(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+TERMINAL_HEADERS = (
+    "controller",
+    "geometry",
+    "arith",
+    "max err\n[µm]",
+    "RMS err\n[µm]",
+    "peak |τ|\ndrive 1/2\n3/4 [N·m]",
+    "RMS τ\ndrive 1/2\n3/4 [N·m]",
+    "final\nunprod. I\n[N·m]",
+    "internal τ\npeak/final\n[N·m]",
+    "params\n[count]",
+)
+CAPTION = (
+    "params: the tuning parameters the law exposes (the paper counts 3 for the decentralized PSD, "
+    "12 for the centralized one, 2 for GPC). Errors are |x_true − x_des| of the true tool point; "
+    "torques arm side, drives 1/2 on the first line of a row, 3/4 on the second; "
+    "unprod. I: the S-channel part in the null space of R1ᵀ (what eq. 11 removes); "
+    "internal τ: the unproductive part of the torques acting on the true mechanism."
+)
+
+
+def terminal_name(controller: str) -> str:
+    """A controller as a terminal table shows it: the projection variant on two lines."""
+    return controller.replace("_no_projection", "\n no projection")
+
+
+def terminal_rows(results: Sequence[CaseResult]) -> list[tuple[str, ...]]:
+    """The comparison's rows as the terminal shows them: per-drive values two to a line."""
+
+    def two_lines(cell: str) -> str:
+        v = cell.split("/")
+        return f"{'/'.join(v[:2])}\n{'/'.join(v[2:])}"
+
+    return [
+        (
+            terminal_name(r.case.controller),
+            *row[1:5],
+            two_lines(row[5]),
+            two_lines(row[6]),
+            row[7],
+            f"{r.peak_internal:.1f}/{r.final_internal:.1f}",
+            row[9],
+        )
+        for r, row in zip(results, table_rows(results), strict=True)
+    ]
+
+
 def rich_table(results: Sequence[CaseResult], title: str) -> Table:
-    return _rich(title, HEADERS, table_rows(results), left=("controller", "geometry", "arith"))
+    """The comparison for the terminal (docs/RESULTS.md has the Markdown one: `markdown_table`)."""
+    return _rich(
+        title,
+        TERMINAL_HEADERS,
+        terminal_rows(results),
+        left=("controller", "geometry", "arith"),
+        caption=CAPTION,
+    )
 
 
 def markdown_table(results: Sequence[CaseResult]) -> str:
@@ -294,7 +372,7 @@ def write_figures(results: Sequence[CaseResult], out_dir: Path) -> list[Path]:
     traj = build_trajectory(load_run_config())
     fig, axes = plt.subplots(3, 1, figsize=(8, 8))
     axes[0].plot(traj.position[:, 0] * 1e3, traj.position[:, 1] * 1e3)
-    axes[0].set(xlabel="x [mm]", ylabel="y [mm]", aspect="equal", title="desired trajectory (paper Fig. 6)")
+    axes[0].set(xlabel="x [mm]", ylabel="y [mm]", aspect="equal", title="desired path")
     for j, name in enumerate("xy"):
         axes[1].plot(traj.t, traj.velocity[:, j], label=f"{name}'")
         axes[2].plot(traj.t, traj.acceleration[:, j], label=f"{name}''")
@@ -302,6 +380,7 @@ def write_figures(results: Sequence[CaseResult], out_dir: Path) -> list[Path]:
     axes[2].set(ylabel="acceleration [m/s²]", xlabel="t [s]")
     axes[1].legend()
     axes[2].legend()
+    fig.suptitle("the reference trajectory: path and time law (paper Fig. 6)")
     files.append(save_figure(fig, out_dir / "fig6_trajectory.png"))
 
     chosen = [
@@ -313,15 +392,22 @@ def write_figures(results: Sequence[CaseResult], out_dir: Path) -> list[Path]:
         and r.case.controller != "decentralized_no_projection"
     ]
     if chosen:
+        limit = load_run_config().robot.drive.arm_torque_limit
         fig, axes = plt.subplots(1, len(chosen), figsize=(5 * len(chosen), 4), sharey=True, squeeze=False)
         for ax, r in zip(axes[0], chosen, strict=True):
             tq = np.array(r.torque)
             for i in range(4):
-                ax.plot(r.t, tq[:, i], lw=0.8, label=f"u{i + 1}")
+                ax.plot(r.t, tq[:, i], lw=0.8, label=f"drive {i + 1}")
+            ax.axhline(limit, color="0.35", ls="--", lw=0.8, label=f"torque limit ±{limit:g} N·m")
+            ax.axhline(-limit, color="0.35", ls="--", lw=0.8)
             ax.set(title=f"{r.case.controller} (max err {r.max_error * 1e6:.0f} µm)", xlabel="t [s]")
         axes[0][0].set_ylabel("torque [N·m] (arm side)")
-        axes[0][0].legend()
-        fig.suptitle("drive torques per controller (paper Fig. 8)")
+        _figure_legend(fig, axes)
+        geometries = sorted({r.case.geometry for r in chosen})
+        fig.suptitle(
+            f"drive torques per controller on the {' / '.join(geometries)} inaccurate robot "
+            "(fixed arithmetic, reference trajectory; paper Fig. 8)"
+        )
         files.append(save_figure(fig, out_dir / "fig8_torques.png"))
 
     pair = {
@@ -359,10 +445,11 @@ def write_tolerance_figure(results: Sequence[CaseResult], out_dir: Path) -> Path
         axes[0].plot(tol, [r.max_error * 1e6 for r in rs], "o-", label=ctrl)
         axes[1].plot(tol, [_growth_rate(r) for r in rs], "o-", label=ctrl)
         axes[2].plot(tol, [r.peak_internal for r in rs], "o-", label=ctrl)
-    axes[0].set(xlabel="inaccuracy [mm]", ylabel="max tracking error [µm]", yscale="log")
-    axes[1].set(xlabel="inaccuracy [mm]", ylabel="unproductive I growth [N·m/s]")
-    axes[2].set(xlabel="inaccuracy [mm]", ylabel="peak internal torque [N·m]")
-    axes[0].legend(fontsize=7)
+    axes[0].set(xlabel="inaccuracy [mm]", ylabel="max tracking error [µm]", yscale="log", title="tracking")
+    axes[1].set(xlabel="inaccuracy [mm]", ylabel="unproductive I growth [N·m/s]", title="S-channel windup")
+    axes[2].set(xlabel="inaccuracy [mm]", ylabel="peak internal torque [N·m]", title="internal torque")
+    _figure_legend(fig, axes)
+    fig.suptitle("the controllers over geometric inaccuracy (fixed arithmetic, reference trajectory)")
     return save_figure(fig, out_dir / "tolerance.png")
 
 
@@ -405,6 +492,17 @@ TOLERANCE_HEADERS = (
 )
 
 
+TERMINAL_TOLERANCE_HEADERS = (
+    "controller",
+    "inaccuracy\n[mm]",
+    "max err\n[µm]",
+    "RMS err\n[µm]",
+    "unprod. I\ngrowth\n[N·m/s]",
+    "final\nunprod. I\n[N·m]",
+    "internal τ\npeak / final\n[N·m]",
+)
+
+
 def tolerance_rows(results: Sequence[CaseResult]) -> list[tuple[str, ...]]:
     return [
         (
@@ -430,7 +528,21 @@ def cmd_tolerance(args: argparse.Namespace, console: Console) -> int:
     ]
     results = run_cases(cases, args.jobs, console=console)
     rows = tolerance_rows(results)
-    console.print(_rich("tolerance study (fixed arithmetic, reference trajectory)", TOLERANCE_HEADERS, rows))
+    shown = [(terminal_name(row[0]), *row[1:]) for row in rows]
+    caption = (
+        "inaccuracy: uniform ± on every base coordinate and link length (the shipped seed); "
+        "unprod. I growth from a quarter of the run to its end; internal: the unproductive torque "
+        "on the true mechanism."
+    )
+    console.print(
+        _rich(
+            "tolerance study (fixed arithmetic, reference trajectory)",
+            TERMINAL_TOLERANCE_HEADERS,
+            shown,
+            left=("controller",),
+            caption=caption,
+        )
+    )
     figure = write_tolerance_figure(results, args.plot) if args.plot else None
     if figure:
         console.print(f"figure: {figure}")

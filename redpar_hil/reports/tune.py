@@ -57,23 +57,57 @@ def cmd_tune(args: argparse.Namespace, console: Console) -> int:
     cases = [(args.law, *gains) for gains in itertools.product(grid["kp"], grid["ki"], grid["kd"])]
     results = map_on_pool(tune_case, cases, args.jobs, f"tuning {args.law}", console)
     results.sort(key=lambda r: (r[4] != "completed", r[3]))
-    units = (
-        ("N·m/rad", "N·m/(rad·s)", "N·m·s/rad")
-        if args.law == "decentralized"
-        else ("N/m", "N/(m·s)", "N·s/m")
-    )
-    t = Table(title=f"{args.law} PSD gain search (ideal geometry, lockstep, reference trajectory)")
-    for h in (f"Kp [{units[0]}]", f"Ki [{units[1]}]", f"Kd [{units[2]}]", "max err [µm]", "ended by"):
-        t.add_column(h, justify="right")
-    for kp, ki, kd, err, ended in results[: args.top]:
-        t.add_row(f"{kp:g}", f"{ki:g}", f"{kd:g}", f"{err * 1e6:.1f}", ended)
-    console.print(t)
+    console.print(tune_table(args.law, results, args.top))
     return 0
 
 
+def tune_table(law: str, results: list[tuple[float, float, float, float, str]], top: int) -> Table:
+    """The sorted search results as a table: the best ``top`` rows and the shipped one, marked."""
+    units = ("N·m/rad", "N·m/(rad·s)", "N·m·s/rad") if law == "decentralized" else ("N/m", "N/(m·s)", "N·s/m")
+    shipped = shipped_gains(law)
+    t = Table(
+        title=f"{law} PSD gain search (ideal geometry, lockstep, reference trajectory)",
+        caption="◀ shipped: the defaults of redpar_hil/data/controllers.toml, chosen one grid step inside "
+        "the stability edge rather than the smallest error (docs/TUNING.md)",
+        caption_justify="left",
+    )
+    for h in (f"Kp [{units[0]}]", f"Ki [{units[1]}]", f"Kd [{units[2]}]", "max err [µm]", "ended by", ""):
+        t.add_column(h, justify="right" if h else "left")
+    shown = results[:top]
+    rank = {r[:3]: i for i, r in enumerate(results)}
+    if shipped in rank and rank[shipped] >= top:
+        shown = [*shown, results[rank[shipped]]]  # the shipped row is always shown
+    for i, (kp, ki, kd, err, ended) in enumerate(shown):
+        mark = "◀ shipped" if (kp, ki, kd) == shipped else ""
+        if i == top:
+            t.add_section()
+        t.add_row(
+            f"{kp:g}", f"{ki:g}", f"{kd:g}", f"{err * 1e6:.1f}", ended, mark, style="bold" if mark else ""
+        )
+    return t
+
+
+def shipped_gains(law: str) -> tuple[float, float, float]:
+    """(Kp, Ki, Kd) of the shipped configuration (the x axis for the centralized law)."""
+    from ..settings import load_run_config
+
+    cfg = load_run_config()
+    if law == "decentralized":
+        d = cfg.decentralized
+        return d.kp, d.ki, d.kd
+    x = cfg.centralized.x
+    return x.kp, x.ki, x.kd
+
+
 def register(sub: argparse._SubParsersAction, name: str) -> None:
-    p = sub.add_parser(name, help="grid search of the PSD gains (reproduces the shipped defaults)")
-    p.add_argument("--law", choices=tuple(GRIDS), default="decentralized")
-    p.add_argument("--top", type=int, default=15, help="rows to show (best first)")
+    p = sub.add_parser(
+        name,
+        help="grid search of the PSD gains on the ideal robot, best first; marks the shipped set, which "
+        "is one grid step inside the stability edge, not the best row (docs/TUNING.md)",
+    )
+    p.add_argument("--law", choices=tuple(GRIDS), default="decentralized", help="the PSD law to tune")
+    p.add_argument(
+        "--top", type=int, default=15, help="rows to show, best first (the shipped row is shown in any case)"
+    )
     p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
     p.set_defaults(func=cmd_tune)
