@@ -294,7 +294,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     if not args.no_dashboard:
         from .ui.live import dashboard_observer
 
-        dashboard = dashboard_observer(cfg, bus)
+        dashboard = dashboard_observer(cfg, bus, lockstep=args.mode == "lockstep")
     opts = RunOptions(
         mode=args.mode,
         periods=periods,

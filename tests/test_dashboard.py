@@ -190,7 +190,7 @@ def test_render_shows_the_stream(model_fed: tuple[MonitorModel, MonitorSnapshot]
     assert "op enabled" in text and "running" in text and "decentralized" in text
     assert "0.123" in text and "1.500" in text  # unproductive norm, internal torque (N·m)
     assert "45.0" in text  # configured bus load (%)
-    for unit in ("(N·m)", "(mm)", "(µm)", "(°)", "(%)", "kbit/s", "frames/s"):
+    for unit in ("(N·m)", "(mm)", "(µm)", "(rad)", " %", "kbit/s", "frames/s"):  # angles in SI, as the rest
         assert unit in text
 
 
@@ -258,13 +258,15 @@ def test_emcy_and_heartbeat(message_set: MessageSet) -> None:
     d3 = snap.drives[2]
     assert (d3.emcy_code, d3.emcy_name, d3.emcy_register) == (0x2310, "overcurrent_torque_limit", 2)
     assert snap.drives[0].nmt_state == "operational"
-    assert dict(snap.nmt) == {"DRIVE1": "operational", "CONTROLLER": "pre_operational"}
+    # drive 2 sent no heartbeat yet, but a TPDO1: PDOs come from operational nodes only
+    expected = {"DRIVE1": "operational", "CONTROLLER": "pre_operational", "DRIVE2": "operational"}
+    assert dict(snap.nmt) == expected
     assert snap.drives[1].state == "FAULT"
     console = Console(record=True, width=100)
     console.print(render(snap))
     text = console.export_text()
     assert "2310" in text and "overcurrent_torque_limit" in text and "FAULT" in text
-    assert "drive1:operational" in text
+    assert "d1:op" in text  # NMT states, short: drive1 operational
 
 
 def test_snapshot_is_frozen_and_picklable(model_fed: tuple[MonitorModel, MonitorSnapshot]) -> None:

@@ -136,7 +136,7 @@ def test_replay_command_reads_any_format(outputs: dict[str, Path], capsys) -> No
     for kind in ("asc", "log"):
         assert main(["replay", str(outputs[kind]), "--speed", "0", "--no-dashboard"]) == 0
         out = capsys.readouterr().out
-        assert re.search(r"replayed \d+ frames", out) and "torque" in out
+        assert re.search(r"replayed \d+ frames", out) and "τ cmd" in out
     assert main(["replay", "nope.log", "--speed", "0"]) == 2
     assert main(["replay", str(outputs["log"]), "--speed", "-1"]) == 2
 

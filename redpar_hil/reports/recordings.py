@@ -148,10 +148,13 @@ def cmd_replay(args: argparse.Namespace, console: Console) -> int:
     else:
         with Live(render(None), console=console, auto_refresh=False, transient=False) as live:
             final, frames = replay_log(
-                args.log, model, speed=speed, draw=lambda s: live.update(render(s), refresh=True)
+                args.log,
+                model,
+                speed=speed,
+                draw=lambda s: live.update(render(s, *console.size), refresh=True),
             )
     if args.no_dashboard:
-        console.print(render(final))
+        console.print(render(final, *console.size))
     console.print(f"replayed {frames} frames of {args.log}")
     return 0
 

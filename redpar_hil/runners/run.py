@@ -71,7 +71,7 @@ class RunResult:
     stats: LoopStats
     sim_time: float
     wall_time: float
-    ended_by: str  # "completed", "interrupted", "firmware stop: ...", "error: ..."
+    ended_by: str  # "completed", "interrupted", "quit" (q on the dashboard), "firmware stop: …", "error: …"
     stop_reason: str
     bus: str
     bus_load: float
@@ -277,7 +277,12 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         ended_by = "completed"
         failed = False
         finished = _Finished(
-            periods, lambda: stop() or bool(should_stop and should_stop()), opts.stop_on_fault, cfg.rig
+            periods,
+            lambda: stop()
+            or bool(should_stop and should_stop())
+            or bool(getattr(dashboard, "quit_requested", False)),  # q on the dashboard
+            opts.stop_on_fault,
+            cfg.rig,
         )
         wall0 = time.perf_counter()
         try:
@@ -289,6 +294,8 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
                 ended_by = "interrupted"
             elif loop.stopped:
                 ended_by = f"firmware stop: {firmware.status.stop_reason}"
+            elif getattr(dashboard, "quit_requested", False):
+                ended_by = "quit"  # q on the live dashboard: a normal end, at a period boundary
         except KeyboardInterrupt:
             if not stop():
                 stop.note(signal.SIGINT)
@@ -317,8 +324,9 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
                         controller_filtered=loop.stats.filtered_frames,
                     )
                 )
-            if dashboard is not None:
-                closers.append(dashboard.close)
+            if dashboard is not None:  # its final frame says how the run ended
+                finish = getattr(dashboard, "finish", None)
+                closers.append((lambda: finish(ended_by)) if finish else dashboard.close)
             errors = []
             with stop.shield():  # a signal now must not cut a file short
                 for close in closers:

@@ -57,8 +57,21 @@ _CTRL_STATE_STYLE = {
 
 
 # ------------------------------------------------------------------------------------------- render
-def sparkline(values: Sequence[float], width: int = 24) -> str:
-    """``values`` as at most ``width`` block characters, scaled to their own min..max (flat: mid level)."""
+def trend_scale(*trends: Sequence[float]) -> tuple[float, float] | None:
+    """(min, max) of the finite values of ``trends`` together: one scale for sparklines shown side by side."""
+    finite = [v for t in trends for v in t if math.isfinite(v)]
+    return (min(finite), max(finite)) if finite else None
+
+
+def _scale_text(scale: tuple[float, float] | None, fmt: str = ".3g", unit: str = "") -> str:
+    if scale is None:
+        return _DASH
+    return f"{format(scale[0], fmt)}…{format(scale[1], fmt)}{' ' + unit if unit else ''}"
+
+
+def sparkline(values: Sequence[float], width: int = 24, scale: tuple[float, float] | None = None) -> str:
+    """``values`` as at most ``width`` block characters, scaled to ``scale`` (min, max) or to their own
+    min..max (flat: mid level)."""
     n = len(values)
     if n == 0 or width < 1:
         return ""
@@ -69,13 +82,14 @@ def sparkline(values: Sequence[float], width: int = 24) -> str:
     finite = [v for v in values if math.isfinite(v)]
     if not finite:
         return ""
-    lo, hi = min(finite), max(finite)
+    lo, hi = scale if scale is not None else (min(finite), max(finite))
     span = hi - lo
     if span <= 1e-12 * max(1.0, abs(hi)):
         return _BLOCKS[3] * len(values)
     top = len(_BLOCKS) - 1
     return "".join(
-        _BLOCKS[min(top, int((v - lo) / span * top + 0.5))] if math.isfinite(v) else " " for v in values
+        _BLOCKS[max(0, min(top, int((v - lo) / span * top + 0.5)))] if math.isfinite(v) else " "
+        for v in values
     )
 
 
@@ -126,49 +140,59 @@ _DRIVE_COLUMNS: tuple[tuple[str, str, int, str], ...] = (
     # (header line 1, header line 2, width, alignment)
     ("", "#", 1, ">"),
     ("τ cmd", "(N·m)", 7, ">"),
-    ("command", "", 17, "<"),  # second header line: the full scale, filled in per snapshot
-    ("CiA 402", "state", 12, "<"),
-    ("q arm", "(°)", 8, ">"),
+    ("command", "", 13, "<"),  # second header line: the full scale, filled in per snapshot
+    ("CiA 402", "state", 11, "<"),
+    ("q arm", "(rad)", 7, ">"),
     ("I", "(N·m)", 8, ">"),
-    ("I trend", "", 14, "<"),  # second header line: the trend span
-    ("I unprod", "(N·m)", 9, ">"),
-    ("EMCY", "code", 6, "<"),
+    ("I prod", "(N·m)", 8, ">"),
+    ("I unprod", "(N·m)", 8, ">"),
+    ("I trend", "", 10, "<"),  # second header line: the trend span
+    ("EMCY", "code", 5, "<"),
 )
+_COMPACT_DROP = {"q arm", "I trend"}  # what an 80-column terminal leaves out of the drive table
+_NA = "n/a"
 
 
-def _drive_lines(snap: MonitorSnapshot) -> list[Text]:
+def _drive_lines(snap: MonitorSnapshot, compact: bool = False) -> list[Text]:
     lim = snap.torque_limit_nm
     cols = list(_DRIVE_COLUMNS)
-    cols[2] = ("command", f"±{lim:g} N·m", 17, "<")
-    cols[6] = ("I trend", f"{snap.trend_seconds:g} s", 14, "<")
-    title = Text(f"drives (arm side; command bar full scale ±{lim:g} N·m)", style="bold")
-    head1 = Text(_GAP.join(_fit(c[0], c[2], c[3]) for c in cols), style="bold")
-    head2 = Text(_GAP.join(_fit(c[1], c[2], c[3]) for c in cols), style="bold")
+    cols[2] = ("command", f"±{lim:g} N·m", 13, "<")
+    cols[8] = ("I trend", f"{snap.trend_seconds:g} s", 10, "<")
+    keep = [i for i, c in enumerate(cols) if not (compact and c[0] in _COMPACT_DROP)]
+    s_ch = snap.s_channels
+    scale = trend_scale(*(d.i_trend for d in snap.drives)) if s_ch else None
+    title = Text("drives", style="bold")
+    title.append(f" · arm side · command bar ±{lim:g} N·m", style="")
+    if not compact:
+        shared = _scale_text(scale, "+.3g", "N·m") if s_ch else _NA
+        title.append(f" · I trends {snap.trend_seconds:g} s on one scale {shared}")
+    head1 = Text(_GAP.join(_fit(cols[i][0], cols[i][2], cols[i][3]) for i in keep), style="bold")
+    head2 = Text(_GAP.join(_fit(cols[i][1], cols[i][2], cols[i][3]) for i in keep), style="bold")
     rule = Text("─" * len(head1.plain), style="dim")
     lines = [title, head1, head2, rule]
     w = [c[2] for c in cols]
     for d in snap.drives:
-        line = Text(_fit(str(d.drive), w[0], ">") + _GAP)
-        line.append(_fit(_num(d.torque_nm, "+.2f"), w[1], ">"), style="bold red" if d.torque_limited else "")
-        line.append(_GAP)
-        line.append_text(torque_bar(d.torque_nm, lim, w[2]))
-        line.append(_GAP)
+        cells: dict[int, Text] = {}
+        cells[0] = Text(_fit(str(d.drive), w[0], ">"))
+        limited = "bold red" if d.torque_limited else ""
+        cells[1] = Text(_fit(_num(d.torque_nm, "+.2f"), w[1], ">"), style=limited)
+        cells[2] = torque_bar(d.torque_nm, lim, w[2])
         if d.state is None:
-            line.append(_fit(_DASH, w[3]), style="dim")
+            cells[3] = Text(_fit(_DASH, w[3]), style="dim")
         else:
             label, style = _STATE_LABELS.get(d.state, (f"? 0x{d.statusword or 0:04X}", "red"))
-            line.append(_fit(label, w[3]), style=style)
-        line.append(_GAP + _fit(_num(d.angle_rad, ".2f", 180.0 / math.pi), w[4], ">"))
-        line.append(_GAP + _fit(_num(d.i_channel, "+.3f"), w[5], ">") + _GAP)
-        line.append(_fit(sparkline(d.i_trend, w[6]), w[6]), style="cyan")
-        line.append(_GAP + _fit(_num(d.i_unproductive, "+.3f"), w[7], ">") + _GAP)
+            cells[3] = Text(_fit(label, w[3]), style=style)
+        cells[4] = Text(_fit(_num(d.angle_rad, "+.3f"), w[4], ">"))
+        for j, v in ((5, d.i_channel), (6, d.i_productive), (7, d.i_unproductive)):
+            cells[j] = Text(_fit(_num(v, "+.3f") if s_ch else _NA, w[j], ">"), style="" if s_ch else "dim")
+        cells[8] = Text(_fit(sparkline(d.i_trend, w[8], scale) if s_ch else "", w[8]), style="cyan")
         if d.emcy_code is None:
-            line.append(_fit(_DASH, w[8]), style="dim")
+            cells[9] = Text(_fit(_DASH, w[9]), style="dim")
         elif d.emcy_code == 0:
-            line.append(_fit("reset", w[8]), style="dim")
+            cells[9] = Text(_fit("reset", w[9]), style="dim")
         else:
-            line.append(_fit(f"{d.emcy_code:04X}", w[8]), style="bold red")
-        lines.append(line)
+            cells[9] = Text(_fit(f"{d.emcy_code:04X}", w[9]), style="bold red")
+        lines.append(Text(_GAP).join(cells[i] for i in keep))
     return lines
 
 
@@ -193,17 +217,22 @@ def _boxed(title: str, body: list[Text], width: int, height: int) -> list[Text]:
 
 
 def _channels_body(snap: MonitorSnapshot) -> list[Text]:
-    def row(label: str, value: float | None, trend: Sequence[float] | None) -> Text:
-        text = Text(_fit(label, 18) + " " + _fit(_num(value, ".3f"), 7, ">") + " ")
-        if trend is not None:
+    s_ch = snap.s_channels
+
+    def row(label: str, value: float | None, trend: Sequence[float] | None, na: bool = False) -> Text:
+        text = Text(_fit(label, 18) + " " + _fit(_NA if na else _num(value, ".3f"), 7, ">") + " ")
+        if trend is not None and not na:
             text.append(sparkline(trend, 16), style="magenta")
         return text
 
+    unprod = _scale_text(trend_scale(snap.i_unproductive_trend), ".2g") if s_ch else _NA
+    internal = _scale_text(trend_scale(snap.internal_torque_trend), ".2g")
     return [
-        row("‖I unprod‖ (N·m)", snap.i_unproductive, snap.i_unproductive_trend),
-        row("  recomputed (N·m)", snap.i_unproductive_split_norm, None),
+        row("‖I unprod‖ (N·m)", snap.i_unproductive, snap.i_unproductive_trend, na=not s_ch),
+        row("  recomputed (N·m)", snap.i_unproductive_split_norm, None, na=not s_ch),
         row("internal τ (N·m)", snap.internal_torque, snap.internal_torque_trend),
-        Text(f"trends: last {snap.trend_seconds:g} s, own min..max", style="dim"),
+        Text(f"trend scales ({snap.trend_seconds:g} s), N·m:", style="dim"),
+        Text(f"  ‖I unprod‖ {unprod} · internal τ {internal}", style="dim"),
     ]
 
 
@@ -216,7 +245,8 @@ def _tracking_body(snap: MonitorSnapshot) -> list[Text]:
     trend = snap.err_true_trend_um if which == "true" else snap.err_ctrl_trend_um
     spark = Text()
     spark.append(_fit(f"{which} trend", 15), style="dim")
-    spark.append(sparkline(trend, 27), style="cyan")
+    spark.append(sparkline(trend, 18), style="cyan")
+    spark.append(" " + _scale_text(trend_scale(trend), ".0f", "µm"), style="dim")
     return [
         row("tool (mm)", "x", "y", style="bold"),
         row("desired", _num(snap.x_des, ".3f", mm), _num(snap.y_des, ".3f", mm)),
@@ -238,24 +268,30 @@ def _tracking_body(snap: MonitorSnapshot) -> list[Text]:
     ]
 
 
-def _status_lines(snap: MonitorSnapshot) -> list[Text]:
+_NMT_SHORT = {"operational": "op", "pre_operational": "pre-op", "boot_up": "boot", "stopped": "stopped"}
+_NODE_SHORT = {"CONTROLLER": "ctrl", "RIG": "rig"}
+
+
+def _status_lines(snap: MonitorSnapshot, compact: bool = False) -> list[Text]:
     line = Text()
     state = snap.controller_state or _DASH
     line.append("ctrl ", style="bold")
     line.append(state, style=_CTRL_STATE_STYLE.get(state, ""))
     line.append(f" · law {snap.law or _DASH}")
     late = snap.overruns
-    line.append(" · late periods ")
+    line.append(" · late " if compact else " · late periods ")
     line.append(str(late) if late is not None else _DASH, style="bold red" if late else "")
-    line.append(
-        f" · sim {_num(snap.sim_time, '.3f')} s · real-time factor {_num(snap.real_time_factor, '.2f')}"
-    )
-    line.append(f" (mean {_num(snap.real_time_factor_mean, '.2f')})")
+    rtf, mean = _num(snap.real_time_factor, ".2f"), _num(snap.real_time_factor_mean, ".2f")
+    line.append(f" · sim {_num(snap.sim_time, '.3f')} s")
+    line.append(f" · RTF {rtf} (mean {mean})" if compact else f" · real-time factor {rtf} (mean {mean})")
     bus = Text()
     bus.append("bus ", style="bold")
-    bus.append(f"load (%) cfg {_num(snap.bus_load_configured, '.1f', 100.0)}")
-    bus.append(f" obs {_num(snap.bus_load_observed, '.1f', 100.0)} at {snap.bitrate / 1e3:g} kbit/s")
-    bus.append(f" · {snap.frames_per_s:.0f} frames/s · {snap.frames_total} frames · SYNC {snap.syncs}")
+    bus.append(f"load cfg {_num(snap.bus_load_configured, '.1f', 100.0)} %")
+    bus.append(f" obs {_num(snap.bus_load_observed, '.1f', 100.0)} % at {snap.bitrate / 1e3:g} kbit/s")
+    bus.append(f" · {snap.frames_per_s:.0f} frames/s")
+    if not compact:
+        bus.append(f" · {snap.frames_total} frames")
+    bus.append(f" · SYNC {snap.syncs}")
     frames = Text()
     frames.append("frames ", style="bold")
     frames.append("bad ")
@@ -273,7 +309,12 @@ def _status_lines(snap: MonitorSnapshot) -> list[Text]:
     if snap.nmt:
         nmt = Text()
         nmt.append("NMT ", style="bold")
-        nmt.append(" ".join(f"{node.lower()}:{state}" for node, state in snap.nmt))
+        nmt.append(
+            " ".join(
+                f"{_NODE_SHORT.get(node, node.lower().replace('drive', 'd'))}:{_NMT_SHORT.get(st, st)}"
+                for node, st in snap.nmt
+            )
+        )
         out.append(nmt)
     emcy = [
         f"drive {d.drive}: {d.emcy_name} (reg 0x{d.emcy_register or 0:02X})"
@@ -285,29 +326,94 @@ def _status_lines(snap: MonitorSnapshot) -> list[Text]:
         text.append("EMCY ", style="bold red")
         text.append("; ".join(emcy), style="red")
         out.append(text)
+    if snap.run_status or snap.keys:
+        end = Text()
+        if snap.run_status:
+            end.append("run ", style="bold")
+            end.append(snap.run_status, style="green" if snap.run_status == "completed" else "yellow")
+        if snap.keys:
+            end.append(" · " if snap.run_status else "")
+            end.append(f"keys: {snap.keys}", style="dim")
+        out.append(end)
     return out
 
 
-def render(snapshot: MonitorSnapshot | None) -> RenderableType:
-    """The dashboard for one snapshot: at most 100 columns × 25 lines; pure, no I/O.
+def _compact_body(snap: MonitorSnapshot) -> list[Text]:
+    """The S-channel, internal-torque and tracking lines of the 80-column layout."""
+    s_ch = snap.s_channels
+    mm = 1e3
+    ich = Text()
+    ich.append("‖I unprod‖ ", style="bold")
+    if s_ch:
+        ich.append(f"{_num(snap.i_unproductive, '.3f')} N·m ")
+        ich.append(sparkline(snap.i_unproductive_trend, 16), style="magenta")
+        ich.append(f" {_scale_text(trend_scale(snap.i_unproductive_trend), '.2g', 'N·m')}", style="dim")
+    else:
+        ich.append(_NA + " (the law has no S-channels)", style="dim")
+    internal = Text()
+    internal.append("internal τ ", style="bold")
+    internal.append(f"{_num(snap.internal_torque, '.3f')} N·m ")
+    internal.append(sparkline(snap.internal_torque_trend, 16), style="magenta")
+    internal.append(f" {_scale_text(trend_scale(snap.internal_torque_trend), '.2g', 'N·m')}", style="dim")
+    internal.append(f" (trends: last {snap.trend_seconds:g} s)", style="dim")
+    tool = Text()
+    tool.append("tool (mm) ", style="bold")
+    tool.append(f"desired {_num(snap.x_des, '+.3f', mm)} {_num(snap.y_des, '+.3f', mm)}")
+    tool.append(f" · true {_num(snap.x_true, '+.3f', mm)} {_num(snap.y_true, '+.3f', mm)}")
+    err = Text()
+    err.append("error (µm) ", style="bold")
+    err.append(
+        f"des−true now {_num(snap.err_true_um, '.1f')} max {_num(snap.err_true_max_um, '.1f')}"
+        f" RMS {_num(snap.err_true_rms_um, '.1f')} · des−est now {_num(snap.err_ctrl_um, '.1f')}"
+        f" max {_num(snap.err_ctrl_max_um, '.1f')}"
+    )
+    which = "true" if snap.err_true_um is not None else "ctrl"
+    trend = snap.err_true_trend_um if which == "true" else snap.err_ctrl_trend_um
+    spark = Text()
+    spark.append(f"{which} error trend ({snap.trend_seconds:g} s) ", style="dim")
+    spark.append(sparkline(trend, 30), style="cyan")
+    spark.append(f" {_scale_text(trend_scale(trend), '.0f', 'µm')}", style="dim")
+    return [ich, internal, tool, err, spark]
+
+
+COMPACT_BELOW = (_WIDTH, 27)  # a console narrower or lower than this gets the compact layout
+
+
+def render(
+    snapshot: MonitorSnapshot | None, width: int | None = None, height: int | None = None
+) -> RenderableType:
+    """The dashboard for one snapshot; pure, no I/O.  At least 100 columns × 27 lines (or no size
+    given): the full layout; a smaller console (80 × 24) gets the compact one, which keeps the
+    torques, the I-channels with their productive and unproductive parts, the error, the states and
+    the EMCY and leaves out the angles and the per-drive trends.
 
     Lines are cropped (not wrapped) on a narrower console, so the layout never falls apart.
     """
     if snapshot is None:
         return Text("redpar-hil monitor: waiting for frames …", style="dim")
-    left_w = (_WIDTH - 1) // 2
-    right_w = _WIDTH - 1 - left_w
-    left, right = _channels_body(snapshot), _tracking_body(snapshot)
-    height = max(len(left), len(right))
-    boxes = [
-        lb + Text(" ") + rb
-        for lb, rb in zip(
-            _boxed("S-channels, internal torque", left, left_w, height),
-            _boxed("tool point, tracking error", right, right_w, height),
-            strict=True,
-        )
-    ]
-    lines = [*_drive_lines(snapshot), *boxes, *_status_lines(snapshot)]
+    compact = (width is not None and width < COMPACT_BELOW[0]) or (
+        height is not None and height < COMPACT_BELOW[1]
+    )
+    if compact:
+        lines = [
+            *_drive_lines(snapshot, compact=True),
+            *_compact_body(snapshot),
+            *_status_lines(snapshot, compact=True),
+        ]
+    else:
+        left_w = (_WIDTH - 1) // 2
+        right_w = _WIDTH - 1 - left_w
+        left, right = _channels_body(snapshot), _tracking_body(snapshot)
+        box_h = max(len(left), len(right))
+        boxes = [
+            lb + Text(" ") + rb
+            for lb, rb in zip(
+                _boxed("S-channels, internal torque", left, left_w, box_h),
+                _boxed("tool point, tracking error", right, right_w, box_h),
+                strict=True,
+            )
+        ]
+        lines = [*_drive_lines(snapshot), *boxes, *_status_lines(snapshot)]
     out = Text("\n").join(lines)
     out.no_wrap = True
     out.overflow = "crop"
@@ -361,7 +467,8 @@ def _child_main(conn: Connection, refresh_per_second: float, width: int | None, 
                 if remaining <= 0:
                     break
             if fresh or not running:
-                live.update(render(latest), refresh=True)
+                size = console.size
+                live.update(render(latest, size.width, size.height), refresh=True)
     conn.close()
 
 
@@ -548,10 +655,10 @@ def run_monitor(
                         break
                     msg = bus.recv(timeout=0.0)
                 if live is not None and time.monotonic() >= next_draw:
-                    live.update(render(snapshot()), refresh=True)
+                    live.update(render(snapshot(), *live.console.size), refresh=True)
                     next_draw = time.monotonic() + interval
             if live is not None:
-                live.update(render(snapshot()), refresh=True)
+                live.update(render(snapshot(), *live.console.size), refresh=True)
     except KeyboardInterrupt:
         pass
     return snapshot()

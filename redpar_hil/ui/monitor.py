@@ -155,6 +155,9 @@ class MonitorSnapshot:
     nmt: tuple[tuple[str, str], ...]  # (node, NMT state) for every heartbeat seen
     trend_seconds: float
     trend_period: float  # s between raw trend samples (the telemetry period)
+    s_channels: bool = True  # the law has S-channels (False: GPC, a user law without: shown n/a)
+    run_status: str | None = None  # how the run ended (the live dashboard's final frame), else None
+    keys: str | None = None  # key hints to show ("q quit"), where the viewer takes keys
 
 
 class _ErrStats:
@@ -235,6 +238,7 @@ class MonitorModel:
         bitrate: int = 1_000_000,
         telemetry_divider: int | None = None,
         law_name: str | None = None,
+        s_channels: bool | None = None,
     ) -> None:
         """Resolve every frame of ``message_set`` once.
 
@@ -244,6 +248,7 @@ class MonitorModel:
         every n-th period (default: the DBC's CTRL_ICHANNEL / SYNC cycle-time ratio), sets the trend length.
         ``trend_points``: how many block means of each trend a snapshot carries.
         ``law_name``: what to show for a law CTRL_STATUS calls "other" (a user's own law, by its name).
+        ``s_channels``: whether the law has S-channels (None: all but GPC have, by CTRL_STATUS.law).
         """
         if not period > 0:
             raise ValueError(f"period must be > 0 s, got {period}")
@@ -260,6 +265,7 @@ class MonitorModel:
                 mechanism = robot.nominal_mechanism()
         self.message_set = message_set
         self.law_name = law_name
+        self.s_channels = s_channels
         self.period = period
         self.trend_seconds = trend_seconds
         self.scaling = scaling
@@ -411,11 +417,14 @@ class MonitorModel:
 
     def _tpdo1_handler(self, i: int, sw: int, pos: int) -> Callable[[float, tuple[int, ...]], None]:
         sws, positions, bit = self._sw, self._pos, 1 << i
+        nmt, node = self._nmt, f"DRIVE{i + 1}"
 
         def handler(timestamp: float, raw: tuple[int, ...]) -> None:
             sws[i] = raw[sw]
             positions[i] = raw[pos]
             self._tpdo_mask |= bit
+            if nmt.get(node) != "operational":  # a PDO proves it: nodes send PDOs in operational only
+                nmt[node] = "operational"  # (the next heartbeat says so up to a second later)
 
         return handler
 
@@ -503,9 +512,13 @@ class MonitorModel:
         jx, jy = self._idx(c, "x_true"), self._idx(c, "y_true")
         sx, ox, sy, oy = c.signals[jx].scale, c.signals[jx].offset, c.signals[jy].scale, c.signals[jy].offset
 
+        nmt = self._nmt
+
         def handler(timestamp: float, raw: tuple[int, ...]) -> None:
             self._true_pt = (raw[jx] * sx + ox, raw[jy] * sy + oy)
             self._true_sync = self._syncs
+            if nmt.get("RIG") != "operational":  # the rig's telemetry node sends in operational only
+                nmt["RIG"] = "operational"
             if self._des_sync == self._syncs:
                 self._pair()
 
@@ -695,6 +708,7 @@ class MonitorModel:
             if law == "other" and self.law_name:
                 law = self.law_name
             overruns, cycle = raw["overruns"], raw["cycle"]
+        s_channels = self.s_channels if self.s_channels is not None else law != "gpc"
         des, err, true_pt = self._des, self._err, self._true_pt
         have_est = des[0] == des[0] and err[0] == err[0]
         ctrl, true = self._ctrl, self._true
@@ -748,4 +762,5 @@ class MonitorModel:
             nmt=tuple(sorted(self._nmt.items())),
             trend_seconds=self.trend_seconds,
             trend_period=self.trend_period,
+            s_channels=s_channels,
         )
