@@ -65,7 +65,7 @@ def test_the_comparison_reads_at_100_columns() -> None:
     header = text.split("─")[0]
     for unit in ("[µm]", "[N·m]", "[count]"):
         assert unit in header
-    assert "params: the tuning parameters" in text
+    assert "params: how many tuning parameters" in text
 
 
 def test_the_tolerance_table_reads_at_100_columns() -> None:

@@ -296,8 +296,9 @@ TERMINAL_HEADERS = (
     "params\n[count]",
 )
 CAPTION = (
-    "params: the tuning parameters the law exposes (the paper counts 3 for the decentralized PSD, "
-    "12 for the centralized one, 2 for GPC). Errors are |x_true − x_des| of the true tool point; "
+    "params: how many tuning parameters the law exposes (decentralized: Kp, Ki, Kd shared by the "
+    "drives; centralized: Kp, Ki, Kd per Cartesian axis; GPC: N and λ; the paper counts 3, 12 and 2). "
+    "Errors are |x_true − x_des| of the true tool point; "
     "torques arm side, drives 1/2 on the first line of a row, 3/4 on the second; "
     "unprod. I: the S-channel part in the null space of R1ᵀ (what eq. 11 removes); "
     "internal τ: the unproductive part of the torques acting on the true mechanism."
