@@ -77,12 +77,9 @@ REPORT_COMMANDS = (
     ("tolerance", "compare"),
     ("tune", "tune"),
     ("bench", "bench"),
-<<<<<<< HEAD
     ("calibrate", "calibrate"),
-=======
     ("plot", "recordings"),
     ("replay", "recordings"),
->>>>>>> h15
 )
 
 
