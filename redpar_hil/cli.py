@@ -60,6 +60,17 @@ FAULT_HELP = (
 )
 
 
+EXIT_CODES_HELP = f"""exit codes:
+  {exit_codes.COMPLETED}    completed: the trajectory and its hold, or --duration, ran to the end
+  {exit_codes.INTERNAL_ERROR}    internal error (a bug: the traceback is printed)
+  {exit_codes.USAGE}    bad input: option, config file, path, bus, fault spec (one line on stderr)
+  {exit_codes.FIRMWARE_STOP}    the firmware stopped the drives: drive fault / EMCY, missing TPDO1,
+       encoder fault, workspace, ... (the reason is in the summary and the recording)
+  128+N interrupted by signal N: Ctrl-C {exit_codes.interrupted(signal.SIGINT)}, SIGTERM \
+{exit_codes.interrupted(signal.SIGTERM)}, SIGHUP {exit_codes.interrupted(signal.SIGHUP)}
+       (the period in progress completes; recording, CAN log and summary are complete)"""
+
+
 # subcommands that live in redpar_hil.reports.<module>, each with register(subparsers, name)
 REPORT_COMMANDS = (("compare", "compare"), ("tolerance", "compare"), ("tune", "tune"), ("bench", "bench"))
 
@@ -183,11 +194,18 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--bitrate", type=_bitrate, help="bit rate in bit/s (for the bus load; default 1000000)")
     g.add_argument(
         "--role",
-        choices=("all", "controller", "rig", "monitor"),
+        choices=("all", "split", "controller", "rig", "monitor"),
         default="all",
-        help="all: firmware and rig here (the only role on virtual); controller / rig: one party "
-        "on a shared bus (SocketCAN); monitor: listen, decode, show",
+        help="all: firmware and rig here (the only role on virtual); split: controller, rig and "
+        "monitor (dashboard) as three processes on one shared bus (SocketCAN vcan0 if present, else a "
+        "loopback bus server it starts); controller / rig: one party on a shared bus; monitor: "
+        "listen, decode, show",
     )
+    # internal, for --role split: the parties' start-up handshake and their parts of the outputs
+    g.add_argument("--ready-file", type=Path, help=argparse.SUPPRESS)
+    g.add_argument("--frames-file", type=Path, help=argparse.SUPPRESS)
+    g.add_argument("--wait-boot", action="store_true", help=argparse.SUPPRESS)
+    g.add_argument("--split-dir", type=Path, help=argparse.SUPPRESS)
     g.add_argument("--force", action="store_true", help="run even if the bus load exceeds 100 %%")
     g = p.add_argument_group("output")
     g.add_argument("--record", type=Path, metavar="FILE.npz", help="record one row per period")
@@ -198,7 +216,10 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         help="log every frame; format by suffix: .asc .blf .log .csv .trc",
     )
     g.add_argument(
-        "--no-dashboard", action="store_true", help="no live dashboard; print a summary at the end"
+        "--no-dashboard",
+        action="store_true",
+        help="no live dashboard (also when standard output is not a terminal); the summary is printed "
+        "at the end either way",
     )
     g.add_argument("--plot", type=Path, metavar="DIR", help="write PNG figures of the run into DIR")
 
@@ -251,7 +272,9 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         record = args.plot / "recording.npz"
     periods = round(args.duration / cfg.robot.period) if args.duration else None
     dashboard = None
-    if not args.no_dashboard:
+    from .ui.dashboard import stdout_is_terminal
+
+    if not args.no_dashboard and stdout_is_terminal():  # through a pipe: the summary only
         from .ui.live import dashboard_observer
 
         dashboard = dashboard_observer(cfg, bus)
@@ -304,9 +327,19 @@ def cmd_busload(args: argparse.Namespace, console: Console) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="redpar-hil", description=__doc__.splitlines()[0])
+    p = _Parser(
+        prog="redpar-hil",
+        description=__doc__.splitlines()[0],
+        epilog="Without a COMMAND, run is run: `redpar-hil --mode lockstep` is `redpar-hil run --mode "
+        "lockstep` (see redpar-hil run --help).",
+    )
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    r = sub.add_parser("run", help="run the HIL simulation (the default command)")
+    r = sub.add_parser(
+        "run",
+        help="run the HIL simulation (the default command)",
+        epilog=EXIT_CODES_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_run_options(r)
     r.set_defaults(func=cmd_run)
     b = sub.add_parser("busload", help="worst-case bus load of the configured message set")
@@ -321,11 +354,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None, default_command: str | None = None) -> int:
-    """Entry point; returns the exit code (0 ok, 2 bad input, 1 internal error)."""
+    """Entry point; returns the exit code (redpar_hil.exit_codes).
+
+    Arguments that do not start with a subcommand are `run`'s (`redpar-hil --mode lockstep`); only
+    a bare -h/--help shows the top-level help, unless ``default_command`` is given
+    (tools/hil_sim.py: everything, --help too, is `run`)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    if default_command and (not argv or argv[0] not in parser._subparsers._group_actions[0].choices):
-        argv = [default_command, *argv]
+    commands = parser._subparsers._group_actions[0].choices
+    if not argv or argv[0] not in commands:
+        if default_command:
+            argv = [default_command, *argv]
+        elif argv[:1] not in (["-h"], ["--help"]):
+            argv = ["run", *argv]
     err = Console(stderr=True)
     try:
         args = parser.parse_args(argv)

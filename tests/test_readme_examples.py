@@ -162,7 +162,7 @@ def test_the_fault_example_survives_the_losses_and_stops_at_the_emcy(capsys, tmp
         "f.npz",
     ]
     code, text = _run(capsys, args, cwd=tmp_path)
-    assert code in (exit_codes.COMPLETED, exit_codes.FIRMWARE_STOP), text  # 3 once issue 12.6 is in
+    assert code == exit_codes.FIRMWARE_STOP, text
     dropped = re.search(r"fault drop:TPDO1@0,p=0\.01,seed=7: dropped (\d+)", text)
     assert dropped and int(dropped.group(1)) > 5, text  # ~1 % of 4 × 500 TPDO1
     assert "fault emcy:drive3@500,code=0x2310: emcy_sent 1" in text
