@@ -229,7 +229,8 @@ def test_killing_the_rig_quick_stops_the_controller(tmp_path: Path) -> None:
     os.kill(pids["rig"], signal.SIGKILL)
     code, out = _finish(proc)
     assert code == exit_codes.FIRMWARE_STOP, out
-    assert "TPDO1 missing for 2 periods" in out
+    missing = load_run_config().firmware.max_missing + 1  # held max_missing periods, then stopped
+    assert f"TPDO1 missing for {missing} periods" in out
     assert "Traceback" not in out
     # one feedback timeout, then short waits: it stopped within seconds, not at the end of 120 s
     assert time.monotonic() - killed < LOCKSTEP_FEEDBACK_TIMEOUT + 15
