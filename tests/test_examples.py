@@ -16,6 +16,8 @@ from redpar_hil.settings import load_run_config
 ROOT = Path(__file__).resolve().parents[1]
 RUN_FILES = sorted((ROOT / "examples").glob("*.toml"))
 PATHS = {"figure_eight.toml"}  # path files, not run files: run through large_robot.toml
+# run through tools/hil_sim.py by tests/test_user_laws.py already (with its recording and CAN log)
+COVERED = {"pd_feedforward.toml"}
 
 
 def test_the_examples_are_there() -> None:
@@ -23,7 +25,9 @@ def test_the_examples_are_there() -> None:
     assert {"large_robot.toml", "figure_eight.toml", "pd_feedforward.toml"} <= names
 
 
-@pytest.mark.parametrize("run_file", [p for p in RUN_FILES if p.name not in PATHS], ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "run_file", [p for p in RUN_FILES if p.name not in PATHS | COVERED], ids=lambda p: p.name
+)
 def test_an_example_runs_as_shipped(tmp_path: Path, run_file: Path) -> None:
     rec = tmp_path / "run.npz"
     proc = subprocess.run(
