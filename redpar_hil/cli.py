@@ -77,6 +77,7 @@ REPORT_COMMANDS = (
     ("tolerance", "compare"),
     ("tune", "tune"),
     ("bench", "bench"),
+    ("calibrate", "calibrate"),
     ("plot", "recordings"),
     ("replay", "recordings"),
 )
@@ -337,7 +338,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
             from .reports.plots import write_run_plots
 
             arrays, meta = load_recording(record)
-            files = write_run_plots(arrays, meta, cfg.robot.nominal_mechanism(), args.plot)
+            files = write_run_plots(arrays, meta, cfg.robot.controller_mechanism(), args.plot)
             console.print("figures: " + ", ".join(str(f) for f in files))
         summary = result.faults
         for spec, reached, done in zip(
