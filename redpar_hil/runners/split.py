@@ -392,9 +392,10 @@ def merge_can_log(controller: Path, rig: Path | None, out: Path, *, lockstep: bo
         logger = can.Logger(str(out))
     except (ValueError, ImportError, OSError) as exc:
         raise RecorderError(f"cannot log CAN frames to {out}: {exc}") from None
+    origin = time.time() if lockstep and out.suffix.lower() == ".asc" else 0.0  # as run._CanLog
     try:
         for n, phases in enumerate(groups):
-            stamp = n * period if lockstep else ctrl.stamps.get(n, 0.0)
+            stamp = origin + n * period if lockstep else ctrl.stamps.get(n, 0.0)
             for frames, sender in zip(phases, _SENDERS, strict=True):
                 for fid, data in frames:
                     logger(
@@ -404,6 +405,7 @@ def merge_can_log(controller: Path, rig: Path | None, out: Path, *, lockstep: bo
                             data=data,
                             is_extended_id=False,
                             channel=sender,
+                            is_rx=sender != "controller",  # the controller's view, as run._CanLog
                         )
                     )
     finally:
