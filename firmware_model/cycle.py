@@ -8,8 +8,14 @@ Each period has two entry points, as the target's two interrupts would:
   checks → state estimate → control law → encode: four RPDO1 (controlword + target torque) and,
   every n-th period, the telemetry frames.  The drives apply these torques at the next SYNC.
 
-Start-up over the wire: NMT start → per drive shutdown, switch on, enable operation as its
-statusword advances → cyclic phase once all four report "operation enabled" (with a timeout).
+Start-up over the wire: the boot-up of the drives (`boot.BootMaster`, CiA 302 style: NMT reset,
+boot-ups, identity, mode, PDO mapping, SYNC cycle and heartbeats over SDO, NMT start; a drive that
+does not answer or refuses stops the run before it starts) → per drive shutdown, switch on, enable
+operation as its statusword advances → cyclic phase once all four report "operation enabled" (with
+a timeout).  Without a boot configuration the firmware broadcasts NMT start and enables drives
+someone else configured.  Heartbeats are consumed (boot configuration `heartbeat_timeout_ms`): a
+drive silent longer than that, or one whose heartbeat reports it left NMT operational, quick-stops
+all drives.
 Reactions: a missing TPDO1 is never replaced by stale data - the command is held for at most
 `max_missing` periods (0: quick stop at the first miss) while the state estimate is propagated
 with the model alone, then all drives quick-stop; a drive fault (statusword or EMCY), an encoder
@@ -31,6 +37,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import IntEnum
 
+from .boot import BootConfig, BootMaster
 from .cia402 import SW_INTERNAL_LIMIT, Controlword, NmtCommand, NmtState, PowerState, decode_statusword
 from .codec import FrameCodec, FrameError, MessageSet
 from .estimator import ToolStateEstimator
@@ -101,6 +108,7 @@ class FirmwareStatus:
     x_meas: tuple[float, float] = (0.0, 0.0)
     x_est: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     forward_residual: float = 0.0
+    boot_periods: int = 0  # periods the boot-up of the drives took (before the enable sequence)
 
 
 class Firmware:
@@ -118,6 +126,7 @@ class Firmware:
         precision: str = "float32",
         counter: OverflowCounter | None = None,
         friction: FrictionModel | None = None,
+        boot: BootConfig | None = None,
     ):
         self.law = law
         self.reference = reference
@@ -135,6 +144,15 @@ class Firmware:
         self._fault_reset_pending = False
         self._applied_prev = (0.0, 0.0, 0.0, 0.0)  # N·m acting during the period that just ended
         m = messages
+        self._messages = messages
+        self.boot = BootMaster(boot, messages) if boot is not None else None
+        self._boot_ids = (
+            frozenset(nd.client.response_id for nd in self.boot.nodes) if self.boot else frozenset()
+        )
+        # heartbeat consumer: periods of silence tolerated per drive (0: off); period of the last one
+        hb_ms = boot.heartbeat_timeout_ms if boot is not None else 0
+        self._hb_timeout = math.ceil(hb_ms * 1e-3 / period - 1e-9) if hb_ms else 0
+        self._hb_last: list[int | None] = [None, None, None, None]
         self._nmt = m.frame("NMT")
         self._sync = m.frame("SYNC")
         self._rpdo = [m.frame(f"RPDO1_DRIVE{i}") for i in range(1, 5)]
@@ -154,9 +172,16 @@ class Firmware:
 
     # ------------------------------------------------------------------ operator actions
     def fault_reset(self) -> None:
-        """Explicit recovery: fault-reset the drives and run the enable sequence again."""
+        """Explicit recovery: fault-reset the drives and run the enable sequence again (the whole
+        boot-up again if it had not finished)."""
         if self.status.mode in (Mode.QUICK_STOP, Mode.FAULT, Mode.STOPPED):
             self._fault_reset_pending = True
+            self._hb_last = [None, None, None, None]
+            if self.boot is not None and not self.boot.done:
+                self.boot = BootMaster(self.boot.config, self._messages)
+                self.status.mode = Mode.INIT
+                self.status.stop_reason = ""
+                return
             self.status.mode = Mode.ENABLING
             self.status.enable_periods = 0
             self.status.stop_reason = ""
@@ -180,8 +205,11 @@ class Firmware:
         st = self.status
         out: list[Frame] = []
         if st.mode is Mode.INIT:
-            out.append((self._nmt.frame_id, self._nmt.encode_raw(NmtCommand.START, 0)))
-            st.mode = Mode.ENABLING
+            if self.boot is not None:
+                out += self.boot.start_frames()
+            else:
+                out.append((self._nmt.frame_id, self._nmt.encode_raw(NmtCommand.START, 0)))
+                st.mode = Mode.ENABLING
         if st.period % self.settings.heartbeat_periods == 0:
             out.append((self._heartbeat.frame_id, self._heartbeat.encode_raw(NmtState.OPERATIONAL)))
         self._sync_counter = self._sync_counter % 240 + 1
@@ -194,7 +222,11 @@ class Firmware:
         st = self.status
         positions: list[int | None] = [None, None, None, None]
         statuswords: list[int | None] = [None, None, None, None]
+        boot = self.boot if st.mode is Mode.INIT else None
         for frame_id, data in received:
+            if boot is not None and frame_id in self._boot_ids:
+                boot.on_frame(frame_id, data)
+                continue
             entry = self._dispatch.get(frame_id)
             if entry is None:  # unknown, or one of our own IDs sent by someone else
                 st.foreign_frames += 1
@@ -209,13 +241,21 @@ class Firmware:
                 statuswords[i], positions[i] = values[0], values[1]
             elif kind == "emcy" and values[0] != 0:
                 self.quick_stop(f"drive {i + 1} reported EMCY 0x{values[0]:04X}")
+            elif kind == "hb":
+                self._drive_heartbeat(i, values[0])
+                if boot is not None:
+                    boot.on_frame(frame_id, data)
+        if self._hb_timeout:
+            self._check_heartbeats()
         for i, sw in enumerate(statuswords):
             if sw is not None:
                 st.drive_states[i] = decode_statusword(sw)
                 if sw & SW_INTERNAL_LIMIT:
                     st.torque_limited[i] += 1
 
-        if st.mode is Mode.ENABLING:
+        if st.mode is Mode.INIT and self.boot is not None:
+            out = self._boot()
+        elif st.mode is Mode.ENABLING:
             out = self._enable(statuswords)
             if st.mode is Mode.RUNNING:  # enabled this period: the first command goes out now
                 out = self._run(positions)
@@ -225,6 +265,44 @@ class Firmware:
             out = self._stopped_frames()
         st.period += 1
         return out
+
+    def _boot(self) -> list[Frame]:
+        st = self.status
+        boot = self.boot
+        assert boot is not None
+        out = boot.step()
+        st.boot_periods += 1
+        if boot.error:
+            self.quick_stop(boot.error)
+            return out + self._stopped_frames()
+        if boot.done:
+            st.mode = Mode.ENABLING
+            st.enable_periods = 0
+        if st.period % self.settings.telemetry_divider == 0:
+            out.append(self._status_frame())
+        return out
+
+    def _drive_heartbeat(self, i: int, state: int) -> None:
+        """A heartbeat of drive i: (re-)arm its consumer; leaving NMT operational stops the run."""
+        st = self.status
+        self._hb_last[i] = st.period
+        if st.mode in (Mode.ENABLING, Mode.RUNNING) and state != NmtState.OPERATIONAL:
+            name = NmtState(state).name if state in NmtState._value2member_map_ else f"0x{state:02X}"
+            self.quick_stop(f"drive {i + 1} left NMT operational (heartbeat: {name.lower()})")
+
+    def _check_heartbeats(self) -> None:
+        st = self.status
+        for i, last in enumerate(self._hb_last):
+            if last is not None and st.period - last > self._hb_timeout:
+                self._hb_last[i] = None  # re-armed by the next heartbeat
+                why = (
+                    f"drive {i + 1}: heartbeat lost (none for {st.period - last} periods; "
+                    f"consumer time {self._hb_timeout} periods)"
+                )
+                if st.mode is Mode.INIT and self.boot is not None:
+                    self.boot.error = self.boot.error or f"boot-up: {why}"
+                else:
+                    self.quick_stop(why)
 
     def _enable(self, statuswords: list[int | None]) -> list[Frame]:
         st = self.status

@@ -29,6 +29,7 @@ from firmware_model.cycle import FirmwareSettings
 from firmware_model.laws.centralized import AxisGains, CentralizedSettings
 from firmware_model.laws.decentralized import DecentralizedSettings
 
+from .boot_config import BootOptions, boot_options
 from .config import ConfigError, RobotConfig, Table, deep_merge, packaged_toml, read_toml, robot_from_dict
 from .faults import Fault, faults_from_toml
 
@@ -86,6 +87,7 @@ class RunConfig:
     faults: tuple[Fault, ...] = ()
     forward_residual_auto: bool = True  # firmware.max_forward_residual follows the robot's tolerance
     source: str = field(default="defaults", compare=False)
+    boot: BootOptions = BootOptions()  # [boot]: how the controller boots its drives (boot_config.py)
 
     @property
     def law_name(self) -> str:
@@ -215,8 +217,11 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
     )
     t.finish()
     faults = faults_from_toml(top.value("fault", None), robot.period, source)
+    boot = boot_options(top.table("boot", required=False))
     top.finish()
-    return RunConfig(robot, law, arith, dec, cen, gpc, fw, rig, bus, traj, faults, residual_auto, source)
+    return RunConfig(
+        robot, law, arith, dec, cen, gpc, fw, rig, bus, traj, faults, residual_auto, source, boot
+    )
 
 
 def load_run_config(path: str | Path | None = None) -> RunConfig:

@@ -398,26 +398,34 @@ def test_torque_clamped_to_drive_limit_and_counted(message_set: MessageSet) -> N
     assert b.state.counters.torque_clamped == 2
 
 
-def test_out_of_range_and_wrong_dlc_rejected_never_applied(bench: Bench) -> None:
+def test_torque_beyond_the_max_torque_is_limited_and_flagged_not_dropped(bench: Bench) -> None:
+    """CiA 402: any INTEGER16 target torque is accepted and limited to 0x6072 (statusword bit 11)."""
+    bench.reach(P.OPERATION_ENABLED)
+    limit = bench.drive.max_torque
+    assert limit == ROBOT.drive.limit_permille == bench.drive.od[0x6072, 0]
+    for target, applied in ((limit + 1, limit), (-32768, -limit), (32767, limit)):
+        statusword, _ = bench.tpdo1(bench.period(ENABLE_OP, target))
+        assert bench.state.active_torque == applied
+        assert statusword & SW_INTERNAL_LIMIT
+    assert bench.state.counters.torque_clamped == 3
+
+
+def test_a_wrong_length_rpdo_is_rejected_with_emcy_8210_and_never_applied(bench: Bench) -> None:
     bench.reach(P.OPERATION_ENABLED)
     bench.period(ENABLE_OP, 100)
-    lo, hi = bench.drive.torque_range
-    assert (lo, hi) == (-ROBOT.drive.limit_permille, ROBOT.drive.limit_permille)
-    assert bench.drive.rpdo1(ENABLE_OP, hi + 1) == "torque_range"
-    assert bench.drive.rpdo1(DISABLE_VOLTAGE, lo - 1) == "torque_range"  # the whole frame is dropped
     codec = bench.ms.frame("RPDO1_DRIVE1")
     good = codec.encode_raw(DISABLE_VOLTAGE, 700)
-    assert bench.drive.rpdo1_frame(good[:3]) == "dlc"
-    assert bench.drive.rpdo1_frame(good + b"\0") == "dlc"
-    assert bench.drive.rpdo1_frame(b"") == "dlc"
+    out: list[Frame] = []
+    assert bench.drive.rpdo1_frame(good[:3], out) == "dlc"
+    assert bench.drive.rpdo1_frame(b"", out) == "dlc"
+    assert bench.drive.rpdo1_frame(good + b"\0", out) == "dlc"
+    emcy = bench.ms.frame("EMCY_DRIVE1")
+    codes = [emcy.decode_raw(d)[0] for i, d in out if i == emcy.frame_id]
+    assert codes == [0x8210, 0x8210, 0x8220]  # too short: not processed; too long: length exceeded
     bench.sync()
     assert bench.state.power is P.OPERATION_ENABLED
     assert bench.state.active_torque == 100
-    c = bench.state.counters
-    assert (c.rejected_range, c.rejected_dlc) == (2, 3)
-    assert bench.drive.rpdo1_frame(codec.encode_raw(ENABLE_OP, -hi)) is None
-    bench.sync()
-    assert bench.state.active_torque == -hi
+    assert bench.state.counters.rejected_dlc == 3
 
 
 def test_encoder_latch_and_tpdo2(bench: Bench) -> None:
@@ -498,7 +506,7 @@ def test_rpdo_watchdog_needs_arming_and_counts_only_accepted_frames(message_set:
         b.sync()  # never received an RPDO1: not armed
     assert b.state.power is P.SWITCH_ON_DISABLED
     b.period(SHUTDOWN)
-    b.drive.rpdo1(SHUTDOWN, 5000)  # rejected: does not feed the watchdog
+    b.drive.rpdo1_frame(b"\x06\x00\x00")  # wrong length, rejected: does not feed the watchdog
     b.sync()
     b.drive.rpdo1_frame(b"\x06")
     b.sync()

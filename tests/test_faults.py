@@ -20,7 +20,7 @@ import can
 import numpy as np
 import pytest
 
-from firmware_model.cia402 import EmcyCode, PowerState
+from firmware_model.cia402 import PowerState
 from firmware_model.codec import MessageSet
 from firmware_model.cycle import Mode
 from redpar_hil.config import ConfigError
@@ -340,11 +340,14 @@ def test_commands_with_a_wrong_dlc_are_rejected_logged_and_the_drive_watchdog_tr
         assert loop.rig.stats.rejected["dlc"] >= timeout
         last = loop.rig.stats.rejection_log[-1]
         assert (last.arbitration_id, last.reason, len(last.data)) == (0x202, "dlc", 2)
-        # RPDO1s of periods T.. never applied: the watchdog trips at the SYNC closing the
-        # `timeout`-th period without one, and the firmware stops on its EMCY in that period
-        assert trace.stop == T + timeout
-        assert f"drive 2 reported EMCY 0x{EmcyCode.RPDO_TIMEOUT:04X}" in trace.rows[-1].reason
-        assert_safe_after_stop(trace)
+        # RPDO1s of periods T.. never applied: the drive answers the first with EMCY 0x8210 (PDO
+        # length error) as it receives it, early in period T + 1, and the firmware stops on it;
+        # the RPDO watchdog trips at the SYNC closing the `timeout`-th period without one
+        assert trace.stop == T + 1
+        assert "drive 2 reported EMCY 0x8210" in trace.rows[-1].reason
+        assert loop.rig.drives[1].state.counters.rpdo_timeouts == 1
+        # drive 2 gets no quick stop either: it holds its last target until its watchdog cuts it
+        assert_safe_after_stop(trace, within=timeout - 1)
 
 
 # ---------------------------------------------------------------------------- drives
@@ -420,7 +423,7 @@ def test_an_estimate_driven_out_of_the_workspace_stops() -> None:
     consistency check is off here to isolate this reaction (with it on, it trips two periods earlier)."""
     mech, rpi = CFG.robot.nominal_mechanism(), CFG.robot.drive.rad_per_increment
     q0, q1 = mech.inverse(0.0, 0.0).q1, mech.inverse(0.12, 0.0).q1
-    start, steps = 6, 12
+    start, steps = 60, 12  # once running (the boot-up and the enable sequence take ~41 periods)
     faults = [
         Fault("encoder_glitch", f"drive{i + 1}", start + j, 1000, inc=round((q1[i] - q0[i]) / rpi / steps))
         for i in range(4)

@@ -38,7 +38,7 @@ def loop(message_set: MessageSet) -> Iterator[tuple[HilLoop, can.BusABC]]:
 
 def test_enable_sequence_reaches_operation_enabled_on_all_drives(loop) -> None:
     hil, _ = loop
-    for _ in range(10):
+    for _ in range(100):
         hil.step()
         if hil.firmware.status.mode is Mode.RUNNING:
             break
@@ -48,7 +48,10 @@ def test_enable_sequence_reaches_operation_enabled_on_all_drives(loop) -> None:
     enable_periods = hil.n
     for _ in range(20):
         hil.step()
-    assert hil.firmware.status.k == 21 and enable_periods <= 5  # the enabling period already ran the law
+    boot = hil.firmware.status.boot_periods
+    assert boot == hil.firmware.boot.transfers + 1  # one SDO transfer per period, after the boot-ups
+    # the enabling period already ran the law
+    assert hil.firmware.status.k == 21 and enable_periods - boot <= 5
     assert any(c != 0 for c in hil.firmware.status.command)
 
 

@@ -1,10 +1,13 @@
 """Fuzz: 100 000 random garbage frames from a third party on the bus of a running lockstep loop.
 
 The generator (seeded ``random.Random``) mixes random IDs, lengths and payloads with valid COB-IDs
-carrying garbage: wrong DLCs, out-of-range target torques, invalid SYNC counters and NMT commands,
-extended-ID twins of valid IDs, remote and error frames. Frames a receiver would *accept* (a valid
-frame with a valid ID: on a real bus an ID conflict, indistinguishable from the genuine one) are
-left out of the main test and have a test of their own below.
+carrying garbage: wrong DLCs, invalid SYNC counters and NMT commands, SDO requests and heartbeats of
+the wrong length, extended-ID twins of valid IDs, remote and error frames. An RPDO of the wrong
+length is left out: the drive answers it with EMCY 0x8210 and the firmware stops on that, by design
+(tests/test_faults.py); so is any target torque, since every INTEGER16 one is accepted (and limited).
+Frames a receiver would *accept* (a valid frame with a valid ID: on a real bus an ID conflict,
+indistinguishable from the genuine one) are left out of the main test and have a test of their own
+below.
 
 Checks: no exception; every frame counted by each receiver exactly where an independent oracle
 (written from the DBC) says it must be; and the run is bit-identical to a clean run - the same
@@ -37,7 +40,7 @@ MESSAGES = MessageSet.load()
 CFG = load_run_config().resolved()
 PERIODS = 2000
 PER_PERIOD = 50
-START = 10  # fuzzing begins once the drives are operational and enabled (periods 0..3)
+START = 60  # fuzzing begins once the drives are booted, operational and enabled (periods 0..~40)
 _channel = itertools.count()
 
 CTRL_IDS = {  # what the firmware decodes: COB-ID -> DLC
@@ -47,8 +50,15 @@ CTRL_IDS = {  # what the firmware decodes: COB-ID -> DLC
 }
 NMT, SYNC = MESSAGES.frame("NMT"), MESSAGES.frame("SYNC")
 RPDO = {MESSAGES.frame(f"RPDO1_DRIVE{i}").frame_id: MESSAGES.frame(f"RPDO1_DRIVE{i}") for i in range(1, 5)}
-RIG_IDS = {NMT.frame_id: NMT.length, SYNC.frame_id: SYNC.length, **{i: c.length for i, c in RPDO.items()}}
-TORQUE_LO, TORQUE_HI = next(iter(RPDO.values())).signal("target_torque").raw_range
+SDO_REQUEST = {0x600 + n: 8 for n in range(1, 5)}  # the drives' SDO servers (CiA 301 predefined set)
+CONTROLLER_HEARTBEAT = MESSAGES.frame("HEARTBEAT_CONTROLLER")  # consumed by the drives once booted
+RIG_IDS = {
+    NMT.frame_id: NMT.length,
+    SYNC.frame_id: SYNC.length,
+    **{i: c.length for i, c in RPDO.items()},
+    **SDO_REQUEST,
+    CONTROLLER_HEARTBEAT.frame_id: CONTROLLER_HEARTBEAT.length,
+}
 VALID_NMT = {int(c) for c in NmtCommand}
 DRIVE_NODES = {1, 2, 3, 4}
 
@@ -77,14 +87,13 @@ def oracle(msg: can.Message) -> tuple[str, str]:
             return ctrl, "dlc"
         return ctrl, "accepted" if 1 <= msg.data[0] <= 240 else "sync_counter"
     if n != RIG_IDS[fid]:
-        return ctrl, "dlc"
+        return ctrl, "rpdo_dlc" if fid in RPDO else "dlc"  # rpdo_dlc: answered with EMCY 0x8210
     if fid == NMT.frame_id:
         command, node = msg.data[0], msg.data[1]
         if node not in DRIVE_NODES | {0}:
             return ctrl, "ignored"  # another node's NMT
         return ctrl, "accepted" if command in VALID_NMT else "nmt_command"
-    torque = RPDO[fid].decode_raw(msg.data)[1]
-    return ctrl, "accepted" if TORQUE_LO <= torque <= TORQUE_HI else "torque_range"
+    return ctrl, "accepted"  # an RPDO, SDO request or heartbeat of the right length
 
 
 def garbage(rng: random.Random) -> can.Message:
@@ -100,10 +109,6 @@ def garbage(rng: random.Random) -> can.Message:
             fid = rng.choice(known)
             length = rng.choice([k for k in range(9) if k != RIG_IDS.get(fid, CTRL_IDS.get(fid))])
             data = rng.randbytes(length)
-        elif r < 0.65:  # RPDO1 with a target torque outside the DBC range
-            fid = rng.choice(list(RPDO))
-            torque = rng.choice([rng.randint(-32768, TORQUE_LO - 1), rng.randint(TORQUE_HI + 1, 32767)])
-            data = RPDO[fid].encode_raw(rng.randrange(0x10000), torque)
         elif r < 0.70:  # SYNC with a counter outside 1..240
             fid, data = SYNC.frame_id, bytes([rng.choice([0, *range(241, 256)])])
         elif r < 0.75:  # NMT with an unknown command
@@ -130,7 +135,7 @@ def garbage(rng: random.Random) -> can.Message:
             check=False,
         )
         ctrl, rig = oracle(msg)
-        if ctrl != "accepted" and rig != "accepted":
+        if ctrl != "accepted" and rig not in ("accepted", "rpdo_dlc"):
             return msg
 
 
@@ -188,7 +193,10 @@ def run(
 def test_oracle_agrees_with_the_dbc_on_known_frames() -> None:
     ok = RPDO[0x201].encode_raw(0x0F, 100)
     assert oracle(can.Message(arbitration_id=0x201, data=ok, is_extended_id=False)) == ("foreign", "accepted")
-    assert oracle(can.Message(arbitration_id=0x201, data=ok[:3], is_extended_id=False)) == ("foreign", "dlc")
+    assert oracle(can.Message(arbitration_id=0x201, data=ok[:3], is_extended_id=False)) == (
+        "foreign",
+        "rpdo_dlc",
+    )
     assert oracle(can.Message(arbitration_id=0x181, data=bytes(6), is_extended_id=False)) == (
         "accepted",
         "ignored",
@@ -232,7 +240,7 @@ def test_100k_garbage_frames_are_counted_and_change_no_command() -> None:
     assert rig.ignored - rig0.ignored == sent["rig:ignored"]
     expected = Counter({k[4:]: v for k, v in sent.items() if k.startswith("rig:") and k != "rig:ignored"})
     assert rig.rejected - rig0.rejected == expected
-    assert set(expected) == {"dlc", "torque_range", "sync_counter", "nmt_command", "remote_frame"}
+    assert set(expected) == {"dlc", "sync_counter", "nmt_command", "remote_frame"}
     assert len(rig.rejection_log) == 100  # the last hundred, with their reasons
     assert rig.received - rig0.received == sent["total"]
     print(

@@ -193,8 +193,6 @@ def test_malformed_frames_counted_and_never_applied(make) -> None:
     good = ctl.rpdo[0].encode_raw(ENABLE_OP, 1900)
     ctl.send(0x201, good[:3])  # wrong DLC
     ctl.send(0x201, good + b"\x00\x00")  # wrong DLC
-    ctl.send(0x202, ctl.rpdo[1].encode_raw(0x00, 2001))  # out of range (and a disable voltage)
-    ctl.send(0x203, ctl.rpdo[2].encode_raw(ENABLE_OP, -32768))
     ctl.send(0x204, b"", is_remote_frame=True)
     ctl.send(0x000, b"\x01")  # NMT with DLC 1
     ctl.send(0x000, bytes([0x33, 0]))  # unknown NMT command
@@ -203,7 +201,7 @@ def test_malformed_frames_counted_and_never_applied(make) -> None:
     ctl.rig.poll()
     msgs = ctl.sync()
     stats = ctl.rig.stats
-    assert stats.rejected == {"dlc": 3, "torque_range": 2, "remote_frame": 1, "nmt_command": 1}
+    assert stats.rejected == {"dlc": 3, "remote_frame": 1, "nmt_command": 1}
     assert stats.ignored == 2
     assert [d.state.active_torque for d in ctl.rig.drives] == [100] * 4  # the last valid targets
     assert [decode_statusword(sw) for sw, _ in ctl.tpdo1(msgs)] == [PowerState.OPERATION_ENABLED] * 4
@@ -407,12 +405,13 @@ def test_rejections_are_logged_with_reason_in_a_bounded_log(make) -> None:
     assert (entry.arbitration_id, entry.data, entry.reason) == (0x202, b"\x0f\x00\x01", "dlc")
     assert "0x202" in str(entry) and "dlc" in str(entry)
     for _ in range(REJECTION_LOG_LENGTH + 20):
-        ctl.send(0x203, ctl.rpdo[2].encode_raw(ENABLE_OP, 30000))
+        ctl.send(0x203, b"\x0f\x00")
+    ctl.send(0x000, bytes([0x33, 0]))  # unknown NMT command: the most recent entry
     ctl.rig.poll()
     log = ctl.rig.stats.rejection_log
     assert len(log) == REJECTION_LOG_LENGTH  # the most recent ones
-    assert all(e.reason == "torque_range" for e in log)
-    assert ctl.rig.stats.rejected == {"dlc": 1, "torque_range": REJECTION_LOG_LENGTH + 20}
+    assert all(e.arbitration_id == 0x203 for e in list(log)[:-1]) and log[-1].reason == "nmt_command"
+    assert ctl.rig.stats.rejected == {"dlc": REJECTION_LOG_LENGTH + 21, "nmt_command": 1}
 
 
 def test_plant_coasts_with_the_held_torques_while_sync_is_missing(message_set, channel) -> None:

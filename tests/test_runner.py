@@ -93,12 +93,16 @@ def test_can_log_reads_back_with_one_sync_four_tpdo1_four_rpdo1_per_period(tmp_p
     names = {f.frame_id: f.name for f in ms.frames}
     per_period: dict[float, Counter[str]] = {}
     for msg in can.LogReader(str(log)):
-        kind = names[msg.arbitration_id].split("_DRIVE")[0]
+        sdo = 0x580 < msg.arbitration_id < 0x680  # the boot-up's SDO (not in the DBC: CiA 301 framing)
+        kind = "SDO" if sdo else names[msg.arbitration_id].split("_DRIVE")[0]
         per_period.setdefault(round(msg.timestamp, 6), Counter())[kind] += 1
     assert len(per_period) == result.stats.periods
+    assert all(c["SYNC"] == 1 for c in per_period.values())
+    booting = [c for c in per_period.values() if c["SDO"]]
+    assert len(booting) == result.boot_periods
     cyclic = [c for c in per_period.values() if c["RPDO1"] == 4]
-    assert len(cyclic) == result.stats.periods
-    assert all(c["SYNC"] == 1 and c["TPDO1"] == 4 for c in per_period.values())
+    assert len(cyclic) == result.stats.periods - result.boot_periods
+    assert all(c["TPDO1"] == 4 for c in cyclic)
     decoded = subprocess.run(
         [sys.executable, "-m", "cantools", "decode", str(ms.path)],
         input=log.read_text(),

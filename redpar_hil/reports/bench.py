@@ -92,7 +92,7 @@ class BenchSettings:
         """Tiny sizes: every section runs, nothing takes long (figures are not meaningful)."""
         base = cls(
             repeats=1,
-            periods=30,
+            periods=100,  # cyclic periods; the boot-up of the drives (~40) comes first
             horizons=(10,),
             realtime_seconds=0.1,
             long_seconds=0.5,

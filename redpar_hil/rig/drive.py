@@ -14,18 +14,30 @@ Behaviour (choices where CiA 301 / CiA 402 leave options open):
   (operation enabled, quick stop active) disables voltage at once: torque off, switch on disabled
   (object 0x6007 abort connection option "disable voltage"). Reset node resets the drive to
   not ready to switch on → switch on disabled and re-boots; diagnostic counters survive it.
-- **Synchronous RPDO1**: controlword and target torque received during period k are buffered and
-  take effect together at the SYNC that starts period k+1 (the last one received wins; overwrites
-  are counted). The statusword in the TPDO1 sent at that SYNC already reflects the controlword.
-  A frame with a wrong DLC or a target torque outside the DBC range is rejected as a whole, counted
-  and never applied, and does not feed the RPDO watchdog. Without a new RPDO1 the previous target
-  is held until the watchdog trips.
-- **Torque**: applied only in operation enabled while NMT operational, else zero; clamped to the
-  drive's max torque (``max_torque_permille``, default the motor limit), clamps counted and shown in
-  statusword bit 11 (internal limit active).
-- **Quick stop** (from operation enabled): the torque is cut at once by default (ramped linearly to
-  zero over ``quick_stop_ramp_periods`` periods if > 0); at the first SYNC after the torque has
-  reached zero the drive enters switch on disabled (option code 2).
+- **Object dictionary** (``rig.object_dictionary``, read from ``eds/redpar_drive.eds``): every
+  parameter below is an object a master reads and writes over SDO (``rig.sdo_server``, request
+  COB-ID 0x600 + node, response 0x580 + node); writes take effect at once. :class:`DriveConfig` is
+  what the drive has stored (its power-on values, restored by NMT resets); docs/CANOPEN.md lists it.
+- **PDOs** (``rig.pdo``): what the drive sends and accepts is its PDO mapping (0x1600.., 0x1A00..),
+  by default the DBC's RPDO1 (controlword, target torque), TPDO1 (statusword, position) and TPDO2
+  (velocity, torque actual, transmission type 20: every 20th SYNC).
+- **Synchronous RPDO** (transmission type 0-240): controlword and target torque received during
+  period k are buffered and take effect together at the SYNC that starts period k+1 (the last one
+  received wins; overwrites are counted); types 254/255 take effect on reception. The statusword in
+  the TPDO1 sent at that SYNC already reflects the controlword. A frame whose length is not the
+  mapped length is rejected as a whole (EMCY 0x8210 too short / 0x8220 too long), counted and never
+  applied, and does not feed the RPDO watchdog. Without a new RPDO the previous target is held until
+  the watchdog trips.
+- **Torque**: applied only in operation enabled while NMT operational, else zero; any INTEGER16
+  target is accepted and clamped to the max torque (0x6072, ``max_torque_permille``, default the
+  motor limit), clamps counted and shown in statusword bit 11 (internal limit active).
+- **Quick stop** (from operation enabled) follows 0x605A: 0 torque off and switch on disabled at
+  once; 1/2 (default 2) the torque cut at once (ramped linearly to zero over 0x2001 =
+  ``quick_stop_ramp_periods`` periods if > 0), at the first SYNC after it reached zero switch on
+  disabled; 5/6 the same ramp, then stay in quick stop active (enable operation returns, transition
+  16). 3, 4, 7, 8 (current / voltage limit) are not simulated: the write is refused.
+- **Heartbeat consumer** (0x1016): once a consumed node's heartbeat has been seen, silence longer
+  than its consumer time faults the drive (EMCY 0x8130, manufacturer_info 5, data = node id).
 - **Fault**: any fault (watchdog, :meth:`Drive.fault`) cuts the torque at once and enters fault
   reaction active; the reaction is complete at the next SYNC (or one period later in
   :meth:`Drive.on_time`) → fault. A rising edge of controlword bit 7 in fault → switch on disabled
@@ -35,8 +47,9 @@ Behaviour (choices where CiA 301 / CiA 402 leave options open):
   (RPDO timeout), manufacturer_info 1, manufacturer_data = missed periods. SYNC — armed by the first
   SYNC; a SYNC due at ``last + i·Ts`` counts as missing once the time given to :meth:`Drive.on_time`
   is ``>= last + (i + ½)·Ts`` (half a period of jitter tolerance); trips when
-  ``sync_timeout_periods`` are missing: EMCY 0x8100 (communication; 0x8130 is reserved for
-  heartbeat/life guarding), manufacturer_info 2. Both disarm on trip and re-arm by traffic.
+  ``sync_timeout_periods`` (0x2000) are missing: EMCY 0x8100 (communication; 0x8130 is reserved
+  for heartbeat/life guarding), manufacturer_info 2. Both disarm on trip and re-arm by traffic.
+  The RPDO deadline is 0x1400:5 (ms, rounded up to whole SYNC cycles); the SYNC period is 0x1006.
 - **Statusword** (0x6041): the standard state patterns (mask 0x4F/0x6F) with bit 4 (voltage
   enabled, the DC link is always up in the simulation) set in every state after boot, bit 5 (quick
   stop, 1 = not active) set in ready to switch on / switched on / operation enabled, bit 9 remote
@@ -69,8 +82,13 @@ from firmware_model.cia402 import (
     NmtState,
     PowerState,
 )
-from firmware_model.codec import FrameCodec, FrameError, MessageSet
+from firmware_model.codec import FrameCodec, MessageSet
+from firmware_model.sdo import AbortCode
 from firmware_model.units import DriveScaling
+
+from .object_dictionary import ObjectDictionary, SdoAbort
+from .pdo import PdoLayout, PdoParameters
+from .sdo_server import SdoServer
 
 __all__ = [
     "SW_FOLLOWS_TARGET",
@@ -114,6 +132,15 @@ _POWER_ON = (_P.OPERATION_ENABLED, _P.QUICK_STOP_ACTIVE)
 _FAULTED = (_P.FAULT_REACTION_ACTIVE, _P.FAULT)
 _EMCY_STATES = (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL)
 
+# objects the drive's own logic reads or writes (CiA 301 / 402 and this drive's 0x2000 range)
+OBJ_CONTROLWORD = (0x6040, 0)
+OBJ_TARGET_TORQUE = (0x6071, 0)
+OBJ_VELOCITY = (0x606C, 0)
+MODE_CST = 10  # 0x6060: cyclic synchronous torque, the only mode simulated (0x6502 bit 9)
+_QUICK_STOP_OPTIONS = (0, 1, 2, 5, 6)  # 0x605A codes simulated (3, 4, 7, 8 act on current/voltage limits)
+EMCY_PDO_LENGTH = 0x8210  # PDO not processed due to length error
+EMCY_PDO_LENGTH_EXCEEDED = 0x8220
+
 
 TX_FRAMES = ("TPDO1", "TPDO2", "EMCY", "HEARTBEAT")
 """The frames a drive sends, by DBC name prefix (the name is prefix_NODE, e.g. TPDO1_DRIVE2)."""
@@ -138,6 +165,7 @@ class FaultDetail(IntEnum):
     SYNC_LOSS = 2
     PLANT = 3
     INJECTED = 4
+    HEARTBEAT = 5
 
 
 def error_register(code: int) -> int:
@@ -192,13 +220,15 @@ class DriveCounters:
     rpdo_overwritten: int = 0  # a second RPDO1 in the same period replaced the first
     rpdo_ignored: int = 0  # received outside NMT operational
     rejected_dlc: int = 0
-    rejected_range: int = 0
     torque_clamped: int = 0  # periods in which the target torque was clamped
     rpdo_timeouts: int = 0
     sync_timeouts: int = 0
     faults: int = 0
     emcy_sent: int = 0
     heartbeats_sent: int = 0
+    heartbeat_losses: int = 0
+    sdo_requests: int = 0
+    sdo_aborts: int = 0
 
 
 @dataclass(slots=True)
@@ -262,11 +292,12 @@ class DriveState:
     fault_data: int = 0
     fault_time: float = 0.0
     fault_persistent: bool = False
+    heartbeats_seen: dict[int, float] = field(default_factory=dict)  # consumed node -> last seen (s)
     counters: DriveCounters = field(default_factory=DriveCounters)
 
 
 class Drive:
-    """One CiA 402 drive node: NMT, power state machine, synchronous PDOs, watchdogs, EMCY."""
+    """One CiA 402 drive node: object dictionary, SDO, NMT, power state machine, PDOs, watchdogs, EMCY."""
 
     def __init__(
         self,
@@ -276,8 +307,10 @@ class Drive:
         period: float,
         config: DriveConfig | None = None,
         state: DriveState | None = None,
+        eds: str | None = None,
     ) -> None:
-        """Resolve this node's frames (``*_DRIVEi`` of the DBC node whose NodeId is ``node_id``)."""
+        """Load the dictionary from the EDS (``eds``; default the shipped one), store ``config`` in it,
+        and resolve this node's EMCY and heartbeat frames (``*_DRIVEi`` of the DBC node ``node_id``)."""
         names = {nid: name for name, nid in message_set.node_ids.items()}
         if node_id not in names:
             valid = ", ".join(f"{n} ({nid})" for nid, n in sorted(names.items()))
@@ -292,27 +325,98 @@ class Drive:
         self.config = config or DriveConfig()
         self.state = state if state is not None else DriveState()
         self.hooks = DriveHooks()
-        self._tpdo1 = message_set.frame(f"TPDO1_{node}")
-        self._tpdo2 = message_set.frame(f"TPDO2_{node}")
-        self._rpdo1 = message_set.frame(f"RPDO1_{node}")
         self._emcy = message_set.frame(f"EMCY_{node}")
         self._heartbeat = message_set.frame(f"HEARTBEAT_{node}")
-        self.rpdo1_id = self._rpdo1.frame_id
-        self.torque_range = self._rpdo1.signal("target_torque").raw_range
-        lim = (
-            scaling.limit_permille
-            if self.config.max_torque_permille is None
-            else self.config.max_torque_permille
-        )
-        self.max_torque = lim
         self._rad_per_inc = scaling.rad_per_increment
-        self._tpdo2_every = self.config.tpdo2_every
-        self._rpdo_timeout = self.config.rpdo_timeout_periods
-        self._tpdo1_id, self._tpdo1_pack = self._tpdo1.frame_id, self._tpdo1.encode_raw
-        self._tpdo2_id, self._tpdo2_pack = self._tpdo2.frame_id, self._tpdo2.encode_raw
-        self._rpdo1_decode = self._rpdo1.decode_raw
-        v_lo, v_hi = self._tpdo2.signal("velocity_actual").raw_range
+        v_lo, v_hi = message_set.frame(f"TPDO2_{node}").signal("velocity_actual").raw_range
         self._velocity_range = (v_lo, v_hi)
+        self.od = ObjectDictionary.load(node_id, eds)
+        self._store_config(scaling)
+        self.rpdos = PdoParameters(self.od, receive=True)
+        self.tpdos = PdoParameters(self.od, receive=False)
+        self.sdo = SdoServer(self._sdo_read, self._sdo_write)
+        self.sdo_request_id = int(self.od[0x1200, 1]) & 0x7FF
+        self.sdo_response_id = int(self.od[0x1200, 2]) & 0x7FF
+        self._out: list[Frame] = []  # frames an SDO write causes (EMCY of a fault reset)
+        self._getters = {
+            (0x6041, 0): lambda: self.statusword,
+            (0x6064, 0): lambda: self.state.position,
+            (0x606C, 0): lambda: self.state.velocity,
+            (0x6077, 0): lambda: self.state.active_torque,
+            (0x6061, 0): lambda: self.od[0x6060, 0],
+            (0x603F, 0): lambda: self.state.fault_code,
+            (0x1001, 0): lambda: error_register(self.state.fault_code),
+            OBJ_CONTROLWORD: lambda: self.state.controlword,
+            OBJ_TARGET_TORQUE: lambda: self.state.pending_torque,
+        }
+        self.rx_changed = True  # the rig re-reads rx_ids() when set
+        self._configure()
+
+    def _store_config(self, scaling: DriveScaling) -> None:
+        """The stored parameters: EDS defaults overwritten by the DriveConfig (where the EDS has them)."""
+        c, od = self.config, self.od
+        cycle_us = round(self.period * 1e6)
+        rpdo_ms = c.rpdo_timeout_periods * cycle_us // 1000
+        if -(-rpdo_ms * 1000 // cycle_us) != c.rpdo_timeout_periods:
+            raise ValueError(
+                f"an RPDO timeout of {c.rpdo_timeout_periods} periods of {cycle_us} µs is not a whole number "
+                "of ms (0x1400:5)"
+            )
+        lim = scaling.limit_permille if c.max_torque_permille is None else c.max_torque_permille
+        stored = {
+            (0x1006, 0): cycle_us,
+            (0x1017, 0): round(c.heartbeat_time * 1000),
+            (0x1400, 5): rpdo_ms,
+            (0x1801, 2): c.tpdo2_every,
+            (0x2000, 0): c.sync_timeout_periods,
+            (0x2001, 0): c.quick_stop_ramp_periods,
+            (0x6072, 0): lim,
+            (0x1018, 4): self.node_id,  # serial number: one per simulated drive
+        }
+        for key, value in stored.items():
+            if key in od:
+                e = od.entries[key]
+                if e.size is not None and not 0 <= value < 1 << e.bits:
+                    raise ValueError(
+                        f"DriveConfig: 0x{key[0]:04X}:{key[1]} = {value} does not fit {e.bits} bits"
+                    )
+                od.store(key, value)
+
+    def _configure(self) -> None:
+        """Everything the cyclic code reads, derived from the dictionary (after any write or reset)."""
+        od = self.od
+        cycle_us = int(od[0x1006, 0]) if (0x1006, 0) in od else round(self.period * 1e6)
+        self._cycle = cycle_us / 1e6 if cycle_us else 0.0
+        deadline_ms = int(od[0x1400, 5]) if (0x1400, 5) in od else 0
+        base_us = cycle_us or round(self.period * 1e6)
+        self._rpdo_timeout = -(-deadline_ms * 1000 // base_us) if deadline_ms else 0
+        self._sync_timeout = int(od[0x2000, 0]) if (0x2000, 0) in od else 0
+        self._hb_time = int(od[0x1017, 0]) / 1000.0 if (0x1017, 0) in od else 0.0
+        self._qs_ramp = int(od[0x2001, 0]) if (0x2001, 0) in od else 0
+        self._qs_option = int(od[0x605A, 0]) if (0x605A, 0) in od else 2
+        self.max_torque = int(od[0x6072, 0])
+        consumers: dict[int, float] = {}
+        for (index, sub), value in od.values.items():
+            if index == 0x1016 and sub and isinstance(value, int) and value >> 16 & 0x7F and value & 0xFFFF:
+                consumers[value >> 16 & 0x7F] = (value & 0xFFFF) / 1000.0
+        self.consumers = consumers
+        seen = self.state.heartbeats_seen
+        for n in [n for n in seen if n not in consumers]:
+            del seen[n]
+        tx: list[tuple[int, int, PdoLayout, tuple]] = []
+        velocity_every = []
+        for lay in self.tpdos.layouts:
+            if lay.valid and lay.objects:
+                getters = tuple(self._getters.get(o, self._od_getter(o)) for o in lay.objects)
+                tx.append((lay.cob_id, lay.transmission_type, lay, getters))
+                if OBJ_VELOCITY in lay.objects:
+                    velocity_every.append(lay.transmission_type)
+        self._tx = tuple(tx)
+        self._velocity_every = tuple(velocity_every)
+        self.rx_changed = True
+
+    def _od_getter(self, key: tuple[int, int]):
+        return lambda: self.od[key]
 
     def __repr__(self) -> str:
         s = self.state
@@ -345,13 +449,90 @@ class Drive:
 
     @property
     def needs_velocity(self) -> bool:
-        """Whether the next SYNC sends TPDO2 (so the caller must pass the arm rate)."""
+        """Whether the next SYNC sends a TPDO with the velocity (so the caller must pass the arm rate)."""
         s = self.state
-        return s.pdo_syncs % self._tpdo2_every == 0 and s.nmt is NmtState.OPERATIONAL
+        return s.nmt is NmtState.OPERATIONAL and any(s.pdo_syncs % n == 0 for n in self._velocity_every)
 
     @property
     def in_fault(self) -> bool:
         return self.state.power in _FAULTED
+
+    @property
+    def rpdo1_id(self) -> int:
+        """The COB-ID RPDO1 is received on now."""
+        return self.rpdos.layouts[0].cob_id
+
+    def rx_ids(self) -> dict[int, tuple[str, int]]:
+        """What this drive receives now: COB-ID -> ("rpdo", PDO index) or ("sdo", 0) (the rig's dispatch)."""
+        self.rx_changed = False
+        ids: dict[int, tuple[str, int]] = {self.sdo_request_id: ("sdo", 0)}
+        for i, lay in enumerate(self.rpdos.layouts):
+            if lay.valid:
+                ids.setdefault(lay.cob_id, ("rpdo", i))
+        return ids
+
+    # ------------------------------------------------------------------ SDO
+    def sdo_frame(self, data: bytes | bytearray, out: list[Frame]) -> None:
+        """An SDO request as received; its response (if any) and what the access caused go to ``out``."""
+        s = self.state
+        if s.nmt is NmtState.BOOT_UP or s.nmt is NmtState.STOPPED:
+            return  # CiA 301: no SDO before boot-up or in stopped
+        s.counters.sdo_requests += 1
+        self._out = out
+        before = self.sdo.aborts
+        response = self.sdo.request(data)
+        if self.sdo.aborts != before:
+            s.counters.sdo_aborts += 1
+        if response is not None:
+            out.append((self.sdo_response_id, response))
+
+    def _sdo_read(self, index: int, sub: int) -> bytes:
+        e = self.od.entry(index, sub)
+        if not e.readable:
+            raise SdoAbort(AbortCode.WRITE_ONLY, e.name)
+        getter = self._getters.get((index, sub))
+        return e.encode(getter() if getter is not None else self.od[index, sub])
+
+    def _sdo_write(self, index: int, sub: int, data: bytes) -> None:
+        e = self.od.entry(index, sub)
+        if not e.writable:
+            raise SdoAbort(AbortCode.READ_ONLY, e.name)
+        value = e.decode(data)
+        e.check_range(value)
+        key = (index, sub)
+        if self.rpdos.owns(index) or self.tpdos.owns(index):
+            assert isinstance(value, int)
+            (self.rpdos if self.rpdos.owns(index) else self.tpdos).write(index, sub, value)
+        else:
+            self._check_parameter(key, value)
+            if key == OBJ_CONTROLWORD:
+                assert isinstance(value, int)
+                self.od[key] = value
+                self._command(value, self._out)  # an SDO controlword acts at once
+                return
+            if key == OBJ_TARGET_TORQUE:
+                assert isinstance(value, int)
+                self.state.pending_torque = value
+            self.od[key] = value
+        self._configure()
+
+    def _check_parameter(self, key: tuple[int, int], value: int | str) -> None:
+        """What this drive refuses beyond type and EDS limits (abort 0x06090030 and friends)."""
+        index, sub = key
+        if index == 0x6060 and value != MODE_CST:
+            raise SdoAbort(AbortCode.INVALID_VALUE, f"mode {value} is not simulated (only 10, CST)")
+        if index == 0x605A and value not in _QUICK_STOP_OPTIONS:
+            raise SdoAbort(AbortCode.INVALID_VALUE, f"quick stop option {value} is not simulated")
+        if index == 0x1005 and isinstance(value, int) and (value & 0x7FF != 0x080 or value & 1 << 30):
+            raise SdoAbort(AbortCode.INVALID_VALUE, "the drive consumes SYNC 0x080 only")
+        if index == 0x1016 and isinstance(value, int) and value & 0xFFFF:
+            node = value >> 16 & 0xFF
+            if not 1 <= node <= 127:
+                raise SdoAbort(AbortCode.INVALID_VALUE, f"consumer node {node}")
+            for (i, s), other in self.od.values.items():
+                same = isinstance(other, int) and other & 0xFFFF and other >> 16 & 0xFF == node
+                if i == 0x1016 and s and s != sub and same:
+                    raise SdoAbort(AbortCode.PARAMETER_INCOMPATIBILITY, f"node {node} consumed twice")
 
     # ------------------------------------------------------------------ NMT
     def boot(self, now: float = 0.0) -> list[Frame]:
@@ -405,6 +586,7 @@ class Drive:
         s.power = _P.NOT_READY_TO_SWITCH_ON
         s.controlword = s.pending_controlword = s.pending_torque = s.active_torque = 0
         s.limited = False
+        self.od.reset(0x2000, 0xFFFF)  # manufacturer and profile area: power-on values
         # transition 1 (automatic after the self-test): a persistent fault is still there, though
         s.power = _P.FAULT if s.fault_persistent or self.hooks.fault_condition else _P.SWITCH_ON_DISABLED
 
@@ -414,20 +596,62 @@ class Drive:
         s.rpdo_fresh = s.rpdo_armed = s.sync_armed = False
         s.rpdo_missed = 0
         s.pdo_syncs = 0
+        s.heartbeats_seen.clear()
+        self.od.reset(0x1000, 0x1FFF)  # communication area: power-on values (CiA 301)
+        self.rpdos.recompile()
+        self.tpdos.recompile()
+        self._configure()
         out.append((self._heartbeat.frame_id, self._heartbeat.encode_raw(NmtState.BOOT_UP)))
         s.counters.heartbeats_sent += 1
-        hb = self.config.heartbeat_time
+        hb = self._hb_time
         s.next_heartbeat = s.now + hb if hb > 0 else math.inf
 
-    # ------------------------------------------------------------------ RPDO1
-    def rpdo1_frame(self, data: bytes | bytearray) -> str | None:
+    # ------------------------------------------------------------------ heartbeat consumer
+    def heartbeat_received(self, node: int) -> None:
+        """A heartbeat of ``node`` arrived now: (re-)arms its consumer if this drive consumes it."""
+        if node in self.consumers and self.state.nmt is not NmtState.BOOT_UP:
+            self.state.heartbeats_seen[node] = self.state.now
+
+    def _check_consumers(self, out: list[Frame]) -> None:
+        s = self.state
+        for node, last in list(s.heartbeats_seen.items()):
+            if s.now - last > self.consumers[node] + 1e-9:
+                del s.heartbeats_seen[node]  # re-armed by the next heartbeat
+                s.counters.heartbeat_losses += 1
+                self._fault(EmcyCode.HEARTBEAT, FaultDetail.HEARTBEAT, node, False, out)
+
+    # ------------------------------------------------------------------ RPDO
+    def rpdo1_frame(self, data: bytes | bytearray, out: list[Frame] | None = None) -> str | None:
         """An RPDO1 payload as received; the reject reason or None (accepted, pending)."""
-        try:
-            controlword, torque = self._rpdo1_decode(data)
-        except FrameError:
-            self.state.counters.rejected_dlc += 1
+        return self.rpdo_frame(0, data, out if out is not None else [])
+
+    def rpdo_frame(self, i: int, data: bytes | bytearray, out: list[Frame]) -> str | None:
+        """RPDO ``i`` (0 = RPDO1) as received, decoded by its mapping; the reject reason or None."""
+        s = self.state
+        if s.nmt is not NmtState.OPERATIONAL:
+            s.counters.rpdo_ignored += 1
+            return "not_operational"
+        lay = self.rpdos.layouts[i]
+        n = len(data)
+        if n != lay.length:
+            s.counters.rejected_dlc += 1
+            code = EMCY_PDO_LENGTH if n < lay.length else EMCY_PDO_LENGTH_EXCEEDED
+            self._send_emcy(code, 0, n, out)
             return "dlc"
-        return self.rpdo1(controlword, torque)
+        cw, tq = s.pending_controlword, s.pending_torque
+        for obj, value in zip(lay.objects, lay.codec.unpack(data), strict=True):
+            if obj == OBJ_CONTROLWORD:
+                cw = value
+            elif obj == OBJ_TARGET_TORQUE:
+                tq = value
+            else:
+                self.od[obj] = value
+        reason = self.rpdo1(cw, tq)
+        if reason is None and lay.transmission_type >= 254:  # event-driven: acts on reception
+            s.rpdo_fresh = False
+            if s.controlword != cw:
+                self._command(cw, out)
+        return reason
 
     def rpdo1(self, controlword: int, target_torque: int) -> str | None:
         """Buffer controlword and target torque (‰) for the next SYNC; the reject reason or None."""
@@ -436,10 +660,6 @@ class Drive:
         if s.nmt is not NmtState.OPERATIONAL:
             c.rpdo_ignored += 1
             return "not_operational"
-        lo, hi = self.torque_range
-        if not lo <= target_torque <= hi:
-            c.rejected_range += 1
-            return "torque_range"
         if s.rpdo_fresh:
             c.rpdo_overwritten += 1
         s.pending_controlword = controlword
@@ -451,7 +671,7 @@ class Drive:
     # ------------------------------------------------------------------ SYNC
     def on_sync(self, angle: float, rate: float | None, now: float, out: list[Frame]) -> None:
         """SYNC at time ``now``: latch the encoder (arm ``angle`` rad, ``rate`` rad/s or None when
-        :attr:`needs_velocity` is false), apply the RPDO1 of the closed period, send TPDO1/TPDO2."""
+        :attr:`needs_velocity` is false), apply the RPDO of the closed period, send the TPDOs due."""
         s = self.state
         s.now = now
         s.counters.syncs += 1
@@ -461,7 +681,7 @@ class Drive:
         p = s.power
         if p is _P.FAULT_REACTION_ACTIVE:
             p = s.power = _P.FAULT  # transition 14: the reaction (torque off) is complete
-        elif p is _P.QUICK_STOP_ACTIVE and s.active_torque == 0:
+        elif p is _P.QUICK_STOP_ACTIVE and s.active_torque == 0 and self._qs_option < 5:
             p = s.power = _P.SWITCH_ON_DISABLED  # transition 12
         if s.nmt is NmtState.OPERATIONAL:
             s.sync_armed = True
@@ -501,13 +721,14 @@ class Drive:
             else:
                 s.active_torque = 0
                 s.limited = False
-            out.append((self._tpdo1_id, self._tpdo1_pack(self.statusword, s.position)))
-            if s.pdo_syncs % self._tpdo2_every == 0:
-                if rate is not None:
-                    v = round(rate / self._rad_per_inc)
-                    lo, hi = self._velocity_range
-                    s.velocity = lo if v < lo else hi if v > hi else v
-                out.append((self._tpdo2_id, self._tpdo2_pack(s.velocity, s.active_torque)))
+            k = s.pdo_syncs
+            if rate is not None and any(k % n == 0 for n in self._velocity_every):
+                v = round(rate / self._rad_per_inc)
+                lo, hi = self._velocity_range
+                s.velocity = lo if v < lo else hi if v > hi else v
+            for cob_id, every, lay, getters in self._tx:
+                if k % every == 0:
+                    out.append((cob_id, lay.codec.pack(*[g() for g in getters])))
             s.pdo_syncs += 1
         else:
             if p is _P.QUICK_STOP_ACTIVE:
@@ -515,12 +736,14 @@ class Drive:
             else:
                 s.active_torque = 0
                 s.limited = False
+        if s.heartbeats_seen:
+            self._check_consumers(out)
         if now >= s.next_heartbeat:
             self._send_heartbeat(out)
 
     def _quick_stop_ramp(self) -> None:
         s = self.state
-        n = self.config.quick_stop_ramp_periods
+        n = self._qs_ramp
         s.limited = False
         if n <= 0 or s.quick_stop_step >= n:
             s.active_torque = 0
@@ -552,6 +775,10 @@ class Drive:
                 s.power = _P.SWITCH_ON_DISABLED
         elif not cw & _CW_QUICK_STOP:  # quick stop
             if p is _P.OPERATION_ENABLED:  # (11)
+                if self._qs_option == 0:  # disable drive function: torque off, (11 + 12) at once
+                    s.power = _P.SWITCH_ON_DISABLED
+                    s.active_torque = 0
+                    return
                 s.power = _P.QUICK_STOP_ACTIVE
                 s.quick_stop_from = s.active_torque
                 s.quick_stop_step = 0
@@ -563,23 +790,30 @@ class Drive:
         elif not cw & _CW_ENABLE_OPERATION:  # switch on (3) / disable operation (5)
             if p is _P.READY_TO_SWITCH_ON or p is _P.OPERATION_ENABLED:
                 s.power = _P.SWITCHED_ON
-        elif p is _P.SWITCHED_ON or p is _P.READY_TO_SWITCH_ON:  # enable operation (4), (3+4)
+        elif (
+            p is _P.SWITCHED_ON
+            or p is _P.READY_TO_SWITCH_ON
+            or (p is _P.QUICK_STOP_ACTIVE and self._qs_option >= 5)
+        ):  # enable operation (4), (3+4)
             s.power = _P.OPERATION_ENABLED
 
     # ------------------------------------------------------------------ time, faults
     def on_time(self, now: float, out: list[Frame]) -> None:
-        """The time is now ``now`` (s): SYNC watchdog, end of a fault reaction, heartbeat."""
+        """The time is now ``now`` (s): SYNC watchdog, heartbeat consumers, end of a fault reaction,
+        heartbeat."""
         s = self.state
         if now < s.now:
             return
         s.now = now
-        limit = self.config.sync_timeout_periods
-        if limit and s.sync_armed and s.nmt is NmtState.OPERATIONAL:
-            missed = missed_syncs(now, s.last_sync, self.period)
+        limit = self._sync_timeout
+        if limit and self._cycle and s.sync_armed and s.nmt is NmtState.OPERATIONAL:
+            missed = missed_syncs(now, s.last_sync, self._cycle)
             if missed >= limit:
                 s.sync_armed = False
                 s.counters.sync_timeouts += 1
                 self._fault(EmcyCode.COMMUNICATION, FaultDetail.SYNC_LOSS, missed, False, out)
+        if s.heartbeats_seen:
+            self._check_consumers(out)
         if s.power is _P.FAULT_REACTION_ACTIVE and now >= s.fault_time + self.period - 1e-12:
             s.power = _P.FAULT
         if now >= s.next_heartbeat:
@@ -624,6 +858,9 @@ class Drive:
         s = self.state
         out.append((self._heartbeat.frame_id, self._heartbeat.encode_raw(s.nmt)))
         s.counters.heartbeats_sent += 1
-        hb = self.config.heartbeat_time
+        hb = self._hb_time
+        if hb <= 0:
+            s.next_heartbeat = math.inf
+            return
         nxt = s.next_heartbeat + hb
         s.next_heartbeat = nxt if nxt > s.now else s.now + hb

@@ -50,6 +50,7 @@ The rig's telemetry node 0x20 is simulation-only: it is always operational (no N
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import Counter, deque
 from collections.abc import Callable
@@ -155,7 +156,7 @@ class Rig:
         self.tx_filter: Callable[[list[Frame]], list[Frame]] | None = None
         self.rx_filter: Callable[[can.Message], bool] | None = None
         self._offline_tx: frozenset[int] = frozenset()  # COB-IDs of offline drives' frames
-        self._offline_rx: frozenset[int] = frozenset()  # RPDO1 COB-IDs of offline drives
+        self._offline_rx: frozenset[int] = frozenset()  # COB-IDs offline drives receive on (RPDO, SDO)
         self._limited_since_telemetry = False
         scaling = robot.drive
         _check_scaling(message_set, robot)
@@ -169,7 +170,7 @@ class Rig:
         )
         self._node_ids = {d.node_id: d for d in self.drives}
         self._nm_per_permille = scaling.nm_per_permille
-        self._drive_tx_ids = tuple(
+        self._dbc_tx_ids = tuple(
             frozenset(c.frame_id for c in tx_codecs(message_set, node)) for node in DRIVE_NODES
         )
 
@@ -179,9 +180,17 @@ class Rig:
         self._sync_decode = sync.decode_raw
         lo, hi = sync.signal("counter").raw_range
         self._sync_counter_range = (lo, hi)
-        self._dispatch = {nmt.frame_id: self._on_nmt, sync.frame_id: self._on_sync}
-        for d in self.drives:
-            self._dispatch[d.rpdo1_id] = d.rpdo1_frame
+        self._fixed_dispatch: dict[int, Callable[[bytes | bytearray], str | None]] = {
+            nmt.frame_id: self._on_nmt,
+            sync.frame_id: self._on_sync,
+        }
+        self._dispatch = dict(self._fixed_dispatch)
+        self._heartbeat_nodes = {
+            message_set.frame(f"HEARTBEAT_{n}").frame_id: nid
+            for n, nid in message_set.node_ids.items()
+            if f"HEARTBEAT_{n}" in message_set and n not in DRIVE_NODES
+        }  # the heartbeats of other nodes a drive may consume (0x1016): the controller's
+        self._rebuild_dispatch()
 
         pos = message_set.frame("RIG_POSITION")
         internal = message_set.frame("RIG_INTERNAL")
@@ -284,8 +293,15 @@ class Rig:
         drive = self.drives[index]
         drive.hooks.offline = offline
         off = [i for i, d in enumerate(self.drives) if d.hooks.offline]
-        self._offline_tx = frozenset(fid for i in off for fid in self._drive_tx_ids[i])
-        self._offline_rx = frozenset(self.drives[i].rpdo1_id for i in off)
+        self._offline_tx = frozenset(fid for i in off for fid in self._drive_tx_ids(i))
+        self._rebuild_dispatch()
+
+    def _drive_tx_ids(self, i: int) -> frozenset[int]:
+        """The COB-IDs drive ``i`` sends on: the DBC's (TPDOs, EMCY, heartbeat), its SDO responses and
+        whatever its TPDO mapping uses now."""
+        d = self.drives[i]
+        tpdos = (lay.cob_id for lay in d.tpdos.layouts if lay.valid)
+        return self._dbc_tx_ids[i] | {d.sdo_response_id, *tpdos}
 
     def drive_fault(self, index: int, code: int, data: int = 0) -> None:
         """Drive ``index`` (0..3) faults now with EMCY ``code`` (manufacturer_info: injected)."""
@@ -332,6 +348,53 @@ class Rig:
         return f
 
     # ------------------------------------------------------------------ handlers
+    def _rebuild_dispatch(self) -> None:
+        """COB-ID -> handler from what the drives receive now (their RPDO COB-IDs and SDO channel
+        change with SDO writes and NMT resets), the heartbeats they consume, NMT and SYNC."""
+        table = dict(self._fixed_dispatch)
+        offline: set[int] = set()
+        for d in self.drives:
+            for cob_id, (kind, i) in d.rx_ids().items():
+                if cob_id in table:
+                    continue  # a COB-ID used twice: the first node in node order gets it
+                if kind == "sdo":
+                    table[cob_id] = functools.partial(self._on_sdo, d)
+                else:
+                    table[cob_id] = functools.partial(self._on_rpdo, d, i)
+                if d.hooks.offline:
+                    offline.add(cob_id)
+        for cob_id, node in self._heartbeat_nodes.items():
+            if any(node in d.consumers for d in self.drives):
+                table.setdefault(cob_id, functools.partial(self._on_heartbeat, node))
+        self._dispatch = table
+        self._offline_rx = frozenset(offline)
+
+    def _on_sdo(self, drive: Drive, data: bytes | bytearray) -> str | None:
+        if len(data) != 8:
+            return "dlc"  # CiA 301: SDO frames are 8 bytes; a server does not answer others
+        out: list[Frame] = []
+        drive.sdo_frame(data, out)
+        if out:
+            self._send(out)
+        if drive.rx_changed:
+            self._rebuild_dispatch()
+        return None
+
+    def _on_rpdo(self, drive: Drive, i: int, data: bytes | bytearray) -> str | None:
+        out: list[Frame] = []
+        reason = drive.rpdo_frame(i, data, out)
+        if out:
+            self._send(out)
+        return reason
+
+    def _on_heartbeat(self, node: int, data: bytes | bytearray) -> str | None:
+        if len(data) != 1:
+            return "dlc"
+        for d in self.drives:
+            if not d.hooks.offline:
+                d.heartbeat_received(node)
+        return None
+
     def _on_nmt(self, data: bytes | bytearray) -> str | None:
         try:
             command, node_id = self._nmt_decode(data)
@@ -351,6 +414,8 @@ class Rig:
                 return reason
         if out:
             self._send(out)
+        if any(d.rx_changed for d in self.drives):
+            self._rebuild_dispatch()
         return None
 
     def _on_sync(self, data: bytes | bytearray) -> str | None:

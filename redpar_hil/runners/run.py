@@ -82,6 +82,7 @@ class RunResult:
     filtered_frames: int = 0  # extended/remote/error frames the controller's driver dropped
     foreign_frames: int = 0  # frames with IDs the controller does not take (or its own, from others)
     rig_rejections: list[str] = field(default_factory=list)  # the rig's rejection log, oldest first
+    boot_periods: int = 0  # periods the boot-up of the drives took (SDO configuration, before enabling)
 
     @property
     def speed(self) -> float:
@@ -301,6 +302,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             filtered_frames=loop.stats.filtered_frames,
             foreign_frames=firmware.status.foreign_frames,
             rig_rejections=[str(r) for r in rig.stats.rejection_log],
+            boot_periods=firmware.status.boot_periods,
         )
     raise AssertionError("unreachable")  # pragma: no cover
 

@@ -21,6 +21,7 @@ from firmware_model.laws.centralized import CentralizedPSD
 from firmware_model.laws.decentralized import DecentralizedPSD
 from firmware_model.mechanism import Mechanism
 
+from ..boot_config import boot_config
 from ..rig.drive import DriveConfig
 from ..rig.rig import Rig
 from ..settings import RunConfig
@@ -121,6 +122,7 @@ def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -
         precision="float32" if cfg.arithmetic == "fixed" else "float64",
         counter=counter,
         friction=controller_friction(cfg),
+        boot=boot_config(cfg.boot, cfg.robot.period, cfg.rig),
     )
 
 
