@@ -15,7 +15,8 @@ Per drive (all drives in parallel, one SDO transfer per drive and period):
    which is accepted;
 5. 0x1006 communication cycle period, 0x1017 producer heartbeat time, 0x1016:1 consumer heartbeat
    time for the controller's heartbeat, then the ``extra`` writes;
-6. NMT start to each drive. The CiA 402 enable sequence follows in ``cycle.Firmware``.
+6. NMT start to each drive, once every drive is configured. The CiA 402 enable sequence follows in
+   ``cycle.Firmware``.
 
 A drive that does not boot, does not answer an SDO within ``sdo_timeout`` periods, refuses a
 write (its abort code) or has another identity stops the boot-up: :attr:`BootMaster.error` is one
@@ -280,9 +281,11 @@ class BootMaster:
                 else:
                     out.append(client.download(step.index, step.subindex, step.data))
             else:
-                nd.started = True
-                out.append((self._nmt.frame_id, self._nmt.encode_raw(NmtCommand.START, nd.node)))
-        if all(nd.started for nd in self.nodes):
+                nd.started = True  # configured; started with the others
+        if all(nd.started for nd in self.nodes):  # no drive starts before every drive is configured
+            out += [
+                (self._nmt.frame_id, self._nmt.encode_raw(NmtCommand.START, nd.node)) for nd in self.nodes
+            ]
             self.done = True
         self.period += 1
         return out

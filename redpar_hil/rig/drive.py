@@ -515,6 +515,9 @@ class Drive:
                 self.state.pending_torque = value
             self.od[key] = value
         self._configure()
+        if key == (0x1017, 0):  # the producer restarts with its new time
+            s = self.state
+            s.next_heartbeat = s.now + self._hb_time if self._hb_time > 0 else math.inf
 
     def _check_parameter(self, key: tuple[int, int], value: int | str) -> None:
         """What this drive refuses beyond type and EDS limits (abort 0x06090030 and friends)."""
