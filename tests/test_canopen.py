@@ -381,3 +381,28 @@ def test_drives_fault_when_the_controllers_heartbeat_stops() -> None:
         # the last heartbeat went out in period 500 (t = 1 s): the drives trip at the first SYNC more
         # than 1.2 s later (period 1101), and the firmware stops on their EMCY in that period
         assert loop.n - 1 == 1101
+
+
+def test_the_command_line_ends_with_firmware_stop_when_the_boot_up_fails(tmp_path: Path, capsys) -> None:
+    from redpar_hil import exit_codes
+    from redpar_hil.cli import main
+
+    config = tmp_path / "refuse.toml"
+    config.write_text("[[boot.write]]\nindex = 0x6060\nvalue = 8\nsize = 1\n")  # CSP: not simulated
+    args = ["run", "--mode", "lockstep", "--no-dashboard", "--interface", "virtual", "--config", str(config)]
+    assert main(args) == exit_codes.FIRMWARE_STOP
+    out = " ".join(capsys.readouterr().out.split())
+    assert "refused write 0x6060:00 (configured write) = 0x8: SDO abort 0x06090030 invalid value" in out
+
+
+def test_without_a_boot_up_the_controller_enables_drives_configured_elsewhere() -> None:
+    """[boot] enabled = false: NMT start broadcast, no SDO; the cyclic phase begins 37 periods earlier."""
+    starts = {}
+    for enabled in (True, False):
+        with controller_and_rig(_cfg({"enabled": enabled})) as loop:
+            while loop.firmware.status.mode is not Mode.RUNNING:
+                loop.step()
+            starts[enabled] = loop.n - 1
+            assert loop.firmware.status.boot_periods == (37 if enabled else 0)
+            assert sum(d.state.counters.sdo_requests for d in loop.rig.drives) == (4 * 36 if enabled else 0)
+    assert starts == {True: 40, False: 3}
