@@ -623,3 +623,67 @@ def test_fault_condition_blocks_fault_reset_until_it_goes_away(bench: Bench) -> 
     bench.period(FAULT_RESET)
     assert bench.state.power is P.SWITCH_ON_DISABLED
     assert bench.emcys()[-1][0] == EmcyCode.NO_ERROR
+
+
+def _sdo_write(drive, index: int, sub: int, value: int, size: int) -> int:
+    """One expedited SDO download to the drive (the controller's own client); the abort code or 0."""
+    from firmware_model.sdo import SdoClient
+
+    client = SdoClient(drive.node_id)
+    _, request = client.download(index, sub, value.to_bytes(size, "little", signed=value < 0))
+    out: list[Frame] = []
+    drive.sdo_frame(request, out)
+    (response,) = [d for i, d in out if i == client.response_id]
+    client.on_frame(response)
+    assert client.result is not None
+    return client.result.abort
+
+
+@pytest.mark.parametrize(
+    ("option", "expected"),
+    [
+        (0, [P.SWITCH_ON_DISABLED, P.SWITCH_ON_DISABLED]),  # disable drive function: at once
+        (2, [P.QUICK_STOP_ACTIVE, P.SWITCH_ON_DISABLED]),  # torque cut, then switch on disabled
+        (6, [P.QUICK_STOP_ACTIVE, P.QUICK_STOP_ACTIVE]),  # stay in quick stop active
+    ],
+)
+def test_quick_stop_follows_0x605a(message_set: MessageSet, option: int, expected: list) -> None:
+    b = Bench(message_set)
+    assert _sdo_write(b.drive, 0x605A, 0, option, 2) == 0
+    b.reach(P.OPERATION_ENABLED)
+    b.period(ENABLE_OP, 800)
+    states = []
+    for _ in range(2):
+        b.period(QUICK_STOP, 800)
+        states.append(b.state.power)
+        assert b.state.active_torque == 0
+    assert states == expected
+    if option == 6:  # transition 16: enable operation leaves quick stop active
+        b.period(ENABLE_OP, 100)
+        assert (b.state.power, b.state.active_torque) == (P.OPERATION_ENABLED, 100)
+    assert _sdo_write(b.drive, 0x605A, 0, 3, 2) == 0x06090030  # slow down on current limit: not simulated
+
+
+def test_watchdog_and_heartbeat_times_are_objects_that_take_effect(message_set: MessageSet) -> None:
+    b = Bench(message_set)
+    assert _sdo_write(b.drive, 0x1400, 5, 6, 2) == 0  # RPDO deadline 6 ms = 3 periods of 2 ms
+    assert _sdo_write(b.drive, 0x1017, 0, 20, 2) == 0  # heartbeat every 20 ms from now
+    b.reach(P.OPERATION_ENABLED)
+    b.period(ENABLE_OP, 100)
+    b.frames.clear()
+    for _ in range(3):
+        b.sync()
+    assert b.state.power is P.FAULT_REACTION_ACTIVE
+    assert [e[0] for e in b.emcys()] == [EmcyCode.RPDO_TIMEOUT]
+    hb = message_set.frame("HEARTBEAT_DRIVE1").frame_id
+    c = Bench(message_set, start=False)
+    assert _sdo_write(c.drive, 0x1017, 0, 20, 2) == 0  # at t = 0: heartbeats at 20 ms, 40 ms, ...
+    c.frames.clear()
+    for _ in range(30):  # SYNCs at 0 ... 58 ms
+        c.sync()
+    assert len([f for f in c.frames if f[0] == hb]) == 2
+    assert _sdo_write(c.drive, 0x1017, 0, 0, 2) == 0  # producer off
+    c.frames.clear()
+    for _ in range(30):
+        c.sync()
+    assert not [f for f in c.frames if f[0] == hb]

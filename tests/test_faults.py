@@ -37,7 +37,7 @@ from redpar_hil.wire.bus import BusSettings
 MESSAGES = MessageSet.load()
 CFG = load_run_config()
 TS = CFG.robot.period
-T = 300  # fault start: the tool is moving along the path (enabling takes periods 0..3)
+T = 300  # fault start: the tool is moving along the path (boot-up and enabling take periods 0..39)
 _channel = itertools.count()
 
 

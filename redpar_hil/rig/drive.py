@@ -69,6 +69,7 @@ Behaviour (choices where CiA 301 / CiA 402 leave options open):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -403,20 +404,27 @@ class Drive:
         seen = self.state.heartbeats_seen
         for n in [n for n in seen if n not in consumers]:
             del seen[n]
-        tx: list[tuple[int, int, PdoLayout, tuple]] = []
+        tx: list[tuple[int, int, Callable[..., bytes], Callable[..., bytes]]] = []
         velocity_every = []
         for lay in self.tpdos.layouts:
             if lay.valid and lay.objects:
-                getters = tuple(self._getters.get(o, self._od_getter(o)) for o in lay.objects)
-                tx.append((lay.cob_id, lay.transmission_type, lay, getters))
+                tx.append((lay.cob_id, lay.transmission_type, _tpdo_builder(lay), lay.codec.pack))
                 if OBJ_VELOCITY in lay.objects:
                     velocity_every.append(lay.transmission_type)
         self._tx = tuple(tx)
+        # the SYNC divider of the one TPDO with the velocity (the usual case), else 0 and the list
         self._velocity_every = tuple(velocity_every)
+        self._velocity_n = velocity_every[0] if len(velocity_every) == 1 else 0
+        self._rx = tuple(
+            (_rpdo_reader(lay), lay.length, lay.transmission_type >= 254) for lay in self.rpdos.layouts
+        )
         self.rx_changed = True
 
-    def _od_getter(self, key: tuple[int, int]):
-        return lambda: self.od[key]
+    def _velocity_due(self, k: int) -> bool:
+        n = self._velocity_n
+        if n:
+            return k % n == 0
+        return any(k % n == 0 for n in self._velocity_every)
 
     def __repr__(self) -> str:
         s = self.state
@@ -451,7 +459,7 @@ class Drive:
     def needs_velocity(self) -> bool:
         """Whether the next SYNC sends a TPDO with the velocity (so the caller must pass the arm rate)."""
         s = self.state
-        return s.nmt is NmtState.OPERATIONAL and any(s.pdo_syncs % n == 0 for n in self._velocity_every)
+        return s.nmt is NmtState.OPERATIONAL and self._velocity_due(s.pdo_syncs)
 
     @property
     def in_fault(self) -> bool:
@@ -634,23 +642,16 @@ class Drive:
         if s.nmt is not NmtState.OPERATIONAL:
             s.counters.rpdo_ignored += 1
             return "not_operational"
-        lay = self.rpdos.layouts[i]
+        read, length, on_reception = self._rx[i]
         n = len(data)
-        if n != lay.length:
+        if n != length:
             s.counters.rejected_dlc += 1
-            code = EMCY_PDO_LENGTH if n < lay.length else EMCY_PDO_LENGTH_EXCEEDED
+            code = EMCY_PDO_LENGTH if n < length else EMCY_PDO_LENGTH_EXCEEDED
             self._send_emcy(code, 0, n, out)
             return "dlc"
-        cw, tq = s.pending_controlword, s.pending_torque
-        for obj, value in zip(lay.objects, lay.codec.unpack(data), strict=True):
-            if obj == OBJ_CONTROLWORD:
-                cw = value
-            elif obj == OBJ_TARGET_TORQUE:
-                tq = value
-            else:
-                self.od[obj] = value
+        cw, tq = read(data, s, self.od)
         reason = self.rpdo1(cw, tq)
-        if reason is None and lay.transmission_type >= 254:  # event-driven: acts on reception
+        if reason is None and on_reception:  # event-driven: acts on reception
             s.rpdo_fresh = False
             if s.controlword != cw:
                 self._command(cw, out)
@@ -725,13 +726,14 @@ class Drive:
                 s.active_torque = 0
                 s.limited = False
             k = s.pdo_syncs
-            if rate is not None and any(k % n == 0 for n in self._velocity_every):
+            if rate is not None and self._velocity_due(k):
                 v = round(rate / self._rad_per_inc)
                 lo, hi = self._velocity_range
                 s.velocity = lo if v < lo else hi if v > hi else v
-            for cob_id, every, lay, getters in self._tx:
+            od = self.od
+            for cob_id, every, build, pack in self._tx:
                 if k % every == 0:
-                    out.append((cob_id, lay.codec.pack(*[g() for g in getters])))
+                    out.append((cob_id, build(self, s, od, pack)))
             s.pdo_syncs += 1
         else:
             if p is _P.QUICK_STOP_ACTIVE:
@@ -867,3 +869,49 @@ class Drive:
             return
         nxt = s.next_heartbeat + hb
         s.next_heartbeat = nxt if nxt > s.now else s.now + hb
+
+
+# Where a mapped object's value comes from when a TPDO is built (drive state, else the dictionary).
+_TX_SOURCE = {
+    (0x6041, 0): "self.statusword",
+    (0x6064, 0): "s.position",
+    (0x606C, 0): "s.velocity",
+    (0x6077, 0): "s.active_torque",
+    (0x6061, 0): "od[(0x6060, 0)]",
+    (0x603F, 0): "s.fault_code",
+    (0x1001, 0): "error_register(s.fault_code)",
+    OBJ_CONTROLWORD: "s.controlword",
+    OBJ_TARGET_TORQUE: "s.pending_torque",
+}
+
+
+def _tpdo_builder(lay: PdoLayout) -> Callable[..., bytes]:
+    """``build(drive, state, od, pack) -> payload`` for a TPDO layout, compiled once per mapping
+    (one call per TPDO in the cyclic path instead of one per mapped object)."""
+    exprs = ", ".join(_TX_SOURCE.get(o, f"od[{o!r}]") for o in lay.objects)
+    namespace: dict[str, object] = {"error_register": error_register}
+    exec(f"def build(self, s, od, pack):\n    return pack({exprs})\n", namespace)
+    return namespace["build"]  # type: ignore[return-value]
+
+
+def _rpdo_reader(lay: PdoLayout) -> Callable[..., tuple[int, int]]:
+    """``read(data, state, od) -> (controlword, target torque)`` for an RPDO layout: the mapped
+    objects other than those two are written to the dictionary; the two default to their pending
+    values when not mapped."""
+    unpack = lay.codec.unpack
+    objects = lay.objects
+    if objects == (OBJ_CONTROLWORD, OBJ_TARGET_TORQUE):
+        return lambda data, s, od: unpack(data)  # the DBC's RPDO1
+
+    def read(data: bytes | bytearray, s: DriveState, od: ObjectDictionary) -> tuple[int, int]:
+        cw, tq = s.pending_controlword, s.pending_torque
+        for obj, value in zip(objects, unpack(data), strict=True):
+            if obj == OBJ_CONTROLWORD:
+                cw = value
+            elif obj == OBJ_TARGET_TORQUE:
+                tq = value
+            else:
+                od[obj] = value
+        return cw, tq
+
+    return read
