@@ -316,3 +316,8 @@ class BootMaster:
 
     def heartbeat_ids(self) -> Iterable[int]:
         return self._by_heartbeat
+
+    def awaited(self) -> frozenset[int]:
+        """The COB-IDs of the SDO responses the transfers under way wait for (a driver that waits for
+        feedback each period waits for these during the boot-up: no TPDO1 comes before NMT start)."""
+        return frozenset(nd.client.response_id for nd in self.nodes if nd.client.busy)

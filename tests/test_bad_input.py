@@ -131,6 +131,19 @@ def test_values_the_fixed_point_datapath_or_the_wire_cannot_hold(
     assert "Q15.16" in line or "DBC" in line  # the limit and why
 
 
+def test_user_trajectory_that_does_not_start_where_the_tool_is(capsys, cfg_file) -> None:
+    """Issue 12.11: it ran 'completed' with a 10 mm reference step and saturated drives."""
+    cfg_file('[[segment]]\ntype = "line"\nstart = [0.01, 0.0]\nend = [0.05, 0.0]\n', "path.toml")
+    path = cfg_file('[trajectory]\npath = "path.toml"\n')
+    line = refused(capsys, "--config", path, expect="the path starts at (0.01, 0) m, 10 mm from where")
+    assert "start = [0, 0], end = [0.01, 0]" in line  # the segment to put first
+
+
+def test_user_trajectory_that_starts_where_the_tool_is_runs(capsys, cfg_file) -> None:
+    cfg_file('[[segment]]\ntype = "line"\nstart = [0.0, 0.0]\nend = [0.01, 0.0]\n', "path.toml")
+    assert main([*RUN, "--config", cfg_file('[trajectory]\npath = "path.toml"\n')]) == 0
+
+
 def test_user_trajectory_that_does_not_exist(capsys, cfg_file) -> None:
     path = cfg_file('[trajectory]\npath = "missing.toml"\n')
     refused(capsys, "--config", path, expect="cannot read path file")
@@ -218,11 +231,12 @@ def test_tools_hil_sim_in_a_subprocess(args: list[str], expect: str) -> None:
     assert len(proc.stderr.strip().splitlines()) == 1 and expect in proc.stderr
 
 
-def test_a_good_run_with_a_fault_still_exits_0(capsys, tmp_path: Path) -> None:
-    """The checks above refuse bad input only: a valid --fault runs and reports the stop."""
+def test_a_good_run_with_a_fault_runs_and_exits_with_the_firmware_stop_code(capsys, tmp_path: Path) -> None:
+    """The checks above refuse bad input only: a valid --fault runs and reports the stop (exit code
+    3, the firmware stopped the drives: not 2, not a usage error)."""
     code = main(
         [*RUN[:-1], "0.2", "--fault", "emcy:drive1@50,code=0x7300", "--record", str(tmp_path / "r.npz")]
     )
     out = capsys.readouterr().out
-    assert code == 0
+    assert code == 3
     assert "drive 1 reported EMCY 0x7300" in out and (tmp_path / "r.npz").exists()

@@ -94,6 +94,11 @@ def rig_under_canopen(drive_config=None) -> Iterator[tuple[Rig, canopen.Network,
         ):
             nodes = [BaseNode402(n, str(EDS)) for n in (1, 2, 3, 4)]
             for nd in nodes:
+                # canopen's wall-clock waits, made generous for a loaded 2-CPU host (its defaults are
+                # 0.2-0.8 s; the timing of the drives is not what these tests are about)
+                nd.TIMEOUT_SWITCH_STATE_FINAL = nd.TIMEOUT_SWITCH_STATE_SINGLE = 5.0
+                nd.TIMEOUT_CHECK_TPDO = nd.TIMEOUT_SWITCH_OP_MODE = 2.0
+                nd.sdo.RESPONSE_TIMEOUT = 2.0
                 network.add_node(nd)
             rig = Rig(CFG.robot, rig_bus, MESSAGES, drive_config=drive_config)
 
@@ -378,9 +383,10 @@ def test_drives_fault_when_the_controllers_heartbeat_stops() -> None:
         drives = loop.rig.drives
         assert all(d.state.counters.heartbeat_losses == 1 for d in drives)
         assert all(d.state.fault_code == 0x8130 and d.state.fault_data == 0x10 for d in drives)
-        # the last heartbeat went out in period 500 (t = 1 s): the drives trip at the first SYNC more
-        # than 1.2 s later (period 1101), and the firmware stops on their EMCY in that period
-        assert loop.n - 1 == 1101
+        # the last heartbeat went out in period 500, before its SYNC: the drives stamp it with the
+        # SYNC before (t = 0.998 s) and trip at the first SYNC more than 1.2 s later (period 1100);
+        # the firmware stops on their EMCY in that period
+        assert loop.n - 1 == 1100
 
 
 def test_the_command_line_ends_with_firmware_stop_when_the_boot_up_fails(tmp_path: Path, capsys) -> None:

@@ -38,6 +38,8 @@ Behaviour (choices where CiA 301 / CiA 402 leave options open):
   16). 3, 4, 7, 8 (current / voltage limit) are not simulated: the write is refused.
 - **Heartbeat consumer** (0x1016): once a consumed node's heartbeat has been seen, silence longer
   than its consumer time faults the drive (EMCY 0x8130, manufacturer_info 5, data = node id).
+  Heartbeats received and a producer restarted by a write of 0x1017 are timed from the last SYNC
+  (the period grid), so that a lockstep run does not depend on when in a period a frame arrives.
 - **Fault**: any fault (watchdog, :meth:`Drive.fault`) cuts the torque at once and enters fault
   reaction active; the reaction is complete at the next SYNC (or one period later in
   :meth:`Drive.on_time`) → fault. A rising edge of controlword bit 7 in fault → switch on disabled
@@ -294,6 +296,7 @@ class DriveState:
     fault_time: float = 0.0
     fault_persistent: bool = False
     heartbeats_seen: dict[int, float] = field(default_factory=dict)  # consumed node -> last seen (s)
+    sync_seen: float = 0.0  # time of the last SYNC received in any NMT state (s): the period grid
     counters: DriveCounters = field(default_factory=DriveCounters)
 
 
@@ -523,9 +526,9 @@ class Drive:
                 self.state.pending_torque = value
             self.od[key] = value
         self._configure()
-        if key == (0x1017, 0):  # the producer restarts with its new time
-            s = self.state
-            s.next_heartbeat = s.now + self._hb_time if self._hb_time > 0 else math.inf
+        if key == (0x1017, 0):  # the producer restarts with its new time, from the last SYNC: when in
+            s = self.state  # the period the write arrives does not matter (lockstep bit-identity)
+            s.next_heartbeat = s.sync_seen + self._hb_time if self._hb_time > 0 else math.inf
 
     def _check_parameter(self, key: tuple[int, int], value: int | str) -> None:
         """What this drive refuses beyond type and EDS limits (abort 0x06090030 and friends)."""
@@ -621,7 +624,7 @@ class Drive:
     def heartbeat_received(self, node: int) -> None:
         """A heartbeat of ``node`` arrived now: (re-)arms its consumer if this drive consumes it."""
         if node in self.consumers and self.state.nmt is not NmtState.BOOT_UP:
-            self.state.heartbeats_seen[node] = self.state.now
+            self.state.heartbeats_seen[node] = self.state.sync_seen  # stamped on the period grid
 
     def _check_consumers(self, out: list[Frame]) -> None:
         s = self.state
@@ -677,7 +680,7 @@ class Drive:
         """SYNC at time ``now``: latch the encoder (arm ``angle`` rad, ``rate`` rad/s or None when
         :attr:`needs_velocity` is false), apply the RPDO of the closed period, send the TPDOs due."""
         s = self.state
-        s.now = now
+        s.now = s.sync_seen = now
         s.counters.syncs += 1
         h = self.hooks
         if not h.encoder_stuck:

@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from firmware_model.resources import data_file
 from firmware_model.sdo import AbortCode
 
 __all__ = ["EDS_ENV_VAR", "Entry", "ObjectDictionary", "SdoAbort", "default_eds_path"]
@@ -38,11 +39,12 @@ class SdoAbort(Exception):
 
 
 def default_eds_path() -> Path:
-    """The drive EDS next to the package (``eds/redpar_drive.eds``), or ``$REDPAR_HIL_EDS`` if set."""
+    """The drive EDS (``eds/redpar_drive.eds``, packaged in a wheel: firmware_model.resources), or
+    ``$REDPAR_HIL_EDS`` if set."""
     override = os.environ.get(EDS_ENV_VAR)
     if override:
         return Path(override).expanduser()
-    return Path(__file__).resolve().parents[2] / "eds" / "redpar_drive.eds"
+    return data_file("eds", "redpar_drive.eds")
 
 
 @dataclass(frozen=True, slots=True)
