@@ -1,5 +1,5 @@
 """Data files the code reads at run time, from one source: a top-level directory of the repository
-(``dbc/``; an ``eds/`` may follow), found wherever the code runs.
+(``dbc/``, ``eds/``), found wherever the code runs.
 
 - From an installed wheel: ``setup.py`` copies each directory of :data:`DATA_DIRS` into the
   package as ``firmware_model/_data/<dir>/`` when it builds the wheel, so the files travel with
@@ -17,7 +17,7 @@ from pathlib import Path
 __all__ = ["DATA_DIRS", "PACKAGED", "data_file"]
 
 #: The repository's top-level directories that are read at run time and packaged into the wheel.
-DATA_DIRS: tuple[str, ...] = ("dbc",)
+DATA_DIRS: tuple[str, ...] = ("dbc", "eds")
 #: Where inside this package a built wheel carries them.
 PACKAGED = "_data"
 

@@ -30,6 +30,7 @@ from firmware_model.laws.centralized import AxisGains, CentralizedSettings
 from firmware_model.laws.decentralized import DecentralizedSettings
 from firmware_model.psd import PSDGains, coefficient_limits
 
+from .boot_config import BootOptions, boot_options
 from .config import ConfigError, RobotConfig, Table, deep_merge, packaged_toml, read_toml, robot_from_dict
 from .faults import Fault, faults_from_toml
 from .laws import CustomLaw, custom_law
@@ -90,6 +91,7 @@ class RunConfig:
     forward_residual_auto: bool = True  # firmware.max_forward_residual follows the robot's tolerance
     source: str = field(default="defaults", compare=False)
     custom_law: CustomLaw | None = None  # a user's own law (law = its name; docs/LAWS.md)
+    boot: BootOptions = BootOptions()  # [boot]: how the controller boots its drives (boot_config.py)
 
     @property
     def law_name(self) -> str:
@@ -238,9 +240,10 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
     )
     t.finish()
     faults = faults_from_toml(top.value("fault", None), robot.period, source)
+    boot = boot_options(top.table("boot", required=False))
     top.finish()
     return RunConfig(
-        robot, law, arith, dec, cen, gpc, fw, rig, bus, traj, faults, residual_auto, source, custom
+        robot, law, arith, dec, cen, gpc, fw, rig, bus, traj, faults, residual_auto, source, custom, boot
     )
 
 

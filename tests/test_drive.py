@@ -398,26 +398,34 @@ def test_torque_clamped_to_drive_limit_and_counted(message_set: MessageSet) -> N
     assert b.state.counters.torque_clamped == 2
 
 
-def test_out_of_range_and_wrong_dlc_rejected_never_applied(bench: Bench) -> None:
+def test_torque_beyond_the_max_torque_is_limited_and_flagged_not_dropped(bench: Bench) -> None:
+    """CiA 402: any INTEGER16 target torque is accepted and limited to 0x6072 (statusword bit 11)."""
+    bench.reach(P.OPERATION_ENABLED)
+    limit = bench.drive.max_torque
+    assert limit == ROBOT.drive.limit_permille == bench.drive.od[0x6072, 0]
+    for target, applied in ((limit + 1, limit), (-32768, -limit), (32767, limit)):
+        statusword, _ = bench.tpdo1(bench.period(ENABLE_OP, target))
+        assert bench.state.active_torque == applied
+        assert statusword & SW_INTERNAL_LIMIT
+    assert bench.state.counters.torque_clamped == 3
+
+
+def test_a_wrong_length_rpdo_is_rejected_with_emcy_8210_and_never_applied(bench: Bench) -> None:
     bench.reach(P.OPERATION_ENABLED)
     bench.period(ENABLE_OP, 100)
-    lo, hi = bench.drive.torque_range
-    assert (lo, hi) == (-ROBOT.drive.limit_permille, ROBOT.drive.limit_permille)
-    assert bench.drive.rpdo1(ENABLE_OP, hi + 1) == "torque_range"
-    assert bench.drive.rpdo1(DISABLE_VOLTAGE, lo - 1) == "torque_range"  # the whole frame is dropped
     codec = bench.ms.frame("RPDO1_DRIVE1")
     good = codec.encode_raw(DISABLE_VOLTAGE, 700)
-    assert bench.drive.rpdo1_frame(good[:3]) == "dlc"
-    assert bench.drive.rpdo1_frame(good + b"\0") == "dlc"
-    assert bench.drive.rpdo1_frame(b"") == "dlc"
+    out: list[Frame] = []
+    assert bench.drive.rpdo1_frame(good[:3], out) == "dlc"
+    assert bench.drive.rpdo1_frame(b"", out) == "dlc"
+    assert bench.drive.rpdo1_frame(good + b"\0", out) == "dlc"
+    emcy = bench.ms.frame("EMCY_DRIVE1")
+    codes = [emcy.decode_raw(d)[0] for i, d in out if i == emcy.frame_id]
+    assert codes == [0x8210, 0x8210, 0x8220]  # too short: not processed; too long: length exceeded
     bench.sync()
     assert bench.state.power is P.OPERATION_ENABLED
     assert bench.state.active_torque == 100
-    c = bench.state.counters
-    assert (c.rejected_range, c.rejected_dlc) == (2, 3)
-    assert bench.drive.rpdo1_frame(codec.encode_raw(ENABLE_OP, -hi)) is None
-    bench.sync()
-    assert bench.state.active_torque == -hi
+    assert bench.state.counters.rejected_dlc == 3
 
 
 def test_encoder_latch_and_tpdo2(bench: Bench) -> None:
@@ -498,7 +506,7 @@ def test_rpdo_watchdog_needs_arming_and_counts_only_accepted_frames(message_set:
         b.sync()  # never received an RPDO1: not armed
     assert b.state.power is P.SWITCH_ON_DISABLED
     b.period(SHUTDOWN)
-    b.drive.rpdo1(SHUTDOWN, 5000)  # rejected: does not feed the watchdog
+    b.drive.rpdo1_frame(b"\x06\x00\x00")  # wrong length, rejected: does not feed the watchdog
     b.sync()
     b.drive.rpdo1_frame(b"\x06")
     b.sync()
@@ -615,3 +623,67 @@ def test_fault_condition_blocks_fault_reset_until_it_goes_away(bench: Bench) -> 
     bench.period(FAULT_RESET)
     assert bench.state.power is P.SWITCH_ON_DISABLED
     assert bench.emcys()[-1][0] == EmcyCode.NO_ERROR
+
+
+def _sdo_write(drive, index: int, sub: int, value: int, size: int) -> int:
+    """One expedited SDO download to the drive (the controller's own client); the abort code or 0."""
+    from firmware_model.sdo import SdoClient
+
+    client = SdoClient(drive.node_id)
+    _, request = client.download(index, sub, value.to_bytes(size, "little", signed=value < 0))
+    out: list[Frame] = []
+    drive.sdo_frame(request, out)
+    (response,) = [d for i, d in out if i == client.response_id]
+    client.on_frame(response)
+    assert client.result is not None
+    return client.result.abort
+
+
+@pytest.mark.parametrize(
+    ("option", "expected"),
+    [
+        (0, [P.SWITCH_ON_DISABLED, P.SWITCH_ON_DISABLED]),  # disable drive function: at once
+        (2, [P.QUICK_STOP_ACTIVE, P.SWITCH_ON_DISABLED]),  # torque cut, then switch on disabled
+        (6, [P.QUICK_STOP_ACTIVE, P.QUICK_STOP_ACTIVE]),  # stay in quick stop active
+    ],
+)
+def test_quick_stop_follows_0x605a(message_set: MessageSet, option: int, expected: list) -> None:
+    b = Bench(message_set)
+    assert _sdo_write(b.drive, 0x605A, 0, option, 2) == 0
+    b.reach(P.OPERATION_ENABLED)
+    b.period(ENABLE_OP, 800)
+    states = []
+    for _ in range(2):
+        b.period(QUICK_STOP, 800)
+        states.append(b.state.power)
+        assert b.state.active_torque == 0
+    assert states == expected
+    if option == 6:  # transition 16: enable operation leaves quick stop active
+        b.period(ENABLE_OP, 100)
+        assert (b.state.power, b.state.active_torque) == (P.OPERATION_ENABLED, 100)
+    assert _sdo_write(b.drive, 0x605A, 0, 3, 2) == 0x06090030  # slow down on current limit: not simulated
+
+
+def test_watchdog_and_heartbeat_times_are_objects_that_take_effect(message_set: MessageSet) -> None:
+    b = Bench(message_set)
+    assert _sdo_write(b.drive, 0x1400, 5, 6, 2) == 0  # RPDO deadline 6 ms = 3 periods of 2 ms
+    assert _sdo_write(b.drive, 0x1017, 0, 20, 2) == 0  # heartbeat every 20 ms from now
+    b.reach(P.OPERATION_ENABLED)
+    b.period(ENABLE_OP, 100)
+    b.frames.clear()
+    for _ in range(3):
+        b.sync()
+    assert b.state.power is P.FAULT_REACTION_ACTIVE
+    assert [e[0] for e in b.emcys()] == [EmcyCode.RPDO_TIMEOUT]
+    hb = message_set.frame("HEARTBEAT_DRIVE1").frame_id
+    c = Bench(message_set, start=False)
+    assert _sdo_write(c.drive, 0x1017, 0, 20, 2) == 0  # at t = 0: heartbeats at 20 ms, 40 ms, ...
+    c.frames.clear()
+    for _ in range(30):  # SYNCs at 0 ... 58 ms
+        c.sync()
+    assert len([f for f in c.frames if f[0] == hb]) == 2
+    assert _sdo_write(c.drive, 0x1017, 0, 0, 2) == 0  # producer off
+    c.frames.clear()
+    for _ in range(30):
+        c.sync()
+    assert not [f for f in c.frames if f[0] == hb]

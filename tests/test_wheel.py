@@ -67,7 +67,8 @@ def test_the_installed_wheel_carries_its_data_and_runs_from_another_directory(
     probe = subprocess.run(
         [str(installed), "-c",
          "import firmware_model, redpar_hil; from firmware_model.codec import default_dbc_path; "
-         "print(firmware_model.__file__); print(redpar_hil.__file__); print(default_dbc_path())"],
+         "print(firmware_model.__file__); print(redpar_hil.__file__); print(default_dbc_path()); "
+         "from redpar_hil.rig.object_dictionary import default_eds_path; print(default_eds_path())"],
         capture_output=True, text=True, cwd=elsewhere, env=_clean_env(), check=True,
     ).stdout.split()  # fmt: skip
     venv_dir = installed.parent.parent
@@ -76,6 +77,7 @@ def test_the_installed_wheel_carries_its_data_and_runs_from_another_directory(
     for name in DATA_DIRS:
         assert (Path(probe[0]).parent / "_data" / name).is_dir()
     assert Path(probe[2]).read_bytes() == (ROOT / "dbc" / "redpar_hil.dbc").read_bytes()
+    assert Path(probe[3]).read_bytes() == (ROOT / "eds" / "redpar_drive.eds").read_bytes()
 
     script = installed.parent / "redpar-hil"
     args = ["run", "--mode", "lockstep", "--no-dashboard", "--duration", "0.5", "--interface", "virtual"]

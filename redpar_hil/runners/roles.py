@@ -5,6 +5,8 @@
   awaited until 0.6 Ts after the boundary.  Lockstep: it first waits for the drives' boot-up, then
   each period waits for the four TPDO1 (``LOCKSTEP_FEEDBACK_TIMEOUT`` of wall time; a timeout is
   the firmware's missing-TPDO1 fault, never a hang), so simulated time advances only with SYNC.
+  While the firmware boots and configures the drives it waits for the SDO responses the firmware
+  expects instead (pre-operational drives answer no SYNC).
   Frames that arrive before a period's SYNC went out are from an earlier period: a TPDO1 among
   them is dropped (counted as stale; the firmware holds, then stops), never used for this
   period's torque.  Honours --record (x_true and internal_torque are NaN: no plant here) and
@@ -309,6 +311,28 @@ class ControllerRole:
             self._take(msg, frames)
         return frames, len(seen) == 4
 
+    def _boot_feedback(self, deadline: float) -> tuple[list[tuple[int, bytes]], bool]:
+        """During the boot-up: the frames until the SDO responses the firmware waits for are in
+        (then what else is there) or the deadline."""
+        boot = self.firmware.boot
+        assert boot is not None
+        awaited = set(boot.awaited())
+        frames: list[tuple[int, bytes]] = []
+        recv = self.bus.recv
+        clock = time.perf_counter
+        while awaited:
+            remaining = deadline - clock()
+            if remaining <= 0:
+                break
+            msg = recv(remaining)
+            if msg is None:
+                break
+            self._take(msg, frames)
+            awaited.discard(msg.arbitration_id)
+        while (msg := recv(0.0)) is not None:
+            self._take(msg, frames)
+        return frames, not awaited
+
     def _await_boot(self, stop: StopRequest) -> None:
         """Lockstep: the rig answers SYNC 0 only once it is there; wait for the four boot-ups
         (kept: the firmware gets them in period 0, as in the `all` role)."""
@@ -340,11 +364,16 @@ class ControllerRole:
         earlier = self._before_sync()
         first = fw.start_period()
         self._send(first)
-        for fid in self._owed:  # each drive owes one TPDO1 for this SYNC
-            self._owed[fid] += 1
+        booting = fw.status.mode is Mode.INIT and fw.boot is not None
+        if not booting:  # pre-operational drives (the boot-up) answer no SYNC
+            for fid in self._owed:  # each drive owes one TPDO1 for this SYNC
+                self._owed[fid] += 1
         if pacer is None:
             deadline = time.perf_counter() + wait
-        got, complete = self._feedback(deadline)
+        if booting:
+            got, complete = self._boot_feedback(deadline)
+        else:
+            got, complete = self._feedback(deadline)
         if not complete and self.feedback_lost_at is None and self.firmware.status.mode is Mode.RUNNING:
             self.feedback_lost_at = self.n
         self.received = earlier + got

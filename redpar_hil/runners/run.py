@@ -87,6 +87,7 @@ class RunResult:
     filtered_frames: int = 0  # extended/remote/error frames the controller's driver dropped
     foreign_frames: int = 0  # frames with IDs the controller does not take (or its own, from others)
     rig_rejections: list[str] = field(default_factory=list)  # the rig's rejection log, oldest first
+    boot_periods: int = 0  # periods the boot-up of the drives took (SDO configuration, before enabling)
     signal: int | None = None  # the signal that interrupted the run (SIGINT for a KeyboardInterrupt)
     final_tool_speed: float = 0.0  # m/s, the true tool's speed when the run ended (still moving?)
 
@@ -365,6 +366,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             filtered_frames=loop.stats.filtered_frames,
             foreign_frames=firmware.status.foreign_frames,
             rig_rejections=[str(r) for r in rig.stats.rejection_log],
+            boot_periods=firmware.status.boot_periods,
             signal=stop.signum if ended_by == "interrupted" else None,
             final_tool_speed=math.hypot(rig.plant.state.vx, rig.plant.state.vy),
         )
