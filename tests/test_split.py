@@ -301,6 +301,22 @@ def test_sigterm_stops_every_party_cleanly(tmp_path: Path) -> None:
     assert not _left_behind(parts, pids)
 
 
+@pytest.mark.slow
+def test_killing_the_split_command_leaves_no_party_behind(tmp_path: Path) -> None:
+    """SIGKILL of the command itself (nothing of it runs any more): every party and the bus server
+    get SIGTERM from the kernel (PR_SET_PDEATHSIG) and end."""
+    parts = tmp_path / "parts"
+    proc = _start(tmp_path, parts, "--mode", "lockstep", "--duration", "120")
+    _wait_for_periods(parts, proc)
+    pids = _pids(parts)
+    proc.kill()
+    proc.communicate(timeout=RUN_TIMEOUT)
+    deadline = time.monotonic() + 30.0
+    while (alive := _left_behind(parts, pids)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not alive
+
+
 # ------------------------------------------------------------------------------ pieces
 def test_bus_server_binds_loopback_only(tmp_path: Path) -> None:
     with BusServer(log=tmp_path / "server.log") as server:
@@ -324,3 +340,83 @@ def test_single_party_roles_need_a_shared_bus(tmp_path: Path) -> None:
     )
     assert res.returncode == exit_codes.USAGE
     assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+def _role(tmp: Path, role: str, channel: str, *args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [
+            *(sys.executable, "-m", "redpar_hil.cli", "run", "--role", role),
+            *("--interface", "remote", "--channel", channel, "--no-dashboard", "--mode", "lockstep"),
+            *args,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=_env(tmp),
+        cwd=tmp,
+    )
+
+
+@pytest.mark.slow
+def test_single_party_roles_on_a_bus_server_record_and_log(tmp_path: Path) -> None:
+    """The roles by hand on the loopback server (the docs' recipe): the controller honours --record
+    and --can-log on its own, the rig records the plant's truth at every SYNC."""
+    with BusServer(log=tmp_path / "server.log") as server:
+        ready = tmp_path / "controller.ready"
+        ctrl = _role(
+            tmp_path,
+            "controller",
+            server.channel,
+            "--duration",
+            "0.2",
+            "--record",
+            str(tmp_path / "ctrl.npz"),
+            "--can-log",
+            str(tmp_path / "ctrl.asc"),
+            "--ready-file",
+            str(ready),
+        )
+        deadline = time.monotonic() + 60
+        while not ready.exists():  # the controller first: lockstep starts at the drives' boot-up
+            assert time.monotonic() < deadline and ctrl.poll() is None
+            time.sleep(0.05)
+        rig = _role(tmp_path, "rig", server.channel, "--record", str(tmp_path / "rig.npz"))
+        code, out = _finish(ctrl)
+        rig.send_signal(signal.SIGTERM)
+        rig_code, rig_out = _finish(rig)
+    assert code == exit_codes.COMPLETED, out
+    assert rig_code == exit_codes.interrupted(signal.SIGTERM), rig_out
+    arrays, meta = load_recording(tmp_path / "ctrl.npz")
+    n = meta["periods"]
+    assert len(arrays["t"]) == n and (arrays["mode"][-1] == int(Mode.RUNNING))
+    assert np.isnan(arrays["x_true"]).all()  # no plant in the controller's process
+    sync_id = MessageSet.load().frame("SYNC").frame_id
+    logged = list(can.LogReader(str(tmp_path / "ctrl.asc")))
+    assert sum(m.arbitration_id == sync_id for m in logged) == n
+    with np.load(tmp_path / "rig.npz") as z:
+        assert len(z["t"]) == n and np.isfinite(z["x_true"]).all()
+        assert np.array_equal(z["t"], arrays["t"])
+
+
+def test_a_tpdo1_answering_an_earlier_sync_is_never_used(tmp_path: Path, message_set: MessageSet) -> None:
+    """The per-drive count of SYNCs and TPDO1: with an answer still owed for an earlier SYNC, the
+    next TPDO1 is that old answer - dropped, counted; the one after it is this period's."""
+    import argparse
+
+    from rich.console import Console
+
+    from redpar_hil.runners.roles import ControllerRole, _Outputs
+    from redpar_hil.wire.bus import BusSettings, open_bus
+
+    cfg = load_run_config(None).resolved()
+    args = argparse.Namespace(mode="lockstep", duration=0.1, repeat=False, busy_wait=None, wait_boot=False)
+    settings = BusSettings("virtual", "stale-test", 1_000_000)
+    with open_bus(settings) as bus:
+        role = ControllerRole(cfg, message_set, bus, settings, args, _Outputs(None, None, None), Console())
+        fid = message_set.frame("TPDO1_DRIVE2").frame_id
+        msg = can.Message(arbitration_id=fid, data=bytes(6), is_extended_id=False)
+        role._owed[fid] = 2  # two SYNCs sent, no answer yet: the first TPDO1 is the older one's
+        frames: list[tuple[int, bytes]] = []
+        assert role._take(msg, frames) is False and frames == [] and role.stale_feedback == 1
+        assert role._take(msg, frames) is True and frames == [(fid, bytes(6))]
+        assert role._take(msg, frames) is False and role.stale_feedback == 2  # answers no SYNC

@@ -5,10 +5,11 @@
   awaited until 0.6 Ts after the boundary.  Lockstep: it first waits for the drives' boot-up, then
   each period waits for the four TPDO1 (``LOCKSTEP_FEEDBACK_TIMEOUT`` of wall time; a timeout is
   the firmware's missing-TPDO1 fault, never a hang), so simulated time advances only with SYNC.
-  Frames that arrive before a period's SYNC went out are from an earlier period: a TPDO1 among
-  them is dropped (counted as stale; the firmware holds, then stops), never used for this
-  period's torque.  Honours --record (x_true and internal_torque are NaN: no plant here) and
-  --can-log (what it sent and received, as the `all` role logs it);
+  Feedback from an earlier period is never used for this period's torque: a TPDO1 that arrives
+  before the period's SYNC went out, or that answers an earlier SYNC (a drive answers every SYNC
+  with one TPDO1, in order: the controller counts both per drive), is dropped and counted as
+  stale; the firmware holds, then stops.  Honours --record (x_true and internal_torque are NaN:
+  no plant here) and --can-log (what it sent and received, as the `all` role logs it);
 - `rig`: the plant and the four simulated drives alone, driven by the SYNCs of another controller
   (the firmware model in another process, or a real controller board: HIL).  Real time: its clock
   is the wall clock (SYNC and RPDO watchdogs run on it).  Lockstep: time advances only with SYNC;
@@ -47,7 +48,7 @@ from firmware_model.cycle import Firmware, Mode
 from .. import exit_codes
 from ..settings import RunConfig
 from ..wire.bus import BusSettings, data_frame, open_bus, resolve_bus_settings
-from ..wire.remote import BUS_ERRORS, describe_bus_error, shutdown_quietly
+from ..wire.remote import BUS_ERRORS, describe_bus_error, no_delay, shutdown_quietly
 from .pacer import LatenessHistogram, Pacer
 from .recorder import Recorder, RecorderError
 from .run import CAN_LOG_SUFFIXES, RunOptions, _CanLog, _check_output, _recorder_observer, run_meta
@@ -96,6 +97,7 @@ def run_role(role: str, cfg: RunConfig, bus: BusSettings, args: argparse.Namespa
     with stop_on_signals(defer=role != "monitor") as stop:
         try:
             handle = open_bus(settings)
+            no_delay(handle)
         except KeyboardInterrupt:
             return stop.exit_code or exit_codes.interrupted(signal.SIGINT)
         try:

@@ -60,6 +60,16 @@ def shutdown_quietly(bus: can.BusABC) -> None:
         can.BusABC.shutdown(bus)  # mark it shut down (no "not properly shut down" warning later)
 
 
+def no_delay(bus: can.BusABC) -> None:
+    """Send each frame at once on a remote-bus client (TCP_NODELAY): the plugin's client leaves
+    Nagle's algorithm on, which holds a small frame back until the previous one is acknowledged.
+    No-op on other interfaces."""
+    sock = getattr(bus, "socket", None)
+    if isinstance(sock, socket.socket) and sock.family in (socket.AF_INET, socket.AF_INET6):
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+
 def remote_available() -> bool:
     """Whether python-can-remote (the ``remote`` interface and its server) is installed."""
     try:
