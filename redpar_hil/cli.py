@@ -60,8 +60,27 @@ FAULT_HELP = (
 )
 
 
+EXIT_CODES_HELP = f"""exit codes:
+  {exit_codes.COMPLETED}    completed: the trajectory and its hold, or --duration, ran to the end
+  {exit_codes.INTERNAL_ERROR}    internal error (a bug: the traceback is printed)
+  {exit_codes.USAGE}    bad input: option, config file, path, bus, fault spec (one line on stderr)
+  {exit_codes.FIRMWARE_STOP}    the firmware stopped the drives: drive fault / EMCY, missing TPDO1,
+       encoder fault, workspace, ... (the reason is in the summary and the recording)
+  128+N interrupted by signal N: Ctrl-C {exit_codes.interrupted(signal.SIGINT)}, SIGTERM \
+{exit_codes.interrupted(signal.SIGTERM)}, SIGHUP {exit_codes.interrupted(signal.SIGHUP)}
+       (the period in progress completes; recording, CAN log and summary are complete)"""
+
+
 # subcommands that live in redpar_hil.reports.<module>, each with register(subparsers, name)
-REPORT_COMMANDS = (("compare", "compare"), ("tolerance", "compare"), ("tune", "tune"), ("bench", "bench"))
+REPORT_COMMANDS = (
+    ("compare", "compare"),
+    ("tolerance", "compare"),
+    ("tune", "tune"),
+    ("bench", "bench"),
+    ("calibrate", "calibrate"),
+    ("plot", "recordings"),
+    ("replay", "recordings"),
+)
 
 
 class UsageError(Exception):
@@ -73,10 +92,43 @@ class _ArgumentError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse without the usage dump on errors: one line on stderr, exit code 2 (from main)."""
+    """argparse without the usage dump on errors: one line on stderr, exit code 2 (from main), with a
+    "did you mean" for a misspelled option or choice."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        raise _ArgumentError(f"{self.prog}: error: {message} (see {self.prog} --help)")
+        hint = _did_you_mean(self, message)
+        raise _ArgumentError(f"{self.prog}: error: {message}{hint} (see {self.prog} --help)")
+
+
+def _option_strings(parser: argparse.ArgumentParser) -> list[str]:
+    """Every --option of a parser and of its subcommands."""
+    out = []
+    for action in parser._actions:
+        out += [o for o in action.option_strings if o.startswith("--")]
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                out += _option_strings(sub)
+    return out
+
+
+def _did_you_mean(parser: argparse.ArgumentParser, message: str) -> str:
+    """'; did you mean --duration?' for an unknown option or choice close to a valid one, else ''."""
+    import difflib
+    import re
+
+    if m := re.match(r"unrecognized arguments: (.*)", message):
+        known = sorted(set(_option_strings(parser)))
+        hints = []
+        for word in m.group(1).split():
+            option = word.split("=", 1)[0]
+            if option.startswith("-") and (close := difflib.get_close_matches(option, known, n=1)):
+                hints.append(close[0])
+        return f"; did you mean {', '.join(hints)}?" if hints else ""
+    if m := re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message):
+        choices = re.findall(r"'([^']*)'", m.group(2))
+        close = difflib.get_close_matches(m.group(1), choices, n=1)
+        return f"; did you mean {close[0]!r}?" if close else ""
+    return ""
 
 
 def _positive_float(text: str) -> float:
@@ -205,7 +257,10 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         help="log every frame; format by suffix: .asc .blf .log .csv .trc",
     )
     g.add_argument(
-        "--no-dashboard", action="store_true", help="no live dashboard; print a summary at the end"
+        "--no-dashboard",
+        action="store_true",
+        help="no live dashboard (also when standard output is not a terminal); the summary is printed "
+        "at the end either way",
     )
     g.add_argument("--plot", type=Path, metavar="DIR", help="write PNG figures of the run into DIR")
 
@@ -258,10 +313,12 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         record = args.plot / "recording.npz"
     periods = round(args.duration / cfg.robot.period) if args.duration else None
     dashboard = None
-    if not args.no_dashboard:
+    from .ui.dashboard import stdout_is_terminal
+
+    if not args.no_dashboard and stdout_is_terminal():  # through a pipe: the summary only
         from .ui.live import dashboard_observer
 
-        dashboard = dashboard_observer(cfg, bus)
+        dashboard = dashboard_observer(cfg, bus, lockstep=args.mode == "lockstep")
     opts = RunOptions(
         mode=args.mode,
         periods=periods,
@@ -281,7 +338,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
             from .reports.plots import write_run_plots
 
             arrays, meta = load_recording(record)
-            files = write_run_plots(arrays, meta, cfg.robot.nominal_mechanism(), args.plot)
+            files = write_run_plots(arrays, meta, cfg.robot.controller_mechanism(), args.plot)
             console.print("figures: " + ", ".join(str(f) for f in files))
         summary = result.faults
         for spec, reached, done in zip(
@@ -311,14 +368,40 @@ def cmd_busload(args: argparse.Namespace, console: Console) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="redpar-hil", description=__doc__.splitlines()[0])
+    p = _Parser(
+        prog="redpar-hil",
+        description=__doc__.splitlines()[0],
+        epilog="Without a COMMAND, run is run: `redpar-hil --mode lockstep` is `redpar-hil run --mode "
+        "lockstep` (see redpar-hil run --help).",
+    )
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    r = sub.add_parser("run", help="run the HIL simulation (the default command)")
+    r = sub.add_parser(
+        "run",
+        help="run the HIL simulation (the default command)",
+        epilog=EXIT_CODES_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_run_options(r)
     r.set_defaults(func=cmd_run)
-    b = sub.add_parser("busload", help="worst-case bus load of the configured message set")
-    b.add_argument("--config", type=Path, metavar="FILE.toml")
-    b.add_argument("--bitrate", type=_bitrate)
+    b = sub.add_parser(
+        "busload",
+        help="worst-case bus load of the configured message set",
+        description="Worst-case bus load of the message set per frame and in total: bits per frame "
+        "with worst-case bit stuffing (DESIGN.md §4), at the configured period, dividers and bit rate.",
+    )
+    b.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE.toml",
+        help="run configuration laid over the shipped defaults: its [robot.timing] period, "
+        "[firmware] telemetry_divider, [rig] tpdo2_divider and [bus] bitrate set the load",
+    )
+    b.add_argument(
+        "--bitrate",
+        type=_bitrate,
+        metavar="BIT/S",
+        help="bit rate in bit/s (default: the config's [bus] bitrate, 1000000)",
+    )
     b.set_defaults(func=cmd_busload)
     for name, module in REPORT_COMMANDS:
         if importlib.util.find_spec(f"redpar_hil.reports.{module}") is None:
@@ -328,11 +411,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None, default_command: str | None = None) -> int:
-    """Entry point; returns the exit code (0 ok, 2 bad input, 1 internal error)."""
+    """Entry point; returns the exit code (redpar_hil.exit_codes).
+
+    Arguments that do not start with a subcommand are `run`'s (`redpar-hil --mode lockstep`); only
+    a bare -h/--help shows the top-level help, unless ``default_command`` is given
+    (tools/hil_sim.py: everything, --help too, is `run`)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    if default_command and (not argv or argv[0] not in parser._subparsers._group_actions[0].choices):
-        argv = [default_command, *argv]
+    commands = parser._subparsers._group_actions[0].choices
+    if not argv or argv[0] not in commands:
+        if default_command:
+            argv = [default_command, *argv]
+        elif argv[:1] not in (["-h"], ["--help"]):
+            argv = ["run", *argv]
     err = Console(stderr=True)
     try:
         args = parser.parse_args(argv)

@@ -71,7 +71,7 @@ class RunResult:
     stats: LoopStats
     sim_time: float
     wall_time: float
-    ended_by: str  # "completed", "interrupted", "firmware stop: ...", "error: ..."
+    ended_by: str  # "completed", "interrupted", "quit" (q on the dashboard), "firmware stop: …", "error: …"
     stop_reason: str
     bus: str
     bus_load: float
@@ -88,13 +88,16 @@ class RunResult:
     foreign_frames: int = 0  # frames with IDs the controller does not take (or its own, from others)
     rig_rejections: list[str] = field(default_factory=list)  # the rig's rejection log, oldest first
     signal: int | None = None  # the signal that interrupted the run (SIGINT for a KeyboardInterrupt)
+    final_tool_speed: float = 0.0  # m/s, the true tool's speed when the run ended (still moving?)
 
     @property
     def exit_code(self) -> int:
         """How the command line ends for this run (redpar_hil.exit_codes): 128 + signal if a signal
-        interrupted it, else COMPLETED."""
+        interrupted it, FIRMWARE_STOP if the firmware stopped the drives, else COMPLETED."""
         if self.signal is not None:
             return exit_codes.interrupted(self.signal)
+        if self.ended_by.startswith("firmware stop"):
+            return exit_codes.FIRMWARE_STOP
         return exit_codes.COMPLETED
 
     @property
@@ -149,7 +152,13 @@ def _custom_law_meta(cfg: RunConfig) -> dict[str, Any]:
 
 
 class _CanLog:
-    """Every frame of the run into a can.Logger, stamped with simulated time in lockstep."""
+    """Every frame of the run into a can.Logger, stamped with simulated time in lockstep.
+
+    The log is the controller's view: its own frames are Tx, the rig's Rx (where the format has a
+    direction: .asc, .blf).  An .asc stores times relative to its trigger block, whose date is the
+    first frame's stamp: in lockstep the frames are stamped from the run's wall-clock start plus
+    simulated time, so the file shows 0.000, 0.002, ... under the date the run was made (the other
+    formats keep simulated time from 0, which is what lockstep comparisons read back)."""
 
     def __init__(self, path: Path, lockstep: bool, period: float):
         try:
@@ -159,19 +168,26 @@ class _CanLog:
         self.lockstep = lockstep
         self.period = period
         self.frames = 0
+        self.origin = time.time() if lockstep and path.suffix.lower() == ".asc" else 0.0
 
     def __call__(self, loop: HilLoop, n: int) -> None:
-        stamp = n * self.period if self.lockstep else time.time()
+        stamp = self.origin + n * self.period if self.lockstep else time.time()
         log = self.logger
         for frames, sender in (
             (loop.sent_before_rig, "controller"),
             (loop.received, "rig"),
             (loop.sent_after_rig, "controller"),
         ):
+            rx = sender != "controller"
             for fid, data in frames:
                 log(
                     can.Message(
-                        timestamp=stamp, arbitration_id=fid, data=data, is_extended_id=False, channel=sender
+                        timestamp=stamp,
+                        arbitration_id=fid,
+                        data=data,
+                        is_extended_id=False,
+                        channel=sender,
+                        is_rx=rx,
                     )
                 )
         self.frames += len(loop.sent_before_rig) + len(loop.received) + len(loop.sent_after_rig)
@@ -264,7 +280,12 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         ended_by = "completed"
         failed = False
         finished = _Finished(
-            periods, lambda: stop() or bool(should_stop and should_stop()), opts.stop_on_fault, cfg.rig
+            periods,
+            lambda: stop()
+            or bool(should_stop and should_stop())
+            or bool(getattr(dashboard, "quit_requested", False)),  # q on the dashboard
+            opts.stop_on_fault,
+            cfg.rig,
         )
         wall0 = time.perf_counter()
         try:
@@ -276,6 +297,8 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
                 ended_by = "interrupted"
             elif loop.stopped:
                 ended_by = f"firmware stop: {firmware.status.stop_reason}"
+            elif getattr(dashboard, "quit_requested", False):
+                ended_by = "quit"  # q on the live dashboard: a normal end, at a period boundary
         except KeyboardInterrupt:
             if not stop():
                 stop.note(signal.SIGINT)
@@ -304,8 +327,9 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
                         controller_filtered=loop.stats.filtered_frames,
                     )
                 )
-            if dashboard is not None:
-                closers.append(dashboard.close)
+            if dashboard is not None:  # its final frame says how the run ended
+                finish = getattr(dashboard, "finish", None)
+                closers.append((lambda: finish(ended_by)) if finish else dashboard.close)
             errors = []
             with stop.shield():  # a signal now must not cut a file short
                 for close in closers:
@@ -336,6 +360,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             foreign_frames=firmware.status.foreign_frames,
             rig_rejections=[str(r) for r in rig.stats.rejection_log],
             signal=stop.signum if ended_by == "interrupted" else None,
+            final_tool_speed=math.hypot(rig.plant.state.vx, rig.plant.state.vy),
         )
     raise AssertionError("unreachable")  # pragma: no cover
 

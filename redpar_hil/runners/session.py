@@ -24,7 +24,7 @@ from firmware_model.mechanism import Mechanism
 from ..rig.drive import DriveConfig
 from ..rig.rig import Rig
 from ..settings import RunConfig
-from ..trajectory import MotionLimits, Trajectory, load_path, reference_path
+from ..trajectory import TOOL_START, MotionLimits, Trajectory, check_start, load_path, reference_path
 from ..wire.busload import BusLoadReport, bus_load
 
 
@@ -58,6 +58,7 @@ def build_trajectory(cfg: RunConfig) -> Trajectory:
     path = (
         load_path(t.path, workspace_half_width=half) if t.path else reference_path(workspace_half_width=half)
     )
+    check_start(path, t.path or "reference path")  # the rig starts the tool at TOOL_START
     limits = MotionLimits(peak_speed=t.peak_speed, peak_acceleration=t.peak_acceleration, hold=t.hold)
     return Trajectory.from_path(path, limits, cfg.robot.period)
 
@@ -83,9 +84,10 @@ def controller_friction(cfg: RunConfig) -> FrictionModel | None:
 
 
 def build_law(cfg: RunConfig, counter: OverflowCounter, mechanism: Mechanism | None = None) -> ControlLaw:
-    """The configured law on the nominal mechanism (the firmware's own, when it passes it)."""
+    """The configured law on the controller's model (the firmware's own, when it passes it): the
+    nominal geometry, or the calibrated one where the robot configuration names it."""
     robot = cfg.robot
-    mech = mechanism or robot.nominal_mechanism()
+    mech = mechanism or robot.controller_mechanism()
     custom = cfg.custom_law
     if custom is not None and cfg.law == custom.name:  # a user's own law (docs/LAWS.md)
         fr = robot.friction
@@ -119,7 +121,7 @@ def build_law(cfg: RunConfig, counter: OverflowCounter, mechanism: Mechanism | N
 
 def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -> Firmware:
     counter = OverflowCounter()
-    mechanism = cfg.robot.nominal_mechanism()  # one model for the cycle, the estimator and the law
+    mechanism = cfg.robot.controller_mechanism()  # one model for the cycle, the estimator and the law
     law = build_law(cfg, counter, mechanism)
     fw_settings = replace(cfg.firmware, workspace_half_width=cfg.robot.workspace_half_width)
     return Firmware(
@@ -143,7 +145,14 @@ def build_rig(cfg: RunConfig, bus: can.BusABC, messages: MessageSet) -> Rig:
         rpdo_timeout_periods=cfg.rig.rpdo_timeout,
         sync_timeout_periods=cfg.rig.sync_timeout,
     )
-    return Rig(cfg.robot, bus, messages, drive_config=drive_config, telemetry_every=cfg.rig.telemetry_divider)
+    return Rig(
+        cfg.robot,
+        bus,
+        messages,
+        drive_config=drive_config,
+        telemetry_every=cfg.rig.telemetry_divider,
+        start=TOOL_START,  # where every path must begin (check_start)
+    )
 
 
 def configured_bus_load(cfg: RunConfig, messages: MessageSet, bitrate: int) -> BusLoadReport:
