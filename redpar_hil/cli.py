@@ -66,6 +66,7 @@ EXIT_CODES_HELP = f"""exit codes:
   {exit_codes.USAGE}    bad input: option, config file, path, bus, fault spec (one line on stderr)
   {exit_codes.FIRMWARE_STOP}    the firmware stopped the drives: drive fault / EMCY, missing TPDO1,
        encoder fault, workspace, ... (the reason is in the summary and the recording)
+  {exit_codes.BUS_LOST}    the CAN bus went away (interface down, the split's bus server gone; one line)
   128+N interrupted by signal N: Ctrl-C {exit_codes.interrupted(signal.SIGINT)}, SIGTERM \
 {exit_codes.interrupted(signal.SIGTERM)}, SIGHUP {exit_codes.interrupted(signal.SIGHUP)}
        (the period in progress completes; recording, CAN log and summary are complete)"""

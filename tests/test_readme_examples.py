@@ -36,6 +36,7 @@ NOT_RUN = {  # README command (after the program) -> why this test does not run 
     "tolerance --plot figs/": "minutes",
     "tune --law decentralized": "minutes",
     "bench": "minutes",
+    "--role split --mode lockstep --record run.npz": "four processes: tests/test_split.py runs it",
 }
 
 

@@ -36,7 +36,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-import can
 import numpy as np
 from rich.console import Console
 
@@ -46,6 +45,7 @@ from ..wire.bus import BusSettings, resolve_bus_settings, socketcan_available
 from ..wire.remote import BusServer, BusServerError, die_with_parent
 from .recorder import Recorder, RecorderError, load_recording, running_rows
 from .roles import CAN_LOG_SUFFIXES, LOCKSTEP_SYNC_SILENCE, FrameList, RoleError, _check_output
+from .run import _CanLog
 from .signals import StopRequest, stop_on_signals
 
 READY_TIMEOUT = 60.0  # s for a party to start and open the bus (imports on a busy machine)
@@ -53,7 +53,6 @@ STOP_TIMEOUT = 10.0  # s a party has to end after SIGTERM before it is killed
 BUS_LOSS_TIMEOUT = 10.0  # s the parties have to notice a dead bus server by themselves
 CONTROLLER_LOSS_WAIT = LOCKSTEP_SYNC_SILENCE + 0.5  # s the rig gets to react to a dead controller
 PARTIES = ("monitor", "controller", "rig")
-_SENDERS = ("controller", "rig", "controller")  # CAN log channel per phase, as the `all` role writes
 
 
 class SplitError(RoleError):
@@ -189,7 +188,7 @@ def run_split(cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, consol
             )
         if party.code is not None and party.code < 0:
             console.print(f"{role}: ended by {signal.Signals(-party.code).name}", highlight=False)
-    merged = _merge(args, work, console)
+    merged = _merge(args, work, cfg.robot.period)
     if merged:
         console.print("split: written " + ", ".join(merged), highlight=False, soft_wrap=True)
     if args.record is not None and args.record.exists() and str(args.record) in merged:
@@ -324,7 +323,7 @@ def _stop_all(parties: dict[str, Party], server: BusServer | None) -> None:
 
 
 # ---------------------------------------------------------------------------------- merging
-def _merge(args: argparse.Namespace, work: Path, console: Console) -> list[str]:
+def _merge(args: argparse.Namespace, work: Path, period: float) -> list[str]:
     written = []
     if args.record is not None and (work / "controller.npz").exists():
         merge_recording(work / "controller.npz", work / "rig.npz", args.record)
@@ -336,18 +335,10 @@ def _merge(args: argparse.Namespace, work: Path, console: Console) -> list[str]:
             rig_frames if rig_frames.exists() else None,
             args.can_log,
             lockstep=args.mode == "lockstep",
-            period=_period(work / "controller.npz"),
+            period=period,
         )
         written.append(str(args.can_log))
     return written
-
-
-def _period(controller_record: Path) -> float:
-    from ..settings import load_run_config
-
-    if controller_record.exists():
-        return float(load_recording(controller_record)[1]["period"])
-    return load_run_config(None).robot.period
 
 
 def merge_recording(controller: Path, rig: Path, out: Path) -> Path:
@@ -376,10 +367,18 @@ def merge_recording(controller: Path, rig: Path, out: Path) -> Path:
     return rec.save()
 
 
+class _Period:
+    """One period's frames as the CAN log observer of the `all` role reads them from its loop."""
+
+    def __init__(self, phases: list[list[tuple[int, bytes]]]) -> None:
+        self.sent_before_rig, self.received, self.sent_after_rig = phases
+
+
 def merge_can_log(controller: Path, rig: Path | None, out: Path, *, lockstep: bool, period: float) -> Path:
     """One CAN log from the parties' frame lists, period by period in the order the `all` role
-    writes it (the controller's SYNC group, the rig's frames, the controller's RPDO1 group),
-    stamped with simulated time in lockstep, the controller's wall time of the period otherwise."""
+    writes it (the controller's SYNC group, the rig's frames, the controller's RPDO1 group) and
+    through the same writer (runners.run._CanLog): stamped with simulated time in lockstep, with
+    the controller's wall time of the period in real time."""
     ctrl = FrameList.load(controller)
     rig_frames = FrameList.load(rig) if rig is not None else FrameList()
     last = max(ctrl.period, default=-1)
@@ -388,26 +387,14 @@ def merge_can_log(controller: Path, rig: Path | None, out: Path, *, lockstep: bo
         for p, ph, fid, data in zip(fl.period, fl.phase, fl.frame_id, fl.data, strict=True):
             if p <= last:
                 groups[p][ph].append((fid, data))
-    try:
-        logger = can.Logger(str(out))
-    except (ValueError, ImportError, OSError) as exc:
-        raise RecorderError(f"cannot log CAN frames to {out}: {exc}") from None
+    log = _CanLog(out, True, period)
     try:
         for n, phases in enumerate(groups):
-            stamp = n * period if lockstep else ctrl.stamps.get(n, 0.0)
-            for frames, sender in zip(phases, _SENDERS, strict=True):
-                for fid, data in frames:
-                    logger(
-                        can.Message(
-                            timestamp=stamp,
-                            arbitration_id=fid,
-                            data=data,
-                            is_extended_id=False,
-                            channel=sender,
-                        )
-                    )
+            if not lockstep:  # the writer stamps origin + n * period: the period's own wall time
+                log.origin, log.period = ctrl.stamps.get(n, 0.0), 0.0
+            log(_Period(phases), n)  # type: ignore[arg-type]
     finally:
-        logger.stop()
+        log.close()
     return out
 
 
