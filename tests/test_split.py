@@ -208,7 +208,8 @@ def test_split_real_time_runs_and_reports_lateness(tmp_path: Path) -> None:
     assert int(arrays["late"].sum()) == meta["late_periods"]
     assert f"{meta['late_periods']} of {meta['periods']} periods late" in line
     if res.returncode == exit_codes.FIRMWARE_STOP:  # the reactions to a late bus, nothing else
-        late_bus = ("TPDO1 missing", "EMCY 0x8100", "EMCY 0x8250")  # no feedback, SYNC / RPDO watchdog
+        # no feedback while running or while enabling, the drives' SYNC / RPDO watchdog
+        late_bus = ("TPDO1 missing", "no TPDO1", "EMCY 0x8100", "EMCY 0x8250")
         assert any(r in meta["ended_by"] for r in late_bus), meta["ended_by"]
     else:
         assert (arrays["mode"][-10:] == int(Mode.RUNNING)).all()
