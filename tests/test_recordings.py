@@ -73,7 +73,8 @@ def test_rows_before_the_law_runs_are_nan_and_the_mode_says_so(outputs: dict[str
     rows = running_rows(arrays)
     first = int(np.flatnonzero(rows)[0])
     assert first > 0 and len(arrays["t"]) == first + PERIODS
-    assert np.all(np.isnan(arrays["x_des"][:first])) and np.all(arrays["mode"][:first] == 1)
+    # INIT (0) while the drives are booted and configured over SDO, then ENABLING (1)
+    assert np.all(np.isnan(arrays["x_des"][:first])) and np.all(np.isin(arrays["mode"][:first], (0, 1)))
     assert np.all(arrays["torque_cmd"][:first] == 0)
     assert np.all(np.isfinite(arrays["x_des"][rows]))
     assert np.allclose(np.diff(arrays["t"]), 0.002)
@@ -149,6 +150,7 @@ def test_asc_header_is_dated_and_directions_say_who_sent(outputs: dict[str, Path
     started: dt.datetime = outputs["started"]  # type: ignore[assignment]
     assert abs((date - started).total_seconds()) < 600
     controller_ids = {0x000, 0x080, 0x201, 0x202, 0x203, 0x204, 0x710, 0x190, 0x290, 0x390}
+    controller_ids |= {0x601, 0x602, 0x603, 0x604}  # the boot-up's SDO requests
     with can.LogReader(str(outputs["asc"])) as reader:
         msgs = list(reader)
     n_rows = len(load_recording(outputs["npz"])[0]["t"])
