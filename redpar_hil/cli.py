@@ -7,6 +7,7 @@ exit code 2, never a traceback; what was being recorded is written first.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import importlib.util
 import signal
@@ -66,6 +67,7 @@ EXIT_CODES_HELP = f"""exit codes:
   {exit_codes.USAGE}    bad input: option, config file, path, bus, fault spec (one line on stderr)
   {exit_codes.FIRMWARE_STOP}    the firmware stopped the drives: drive fault / EMCY, missing TPDO1,
        encoder fault, workspace, ... (the reason is in the summary and the recording)
+  {exit_codes.BUS_LOST}    the CAN bus went away (interface down, the split's bus server gone; one line)
   128+N interrupted by signal N: Ctrl-C {exit_codes.interrupted(signal.SIGINT)}, SIGTERM \
 {exit_codes.interrupted(signal.SIGTERM)}, SIGHUP {exit_codes.interrupted(signal.SIGHUP)}
        (the period in progress completes; recording, CAN log and summary are complete)"""
@@ -435,15 +437,19 @@ def main(argv: Sequence[str] | None = None, default_command: str | None = None) 
         return EXIT_USAGE
     console = Console()
     func: Callable[[argparse.Namespace, Console], int] = args.func
+    # `run` takes a signal at a period boundary (cmd_run); a command of many runs (bench, compare,
+    # tune) stops on SIGTERM / SIGHUP as on Ctrl-C, at once, instead of going on with its next run
+    stop = None
     try:
-        return func(args, console)
+        with contextlib.nullcontext() if func is cmd_run else stop_on_signals(defer=False) as stop:
+            return func(args, console)
     except (UsageError, *USER_ERRORS) as exc:
         line = escape(" ".join(str(exc).split()))  # one line, and brackets are text, not markup
         err.print(f"[bold red]redpar-hil: error:[/] {line}", highlight=False, soft_wrap=True)
         return EXIT_USAGE
     except KeyboardInterrupt:
         err.print("redpar-hil: interrupted")
-        return exit_codes.interrupted(signal.SIGINT)
+        return exit_codes.interrupted(getattr(stop, "signum", None) or signal.SIGINT)
 
 
 if __name__ == "__main__":

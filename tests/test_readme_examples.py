@@ -36,6 +36,7 @@ NOT_RUN = {  # README command (after the program) -> why this test does not run 
     "tolerance --plot figs/": "minutes",
     "tune --law decentralized": "minutes",
     "bench": "minutes",
+    "--role split --mode lockstep --record run.npz": "four processes: tests/test_split.py runs it",
 }
 
 
@@ -74,6 +75,8 @@ def test_the_readme_lists_the_commands_this_file_checks() -> None:
         "--no-projection --record run.npz --plot figs/",
         "--can-log run.log --mode lockstep --no-dashboard",
         "busload",
+        "plot run.npz --out figs/",
+        "replay run.log --speed 10",
         *NOT_RUN,
     }
     assert set(_commands()) == known
@@ -133,6 +136,14 @@ def test_no_projection_records_and_plots_the_windup_of_fig3(capsys, tmp_path: Pa
     assert code == exit_codes.COMPLETED, text
     with_projection = load_recording(tmp_path / "with.npz")[0]["i_unproductive"]
     assert with_projection.max() < 0.04 and unproductive[-1] > 1.0  # N·m
+    # "redpar-hil plot run.npz --out figs/": the figures of that recording, again
+    for f in (tmp_path / "figs").iterdir():
+        f.unlink()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(tmp_path)
+        assert main(shlex.split("plot run.npz --out figs/")) == 0
+    capsys.readouterr()
+    assert sorted(p.name for p in (tmp_path / "figs").iterdir()) == figs
 
 
 def test_the_can_log_decodes_with_the_dbc(capsys, tmp_path: Path) -> None:
@@ -145,6 +156,12 @@ def test_the_can_log_decodes_with_the_dbc(capsys, tmp_path: Path) -> None:
             [sys.executable, *decode.split()], stdin=log, capture_output=True, text=True, cwd=ROOT, check=True
         ).stdout
     assert "TPDO1_DRIVE1(" in out and "position_actual:" in out and "RPDO1_DRIVE4(" in out
+    # "redpar-hil replay run.log --speed 10": the dashboard driven by every frame of that log
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(tmp_path)
+        assert main(shlex.split("replay run.log --speed 10")) == 0
+    frames = sum(1 for line in (tmp_path / "run.log").read_text().splitlines() if line.strip())
+    assert f"replayed {frames} frames of run.log" in " ".join(capsys.readouterr().out.split())
 
 
 def test_the_fault_example_survives_the_losses_and_stops_at_the_emcy(capsys, tmp_path: Path) -> None:
@@ -162,7 +179,7 @@ def test_the_fault_example_survives_the_losses_and_stops_at_the_emcy(capsys, tmp
         "f.npz",
     ]
     code, text = _run(capsys, args, cwd=tmp_path)
-    assert code in (exit_codes.COMPLETED, exit_codes.FIRMWARE_STOP), text  # 3 once issue 12.6 is in
+    assert code == exit_codes.FIRMWARE_STOP, text
     dropped = re.search(r"fault drop:TPDO1@0,p=0\.01,seed=7: dropped (\d+)", text)
     assert dropped and int(dropped.group(1)) > 5, text  # ~1 % of 4 × 500 TPDO1
     assert "fault emcy:drive3@500,code=0x2310: emcy_sent 1" in text
