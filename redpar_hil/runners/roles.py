@@ -60,7 +60,9 @@ from .signals import StopRequest, stop_on_signals
 LOCKSTEP_FEEDBACK_TIMEOUT = 2.0  # s of wall time the lockstep controller waits for the four TPDO1
 LOCKSTEP_QUIET_WAIT = 0.02  # s: after a timeout, until TPDO1 come again (a dead rig costs little)
 BOOT_TIMEOUT = 30.0  # s of wall time the lockstep controller waits for the drives' boot-up
-LOCKSTEP_SYNC_SILENCE = 1.5  # s of wall time without SYNC after which the lockstep rig's drives fault
+LOCKSTEP_SYNC_SILENCE = 5.0  # s of wall time without SYNC after which the lockstep rig's drives fault
+# (with 1.5 s, a live controller's SYNCs came that far apart on a 2-CPU machine at load 9: the rig moved
+# its clock on by the watchdog time, and its telemetry's sim_time was 10 ms ahead of the in-process run)
 REALTIME_FEEDBACK_WINDOW = 0.6  # of Ts after the boundary: the real-time controller's TPDO1 deadline
 _ZERO_TORQUE_STATES = frozenset(
     {
