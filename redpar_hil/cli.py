@@ -58,7 +58,13 @@ FAULT_HELP = (
 
 
 # subcommands that live in redpar_hil.reports.<module>, each with register(subparsers, name)
-REPORT_COMMANDS = (("compare", "compare"), ("tolerance", "compare"), ("tune", "tune"), ("bench", "bench"))
+REPORT_COMMANDS = (
+    ("compare", "compare"),
+    ("tolerance", "compare"),
+    ("tune", "tune"),
+    ("bench", "bench"),
+    ("sweep", "sweep"),
+)
 
 
 class UsageError(Exception):

@@ -52,6 +52,9 @@ class RigSettings:
     telemetry_divider: int = 20
     rpdo_timeout: int = 5
     sync_timeout: int = 5
+    # the simulated drives' true friction as a multiple of the identified values in the robot's [drive]
+    # table, which the firmware is given: 1 = identified exactly; 1.3 = 30 % more than the model knows
+    friction_scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -184,6 +187,7 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         telemetry_divider=r.number("telemetry_divider", integer=True, low=1, high=10000),
         rpdo_timeout=r.number("rpdo_timeout", integer=True, low=1, high=100000),
         sync_timeout=r.number("sync_timeout", integer=True, low=1, high=100000),
+        friction_scale=r.number("friction_scale", RigSettings.friction_scale, low=0.0, high=10.0),
     )
     r.finish()
     b = top.table("bus")

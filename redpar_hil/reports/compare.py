@@ -14,21 +14,21 @@ import itertools
 import math
 import os
 import tempfile
+import threading
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
 from rich.console import Console
-from rich.progress import Progress
 from rich.table import Table
 
 from firmware_model.laws.centralized import CentralizedPSD
 from firmware_model.laws.decentralized import DecentralizedPSD
 from firmware_model.laws.gpc import GPCLaw
 
+from ..engine import Engine, add_engine_options, engine_from_args, map_ordered
 from .plots import save_figure
 
 CONTROLLERS = ("decentralized", "decentralized_no_projection", "centralized", "gpc")
@@ -102,14 +102,14 @@ def run_case(case: Case, keep_series: bool = False) -> CaseResult:
             mode="lockstep",
             periods=case.periods,
             record=rec,
-            bus=BusSettings("virtual", f"compare-{os.getpid()}"),
+            bus=BusSettings("virtual", f"compare-{os.getpid()}-{threading.get_ident()}"),
             stop_on_fault=True,
         )
         result = run(cfg, opts)
         arrays, _ = load_recording(rec)
     running = running_rows(arrays)
     unprod = arrays["i_unproductive"][running]
-    n = len(unprod)
+    final_unproductive, unproductive_quarter, max_unproductive = unproductive_figures(unprod)
     series = {}
     if keep_series:
         series = {
@@ -125,9 +125,9 @@ def run_case(case: Case, keep_series: bool = False) -> CaseResult:
         rms_error=st.rms_error,
         peak_torque=tuple(st.peak_torque),
         rms_torque=tuple(st.rms_torque()),
-        final_unproductive=float(unprod[-1]) if n else 0.0,
-        unproductive_quarter=float(unprod[n // 4]) if n else 0.0,
-        max_unproductive=float(unprod.max()) if n else 0.0,
+        final_unproductive=final_unproductive,
+        unproductive_quarter=unproductive_quarter,
+        max_unproductive=max_unproductive,
         peak_internal=st.peak_internal,
         final_internal=result.final_internal_torque,
         ended_by=result.ended_by,
@@ -137,14 +137,31 @@ def run_case(case: Case, keep_series: bool = False) -> CaseResult:
     )
 
 
+def unproductive_figures(unproductive: np.ndarray) -> tuple[float, float, float]:
+    """The unproductive I part over the RUNNING periods of a run: at its end, at a quarter of it, and
+    its maximum (N·m; zeros for a run that never ran)."""
+    n = len(unproductive)
+    if not n:
+        return 0.0, 0.0, 0.0
+    return float(unproductive[-1]), float(unproductive[n // 4]), float(unproductive.max())
+
+
+def growth_rate(final: float, quarter: float, periods: int, period: float) -> float:
+    """Unproductive I growth from a quarter of the run to its end (N·m/s)."""
+    dt = 0.75 * periods * period
+    return (final - quarter) / dt if dt > 0 else math.nan
+
+
 def run_cases(
     cases: Sequence[Case],
     workers: int | None = None,
     keep_series: bool = False,
     console: Console | None = None,
+    engine: Engine | None = None,
 ) -> list[CaseResult]:
-    """All cases on a process pool (one worker per core), with a progress bar."""
-    return map_on_pool(run_case, [(c, keep_series) for c in cases], workers, "lockstep runs", console)
+    """All cases on the engine (a local pool of ``workers``, one per core by default), with a
+    progress bar; the results in case order."""
+    return map_on_pool(run_case, [(c, keep_series) for c in cases], workers, "lockstep runs", console, engine)
 
 
 def map_on_pool(
@@ -153,24 +170,12 @@ def map_on_pool(
     workers: int | None = None,
     label: str = "runs",
     console: Console | None = None,
+    engine: Engine | None = None,
 ) -> list[R]:
-    """``fn(*a)`` for every ``a`` of ``arguments`` on a process pool (one worker per core; in this
-    process for one), with a progress bar; the results in the order of ``arguments``."""
-    workers = workers or os.cpu_count() or 1
-    results: dict[int, R] = {}
-    with Progress(console=console, transient=True) as progress:
-        task = progress.add_task(label, total=len(arguments))
-        if workers == 1:
-            for i, a in enumerate(arguments):
-                results[i] = fn(*a)
-                progress.advance(task)
-        else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                futures = {pool.submit(fn, *a): i for i, a in enumerate(arguments)}
-                for fut in as_completed(futures):
-                    results[futures[fut]] = fut.result()
-                    progress.advance(task)
-    return [results[i] for i in range(len(arguments))]
+    """``fn(*a)`` for every ``a`` of ``arguments`` on the engine (redpar_hil.engine: by default a
+    local pool of ``workers`` processes, one per core; in this process for one), with a progress
+    bar; the results in the order of ``arguments``."""
+    return map_ordered(fn, arguments, engine or Engine(workers=workers), label, console)
 
 
 def comparison_cases(
@@ -343,8 +348,7 @@ def write_tolerance_figure(results: Sequence[CaseResult], out_dir: Path) -> Path
 
 def _growth_rate(r: CaseResult) -> float:
     """Unproductive I growth from a quarter of the run to its end (N·m/s)."""
-    dt = 0.75 * r.periods * r.period
-    return (r.final_unproductive - r.unproductive_quarter) / dt if dt > 0 else math.nan
+    return growth_rate(r.final_unproductive, r.unproductive_quarter, r.periods, r.period)
 
 
 # ---------------------------------------------------------------------------- CLI
@@ -357,7 +361,7 @@ def cmd_compare(args: argparse.Namespace, console: Console) -> int:
     console = _wide(console)
     arith = ("fixed", "float") if args.arith == "both" else (args.arith,)
     cases = comparison_cases(args.tolerance, arith)
-    results = run_cases(cases, args.jobs, keep_series=bool(args.plot), console=console)
+    results = run_cases(cases, keep_series=bool(args.plot), console=console, engine=engine_from_args(args))
     console.print(rich_table(results, "controller comparison (lockstep, reference trajectory)"))
     if args.markdown:
         write_results_markdown(results, args.markdown, "redpar-hil compare --markdown docs/RESULTS.md")
@@ -397,7 +401,7 @@ def tolerance_rows(results: Sequence[CaseResult]) -> list[tuple[str, ...]]:
 def cmd_tolerance(args: argparse.Namespace, console: Console) -> int:
     console = _wide(console)
     cases = [Case(c, tol * 1e-3, "fixed") for c, tol in itertools.product(CONTROLLERS, args.tolerances)]
-    results = run_cases(cases, args.jobs, console=console)
+    results = run_cases(cases, console=console, engine=engine_from_args(args))
     rows = tolerance_rows(results)
     console.print(_rich("tolerance study (fixed arithmetic, reference trajectory)", TOLERANCE_HEADERS, rows))
     figure = write_tolerance_figure(results, args.plot) if args.plot else None
@@ -429,7 +433,7 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
         p.add_argument("--arith", choices=("fixed", "float", "both"), default="both")
         p.add_argument("--markdown", type=Path, metavar="FILE.md", help="also write the table as Markdown")
         p.add_argument("--plot", type=Path, metavar="DIR", help="write the paper's Figures 3, 6 and 8")
-        p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
+        add_engine_options(p)
         p.set_defaults(func=cmd_compare)
     else:
         p = sub.add_parser("tolerance", help="the comparison over a range of geometric inaccuracy")
@@ -443,7 +447,7 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
         )
         p.add_argument("--plot", type=Path, metavar="DIR", help="write the scaling figure")
         p.add_argument("--markdown", type=Path, metavar="FILE.md", help="also write the table as Markdown")
-        p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
+        add_engine_options(p)
         p.set_defaults(func=cmd_tolerance)
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import os
+import threading
 from dataclasses import replace
 
 from rich.console import Console
@@ -19,7 +20,7 @@ from rich.table import Table
 
 from firmware_model.laws.centralized import AxisGains
 
-from .compare import map_on_pool
+from ..engine import add_engine_options, engine_from_args, map_ordered
 
 GRIDS = {
     "decentralized": {
@@ -48,14 +49,19 @@ def tune_case(law: str, kp: float, ki: float, kd: float) -> tuple[str, float, fl
         g = AxisGains(kp, ki, kd)
         cfg = replace(cfg, centralized=replace(cfg.centralized, x=g, y=g))
     cfg = replace(cfg, robot=cfg.robot.ideal())
-    result = run(cfg, RunOptions(mode="lockstep", bus=BusSettings("virtual", f"tune-{os.getpid()}")))
+    result = run(
+        cfg,
+        RunOptions(
+            mode="lockstep", bus=BusSettings("virtual", f"tune-{os.getpid()}-{threading.get_ident()}")
+        ),
+    )
     return kp, ki, kd, result.stats.max_error, result.ended_by
 
 
 def cmd_tune(args: argparse.Namespace, console: Console) -> int:
     grid = GRIDS[args.law]
     cases = [(args.law, *gains) for gains in itertools.product(grid["kp"], grid["ki"], grid["kd"])]
-    results = map_on_pool(tune_case, cases, args.jobs, f"tuning {args.law}", console)
+    results = map_ordered(tune_case, cases, engine_from_args(args), f"tuning {args.law}", console)
     results.sort(key=lambda r: (r[4] != "completed", r[3]))
     units = (
         ("N·m/rad", "N·m/(rad·s)", "N·m·s/rad")
@@ -75,5 +81,5 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
     p = sub.add_parser(name, help="grid search of the PSD gains (reproduces the shipped defaults)")
     p.add_argument("--law", choices=tuple(GRIDS), default="decentralized")
     p.add_argument("--top", type=int, default=15, help="rows to show (best first)")
-    p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
+    add_engine_options(p)
     p.set_defaults(func=cmd_tune)

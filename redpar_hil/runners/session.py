@@ -75,7 +75,8 @@ def build_reference(cfg: RunConfig, periods: int | None, repeat: bool) -> tuple[
 def controller_friction(cfg: RunConfig) -> FrictionModel | None:
     """The drives' friction as the firmware is given it (the identified parameters of the robot
     configuration's [drive] table), when the configured law compensates it: GPC with
-    ``friction_compensation`` on.  The plant uses the same values: no friction mismatch is simulated."""
+    ``friction_compensation`` on.  The plant uses the same values unless ``[rig] friction_scale``
+    makes its drives' true friction differ (a friction mismatch, see build_rig)."""
     if cfg.law != "gpc" or not cfg.gpc.friction_compensation:
         return None
     fr = cfg.robot.friction
@@ -131,7 +132,11 @@ def build_rig(cfg: RunConfig, bus: can.BusABC, messages: MessageSet) -> Rig:
         rpdo_timeout_periods=cfg.rig.rpdo_timeout,
         sync_timeout_periods=cfg.rig.sync_timeout,
     )
-    return Rig(cfg.robot, bus, messages, drive_config=drive_config, telemetry_every=cfg.rig.telemetry_divider)
+    robot = cfg.robot
+    if cfg.rig.friction_scale != 1.0:  # a friction mismatch: the plant's drives, not the firmware's model
+        s, fr = cfg.rig.friction_scale, robot.friction
+        robot = replace(robot, friction=replace(fr, viscous=s * fr.viscous, coulomb=s * fr.coulomb))
+    return Rig(robot, bus, messages, drive_config=drive_config, telemetry_every=cfg.rig.telemetry_divider)
 
 
 def configured_bus_load(cfg: RunConfig, messages: MessageSet, bitrate: int) -> BusLoadReport:

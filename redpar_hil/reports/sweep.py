@@ -1,0 +1,747 @@
+"""`redpar-hil sweep`: Monte Carlo of manufacturing tolerance (and any other factor) over many full runs.
+
+A sweep is data: laws × tolerances × seeds (one random robot each) × any keys of the run
+configuration (gains, GPC horizon and penalization, the rig's friction mismatch, ...) × fault sets,
+from a TOML file (docs/SWEEP.md) or, for the common case, flags::
+
+    redpar-hil sweep --law gpc --law decentralized --tolerance 0.0005 --tolerance 0.001 --seeds 100 \\
+        --out runs.parquet [--workers N | --scheduler tcp://HOST:PORT]
+
+Every run is `tools/hil_sim.py --mode lockstep` with the run's configuration: the same `run()` on
+python-can's virtual bus, the same bits for the same configuration and seed (a run's configuration is
+a TOML overlay, `RunSpec.overlay()`, that `--config` takes as it is).  Runs go to the engine
+(redpar_hil.engine: a local process pool, or a Dask cluster); each finished run is one row of the
+Parquet file (sweep_store: appended as runs finish, an interrupted sweep resumes with what is
+missing).  The answers - the distribution of the max error per law and tolerance, the tolerance a
+target error needs for a fraction of the robots, the figure - are in sweep_answers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import itertools
+import json
+import math
+import os
+import socket
+import tempfile
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.markup import escape
+
+from .. import __version__
+from ..config import ConfigError, Table, deep_merge, packaged_toml, read_toml
+from ..engine import Engine, EngineStats, add_engine_options, engine_from_args, imap_unordered, run_progress
+from ..exit_codes import COMPLETED, INTERNAL_ERROR, interrupted
+from .compare import CONTROLLERS, growth_rate, unproductive_figures
+
+DEFAULT_LAWS = ("decentralized", "centralized", "gpc")
+DEFAULT_TOLERANCES = (0.0, 0.00025, 0.0005, 0.001, 0.002)  # m
+DEFAULT_TARGETS = (100e-6, 500e-6)  # m
+DEFAULT_OUT = Path("runs/sweep.parquet")  # runs/ is git-ignored
+MAX_TOLERANCE = 0.01  # m, as [robot.inaccuracy] tolerance allows
+
+# what a row holds besides the factors: name -> pyarrow type name (float64 unless said)
+METRICS: dict[str, str] = {
+    "max_error": "float64",  # m, max |x_true - x_des| over the running periods
+    "rms_error": "float64",  # m
+    "unproductive_growth": "float64",  # N·m/s, unproductive I part from a quarter of the run to its end
+    "final_unproductive": "float64",  # N·m, at the end
+    "max_unproductive": "float64",  # N·m
+    "peak_internal": "float64",  # N·m, internal (antagonistic) torque of the true mechanism
+    "final_internal": "float64",  # N·m
+    "peak_torque_1": "float64",  # N·m, arm side, per drive
+    "peak_torque_2": "float64",
+    "peak_torque_3": "float64",
+    "peak_torque_4": "float64",
+    "rms_torque_1": "float64",
+    "rms_torque_2": "float64",
+    "rms_torque_3": "float64",
+    "rms_torque_4": "float64",
+}
+ALWAYS = {  # every row has these, whatever [record] metrics says
+    "ended_by": "string",  # completed, or firmware stop: ...
+    "stop_reason": "string",  # the firmware's (empty: it did not stop)
+    "periods": "int64",  # running periods
+    "wall_time": "float64",  # s, this run on its worker (set-up, loop, recording)
+    "worker": "string",  # host:pid that ran it
+    "version": "string",  # redpar-hil version
+}
+# run-configuration keys the sweep sets itself (its own factors name them)
+RESERVED = {
+    "controller.law": "laws",
+    "controller.arithmetic": "arithmetic",
+    "controller.decentralized.projection": 'laws ("decentralized_no_projection")',
+    "robot.inaccuracy": "tolerances and seeds",
+    "fault": "faults",
+    "bus": "nothing: sweeps run on the virtual bus",
+}
+LAW_TABLES = {"decentralized": "decentralized", "decentralized_no_projection": "decentralized"}
+
+
+class SweepError(ConfigError):
+    """A sweep that cannot be run as given: one line, exit code 2."""
+
+
+# ---------------------------------------------------------------------------- one run
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep: everything that decides its result and nothing else."""
+
+    law: str  # a compare.CONTROLLERS name
+    tolerance: float  # m; 0 = the ideal (nominal) geometry
+    seed: int | None  # the geometry draw; None for tolerance 0
+    arithmetic: str
+    periods: int | None  # cyclic periods; None: the trajectory with its hold
+    factors: tuple[tuple[str, Any], ...] = ()  # dotted run-config key -> value, sorted by key
+    faults: tuple[str, ...] = ()  # fault specs (redpar_hil.faults grammar)
+    base: str = "{}"  # the base configuration file's contents, as canonical JSON
+    source: str = field(default="sweep", compare=False)  # where relative paths in it are from
+
+    @property
+    def run_id(self) -> str:
+        """A hash of everything that decides the run (its row's key in the results file)."""
+        ident = [self.law, self.tolerance, self.seed, self.arithmetic, self.periods]
+        ident += [[list(kv) for kv in self.factors], list(self.faults), self.base]
+        text = json.dumps(ident, sort_keys=True, separators=(",", ":"), default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+    def overlay(self) -> dict[str, Any]:
+        """The run's configuration as a `--config` file would hold it (over the shipped defaults)."""
+        law = "decentralized" if self.law.startswith("decentralized") else self.law
+        controller: dict[str, Any] = {"law": law, "arithmetic": self.arithmetic}
+        if law == "decentralized":
+            controller["decentralized"] = {"projection": self.law == "decentralized"}
+        inaccuracy: dict[str, Any] = (
+            {"mode": "ideal"}
+            if self.seed is None
+            else {"mode": "random", "tolerance": self.tolerance, "seed": self.seed}
+        )
+        own: dict[str, Any] = {"controller": controller, "robot": {"inaccuracy": inaccuracy}}
+        for key, value in self.factors:
+            own = deep_merge(own, _nested(key, value))
+        return deep_merge(json.loads(self.base), own)
+
+    def config(self) -> Any:
+        """The validated RunConfig of this run (ConfigError naming the key if it is bad)."""
+        from ..settings import run_config_from_dict
+
+        return run_config_from_dict(deep_merge(_shipped_defaults(), self.overlay()), self.source)
+
+    def cells(self) -> dict[str, Any]:
+        """The factor columns of this run's row."""
+        row: dict[str, Any] = {
+            "run_id": self.run_id,
+            "law": self.law,
+            "tolerance": self.tolerance,
+            "seed": self.seed,
+            "arithmetic": self.arithmetic,
+            "requested_periods": self.periods,
+            "faults": "; ".join(self.faults),
+        }
+        row.update({key: _cell(value) for key, value in self.factors})
+        return row
+
+
+@cache
+def _shipped_defaults() -> dict[str, Any]:
+    return packaged_toml("controllers.toml")
+
+
+def _nested(key: str, value: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    node = out
+    *tables, last = key.split(".")
+    for t in tables:
+        node = node.setdefault(t, {})
+    node[last] = value
+    return out
+
+
+def _cell(value: Any) -> Any:
+    """A factor value as a Parquet cell: scalars as they are, lists (vectors) as JSON text."""
+    return json.dumps(value) if isinstance(value, list | tuple | dict) else value
+
+
+class RunInterrupted(RuntimeError):
+    """The run was stopped before its end (its worker was asked to stop): not a result."""
+
+
+def run_one(spec: RunSpec, recordings: str | None = None, metrics: Sequence[str] = tuple(METRICS)) -> dict:
+    """One sweep run - `tools/hil_sim.py --mode lockstep --config <spec.overlay()>` - as a row
+    (picklable: runs in a worker process or on a Dask worker)."""
+    from ..faults import parse_fault
+    from ..runners.recorder import load_recording, running_rows
+    from ..runners.run import RunOptions, run
+    from ..wire.bus import BusSettings
+
+    t0 = time.perf_counter()
+    cfg = spec.config()
+    faults = tuple(parse_fault(s, cfg.robot.period) for s in spec.faults)
+    with tempfile.TemporaryDirectory() as tmp:
+        record = Path(recordings) / f"{spec.run_id}.npz" if recordings else Path(tmp) / "run.npz"
+        opts = RunOptions(
+            mode="lockstep",
+            periods=spec.periods,
+            record=record,
+            bus=BusSettings("virtual", f"sweep-{uuid.uuid4().hex}"),  # one bus per run, even in threads
+            faults=faults,
+        )
+        result = run(cfg, opts)
+        if result.ended_by == "interrupted":
+            raise RunInterrupted(f"run {spec.run_id} was interrupted")
+        arrays, _ = load_recording(record)
+    final, quarter, peak = unproductive_figures(arrays["i_unproductive"][running_rows(arrays)])
+    st = result.stats
+    values = {
+        "max_error": st.max_error,
+        "rms_error": st.rms_error,
+        "unproductive_growth": growth_rate(final, quarter, st.running_periods, cfg.robot.period),
+        "final_unproductive": final,
+        "max_unproductive": peak,
+        "peak_internal": st.peak_internal,
+        "final_internal": result.final_internal_torque,
+        **{f"peak_torque_{i + 1}": v for i, v in enumerate(st.peak_torque)},
+        **{f"rms_torque_{i + 1}": v for i, v in enumerate(st.rms_torque())},
+    }
+    row = spec.cells()
+    row.update({m: float(values[m]) for m in metrics})
+    row.update(
+        ended_by=result.ended_by,
+        stop_reason=result.stop_reason,
+        periods=st.running_periods,
+        wall_time=time.perf_counter() - t0,
+        worker=f"{socket.gethostname()}:{os.getpid()}",
+        version=__version__,
+    )
+    return row
+
+
+# ---------------------------------------------------------------------------- the sweep as data
+@dataclass(frozen=True)
+class SweepDefinition:
+    """What to run and what to answer (SI units)."""
+
+    laws: tuple[str, ...] = DEFAULT_LAWS
+    tolerances: tuple[float, ...] = DEFAULT_TOLERANCES
+    seeds: int = 100
+    first_seed: int = 0
+    arithmetics: tuple[str, ...] = ("fixed",)
+    duration: float | None = None  # s of simulated time; None: the trajectory with its hold
+    config: Path | None = None  # the run configuration the runs start from
+    factors: tuple[tuple[str, tuple[Any, ...]], ...] = ()  # dotted key -> values
+    fault_sets: tuple[tuple[str, ...], ...] = ((),)
+    metrics: tuple[str, ...] = tuple(METRICS)
+    recordings: Path | None = None  # keep every run's .npz there (named by run id)
+    targets: tuple[float, ...] = DEFAULT_TARGETS
+    fraction: float = 0.95
+    out: Path = DEFAULT_OUT
+    source: str = "command line"
+
+    def factor_columns(self) -> list[str]:
+        return [key for key, _ in self.factors]
+
+
+def load_definition(path: Path) -> SweepDefinition:
+    """A sweep file (docs/SWEEP.md); unknown keys are refused naming the valid ones."""
+    from ..settings import ARITHMETICS
+
+    data = read_toml(path)
+    src = str(path)
+    here = path.parent
+    top = Table(data, "", src)
+    s = top.table("sweep", required=False)
+    defn = SweepDefinition(source=src)
+    kw: dict[str, Any] = {}
+    if s.has("laws"):
+        kw["laws"] = _str_list(s, "laws", CONTROLLERS)
+    if s.has("tolerances"):
+        kw["tolerances"] = _number_list(s, "tolerances", 0.0, MAX_TOLERANCE)
+    kw["seeds"] = s.number("seeds", defn.seeds, integer=True, low=1, high=1_000_000)
+    kw["first_seed"] = s.number("first_seed", defn.first_seed, integer=True, low=0)
+    if s.has("arithmetic"):
+        value = s.value("arithmetic")
+        kw["arithmetics"] = (
+            (s.choice("arithmetic", ARITHMETICS),)
+            if isinstance(value, str)
+            else _str_list(s, "arithmetic", ARITHMETICS)
+        )
+    if s.has("duration"):
+        kw["duration"] = s.number("duration", low=0.0, low_open=True, high=3600.0)
+    if s.has("config"):
+        kw["config"] = here / _string(s, "config")
+    if s.has("out"):
+        kw["out"] = here / _string(s, "out")
+    if s.has("faults"):
+        kw["fault_sets"] = _fault_sets(s, "faults")
+    s.finish()
+    kw["factors"] = _factors(top.table("factors", required=False), src)
+    r = top.table("record", required=False)
+    if r.has("metrics"):
+        kw["metrics"] = _str_list(r, "metrics", tuple(METRICS))
+        if "max_error" not in kw["metrics"]:
+            raise r.error("metrics", "max_error is what the answers are about: keep it in the list")
+    if r.has("recordings"):
+        kw["recordings"] = here / _string(r, "recordings")
+    r.finish()
+    a = top.table("answers", required=False)
+    if a.has("targets"):
+        kw["targets"] = _number_list(a, "targets", 0.0, 1.0, low_open=True)
+    kw["fraction"] = a.number("fraction", defn.fraction, low=0.0, low_open=True, high=1.0)
+    a.finish()
+    top.finish()
+    return replace(defn, **kw)
+
+
+def _string(t: Table, key: str) -> str:
+    value = t.value(key)
+    if not isinstance(value, str) or not value:
+        raise t.error(key, f"expected a file name, got {value!r}")
+    return value
+
+
+def _str_list(t: Table, key: str, choices: tuple[str, ...]) -> tuple[str, ...]:
+    value = t.value(key)
+    if not isinstance(value, list) or not value or not all(v in choices for v in value):
+        raise t.error(key, f"expected a non-empty list of {', '.join(map(repr, choices))}, got {value!r}")
+    return tuple(dict.fromkeys(value))
+
+
+def _number_list(t: Table, key: str, low: float, high: float, low_open: bool = False) -> tuple[float, ...]:
+    value = t.value(key)
+    ok = isinstance(value, list) and value
+    ok = ok and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+    ok = ok and all((v > low if low_open else v >= low) and v <= high for v in value)
+    if not ok:
+        raise t.error(key, f"expected a non-empty list of numbers in [{low:g}, {high:g}], got {value!r}")
+    return tuple(dict.fromkeys(float(v) for v in value))
+
+
+def _fault_sets(t: Table, key: str) -> tuple[tuple[str, ...], ...]:
+    value = t.value(key)
+    ok = isinstance(value, list) and value and all(isinstance(v, list) for v in value)
+    ok = ok and all(isinstance(spec, str) for v in value for spec in v)
+    if not ok:
+        raise t.error(key, f'expected a list of fault sets, e.g. [[], ["drop:TPDO1,p=0.01"]], got {value!r}')
+    return tuple(dict.fromkeys(tuple(v) for v in value))
+
+
+def _factors(t: Table, source: str) -> tuple[tuple[str, tuple[Any, ...]], ...]:
+    """[factors]: run-configuration keys (dotted, or as nested tables), each a list of values."""
+    flat: dict[str, Any] = {}
+
+    def walk(prefix: str, table: dict[str, Any]) -> None:
+        for key, value in table.items():
+            dotted = f"{prefix}.{key}" if prefix else key
+            if isinstance(value, dict):
+                walk(dotted, value)
+            else:
+                flat[dotted] = value
+
+    walk("", t.take_all())
+    out = []
+    for key, values in flat.items():
+        where = f"{source}: factors.{key}"
+        for reserved, instead in RESERVED.items():
+            if key == reserved or key.startswith(reserved + "."):
+                raise SweepError(f"{where}: the sweep sets this itself; use [sweep] {instead}")
+        if "." not in key:
+            raise SweepError(f"{where}: name a key of a table of the run configuration, e.g. rig.{key}")
+        if not isinstance(values, list) or not values:
+            raise SweepError(f"{where}: expected a non-empty list of values, got {values!r}")
+        kinds = {_kind(v) for v in values}
+        if len(kinds) > 1:
+            raise SweepError(f"{where}: values of one kind, please (numbers, or text, ...), got {values!r}")
+        uniq = []
+        for v in values:
+            if v not in uniq:
+                uniq.append(v)
+        out.append((key, tuple(uniq)))
+    return tuple(sorted(out))
+
+
+def _kind(value: Any) -> str:
+    if isinstance(value, bool):
+        return "bool"
+    if isinstance(value, int | float):
+        return "number"
+    return type(value).__name__
+
+
+def applies(key: str, law: str) -> bool:
+    """A factor of a law's own table (controller.gpc.horizon) varies only that law's runs."""
+    parts = key.split(".")
+    if len(parts) >= 3 and parts[0] == "controller":
+        return parts[1] == LAW_TABLES.get(law, law)
+    return True
+
+
+def expand(defn: SweepDefinition) -> list[RunSpec]:
+    """Every run of the sweep, in table order (law, factors, arithmetic, faults, tolerance, seed),
+    each distinct configuration checked first (bad keys and values end here, not on a worker)."""
+    from ..runners.session import build_trajectory
+
+    base: dict[str, Any] = read_toml(defn.config) if defn.config else {}
+    base_json = json.dumps(base, sort_keys=True, separators=(",", ":"), default=str)
+    source = str(defn.config) if defn.config else defn.source
+    specs: dict[str, RunSpec] = {}
+    for law in defn.laws:
+        keys = [k for k, _ in defn.factors if applies(k, law)]
+        grids = [v for k, v in defn.factors if applies(k, law)]
+        for combo in itertools.product(*grids):
+            factors = tuple(zip(keys, combo, strict=True))
+            for arith, faults, tol in itertools.product(defn.arithmetics, defn.fault_sets, defn.tolerances):
+                seeds: Sequence[int | None] = (
+                    [None] if tol == 0 else range(defn.first_seed, defn.first_seed + defn.seeds)
+                )
+                probe = RunSpec(law, tol, seeds[0], arith, None, factors, faults, base_json, source)
+                cfg = _checked(probe)
+                build_trajectory(cfg)  # TrajectoryError here, once, not on every worker
+                periods = max(1, round(defn.duration / cfg.robot.period)) if defn.duration else None
+                for seed in seeds:
+                    spec = replace(probe, seed=seed, periods=periods)
+                    specs.setdefault(spec.run_id, spec)
+    return list(specs.values())
+
+
+def _checked(spec: RunSpec) -> Any:
+    from ..faults import parse_fault
+
+    cfg = spec.config()
+    for f in spec.faults:
+        parse_fault(f, cfg.robot.period)
+    return cfg
+
+
+def row_schema(defn: SweepDefinition) -> Any:
+    """The Parquet schema of the sweep's rows: factors, the chosen metrics, the always-kept columns."""
+    from .sweep_store import _pyarrow
+
+    pa = _pyarrow()
+    types = {"float64": pa.float64(), "int64": pa.int64(), "string": pa.string(), "bool": pa.bool_()}
+    fields = [
+        ("run_id", pa.string()),
+        ("law", pa.string()),
+        ("tolerance", pa.float64()),
+        ("seed", pa.int64()),
+        ("arithmetic", pa.string()),
+        ("requested_periods", pa.int64()),
+        ("faults", pa.string()),
+    ]
+    for key, values in defn.factors:
+        v = values[0]
+        if isinstance(v, bool):
+            t = pa.bool_()
+        elif isinstance(v, int | float):
+            t = pa.int64() if all(isinstance(x, int) for x in values) else pa.float64()
+        else:
+            t = pa.string()
+        fields.append((key, t))
+    fields += [(m, types[METRICS[m]]) for m in defn.metrics]
+    fields += [(name, types[kind]) for name, kind in ALWAYS.items()]
+    return pa.schema(fields)
+
+
+# ---------------------------------------------------------------------------- running it
+@dataclass
+class SweepOutcome:
+    """What a sweep did; ``rows`` are this sweep's rows (in `expand` order) once it ended."""
+
+    specs: list[RunSpec]
+    rows: list[dict[str, Any]]
+    ran: int
+    skipped: int
+    errors: list[tuple[RunSpec, BaseException]]
+    interrupted: bool
+    engine: EngineStats
+    wall: float
+
+
+def run_sweep(
+    defn: SweepDefinition,
+    engine: Engine | None = None,
+    console: Console | None = None,
+    on_row: Callable[[dict[str, Any]], None] | None = None,
+) -> SweepOutcome:
+    """Run what is missing from ``defn.out`` on the engine, a row appended as each run finishes.
+
+    Ctrl-C (KeyboardInterrupt, also from ``on_row``) stops it: the rows that came in are kept and
+    ``interrupted`` is set; the same call later runs only the rest."""
+    from .sweep_store import ResultStore, rows_of
+
+    engine = engine or Engine()
+    console = console or Console()
+    specs = expand(defn)
+    if defn.recordings is not None:
+        defn.recordings.mkdir(parents=True, exist_ok=True)
+    recordings = str(defn.recordings.resolve()) if defn.recordings else None
+    stats = EngineStats()
+    errors: list[tuple[RunSpec, BaseException]] = []
+    ran = 0
+    stopped = False
+    t0 = time.perf_counter()
+    with ResultStore(defn.out, row_schema(defn)) as store:
+        done = store.done_ids()
+        todo = [s for s in specs if s.run_id not in done]
+        console.print(
+            f"sweep: {len(specs)} runs, {len(specs) - len(todo)} already in {defn.out}, "
+            f"{len(todo)} to run on {engine.describe()}",
+            highlight=False,
+        )
+        try:
+            with run_progress(console, transient=False) as progress:
+                task = progress.add_task("sweep", total=len(todo))
+                arguments = [(s, recordings, defn.metrics) for s in todo]
+                for out in imap_unordered(run_one, arguments, engine, stats):
+                    progress.advance(task)
+                    if out.error is not None:
+                        errors.append((todo[out.index], out.error))
+                        continue
+                    store.add(out.value)  # type: ignore[arg-type]
+                    ran += 1
+                    if on_row is not None:
+                        on_row(out.value)  # type: ignore[arg-type]
+        except KeyboardInterrupt:
+            stopped = True
+        table = store.consolidate([s.run_id for s in specs])
+    rows = rows_of(table, (s.run_id for s in specs))
+    return SweepOutcome(
+        specs, rows, ran, len(specs) - len(todo), errors, stopped, stats, time.perf_counter() - t0
+    )
+
+
+# ---------------------------------------------------------------------------- CLI
+def definition_from_args(args: argparse.Namespace) -> SweepDefinition:
+    """The sweep file (if any) with the flags laid over it."""
+    defn = load_definition(args.definition) if args.definition else SweepDefinition()
+    kw: dict[str, Any] = {}
+    if args.law:
+        kw["laws"] = tuple(dict.fromkeys(args.law))
+    if args.tolerance:
+        kw["tolerances"] = tuple(dict.fromkeys(args.tolerance))
+    for name in ("seeds", "first_seed", "duration", "config", "out", "recordings", "fraction"):
+        value = getattr(args, name)
+        if value is not None:
+            kw[name] = value
+    if args.arith:
+        kw["arithmetics"] = (args.arith,)
+    if args.fault:
+        kw["fault_sets"] = (tuple(args.fault),)
+    if args.target:
+        kw["targets"] = tuple(dict.fromkeys(args.target))
+    return replace(defn, **kw)
+
+
+def cmd_sweep(args: argparse.Namespace, console: Console) -> int:
+    from .sweep_answers import print_answers, write_figure, write_markdown
+
+    defn = definition_from_args(args)
+    engine = engine_from_args(args)
+    outcome = run_sweep(defn, engine, console)
+    for note in outcome.engine.notes:
+        console.print(f"[yellow]{escape(note)}[/]")
+    rate = outcome.ran / outcome.wall if outcome.wall > 0 else math.nan
+    console.print(
+        f"ran {outcome.ran} runs in {outcome.wall:.1f} s ({rate:.2f} runs/s), {outcome.skipped} were "
+        f"already in {defn.out}; {len(outcome.rows)} of {len(outcome.specs)} rows there now",
+        highlight=False,
+    )
+    if outcome.interrupted:
+        console.print(
+            f"interrupted: run the same command again for the other "
+            f"{len(outcome.specs) - len(outcome.rows)} runs"
+        )
+        return interrupted()
+    if outcome.rows:
+        print_answers(outcome.rows, defn, console)
+        figure = write_figure(outcome.rows, defn, args.plot) if args.plot else None
+        if figure:
+            console.print(f"figure: {figure}")
+        if args.markdown:
+            write_markdown(outcome.rows, defn, args.markdown, figure, _command(args), outcome)
+            console.print(f"wrote {args.markdown}")
+    if outcome.errors:
+        spec, exc = outcome.errors[0]
+        console.print(
+            f"[red]{len(outcome.errors)} runs raised (not stored; rerunning the command retries them); "
+            f"first: {escape(spec.law)} tolerance {spec.tolerance:g} seed {spec.seed}: "
+            f"{escape(type(exc).__name__)}: {escape(str(exc))}[/]"
+        )
+        return INTERNAL_ERROR
+    return COMPLETED
+
+
+def _command(args: argparse.Namespace) -> str:
+    """The command that regenerates the Markdown (from the flags given; the file, if one was)."""
+    words = ["redpar-hil", "sweep"]
+    if args.definition:
+        words.append(str(args.definition))
+    for law in args.law or ():
+        words += ["--law", law]
+    for tol in args.tolerance or ():
+        words += ["--tolerance", f"{tol:g}"]
+    for flag, value in (
+        ("--seeds", args.seeds),
+        ("--first-seed", args.first_seed),
+        ("--duration", args.duration),
+        ("--arith", args.arith),
+        ("--config", args.config),
+    ):
+        if value is not None:
+            words += [flag, str(value)]
+    for spec in args.fault or ():
+        words += ["--fault", repr(spec)]
+    for target in args.target or ():
+        words += ["--target", f"{target:g}"]
+    if args.fraction is not None:
+        words += ["--fraction", f"{args.fraction:g}"]
+    if args.out is not None:
+        words += ["--out", str(args.out)]
+    words += ["--markdown", str(args.markdown)]
+    if args.plot:
+        words += ["--plot", str(args.plot)]
+    return " ".join(words)
+
+
+def _tolerance_m(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected metres, got {text!r}") from None
+    if not 0 <= v <= MAX_TOLERANCE:
+        raise argparse.ArgumentTypeError(
+            f"{text} m is outside 0 .. {MAX_TOLERANCE:g} m (e.g. 0.0005 for ±0.5 mm)"
+        )
+    return v
+
+
+def _target_m(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected metres, got {text!r}") from None
+    if not 0 < v <= 1:
+        raise argparse.ArgumentTypeError(f"{text} m is outside (0, 1] m (e.g. 100e-6 for 100 µm)")
+    return v
+
+
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a fraction, got {text!r}") from None
+    if not 0 < v <= 1:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text} (0.95 for 95 %)")
+    return v
+
+
+def _count(low: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {text}")
+        return v
+
+    return parse
+
+
+def _seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not 0 < v <= 3600:
+        raise argparse.ArgumentTypeError(f"must be in (0, 3600] s, got {text}")
+    return v
+
+
+def register(sub: argparse._SubParsersAction, name: str) -> None:
+    from ..settings import ARITHMETICS
+
+    p = sub.add_parser(
+        name,
+        help="Monte Carlo over tolerance, seeds and any factor: many full runs, rows in Parquet, answers",
+        description="Many full lockstep runs (each one `tools/hil_sim.py --mode lockstep`), one Parquet row "
+        "each, appended as runs finish; an interrupted sweep resumes. Flags override the sweep file. "
+        "See docs/SWEEP.md.",
+    )
+    p.add_argument("definition", nargs="?", type=Path, metavar="SWEEP.toml", help="the sweep as data")
+    g = p.add_argument_group("what to run")
+    g.add_argument(
+        "--law", action="append", choices=CONTROLLERS, help="control law (repeatable; default: the three)"
+    )
+    g.add_argument(
+        "--tolerance",
+        action="append",
+        type=_tolerance_m,
+        metavar="M",
+        help="manufacturing tolerance in m, uniform ± on every base coordinate and link length "
+        "(repeatable; default 0 0.00025 0.0005 0.001 0.002; 0 is the ideal robot, run once)",
+    )
+    g.add_argument("--seeds", type=_count(1), metavar="N", help="random robots per tolerance (default 100)")
+    g.add_argument("--first-seed", type=_count(0), metavar="S", help="seeds S .. S+N-1 (default 0)")
+    g.add_argument(
+        "--duration",
+        type=_seconds,
+        metavar="SECONDS",
+        help="simulated s per run (default: the reference trajectory and its hold)",
+    )
+    g.add_argument("--arith", choices=ARITHMETICS, help="arithmetic of the firmware (default fixed)")
+    g.add_argument("--config", type=Path, metavar="FILE.toml", help="run configuration the runs start from")
+    g.add_argument(
+        "--fault",
+        action="append",
+        metavar="SPEC",
+        help="inject this fault in every run (repeatable; see run --help)",
+    )
+    g = p.add_argument_group("where")
+    add_engine_options(g)
+    g.add_argument(
+        "--out", type=Path, metavar="FILE.parquet", help=f"results, one row per run (default {DEFAULT_OUT})"
+    )
+    g.add_argument(
+        "--keep-recordings",
+        dest="recordings",
+        type=Path,
+        metavar="DIR",
+        help="keep every run's .npz recording in DIR (RUN_ID.npz)",
+    )
+    g = p.add_argument_group("answers")
+    g.add_argument(
+        "--target",
+        action="append",
+        type=_target_m,
+        metavar="M",
+        help="target max error in m (repeatable; default 100e-6 500e-6)",
+    )
+    g.add_argument(
+        "--fraction", type=_fraction, help="fraction of the robots that must meet it (default 0.95)"
+    )
+    g.add_argument(
+        "--markdown", type=Path, metavar="FILE.md", help="write the answers as Markdown (docs/TOLERANCE.md)"
+    )
+    g.add_argument("--plot", type=Path, metavar="DIR", help="write the figure (tolerance_mc.png) into DIR")
+    p.set_defaults(func=cmd_sweep)
+
+
+__all__ = [
+    "METRICS",
+    "RunSpec",
+    "SweepDefinition",
+    "SweepOutcome",
+    "expand",
+    "load_definition",
+    "run_one",
+    "run_sweep",
+]
