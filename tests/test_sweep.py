@@ -23,7 +23,7 @@ from redpar_hil.cli import main
 from redpar_hil.config import ConfigError
 from redpar_hil.engine import Engine
 from redpar_hil.reports.sweep import SweepDefinition, expand, load_definition, run_sweep
-from redpar_hil.reports.sweep_answers import cells, needed, quantile, quantile_interval
+from redpar_hil.reports.sweep_answers import cells, growth, needed, quantile, quantile_interval
 from redpar_hil.runners.recorder import running_rows
 
 pytest.importorskip("pyarrow")
@@ -318,5 +318,7 @@ def test_the_tolerance_needed_is_where_the_quantile_crosses_the_target() -> None
     assert n.bracket == (0.0, 0.0005) and n.tolerance == pytest.approx(0.0005 * 140 / 280, rel=1e-9)
     assert needed([c0, c1, c2], 1e-6).tolerance is None  # even the ideal robot misses it
     assert needed([c0, c1, c2], 1e-3).bracket is None  # met everywhere tested
+    slope = np.polyfit([c.tolerance for c in (c0, c1, c2)], [c.p for c in (c0, c1, c2)], 1)[0]
+    assert growth([c0, c1, c2]) == pytest.approx(slope, rel=1e-9)
     rows[5]["ended_by"] = "firmware stop: workspace"  # a stopped robot meets no target
     assert cells(rows, ["law"], 0.95)[1].not_completed == 1

@@ -410,7 +410,8 @@ def cmd_tolerance(args: argparse.Namespace, console: Console) -> int:
     if args.markdown:
         text = (
             "# Tolerance study (lockstep, reference trajectory, fixed arithmetic, full CAN path)\n\n"
-            "Regenerate with `redpar-hil tolerance --markdown docs/TOLERANCE.md --plot docs/figures`.\n"
+            "Regenerate with `redpar-hil tolerance --markdown FILE.md --plot DIR` (one robot per tolerance;\n"
+            "docs/TOLERANCE.md is the Monte Carlo of `redpar-hil sweep`).\n"
             "Each inaccuracy is a uniform ±tolerance draw on every base coordinate and link length\n"
             "(the shipped seed). Unproductive I growth is measured from a quarter of the run to its end.\n\n"
             + _markdown(TOLERANCE_HEADERS, rows)

@@ -226,12 +226,30 @@ def needed_table(
     groups: dict[tuple[Any, ...], list[Cell]] = {}
     for c in cs:
         groups.setdefault(c.group, []).append(c)
+    p = f"p{defn.fraction * 100:g}"
     headers = [*columns] + [f"{t * 1e6:g} µm at {_pct(defn.fraction)}" for t in defn.targets]
+    headers.append(f"{p} growth [µm per 0.1 mm]")
     out = [
-        (*(str(v) for v in g), *(needed(group, t).text() for t in defn.targets))
+        (
+            *(str(v) for v in g),
+            *(needed(group, t).text() for t in defn.targets),
+            _num(growth(group) * 1e-4 * 1e6, ".0f"),
+        )
         for g, group in groups.items()
     ]
     return headers, out
+
+
+def growth(group_cells: Sequence[Cell]) -> float:
+    """Least-squares slope of the p-quantile against the tolerance (m per m) over the tested
+    tolerances, ideal robot included: how fast the error grows with the tolerance."""
+    pts = [(c.tolerance, c.p) for c in group_cells if math.isfinite(c.p)]
+    if len(pts) < 2:
+        return math.nan
+    mx = sum(x for x, _ in pts) / len(pts)
+    my = sum(y for _, y in pts) / len(pts)
+    sxx = sum((x - mx) ** 2 for x, _ in pts)
+    return sum((x - mx) * (y - my) for x, y in pts) / sxx if sxx > 0 else math.nan
 
 
 def print_answers(rows: Sequence[dict[str, Any]], defn: SweepDefinition, console: Console) -> None:
