@@ -232,7 +232,7 @@ def _stop_pool(pool: ProcessPoolExecutor, wait_for_workers: bool) -> None:
     pool.shutdown(wait=False, cancel_futures=True)
     for p in processes:
         if p.is_alive():
-            p.terminate()
+            p.kill()  # not SIGTERM: a run takes that as "stop at the next period" and would finish
     for p in processes:
         p.join(timeout=5)
 

@@ -16,7 +16,7 @@ from firmware_model.codec import MessageSet
 from firmware_model.cycle import Firmware
 from firmware_model.fixed_point import OverflowCounter
 from firmware_model.friction import FrictionModel
-from firmware_model.laws.base import ControlLaw, Reference
+from firmware_model.laws.base import ControlLaw, LawContext, Reference
 from firmware_model.laws.centralized import CentralizedPSD
 from firmware_model.laws.decentralized import DecentralizedPSD
 from firmware_model.mechanism import Mechanism
@@ -24,7 +24,7 @@ from firmware_model.mechanism import Mechanism
 from ..rig.drive import DriveConfig
 from ..rig.rig import Rig
 from ..settings import RunConfig
-from ..trajectory import MotionLimits, Trajectory, load_path, reference_path
+from ..trajectory import TOOL_START, MotionLimits, Trajectory, check_start, load_path, reference_path
 from ..wire.busload import BusLoadReport, bus_load
 
 
@@ -58,6 +58,7 @@ def build_trajectory(cfg: RunConfig) -> Trajectory:
     path = (
         load_path(t.path, workspace_half_width=half) if t.path else reference_path(workspace_half_width=half)
     )
+    check_start(path, t.path or "reference path")  # the rig starts the tool at TOOL_START
     limits = MotionLimits(peak_speed=t.peak_speed, peak_acceleration=t.peak_acceleration, hold=t.hold)
     return Trajectory.from_path(path, limits, cfg.robot.period)
 
@@ -87,6 +88,18 @@ def build_law(cfg: RunConfig, counter: OverflowCounter, mechanism: Mechanism | N
     """The configured law on the nominal mechanism (the firmware's own, when it passes it)."""
     robot = cfg.robot
     mech = mechanism or robot.nominal_mechanism()
+    custom = cfg.custom_law
+    if custom is not None and cfg.law == custom.name:  # a user's own law (docs/LAWS.md)
+        fr = robot.friction
+        context = LawContext(
+            mech,
+            robot.drive,
+            robot.period,
+            cfg.arithmetic,
+            counter,
+            FrictionModel(fr.viscous, fr.coulomb, fr.velocity_band),
+        )
+        return custom.factory(context, custom.settings)
     if cfg.law == "decentralized":
         return DecentralizedPSD(mech, robot.drive, cfg.decentralized, robot.period, cfg.arithmetic, counter)
     if cfg.law == "centralized":
@@ -136,7 +149,14 @@ def build_rig(cfg: RunConfig, bus: can.BusABC, messages: MessageSet) -> Rig:
     if cfg.rig.friction_scale != 1.0:  # a friction mismatch: the plant's drives, not the firmware's model
         s, fr = cfg.rig.friction_scale, robot.friction
         robot = replace(robot, friction=replace(fr, viscous=s * fr.viscous, coulomb=s * fr.coulomb))
-    return Rig(robot, bus, messages, drive_config=drive_config, telemetry_every=cfg.rig.telemetry_divider)
+    return Rig(
+        robot,
+        bus,
+        messages,
+        drive_config=drive_config,
+        telemetry_every=cfg.rig.telemetry_divider,
+        start=TOOL_START,  # where every path must begin (check_start)
+    )
 
 
 def configured_bus_load(cfg: RunConfig, messages: MessageSet, bitrate: int) -> BusLoadReport:
