@@ -82,6 +82,7 @@ REPORT_COMMANDS = (
     ("calibrate", "calibrate"),
     ("plot", "recordings"),
     ("replay", "recordings"),
+    ("sweep", "sweep"),
 )
 
 
