@@ -36,6 +36,7 @@ NOT_RUN = {  # README command (after the program) -> why this test does not run 
     "tolerance --plot figs/": "minutes",
     "tune --law decentralized": "minutes",
     "bench": "minutes",
+    "--role split --mode lockstep --record run.npz": "tests/test_split.py runs the split roles",
 }
 
 
@@ -74,6 +75,8 @@ def test_the_readme_lists_the_commands_this_file_checks() -> None:
         "--no-projection --record run.npz --plot figs/",
         "--can-log run.log --mode lockstep --no-dashboard",
         "busload",
+        "plot run.npz --out figs/",
+        "replay run.log --speed 10",
         *NOT_RUN,
     }
     assert set(_commands()) == known
@@ -176,3 +179,20 @@ def test_busload(capsys, tmp_path: Path) -> None:
     code = main(["busload"])
     text = capsys.readouterr().out
     assert code == 0 and "%" in text and "TPDO1" in text
+
+
+def test_plot_and_replay_the_outputs_of_a_run(capsys, tmp_path: Path) -> None:
+    """README: `plot run.npz --out figs/` draws the figures of a recording, `replay run.log --speed 10`
+    drives the dashboard from the CAN log, ten times faster than it was recorded."""
+    args = ["--record", "run.npz", "--can-log", "run.log", "--mode", "lockstep", "--duration", "0.5"]
+    code, text = _run(capsys, [*args, "--no-dashboard"], cwd=tmp_path)
+    assert code == exit_codes.COMPLETED, text
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(tmp_path)
+        assert main(shlex.split("plot run.npz --out figs/")) == 0
+        capsys.readouterr()
+        assert main(shlex.split("replay run.log --speed 10")) == 0
+    out = capsys.readouterr().out
+    figs = sorted(p.name for p in (tmp_path / "figs").iterdir())
+    assert figs == ["i_channels.png", "path.png", "torques.png", "tracking_error.png"]
+    assert re.search(r"replayed \d+ frames of run\.log", out) and "τ cmd" in out

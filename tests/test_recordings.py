@@ -161,7 +161,7 @@ def test_asc_header_is_dated_and_directions_say_who_sent(outputs: dict[str, Path
 @pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
 def test_gitignore_covers_what_the_readme_examples_write() -> None:
     readme = (ROOT / "README.md").read_text()
-    written = set(re.findall(r"--(?:record|can-log|plot|out) (\S+)", readme))
+    written = {w.rstrip("`.,;)") for w in re.findall(r"--(?:record|can-log|plot|out) (\S+)", readme)}
     assert {"run.npz", "run.log", "figs/"} <= written
     proc = subprocess.run(
         ["git", "check-ignore", "--no-index", *sorted(written)], cwd=ROOT, capture_output=True, text=True
