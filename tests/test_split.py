@@ -229,12 +229,12 @@ def test_killing_the_rig_quick_stops_the_controller(tmp_path: Path) -> None:
     os.kill(pids["rig"], signal.SIGKILL)
     code, out = _finish(proc)
     assert code == exit_codes.FIRMWARE_STOP, out
-    assert "TPDO1 missing for 2 periods" in out
+    max_missing = load_run_config(None).firmware.max_missing  # the stop comes at the one after these
+    assert f"TPDO1 missing for {max_missing + 1} periods" in out
     assert "Traceback" not in out
     # one feedback timeout, then short waits: it stopped within seconds, not at the end of 120 s
     assert time.monotonic() - killed < LOCKSTEP_FEEDBACK_TIMEOUT + 15
     arrays, meta = load_recording(record)
-    max_missing = load_run_config(None).firmware.max_missing
     assert meta["ended_by"].startswith("firmware stop: drive")
     assert len(arrays["t"]) == meta["periods"]  # every period the controller ran is in it
     mode = arrays["mode"]
