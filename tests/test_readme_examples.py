@@ -36,6 +36,7 @@ NOT_RUN = {  # README command (after the program) -> why this test does not run 
     "tolerance --plot figs/": "minutes",
     "tune --law decentralized": "minutes",
     "bench": "minutes",
+    "sweep --seeds 100 --out runs.parquet": "an hour (~1200 runs); tests/test_sweep.py runs small sweeps",
     "--role split --mode lockstep --record run.npz": "four processes: tests/test_split.py runs it",
 }
 
@@ -193,3 +194,20 @@ def test_busload(capsys, tmp_path: Path) -> None:
     code = main(["busload"])
     text = capsys.readouterr().out
     assert code == 0 and "%" in text and "TPDO1" in text
+
+
+def test_plot_and_replay_the_outputs_of_a_run(capsys, tmp_path: Path) -> None:
+    """README: `plot run.npz --out figs/` draws the figures of a recording, `replay run.log --speed 10`
+    drives the dashboard from the CAN log, ten times faster than it was recorded."""
+    args = ["--record", "run.npz", "--can-log", "run.log", "--mode", "lockstep", "--duration", "0.5"]
+    code, text = _run(capsys, [*args, "--no-dashboard"], cwd=tmp_path)
+    assert code == exit_codes.COMPLETED, text
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(tmp_path)
+        assert main(shlex.split("plot run.npz --out figs/")) == 0
+        capsys.readouterr()
+        assert main(shlex.split("replay run.log --speed 10")) == 0
+    out = capsys.readouterr().out
+    figs = sorted(p.name for p in (tmp_path / "figs").iterdir())
+    assert figs == ["i_channels.png", "path.png", "torques.png", "tracking_error.png"]
+    assert re.search(r"replayed \d+ frames of run\.log", out) and "τ cmd" in out
