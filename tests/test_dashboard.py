@@ -234,6 +234,27 @@ def test_missing_tpdo1_after_sync_is_counted(message_set: MessageSet) -> None:
     assert model.snapshot().missing_tpdo1 == 2
 
 
+def test_the_boot_ups_sdo_periods_are_neither_unknown_frames_nor_missing_feedback(
+    message_set: MessageSet,
+) -> None:
+    """During the controller's boot-up the drives are pre-operational: SYNCs go unanswered and the SDO
+    channels (0x600/0x580 + node, not in the DBC) carry the configuration. Neither is a fault."""
+    model = MonitorModel(message_set)
+    for k in range(3):
+        model.feed(*_frame(message_set, "SYNC", k * TS, k + 1))
+        for node in range(1, 5):
+            model.feed(k * TS, 0x600 + node, bytes([0x40, 0x18, 0x10, 0x01, 0, 0, 0, 0]))
+            model.feed(k * TS, 0x580 + node, bytes([0x43, 0x18, 0x10, 0x01, 0x4C, 0x48, 0x50, 0x52]))
+    snap = model.snapshot()
+    assert (snap.unknown_frames, snap.missing_tpdo1, snap.bad_frames) == (0, 0, 0)
+    for frame in _period(message_set, 3, 3 * TS, telemetry=False) + _period(
+        message_set, 4, 4 * TS, telemetry=False, skip_tpdo=1
+    ):
+        model.feed(*frame)
+    model.feed(*_frame(message_set, "SYNC", 5 * TS, 6))
+    assert model.snapshot().missing_tpdo1 == 1  # once the drives run, a missing TPDO1 counts again
+
+
 def test_reset_forgets_and_keeps_working(message_set: MessageSet) -> None:
     model = MonitorModel(message_set)
     for frame in _stream(message_set, 21):

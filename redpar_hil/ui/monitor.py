@@ -51,6 +51,7 @@ from firmware_model.cia402 import decode_statusword
 from firmware_model.codec import FrameCodec, FrameError, MessageSet
 from firmware_model.mechanism import Mechanism, WorkspaceError
 from firmware_model.projection import project
+from firmware_model.sdo import SDO_REQUEST_BASE, SDO_RESPONSE_BASE
 from firmware_model.units import DriveScaling
 
 from ..wire.busload import frame_bits_worst_case
@@ -390,6 +391,10 @@ class MonitorModel:
         self._add(self._frame("CTRL_TRACKING"), self._tracking_handler())
         self._add(self._frame("RIG_POSITION"), self._rig_position_handler())
         self._add(self._frame("RIG_INTERNAL"), self._rig_internal_handler())
+        # the drives' SDO channels (CiA 301 predefined IDs, not in the DBC: the controller's boot-up)
+        for node in range(1, N_DRIVES + 1):
+            for base in (SDO_REQUEST_BASE, SDO_RESPONSE_BASE):
+                self._dispatch[base + node] = (bytes, self._ignore)
         # frames with nothing to show (NMT, TPDO2) are known: decoded for the DLC check, then ignored
         for codec in self.message_set.frames:
             key = codec.frame_id | (EXTENDED_FLAG if codec.is_extended_frame else 0)
@@ -401,7 +406,8 @@ class MonitorModel:
         pass
 
     def _on_sync(self, timestamp: float, raw: tuple[int, ...]) -> None:
-        if self._syncs and self._tpdo_mask != 0b1111:
+        # a SYNC is answered by operational drives only: the boot-up's periods owe no TPDO1
+        if self._syncs and self._tpdo_mask != 0b1111 and "operational" in self._nmt.values():
             self._missing += 1
         self._syncs += 1
         self._tpdo_mask = 0
