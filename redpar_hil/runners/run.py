@@ -285,9 +285,11 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         reraise = False
         finished = _Finished(
             periods,
-            lambda: stop()
-            or bool(should_stop and should_stop())
-            or bool(getattr(dashboard, "quit_requested", False)),  # q on the dashboard
+            lambda: (
+                stop()
+                or bool(should_stop and should_stop())
+                or bool(getattr(dashboard, "quit_requested", False))
+            ),  # q on the dashboard
             opts.stop_on_fault,
             cfg.rig,
         )
