@@ -23,6 +23,7 @@ from firmware_model.codec import FrameError
 from firmware_model.mechanism import WorkspaceError
 
 from . import exit_codes
+from .argtypes import at_least, bounded
 from .config import ConfigError
 from .faults import KINDS, parse_fault
 from .runners.recorder import RecorderError
@@ -148,34 +149,20 @@ def _positive_float(text: str) -> float:
     return v
 
 
-def _busy_wait_seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not 0 <= v <= 1:
-        raise argparse.ArgumentTypeError(f"must be between 0 and 1 s, got {text}")
-    return v
+_busy_wait_seconds = bounded(
+    float, "a number of seconds", lambda v: 0 <= v <= 1, "must be between 0 and 1 s, got {text}"
+)
 
 
-def _bitrate(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected bit/s as a whole number, got {text!r}") from None
-    if not 10_000 <= v <= 8_000_000:
-        raise argparse.ArgumentTypeError(f"{text} bit/s is outside 10000 .. 8000000")
-    return v
+_bitrate = bounded(
+    int,
+    "bit/s as a whole number",
+    lambda v: 10_000 <= v <= 8_000_000,
+    "{text} bit/s is outside 10000 .. 8000000",
+)
 
 
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return v
+_nonneg_int = at_least(0)
 
 
 def add_run_options(p: argparse.ArgumentParser) -> None:

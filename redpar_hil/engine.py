@@ -45,6 +45,7 @@ from rich.progress import (
 )
 from rich.text import Text
 
+from .argtypes import at_least
 from .config import ConfigError
 
 R = TypeVar("R")
@@ -380,16 +381,7 @@ def engine_from_args(args: Any) -> Engine:
     return Engine(workers=getattr(args, "workers", None), scheduler=getattr(args, "scheduler", None))
 
 
-def _positive_int(text: str) -> int:
-    import argparse
-
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return v
+_positive_int = at_least(1)
 
 
 __all__ = [

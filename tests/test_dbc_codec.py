@@ -154,9 +154,13 @@ def test_cycle_times_senders_and_node_ids(message_set: MessageSet) -> None:
     assert message_set.node_ids == {"CONTROLLER": 0x10, **drives, "RIG": 0x20}
 
 
+ULPS = 4 * sys.float_info.epsilon
+
+
 def test_physical_scaling_from_the_dbc(message_set: MessageSet) -> None:
     pos = message_set.frame("TPDO1_DRIVE1").signal("position_actual")
-    assert pos.scale == pytest.approx(2 * math.pi / 16384, rel=1e-15) and pos.unit == "rad"
+    # an identity of constants (the DBC's decimal scale vs 2π/16384): equal to the last few ulps
+    assert math.isclose(pos.scale, 2 * math.pi / 16384, rel_tol=ULPS) and pos.unit == "rad"
     torque = message_set.frame("RPDO1_DRIVE1").signal("target_torque")
     assert torque.scale == 0.0005 and torque.unit == "N.m"
     assert torque.raw_range == (-2000, 2000)

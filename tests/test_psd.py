@@ -24,6 +24,7 @@ import itertools
 import json
 import math
 import random
+import sys
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -65,6 +66,7 @@ HALF_ACC = 2.0**-17  # ‰, half an LSB of Q15.16
 D_KP = D_B = 2.0**-25  # ‰/inc, half an LSB of Q7.24
 D_KI = D_A = 2.0**-32  # half an LSB of Q0.31
 STORE_REL = 5e-11  # golden floats carry 10 significant digits
+ULPS = 4 * sys.float_info.epsilon  # identities of constants, computed in a different order
 EPS_CLAIM = 0.01  # ‰: the internal budget stays below this on all tested sequences
 
 
@@ -109,7 +111,7 @@ def compare(
     coef = PSDCoefficients.from_gains(gains)
     a = gains.tf / (gains.tf + gains.ts)
     u_lim = coef.limit  # ‰; the test gains use whole-‰ limits
-    assert u_lim * NPM == pytest.approx(gains.torque_limit, rel=1e-12)
+    assert math.isclose(u_lim * NPM, gains.torque_limit, rel_tol=ULPS)  # whole ‰ × 0.02: a few ulps
     st_fx, st_fl = PSDState(), PSDStateFloat()
     counter = OverflowCounter()
     res = Agreement()
@@ -509,7 +511,7 @@ def test_sum_state_conversion_helpers() -> None:
         assert coef.s_from_nm(coef.s_to_nm(raw)) == raw
         nm = rng.uniform(-80.0, 80.0)
         assert abs(coef.s_to_nm(coef.s_from_nm(nm)) - nm) <= 0.5 * STATE_Q.lsb * NPM * (1 + 1e-9)
-    assert coef.s_to_nm(coef.limit_raw) == pytest.approx(40.0, rel=1e-15)
+    assert math.isclose(coef.s_to_nm(coef.limit_raw), 40.0, rel_tol=ULPS)  # 2000 ‰ exactly, to a few ulps
     c = OverflowCounter()
     assert coef.s_from_nm(1e6, c) == STATE_Q.max_raw
     assert c["psd.s_from_nm"] == 1

@@ -23,6 +23,7 @@ from rich.markup import escape
 
 from firmware_model.mechanism import GEOMETRY_PARAMETERS, geometry_vector
 
+from ..argtypes import bounded
 from ..calibration import (
     CalibrationError,
     CalibrationPlan,
@@ -403,14 +404,7 @@ def _study(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
-def _um(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected micrometres, got {text!r}") from None
-    if not 0 <= v <= 1000:
-        raise argparse.ArgumentTypeError(f"must be in 0 .. 1000 µm, got {text}")
-    return v
+_um = bounded(float, "micrometres", lambda v: 0 <= v <= 1000, "must be in 0 .. 1000 µm, got {text}")
 
 
 def _count(low: int, high: int):

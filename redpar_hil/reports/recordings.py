@@ -24,6 +24,7 @@ from rich.live import Live
 from firmware_model.codec import MessageSet
 from firmware_model.mechanism import Geometry, Mechanism
 
+from ..argtypes import bounded
 from ..runners.recorder import COLUMNS, RecorderError, load_recording
 from ..ui.monitor import MonitorModel, MonitorSnapshot
 
@@ -159,14 +160,12 @@ def cmd_replay(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
-def _speed(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a factor like 1, 0.5 or 10, got {text!r}") from None
-    if not (v >= 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return v
+_speed = bounded(
+    float,
+    "a factor like 1, 0.5 or 10",
+    lambda v: v >= 0 and math.isfinite(v),
+    "must be a finite number >= 0, got {text}",
+)
 
 
 def register(sub: argparse._SubParsersAction, name: str) -> None:

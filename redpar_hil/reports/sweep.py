@@ -38,6 +38,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from .. import __version__
+from ..argtypes import at_least, bounded
 from ..config import ConfigError, Table, deep_merge, packaged_toml, read_toml
 from ..engine import Engine, EngineStats, add_engine_options, engine_from_args, imap_unordered, run_progress
 from ..exit_codes import COMPLETED, INTERNAL_ERROR, interrupted
@@ -611,59 +612,28 @@ def _command(args: argparse.Namespace) -> str:
     return " ".join(words)
 
 
-def _tolerance_m(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected metres, got {text!r}") from None
-    if not 0 <= v <= MAX_TOLERANCE:
-        raise argparse.ArgumentTypeError(
-            f"{text} m is outside 0 .. {MAX_TOLERANCE:g} m (e.g. 0.0005 for ±0.5 mm)"
-        )
-    return v
+_tolerance_m = bounded(
+    float,
+    "metres",
+    lambda v: 0 <= v <= MAX_TOLERANCE,
+    f"{{text}} m is outside 0 .. {MAX_TOLERANCE:g} m (e.g. 0.0005 for ±0.5 mm)",
+)
 
 
-def _target_m(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected metres, got {text!r}") from None
-    if not 0 < v <= 1:
-        raise argparse.ArgumentTypeError(f"{text} m is outside (0, 1] m (e.g. 100e-6 for 100 µm)")
-    return v
+_target_m = bounded(
+    float, "metres", lambda v: 0 < v <= 1, "{text} m is outside (0, 1] m (e.g. 100e-6 for 100 µm)"
+)
 
 
-def _fraction(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a fraction, got {text!r}") from None
-    if not 0 < v <= 1:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text} (0.95 for 95 %)")
-    return v
+_fraction = bounded(
+    float, "a fraction", lambda v: 0 < v <= 1, "must be in (0, 1], got {text} (0.95 for 95 %)"
+)
 
 
-def _count(low: int) -> Callable[[str], int]:
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-        if v < low:
-            raise argparse.ArgumentTypeError(f"must be >= {low}, got {text}")
-        return v
-
-    return parse
+_count = at_least
 
 
-def _seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not 0 < v <= 3600:
-        raise argparse.ArgumentTypeError(f"must be in (0, 3600] s, got {text}")
-    return v
+_seconds = bounded(float, "seconds", lambda v: 0 < v <= 3600, "must be in (0, 3600] s, got {text}")
 
 
 def register(sub: argparse._SubParsersAction, name: str) -> None:
