@@ -70,7 +70,9 @@ Behaviour (choices where CiA 301 / CiA 402 leave options open):
 
 from __future__ import annotations
 
+import functools
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -335,6 +337,9 @@ class Drive:
         v_lo, v_hi = message_set.frame(f"TPDO2_{node}").signal("velocity_actual").raw_range
         self._velocity_range = (v_lo, v_hi)
         self.od = ObjectDictionary.load(node_id, eds)
+        # the heartbeat consumer entries (0x1016:1..), in the dictionary's order: its keys never change
+        self._consumer_keys = tuple(k for k in self.od.values if k[0] == 0x1016 and k[1])
+        self._rx_signature: tuple[object, ...] | None = None
         self._store_config(scaling)
         self.rpdos = PdoParameters(self.od, receive=True)
         self.tpdos = PdoParameters(self.od, receive=False)
@@ -400,28 +405,39 @@ class Drive:
         self._qs_option = int(od[0x605A, 0]) if (0x605A, 0) in od else 2
         self.max_torque = int(od[0x6072, 0])
         consumers: dict[int, float] = {}
-        for (index, sub), value in od.values.items():
-            if index == 0x1016 and sub and isinstance(value, int) and value >> 16 & 0x7F and value & 0xFFFF:
+        values = od.values
+        for key in self._consumer_keys:
+            value = values[key]
+            if isinstance(value, int) and value >> 16 & 0x7F and value & 0xFFFF:
                 consumers[value >> 16 & 0x7F] = (value & 0xFFFF) / 1000.0
         self.consumers = consumers
         seen = self.state.heartbeats_seen
         for n in [n for n in seen if n not in consumers]:
             del seen[n]
-        tx: list[tuple[int, int, Callable[..., bytes], Callable[..., bytes]]] = []
+        tx: list[tuple[int, int, tuple[tuple[int, int], ...], str]] = []
         velocity_every = []
         for lay in self.tpdos.layouts:
             if lay.valid and lay.objects:
-                tx.append((lay.cob_id, lay.transmission_type, _tpdo_builder(lay), lay.codec.pack))
+                tx.append((lay.cob_id, lay.transmission_type, lay.objects, lay.codec.format))
                 if OBJ_VELOCITY in lay.objects:
                     velocity_every.append(lay.transmission_type)
-        self._tx = tuple(tx)
+        self._send_tpdos = _tpdo_sender(tuple(tx))
         # the SYNC divider of the one TPDO with the velocity (the usual case), else 0 and the list
         self._velocity_every = tuple(velocity_every)
         self._velocity_n = velocity_every[0] if len(velocity_every) == 1 else 0
         self._rx = tuple(
             (_rpdo_reader(lay), lay.length, lay.transmission_type >= 254) for lay in self.rpdos.layouts
         )
-        self.rx_changed = True
+        # what rx_ids() and the rig's dispatch read: a write that changes none of it (most of the
+        # boot-up's SDO writes) does not make the rig rebuild its dispatch table
+        signature = (
+            self.sdo_request_id,
+            tuple((lay.cob_id, lay.valid) for lay in self.rpdos.layouts),
+            tuple(consumers),
+        )
+        if signature != self._rx_signature:
+            self._rx_signature = signature
+            self.rx_changed = True
 
     def _velocity_due(self, k: int) -> bool:
         n = self._velocity_n
@@ -733,10 +749,7 @@ class Drive:
                 v = round(rate / self._rad_per_inc)
                 lo, hi = self._velocity_range
                 s.velocity = lo if v < lo else hi if v > hi else v
-            od = self.od
-            for cob_id, every, build, pack in self._tx:
-                if k % every == 0:
-                    out.append((cob_id, build(self, s, od, pack)))
+            self._send_tpdos(self, s, self.od, k, out)
             s.pdo_syncs += 1
         else:
             if p is _P.QUICK_STOP_ACTIVE:
@@ -888,13 +901,24 @@ _TX_SOURCE = {
 }
 
 
-def _tpdo_builder(lay: PdoLayout) -> Callable[..., bytes]:
-    """``build(drive, state, od, pack) -> payload`` for a TPDO layout, compiled once per mapping
-    (one call per TPDO in the cyclic path instead of one per mapped object)."""
-    exprs = ", ".join(_TX_SOURCE.get(o, f"od[{o!r}]") for o in lay.objects)
+@functools.cache
+def _tpdo_sender(
+    tpdos: tuple[tuple[int, int, tuple[tuple[int, int], ...], str], ...],
+) -> Callable[[Drive, DriveState, ObjectDictionary, int, list[Frame]], None]:
+    """``send(drive, state, od, k, out)``: the TPDOs due at the drive's k-th SYNC in operational,
+    appended to ``out`` in PDO order - one compiled function for the whole mapping (``tpdos``: COB-ID,
+    transmission type = every n-th SYNC, mapped objects, struct format of each valid TPDO), so the
+    cyclic path makes one call per drive.  Compiled once per process and mapping: the drives re-derive
+    it on every SDO write of the boot-up, and ``exec`` costs ≈ 0.2 ms."""
     namespace: dict[str, object] = {"error_register": error_register}
-    exec(f"def build(self, s, od, pack):\n    return pack({exprs})\n", namespace)
-    return namespace["build"]  # type: ignore[return-value]
+    lines = ["def send(self, s, od, k, out):"]
+    for j, (cob_id, every, objects, fmt) in enumerate(tpdos):
+        namespace[f"pack{j}"] = struct.Struct(fmt).pack
+        exprs = ", ".join(_TX_SOURCE.get(o, f"od[{o!r}]") for o in objects)
+        send = f"out.append(({cob_id}, pack{j}({exprs})))"
+        lines += [f"    {send}"] if every == 1 else [f"    if k % {every} == 0:", f"        {send}"]
+    exec("\n".join(lines if len(lines) > 1 else [*lines, "    pass"]) + "\n", namespace)
+    return namespace["send"]  # type: ignore[return-value]
 
 
 def _rpdo_reader(lay: PdoLayout) -> Callable[..., tuple[int, int]]:
