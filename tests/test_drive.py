@@ -6,6 +6,8 @@ from __future__ import annotations
 import math
 
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from firmware_model.cia402 import (
     SW_FAULT,
@@ -34,6 +36,7 @@ from redpar_hil.rig.drive import (
     DriveState,
     FaultDetail,
     Frame,
+    _first_beyond,
     error_register,
 )
 
@@ -687,3 +690,23 @@ def test_watchdog_and_heartbeat_times_are_objects_that_take_effect(message_set: 
     for _ in range(30):
         c.sync()
     assert not [f for f in c.frames if f[0] == hb]
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    last=st.floats(min_value=0.0, max_value=1e7, allow_nan=False),
+    limit=st.floats(min_value=1e-9, max_value=70.0, allow_nan=False),
+    steps=st.integers(min_value=-4, max_value=4),
+)
+@example(last=0.998, limit=1.2 + 1e-9, steps=0)  # the controller's heartbeat of period 500
+def test_the_consumer_trip_time_is_exactly_the_comparison_it_replaces(last, limit, steps) -> None:
+    """The drive compares one precomputed float per SYNC instead of ``now - last > limit`` per
+    consumed node: the two must agree at every time, above all within a few ulps of the trip."""
+    trip = _first_beyond(last, limit)
+    assert trip - last > limit
+    assert not math.nextafter(trip, -math.inf) - last > limit  # the first such time
+    now = last + limit
+    for _ in range(abs(steps)):
+        now = math.nextafter(now, math.copysign(math.inf, steps))
+    for t in (now, trip, math.nextafter(trip, -math.inf), math.nextafter(trip, math.inf)):
+        assert (t >= trip) == (t - last > limit)

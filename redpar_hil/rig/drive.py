@@ -156,6 +156,17 @@ def tx_codecs(messages: MessageSet, node: str) -> tuple[FrameCodec, ...]:
     return tuple(messages.frame(f"{kind}_{node}") for kind in TX_FRAMES)
 
 
+def _first_beyond(last: float, limit: float) -> float:
+    """The smallest time t with ``t - last > limit`` in floating point (t - last rounds monotonically
+    in t, so ``now >= _first_beyond(last, limit)`` is exactly ``now - last > limit``)."""
+    t = last + limit
+    while t - last > limit:
+        t = math.nextafter(t, -math.inf)
+    while not t - last > limit:
+        t = math.nextafter(t, math.inf)
+    return t
+
+
 def missed_syncs(now: float, last_sync: float, period: float) -> int:
     """SYNC periods that have passed without a SYNC since one at ``last_sync`` (s): a SYNC counts
     as missing half a period after it was due (the 1e-9 keeps exact multiples on the right side)."""
@@ -414,6 +425,7 @@ class Drive:
         seen = self.state.heartbeats_seen
         for n in [n for n in seen if n not in consumers]:
             del seen[n]
+        self._arm_consumers()
         tx: list[tuple[int, int, tuple[tuple[int, int], ...], str]] = []
         velocity_every = []
         for lay in self.tpdos.layouts:
@@ -478,6 +490,9 @@ class Drive:
     def needs_velocity(self) -> bool:
         """Whether the next SYNC sends a TPDO with the velocity (so the caller must pass the arm rate)."""
         s = self.state
+        n = self._velocity_n  # the usual case (one TPDO carries the velocity) without a call
+        if n:
+            return s.pdo_syncs % n == 0 and s.nmt is NmtState.OPERATIONAL
         return s.nmt is NmtState.OPERATIONAL and self._velocity_due(s.pdo_syncs)
 
     @property
@@ -641,6 +656,16 @@ class Drive:
         """A heartbeat of ``node`` arrived now: (re-)arms its consumer if this drive consumes it."""
         if node in self.consumers and self.state.nmt is not NmtState.BOOT_UP:
             self.state.heartbeats_seen[node] = self.state.sync_seen  # stamped on the period grid
+            self._arm_consumers()
+
+    def _arm_consumers(self) -> None:
+        """The earliest time a consumed heartbeat is overdue (inf: none is watched), after every change
+        of what was seen: the SYNC and the time updates then compare one float (twice per period)."""
+        limits = self.consumers
+        self._consumer_trip = min(
+            (_first_beyond(last, limits[node] + 1e-9) for node, last in self.state.heartbeats_seen.items()),
+            default=math.inf,
+        )
 
     def _check_consumers(self, out: list[Frame]) -> None:
         s = self.state
@@ -649,6 +674,7 @@ class Drive:
                 del s.heartbeats_seen[node]  # re-armed by the next heartbeat
                 s.counters.heartbeat_losses += 1
                 self._fault(EmcyCode.HEARTBEAT, FaultDetail.HEARTBEAT, node, False, out)
+        self._arm_consumers()
 
     # ------------------------------------------------------------------ RPDO
     def rpdo1_frame(self, data: bytes | bytearray, out: list[Frame] | None = None) -> str | None:
@@ -757,7 +783,7 @@ class Drive:
             else:
                 s.active_torque = 0
                 s.limited = False
-        if s.heartbeats_seen:
+        if now >= self._consumer_trip:
             self._check_consumers(out)
         if now >= s.next_heartbeat:
             self._send_heartbeat(out)
@@ -833,7 +859,7 @@ class Drive:
                 s.sync_armed = False
                 s.counters.sync_timeouts += 1
                 self._fault(EmcyCode.COMMUNICATION, FaultDetail.SYNC_LOSS, missed, False, out)
-        if s.heartbeats_seen:
+        if now >= self._consumer_trip:
             self._check_consumers(out)
         if s.power is _P.FAULT_REACTION_ACTIVE and now >= s.fault_time + self.period - 1e-12:
             s.power = _P.FAULT
