@@ -574,9 +574,11 @@ class Drive:
             node = value >> 16 & 0xFF
             if not 1 <= node <= 127:
                 raise SdoAbort(AbortCode.INVALID_VALUE, f"consumer node {node}")
-            for (i, s), other in self.od.values.items():
+            values = self.od.values
+            for i, s in self._consumer_keys:
+                other = values[i, s]
                 same = isinstance(other, int) and other & 0xFFFF and other >> 16 & 0xFF == node
-                if i == 0x1016 and s and s != sub and same:
+                if s != sub and same:
                     raise SdoAbort(AbortCode.PARAMETER_INCOMPATIBILITY, f"node {node} consumed twice")
 
     # ------------------------------------------------------------------ NMT

@@ -71,6 +71,11 @@ class PdoParameters:
         self.map = tuple(mapping + i for i in range(len(self.comm)))
         self._channel = {idx: i for i, idx in enumerate(self.comm)}
         self._channel.update({idx: i for i, idx in enumerate(self.map)})
+        # the mapping entries (sub-indices 1..) each mapping object has: found once, not per write
+        self._entry_count = dict.fromkeys(self.map, 0)
+        for idx, sub in od.entries:
+            if sub > 0 and idx in self._entry_count:
+                self._entry_count[idx] += 1
         self.layouts: list[PdoLayout] = [self._compile(i) for i in range(len(self.comm))]
 
     def owns(self, index: int) -> bool:
@@ -137,9 +142,9 @@ class PdoParameters:
             raise SdoAbort(AbortCode.CANNOT_BE_MAPPED, f"0x{index:04X}:{sub} ({bits} bits)")
 
     def _check_mapping(self, mapping: int, count: int) -> None:
-        subs = [s for (idx, s) in self.od.entries if idx == mapping and s > 0]
-        if count > len(subs):
-            raise SdoAbort(AbortCode.VALUE_TOO_HIGH, f"{count} entries, at most {len(subs)}")
+        most = self._entry_count[mapping]
+        if count > most:
+            raise SdoAbort(AbortCode.VALUE_TOO_HIGH, f"{count} entries, at most {most}")
         total = 0
         for s in range(1, count + 1):
             value = self.od[mapping, s]
