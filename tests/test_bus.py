@@ -18,6 +18,7 @@ from redpar_hil.wire.bus import (
     BusOpenError,
     BusSettings,
     data_frame,
+    frame_sender,
     open_bus,
     python_can_settings,
     resolve_bus_settings,
@@ -156,6 +157,38 @@ def test_data_frame_is_the_message_python_can_builds(data: bytes) -> None:
     assert type(fast.data) is bytearray
     slots = [name for name in can.Message.__slots__ if name != "__weakref__"]
     assert all(hasattr(fast, name) for name in slots)  # a slot a newer python-can adds would be unset
+
+
+@pytest.mark.parametrize("data", [b"", b"\x01", bytes(range(8))])
+@pytest.mark.parametrize("preserve_timestamps", [False, True])
+def test_frame_sender_delivers_what_sending_a_data_frame_delivers(
+    channel: str, data: bytes, preserve_timestamps: bool
+) -> None:
+    """frame_sender's shortcut on open_bus's virtual bus (no sent Message) hands a stock python-can
+    receiver and the sender's own echo the same frame as send(data_frame(...)), timestamp aside
+    (wall-clock); on any other bus it is send(data_frame(...))."""
+    with (
+        open_bus(BusSettings("virtual", channel), receive_own_messages=True) as fast,
+        can.Bus(interface="virtual", channel=channel) as stock,
+    ):
+        fast.preserve_timestamps = preserve_timestamps
+        send = frame_sender(fast)
+        assert send == fast.send_data
+        got = []
+        for deliver in (lambda: send(0x181, data), lambda: fast.send(data_frame(0x181, data))):
+            deliver()
+            got.append((fast.recv(1.0), stock.recv(1.0)))
+        (echo_a, rx_a), (echo_b, rx_b) = got
+        for a, b in ((echo_a, echo_b), (rx_a, rx_b)):
+            assert a is not None and b is not None
+            assert {f: getattr(a, f) for f in FIELDS} == {f: getattr(b, f) for f in FIELDS}
+            assert type(a.data) is bytearray
+            assert (a.timestamp == b.timestamp == 0.0) if preserve_timestamps else a.timestamp > 0.0
+        assert echo_a.is_rx is False and rx_a.is_rx is True
+        sent = []
+        stock.send = sent.append  # type: ignore[method-assign]
+        frame_sender(stock)(0x701, data)  # a bus without send_data: the Message is built and sent
+        assert [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in sent] == [(0x701, data, False)]
 
 
 def test_receive_own_messages(channel: str) -> None:

@@ -355,6 +355,8 @@ def _instrument(loop: Any, timers: PieceTimers) -> None:
     for bus in (loop.bus, rig.bus):
         bus.send = w("bus", bus.send)
         bus.recv = w("bus", bus.recv)
+        if hasattr(bus, "send_data"):  # the loop's and the rig's path on the virtual bus (frame_sender)
+            bus.send_data = w("bus", bus.send_data)
     rig.plant.step = w("plant", rig.plant.step)
     rig.plant.internal_torque_norm = w("monitor", rig.plant.internal_torque_norm)
     for d in rig.drives:

@@ -63,7 +63,7 @@ from firmware_model.cia402 import EmcyCode, NmtState
 from firmware_model.codec import FrameError, MessageSet, SignalSpec
 
 from ..config import ConfigError, RobotConfig
-from ..wire.bus import data_frame
+from ..wire.bus import frame_sender
 from .drive import Drive, DriveConfig, FaultDetail, Frame, missed_syncs, tx_codecs
 from .plant import Plant
 
@@ -503,10 +503,10 @@ class Rig:
         self._transmit(frames)
 
     def _transmit(self, frames: list[Frame]) -> None:
-        bus, st = self.bus, self.stats
+        send, st = frame_sender(self.bus), self.stats
         for frame_id, data in frames:
             try:
-                bus.send(data_frame(frame_id, data))
+                send(frame_id, data)
             except can.CanError:
                 st.send_errors += 1
             else:

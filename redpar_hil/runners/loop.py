@@ -30,7 +30,7 @@ import can
 from firmware_model.cycle import Firmware, Mode
 
 from ..rig.rig import Rig
-from ..wire.bus import data_frame
+from ..wire.bus import frame_sender
 
 if TYPE_CHECKING:
     from ..faults import FaultInjector
@@ -110,9 +110,9 @@ class HilLoop:
         """Send the controller's frames (through the injector, if any); what went on the wire."""
         if self.injector is not None:
             frames = self.injector.controller_tx(frames, phase)
-        send = self.bus.send
+        send = frame_sender(self.bus)
         for fid, data in frames:
-            send(data_frame(fid, data))
+            send(fid, data)
         self.stats.frames_from_controller += len(frames)
         return frames
 

@@ -14,6 +14,7 @@ import queue
 import socket
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,7 @@ __all__ = [
     "BusOpenError",
     "BusSettings",
     "data_frame",
+    "frame_sender",
     "open_bus",
     "python_can_settings",
     "resolve_bus_settings",
@@ -75,7 +77,8 @@ class _VirtualBus(VirtualBus):
     recv 17.3 µs (stock) → 9.2 (no deepcopy) → ≈ 3.5 µs (all three):
 
     - ``send`` builds each receiver's ``Message`` slot by slot instead of ``copy.deepcopy`` (same
-      fields, an independent data buffer);
+      fields, an independent data buffer); ``send_data(id, payload)`` does so for a classic data
+      frame without a sent ``Message`` at all (``frame_sender``: the HIL loop's and the rig's path);
     - the receive queue is a ``queue.SimpleQueue`` (C, no Python-level lock and condition: put + get
       0.34 vs 3.2 µs) when it is unbounded - python-can's default, and the only size ``open_bus`` uses;
     - ``recv`` without filters and without python-can's debug logging is one queue get (the general
@@ -93,7 +96,8 @@ class _VirtualBus(VirtualBus):
     def recv(self, timeout: float | None = None) -> can.Message | None:
         if self._filters is not None or _CAN_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
             return super().recv(timeout)
-        self._check_if_open()
+        if not self._open:
+            self._check_if_open()  # python-can's error for a closed bus
         q = self.queue
         if timeout == 0.0 and q.empty():  # polling an empty bus: no exception raised and caught
             return None
@@ -130,6 +134,38 @@ class _VirtualBus(VirtualBus):
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
 
+    def send_data(self, arbitration_id: int, data: bytes | bytearray) -> None:
+        """``send(data_frame(arbitration_id, data))`` without the Message that is sent: each receiver's
+        copy is made from the two values (the loop of ``send`` with data_frame's constant fields; the
+        HIL loop's ~10 frames a period take this path, see frame_sender)."""
+        if not self._open:
+            self._check_if_open()  # python-can's error for a closed bus
+        timestamp = 0.0 if self.preserve_timestamps else time.time()  # data_frame's timestamp is 0.0
+        all_sent = True
+        own = self.queue
+        for bus_queue in self.channel:
+            if bus_queue is own and not self.receive_own_messages:
+                continue
+            copy = _new_message(_Message)
+            copy.timestamp = timestamp
+            copy.arbitration_id = arbitration_id
+            copy.is_extended_id = False
+            copy.is_remote_frame = False
+            copy.is_error_frame = False
+            copy.channel = self.channel_id
+            copy.dlc = len(data)
+            copy.data = bytearray(data)
+            copy.is_fd = False
+            copy.is_rx = bus_queue is not own
+            copy.bitrate_switch = False
+            copy.error_state_indicator = False
+            try:
+                bus_queue.put(copy)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
+
 
 _new_message = object.__new__
 _Message = can.Message
@@ -154,6 +190,18 @@ def data_frame(arbitration_id: int, data: bytes) -> can.Message:
     msg.bitrate_switch = False
     msg.error_state_indicator = False
     return msg
+
+
+def frame_sender(bus: can.BusABC) -> Callable[[int, bytes], None]:
+    """``send(arbitration_id, data)`` of a classic 11-bit data frame on ``bus``: open_bus's virtual
+    bus makes the receivers' copies from the two values (``send_data``), any other bus is sent
+    ``data_frame(arbitration_id, data)``.  Callers resolve it per batch of frames, so a ``send`` or
+    ``send_data`` wrapped after the bus was opened (the bench's timers) is the one called."""
+    send_data: Callable[[int, bytes], None] | None = getattr(bus, "send_data", None)
+    if send_data is not None:
+        return send_data
+    send = bus.send
+    return lambda arbitration_id, data: send(data_frame(arbitration_id, data))
 
 
 def _netdev_exists(channel: str) -> bool:
