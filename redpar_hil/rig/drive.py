@@ -121,7 +121,17 @@ _CW_QUICK_STOP = 0x04  # active low
 _CW_ENABLE_OPERATION = 0x08
 _CW_FAULT_RESET = 0x80
 
-_P = PowerState
+
+def _members(enum_type: type[IntEnum]) -> type:
+    """An enum's members as plain class attributes, for the cyclic path: in CPython 3.11 reading
+    ``PowerState.FAULT`` goes through EnumType's attribute hook, ≈ 900 machine instructions (callgrind)
+    against ≈ 200 for a plain class attribute - and a drive reads a dozen per SYNC."""
+    return type(f"_{enum_type.__name__}Members", (), dict(enum_type.__members__))
+
+
+_P = _members(PowerState)  # the same member objects: `p is _P.FAULT` is `p is PowerState.FAULT`
+_NMT = _members(NmtState)
+
 # statusword of each power state before the dynamic bits (see the module docstring)
 _STATE_WORD: dict[PowerState, int] = {
     _P.NOT_READY_TO_SWITCH_ON: 0x0000,
@@ -469,7 +479,7 @@ class Drive:
         word = _STATE_WORD[s.power]
         p = s.power
         if p is _P.OPERATION_ENABLED:
-            if s.nmt is NmtState.OPERATIONAL:
+            if s.nmt is _NMT.OPERATIONAL:
                 word |= SW_FOLLOWS_TARGET
                 if not s.limited and s.active_torque == s.pending_torque:
                     word |= SW_TARGET_REACHED
@@ -492,8 +502,8 @@ class Drive:
         s = self.state
         n = self._velocity_n  # the usual case (one TPDO carries the velocity) without a call
         if n:
-            return s.pdo_syncs % n == 0 and s.nmt is NmtState.OPERATIONAL
-        return s.nmt is NmtState.OPERATIONAL and self._velocity_due(s.pdo_syncs)
+            return s.pdo_syncs % n == 0 and s.nmt is _NMT.OPERATIONAL
+        return s.nmt is _NMT.OPERATIONAL and self._velocity_due(s.pdo_syncs)
 
     @property
     def in_fault(self) -> bool:
@@ -597,7 +607,7 @@ class Drive:
         if s.nmt is NmtState.BOOT_UP:
             return "not_booted"
         if command == NmtCommand.START:
-            if s.nmt is not NmtState.OPERATIONAL:
+            if s.nmt is not _NMT.OPERATIONAL:
                 s.nmt = NmtState.OPERATIONAL
                 s.pdo_syncs = 0
                 s.rpdo_fresh = s.rpdo_armed = s.sync_armed = False
@@ -686,7 +696,7 @@ class Drive:
     def rpdo_frame(self, i: int, data: bytes | bytearray, out: list[Frame]) -> str | None:
         """RPDO ``i`` (0 = RPDO1) as received, decoded by its mapping; the reject reason or None."""
         s = self.state
-        if s.nmt is not NmtState.OPERATIONAL:
+        if s.nmt is not _NMT.OPERATIONAL:
             s.counters.rpdo_ignored += 1
             return "not_operational"
         read, length, on_reception = self._rx[i]
@@ -708,7 +718,7 @@ class Drive:
         """Buffer controlword and target torque (‰) for the next SYNC; the reject reason or None."""
         s = self.state
         c = s.counters
-        if s.nmt is not NmtState.OPERATIONAL:
+        if s.nmt is not _NMT.OPERATIONAL:
             c.rpdo_ignored += 1
             return "not_operational"
         if s.rpdo_fresh:
@@ -734,7 +744,7 @@ class Drive:
             p = s.power = _P.FAULT  # transition 14: the reaction (torque off) is complete
         elif p is _P.QUICK_STOP_ACTIVE and s.active_torque == 0 and self._qs_option < 5:
             p = s.power = _P.SWITCH_ON_DISABLED  # transition 12
-        if s.nmt is NmtState.OPERATIONAL:
+        if s.nmt is _NMT.OPERATIONAL:
             s.sync_armed = True
             s.last_sync = now
             if s.rpdo_fresh:
@@ -855,7 +865,7 @@ class Drive:
             return
         s.now = now
         limit = self._sync_timeout
-        if limit and self._cycle and s.sync_armed and s.nmt is NmtState.OPERATIONAL:
+        if limit and self._cycle and s.sync_armed and s.nmt is _NMT.OPERATIONAL:
             missed = missed_syncs(now, s.last_sync, self._cycle)
             if missed >= limit:
                 s.sync_armed = False

@@ -37,6 +37,11 @@ if TYPE_CHECKING:
 
 Observer = Callable[["HilLoop", int], None]
 
+# Mode members as module constants for the per-period checks (an enum class attribute costs ≈ 30× a
+# global in CPython 3.11: EnumType's attribute hook)
+_RUNNING, _QUICK_STOP, _FAULT = Mode.RUNNING, Mode.QUICK_STOP, Mode.FAULT
+_STOPPED = (_QUICK_STOP, _FAULT)
+
 
 @dataclass
 class LoopStats:
@@ -173,11 +178,11 @@ class HilLoop:
         st.periods += 1
         fw = self.firmware
         mode = fw.status.mode
-        if mode is Mode.QUICK_STOP or mode is Mode.FAULT:
+        if mode is _QUICK_STOP or mode is _FAULT:
             self._account_stop()
             return
         st.stop_origin = None
-        if mode is not Mode.RUNNING or fw.status.last_output is None:
+        if mode is not _RUNNING or fw.status.last_output is None:
             return
         st.running_periods += 1
         err = math.dist(fw.status.last_output.x_des, self.x_true)
@@ -202,4 +207,4 @@ class HilLoop:
 
     @property
     def stopped(self) -> bool:
-        return self.firmware.status.mode in (Mode.QUICK_STOP, Mode.FAULT)
+        return self.firmware.status.mode in _STOPPED
