@@ -421,6 +421,9 @@ class Drive:
         base_us = cycle_us or round(self.period * 1e6)
         self._rpdo_timeout = -(-deadline_ms * 1000 // base_us) if deadline_ms else 0
         self._sync_timeout = int(od[0x2000, 0]) if (0x2000, 0) in od else 0
+        # no trip is possible before this long after the last SYNC (missed_syncs needs
+        # sync_timeout + ½ periods): on_time skips the count until then
+        self._sync_trip_after = self._sync_timeout * self._cycle
         self._hb_time = int(od[0x1017, 0]) / 1000.0 if (0x1017, 0) in od else 0.0
         self._qs_ramp = int(od[0x2001, 0]) if (0x2001, 0) in od else 0
         self._qs_option = int(od[0x605A, 0]) if (0x605A, 0) in od else 2
@@ -865,7 +868,13 @@ class Drive:
             return
         s.now = now
         limit = self._sync_timeout
-        if limit and self._cycle and s.sync_armed and s.nmt is _NMT.OPERATIONAL:
+        if (
+            limit
+            and self._cycle
+            and s.sync_armed
+            and s.nmt is _NMT.OPERATIONAL
+            and now - s.last_sync >= self._sync_trip_after
+        ):
             missed = missed_syncs(now, s.last_sync, self._cycle)
             if missed >= limit:
                 s.sync_armed = False

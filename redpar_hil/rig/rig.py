@@ -268,7 +268,7 @@ class Rig:
         if self._closed or t <= self._now:
             return
         self._now = t
-        if self.stats.syncs:
+        if self.stats.syncs and t - self._coast_from > self.period:  # else none is missing yet
             missing = missed_syncs(t, self._coast_from, self.period)
             while self._coasted_since_sync < missing:
                 self._coasted_since_sync += 1
@@ -440,15 +440,22 @@ class Rig:
         drives = self.drives
         angles = plant.drive_angles()
         out: list[Frame] = []
-        # the arm rates only when a drive sends TPDO2 now (Drive.on_sync reads its rate only then)
-        rates = plant.drive_rates() if any(d.needs_velocity for d in drives) else _NO_RATES
+        # the arm rates only when a drive sends TPDO2 now (Drive.on_sync reads its rate only then);
+        # loops, not any() of a generator: this and the torque-limit flag below run every period
+        rates = _NO_RATES
+        for d in drives:
+            if d.needs_velocity:
+                rates = plant.drive_rates()
+                break
         offline = bool(self._offline_rx)  # a drive in bus-off latches nothing and answers nothing
         for d, a, r in zip(drives, angles, rates, strict=True):
             if not (offline and d.hooks.offline):
                 d.on_sync(a, r, now, out)
         torques = self.arm_torques()
-        if any(d.state.limited for d in drives):
-            self._limited_since_telemetry = True
+        for d in drives:
+            if d.state.limited:
+                self._limited_since_telemetry = True
+                break
         if (self.stats.syncs - 1) % self.telemetry_every == 0:
             self._telemetry(t_sync, out)
         if now >= self._next_heartbeat:

@@ -94,13 +94,13 @@ class _VirtualBus(VirtualBus):
                 self.queue = fast  # type: ignore[assignment]
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        if self._filters is not None or _CAN_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
-            return super().recv(timeout)
         if not self._open:
             self._check_if_open()  # python-can's error for a closed bus
         q = self.queue
-        if timeout == 0.0 and q.empty():  # polling an empty bus: no exception raised and caught
-            return None
+        if timeout == 0.0 and q.empty():  # polling an empty bus: None with or without filters and
+            return None  # logging (no exception raised and caught, no logger asked)
+        if self._filters is not None or _CAN_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+            return super().recv(timeout)
         try:
             return q.get(True, timeout)
         except queue.Empty:
