@@ -28,9 +28,13 @@ $(STAMP): pyproject.toml Makefile $(LOCK) $(LOCK_PURE)
 run: $(STAMP)
 	$(PY) tools/hil_sim.py $(ARGS)
 
+# Property tests draw the same examples everywhere; HYPOTHESIS=explore draws at random instead
+# (tests/conftest.py), e.g. make test HYPOTHESIS=explore PYTEST_ARGS="tests/test_gpc.py --hypothesis-seed=7"
+HYPOTHESIS ?= $(REDPAR_HIL_HYPOTHESIS)
+
 test: $(STAMP)
 	$(PY) -m ruff check .
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	REDPAR_HIL_HYPOTHESIS=$(HYPOTHESIS) $(PY) -m pytest -q $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -1,13 +1,42 @@
-"""Shared pytest fixtures: the project's message set, and a guard against leaked virtual CAN buses."""
+"""Shared pytest set-up: the Hypothesis profile, the project's message set, and a guard against
+leaked virtual CAN buses.
+
+Property tests draw the same examples on every machine and every run: the ``derandomized`` profile
+(``derandomize=True``, no example database) is loaded here, before any test module builds its
+``@settings``.  ``REDPAR_HIL_HYPOTHESIS=explore`` (``make test HYPOTHESIS=explore``) loads the
+``explore`` profile instead: random draws (``--hypothesis-seed=N`` picks them) and the example
+database in ``.hypothesis/``, which replays a failure first on the next run.  What exploring finds is
+fixed and pinned as an ``@example`` of its test (README, "Tests").
+"""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 
 import pytest
 from can.interfaces import virtual
+from hypothesis import settings
 
 from firmware_model.codec import MessageSet
+
+HYPOTHESIS_PROFILE_VARIABLE = "REDPAR_HIL_HYPOTHESIS"
+settings.register_profile("derandomized", derandomize=True, database=None, print_blob=True)
+settings.register_profile("explore", derandomize=False, print_blob=True)
+
+
+_PROFILE = os.environ.get(HYPOTHESIS_PROFILE_VARIABLE, "").strip() or "derandomized"
+if _PROFILE in ("derandomized", "explore"):
+    settings.load_profile(_PROFILE)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Refuse an unknown REDPAR_HIL_HYPOTHESIS in one line, before anything is collected."""
+    if _PROFILE not in ("derandomized", "explore"):
+        raise pytest.UsageError(
+            f"{HYPOTHESIS_PROFILE_VARIABLE}={_PROFILE!r} is not a profile: use 'explore' (random draws) "
+            "or 'derandomized' (the default: the same draws on every machine)"
+        )
 
 
 def _open_virtual_handles() -> dict[object, int]:

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 import scipy.optimize
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from firmware_model.codec import MessageSet
@@ -642,12 +642,16 @@ def test_friction_feedforward_is_the_plants_friction_along_the_reference(precisi
 
 @settings(max_examples=8, deadline=None)
 @given(_coord, _coord, _speed, _speed, st.lists(_torque, min_size=4, max_size=4), st.integers(0, 2**31))
+# a slow previewed motion whose rows' wiggle reverses the mean velocity of [t_{k+1}, t_{k+2}] against
+# that of [t_{k+2}, t_{k+3}] (-1.3 vs +17 mm/s in x): the test once took the later period's
+@example(x=0.0, y=0.0, vx=0.0078125, vy=0.0, u_prev=[0.0] * 4, seed=195)
 def test_friction_compensation_is_a_feedforward_on_the_net_torque(
     x: float, y: float, vx: float, vy: float, u_prev: list[float], seed: int
 ) -> None:
     """With a FrictionModel the law is the law without one, fed the in-flight command net of the
     feedforward it carried (the delay bookkeeping: u_{k−1} acts during [t_k, t_{k+1}], minus the
-    friction expected then), with this period's feedforward added to its result."""
+    friction expected then), with this period's feedforward added to its result; and each drive's
+    feedforward has the sign of its joint rate over [t_{k+1}, t_{k+2}], the period u_k acts in."""
     rng = np.random.default_rng(seed)
     ref0, ref1 = _reference(rng, (x, y), (vx, vy)), _reference(rng, (x, y), (vx, vy))
     comp = GPC(MECH, GPCSettings(), TS, friction=FRICTION)
@@ -662,10 +666,14 @@ def test_friction_compensation_is_a_feedforward_on_the_net_torque(
     assert np.allclose(comp.last_solution, plain.last_solution + ff1, atol=1e-12)
     assert np.allclose(comp.last_prediction, plain.last_prediction, atol=1e-15)
     assert comp.last_cost == pytest.approx(plain.last_cost, rel=1e-9, abs=1e-20)
-    # the feedforward is the friction of the previewed motion, per drive
-    v_ref = (ref1[2] - ref1[1]) / TS
-    rates = np.array(MECH.r1(MECH.inverse(x, y))) @ v_ref
-    assert np.all(np.sign(ff1[np.abs(rates) > 0.05]) == np.sign(rates[np.abs(rates) > 0.05]))
+    # The feedforward is the mean friction over a joint rate ramping linearly from w0 to w1; friction
+    # is odd and increasing in the rate, so that mean (F(w1) − F(w0))/(w1 − w0), F even, has the sign
+    # of w0 + w1: of the mean joint rate over the period u_k acts in, R1·(w(k+2) − w(k+1))/Ts = R1 ·
+    # (ref[1] − ref[0])/Ts.  Exact, whatever the ramp's slope; 1e-6 rad/s is far above the rounding
+    # of the law's log-cosh difference (~1e-14 of the rate band).
+    rates = np.array(MECH.r1(MECH.inverse(x, y))) @ ((ref1[1] - ref1[0]) / TS)
+    moving = np.abs(rates) > 1e-6
+    assert np.all(np.sign(ff1[moving]) == np.sign(rates[moving]))
     comp.reset()
     assert comp.last_friction_torque is None
     assert comp.step((x, y), (vx, vy), [0.0] * 4, ref0) == pytest.approx(first, abs=0)

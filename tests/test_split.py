@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -194,8 +195,20 @@ def test_split_lockstep_reference_trajectory_is_bit_identical_to_the_in_process_
 def test_split_real_time_runs_and_reports_lateness(tmp_path: Path) -> None:
     """Real time across processes: the periods are paced by the controller's wall clock and the
     lateness and missed deadlines are reported.  The loopback bus server is not a real-time bus
-    (docs/HARDWARE.md): on a busy machine the TPDO1 can come later than the period allows, and
-    then the firmware quick-stops on the missing feedback - never on feedback from an old period."""
+    (docs/HARDWARE.md): how late its frames come depends on the machine and its load, so whether the
+    run completes, and which timeout trips first if not, is not the test's to fix.  What is
+    deterministic, and asserted: the run ends completed or by a firmware stop; the report and the
+    recording agree period for period; and a stop is a reaction to frames that came too late - never
+    one to feedback from an old period taken as new (an encoder jump, a following error, the
+    workspace).  Those reactions, each a timeout the firmware or a drive keeps:
+
+    - running: a drive's TPDO1 missing for more than max_missing periods;
+    - enabling: the enable timeout (250 periods), whatever state it names.  A period without a
+      drive's statusword commands that drive a shutdown (cycle.py ``_enable``), so feedback that
+      keeps missing its period sends the drive back to ready to switch on, and it never gets through;
+    - boot-up: no boot-up or no SDO answer within the boot configuration's periods; heartbeats
+      later than the consumer time;
+    - the drives' own watchdogs: no SYNC (EMCY 0x8100) or no RPDO1 (EMCY 0x8250) in time."""
     record = tmp_path / "rt.npz"
     res = _split(
         tmp_path, "--mode", "realtime", "--duration", "1", "--busy-wait", "0.0005", "--record", str(record)
@@ -208,9 +221,11 @@ def test_split_real_time_runs_and_reports_lateness(tmp_path: Path) -> None:
     assert int(arrays["late"].sum()) == meta["late_periods"]
     assert f"{meta['late_periods']} of {meta['periods']} periods late" in line
     if res.returncode == exit_codes.FIRMWARE_STOP:  # the reactions to a late bus, nothing else
-        # no feedback while running or while enabling, the drives' SYNC / RPDO watchdog
-        late_bus = ("TPDO1 missing", "no TPDO1", "EMCY 0x8100", "EMCY 0x8250")
-        assert any(r in meta["ended_by"] for r in late_bus), meta["ended_by"]
+        late_bus = (
+            r"firmware stop: (drive \d: TPDO1 missing for \d+ periods|enable timeout after \d+ periods"
+            r"|boot-up: .* within \d+ periods.*|drive \d: heartbeat lost.*|drive \d reported EMCY 0x(8100|8250))"
+        )
+        assert re.match(late_bus, meta["ended_by"]), meta["ended_by"]
     else:
         assert (arrays["mode"][-10:] == int(Mode.RUNNING)).all()
 
