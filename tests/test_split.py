@@ -223,7 +223,8 @@ def test_split_real_time_runs_and_reports_lateness(tmp_path: Path) -> None:
     if res.returncode == exit_codes.FIRMWARE_STOP:  # the reactions to a late bus, nothing else
         late_bus = (
             r"firmware stop: (drive \d: TPDO1 missing for \d+ periods|enable timeout after \d+ periods"
-            r"|boot-up: .* within \d+ periods.*|drive \d: heartbeat lost.*|drive \d reported EMCY 0x(8100|8250))"
+            r"|boot-up: .* within \d+ periods.*|drive \d: heartbeat lost.*"
+            r"|drive \d reported EMCY 0x(8100|8250))"
         )
         assert re.match(late_bus, meta["ended_by"]), meta["ended_by"]
     else:
