@@ -38,6 +38,7 @@ MESSAGES = MessageSet.load()
 CFG = load_run_config()
 EDS = default_eds_path()
 _channel = itertools.count()
+HANG = 60.0  # s: a bound on waiting for canopen's threads, never reached unless something hangs
 
 
 # ---------------------------------------------------------------------------- the EDS and the DBC
@@ -94,11 +95,12 @@ def rig_under_canopen(drive_config=None) -> Iterator[tuple[Rig, canopen.Network,
         ):
             nodes = [BaseNode402(n, str(EDS)) for n in (1, 2, 3, 4)]
             for nd in nodes:
-                # canopen's wall-clock waits, made generous for a loaded 2-CPU host (its defaults are
-                # 0.2-0.8 s; the timing of the drives is not what these tests are about)
-                nd.TIMEOUT_SWITCH_STATE_FINAL = nd.TIMEOUT_SWITCH_STATE_SINGLE = 5.0
-                nd.TIMEOUT_CHECK_TPDO = nd.TIMEOUT_SWITCH_OP_MODE = 2.0
-                nd.sdo.RESPONSE_TIMEOUT = 2.0
+                # canopen's wall-clock waits (its defaults are 0.2-0.8 s) are only bounds on a hang
+                # here: each returns as soon as what it waits for has come, and how soon that is on a
+                # loaded host is not what these tests are about
+                nd.TIMEOUT_SWITCH_STATE_FINAL = nd.TIMEOUT_SWITCH_STATE_SINGLE = HANG
+                nd.TIMEOUT_CHECK_TPDO = nd.TIMEOUT_SWITCH_OP_MODE = HANG
+                nd.sdo.RESPONSE_TIMEOUT = HANG
                 network.add_node(nd)
             rig = Rig(CFG.robot, rig_bus, MESSAGES, drive_config=drive_config)
 
@@ -121,7 +123,7 @@ def rig_under_canopen(drive_config=None) -> Iterator[tuple[Rig, canopen.Network,
 
 def _booted(nd: canopen.RemoteNode) -> None:
     """Wait until canopen has seen the drive's boot-up (sent when the rig was built)."""
-    deadline = time.monotonic() + 5.0
+    deadline = time.monotonic() + HANG
     while nd.nmt.state != "PRE-OPERATIONAL" and time.monotonic() < deadline:
         time.sleep(0.01)
     assert nd.nmt.state == "PRE-OPERATIONAL"
@@ -141,7 +143,9 @@ def test_canopen_master_reads_identity_sets_cst_enables_and_moves_the_plant() ->
             assert [v.index for v in nd.rpdo[1]] == [0x6040, 0x6071]
             nd.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
             assert nd.op_mode == "CYCLIC SYNCHRONOUS TORQUE"
-            nd.sdo[0x1400][5].raw = 200  # a generous RPDO deadline: canopen's timers run on a loaded host
+            # no RPDO deadline: canopen's RPDO and SYNC timers are two threads on the wall clock, and a
+            # loaded host may pause one and not the other (the watchdog: tests/test_drive.py)
+            nd.sdo[0x1400][5].raw = 0
         network.sync.start(CFG.robot.period)
         for nd in network.values():
             nd.rpdo[1]["Target torque"].raw = 0
@@ -152,14 +156,18 @@ def test_canopen_master_reads_identity_sets_cst_enables_and_moves_the_plant() ->
         assert all(d.state.power.name == "OPERATION_ENABLED" for d in rig.drives)
         x0 = (rig.plant.state.x, rig.plant.state.y)
         network[1].rpdo[1]["Target torque"].raw = 60  # ‰: 1.2 N·m on arm 1
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + HANG
         while rig.drives[0].state.active_torque != 60 and time.monotonic() < deadline:
             time.sleep(0.01)
-        time.sleep(0.3)
-        moved = ((rig.plant.state.x - x0[0]) ** 2 + (rig.plant.state.y - x0[1]) ** 2) ** 0.5
+        assert rig.drives[0].state.active_torque == 60
+
+        def moved() -> float:
+            return ((rig.plant.state.x - x0[0]) ** 2 + (rig.plant.state.y - x0[1]) ** 2) ** 0.5
+
+        while moved() <= 1e-4 and time.monotonic() < deadline:  # as many SYNCs as that takes
+            time.sleep(0.01)
         network[1].rpdo[1]["Target torque"].raw = 0
-        assert rig.drives[0].state.active_torque in (0, 60)
-        assert moved > 1e-4  # m: the tool moved under canopen's torque
+        assert moved() > 1e-4  # m: the tool moved under canopen's torque
         position = network[1].tpdo[1]["Position actual value"].raw
         assert abs(position - rig.drives[0].state.position) < 2000  # canopen decodes the drive's TPDO1
         for nd in network.values():
@@ -208,7 +216,7 @@ def test_sdo_aborts_and_the_mapping_procedure_take_effect() -> None:
         nd.nmt.state = "OPERATIONAL"
         network.sync.transmit()
         frames = []
-        deadline = time.monotonic() + 2.0
+        deadline = time.monotonic() + HANG
         while time.monotonic() < deadline and not frames:
             msg = spy.recv(0.1)
             if msg is not None and msg.arbitration_id == 0x182:
@@ -252,10 +260,14 @@ def test_the_controller_boots_a_canopen_local_node_with_another_default_layout(t
     try:
         local = network.create_node(2, str(eds))
         assert local.sdo[0x6060].raw == 8 and local.sdo[0x1A00][2].raw == 0x60610008
-        cfg = BootConfig(nodes=(2,), reset="none", vendor_id=0xABCD, product_code=0x1234, extra=())
+        # a "period" here is one wait of up to 0.2 s for canopen's notifier thread; the SDO timeout in
+        # those periods (60 s) only bounds a hang
+        cfg = BootConfig(
+            nodes=(2,), reset="none", vendor_id=0xABCD, product_code=0x1234, extra=(), sdo_timeout=300
+        )
         master = BootMaster(cfg, MESSAGES)
         with can.Bus(interface="virtual", channel=channel) as bus:
-            for _ in range(400):
+            for _ in range(5000):
                 for fid, data in master.start_frames():
                     bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
                 msg = bus.recv(0.2)  # the LocalNode answers from canopen's notifier thread
@@ -278,7 +290,7 @@ def test_the_controller_boots_a_canopen_local_node_with_another_default_layout(t
         assert local.sdo[0x1801][1].raw == 0x282 and local.sdo[0x1801][2].raw == CFG.rig.tpdo2_divider
         assert local.sdo[0x1802][1].raw & 0x80000000  # the PDO the controller does not use: off
         assert local.sdo[0x1016][1].raw == 0x10 << 16 | cfg.controller_heartbeat_timeout_ms
-        deadline = time.monotonic() + 2.0
+        deadline = time.monotonic() + HANG
         while local.nmt.state != "OPERATIONAL" and time.monotonic() < deadline:
             time.sleep(0.01)  # canopen's notifier thread takes the NMT start
         assert local.nmt.state == "OPERATIONAL"

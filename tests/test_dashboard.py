@@ -8,7 +8,6 @@ import os
 import pickle
 import signal
 import threading
-import time
 import uuid
 from dataclasses import FrozenInstanceError
 
@@ -331,10 +330,15 @@ def test_run_monitor_on_a_virtual_bus(message_set: MessageSet, channel: str) -> 
         tx.send(can.Message(arbitration_id=0x181, data=b"\x00", is_extended_id=False))  # bad DLC
         tx.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))  # unknown
         out = io.StringIO()
-        start = time.monotonic()
-        snap = run_monitor(rx, message_set, stop_after=0.3, console=Console(file=out, width=100))
-        assert time.monotonic() - start < 2.0
-    assert snap.frames_total == len(frames) + 2
+        model = MonitorModel(message_set)
+        taken = len(frames) + 2
+        # until it has taken every frame (stop_after only bounds a hang: how long the frames take to
+        # drain is the machine's, not the test's)
+        stop = lambda: model.frames_total >= taken  # noqa: E731
+        snap = run_monitor(
+            rx, message_set, stop_after=600, stop=stop, model=model, console=Console(file=out, width=100)
+        )
+    assert snap.frames_total == taken
     assert (snap.bad_frames, snap.unknown_frames, snap.syncs) == (1, 1, 40)
     assert [d.torque_nm for d in snap.drives] == pytest.approx([2.0, -5.0, 0.0, 40.0])
     assert snap.err_ctrl_um == pytest.approx(12.5)
@@ -348,57 +352,74 @@ def test_run_monitor_without_dashboard(message_set: MessageSet, channel: str) ->
         can.Bus(interface="virtual", channel=channel) as tx,
     ):
         tx.send(can.Message(arbitration_id=0x80, data=b"\x01", is_extended_id=False))
-        snap = run_monitor(rx, message_set, stop_after=0.1, dashboard=False)
+        model = MonitorModel(message_set)
+        snap = run_monitor(
+            rx,
+            message_set,
+            stop_after=600,
+            stop=lambda: model.frames_total >= 1,
+            model=model,
+            dashboard=False,
+        )
     assert snap.syncs == 1 and snap.frames_total == 1
 
 
+class _CtrlCAfterEachFrame(MonitorModel):
+    """The real model, and Ctrl-C pressed as soon as a frame has been taken: a point in the run
+    the test chooses, not one a timer on a loaded machine lands on."""
+
+    def feed(self, timestamp: float, frame_id: int, data: bytes | bytearray | memoryview) -> None:
+        super().feed(timestamp, frame_id, data)
+        signal.raise_signal(signal.SIGINT)
+
+
 def test_run_monitor_stops_cleanly_on_ctrl_c(message_set: MessageSet, channel: str) -> None:
+    """Ctrl-C ends the monitor with the snapshot of what it took (stop_after, 600 s, only bounds a hang)."""
     with (
         can.Bus(interface="virtual", channel=channel) as rx,
         can.Bus(interface="virtual", channel=channel) as tx,
     ):
         tx.send(can.Message(arbitration_id=0x80, data=b"\x01", is_extended_id=False))
-        timer = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT))
-        start = time.monotonic()
-        timer.start()
-        try:
-            snap = run_monitor(
-                rx, message_set, stop_after=10.0, console=Console(file=io.StringIO(), width=100)
-            )
-        finally:
-            timer.cancel()
-        assert time.monotonic() - start < 5.0
-    assert snap.syncs == 1
+        tx.send(can.Message(arbitration_id=0x80, data=b"\x02", is_extended_id=False))
+        out = io.StringIO()
+        model = _CtrlCAfterEachFrame(message_set)
+        snap = run_monitor(rx, message_set, stop_after=600, model=model, console=Console(file=out, width=100))
+    assert snap.syncs == 1 and snap.frames_total == 1  # the second SYNC was never taken
 
 
 def test_dashboard_process_smoke(
     model_fed: tuple[MonitorModel, MonitorSnapshot], capfd: pytest.CaptureFixture[str]
 ) -> None:
+    """The render child is fed without the caller ever waiting for it: with the child stopped
+    (SIGSTOP: it takes nothing) a flood of updates still returns, one snapshot in the pipe and every
+    other dropped.  No timing is asserted (a loaded machine may pause either process at any time);
+    the timeouts are generous bounds on a hang."""
     _, snap = model_fed
-    dash = DashboardProcess(width=100, join_timeout=10.0, terminal_only=False)  # frames into capfd
+    dash = DashboardProcess(width=100, join_timeout=60.0, ready_timeout=120.0, terminal_only=False)
     assert not dash.due() and dash.update(snap) is False  # not started: nothing sent
-    start = time.monotonic()
     assert not dash.ready
     with dash:
         assert dash.running and dash.ready  # start() returned once the child had drawn its first frame
         assert dash.due()
-        t0 = time.perf_counter()
         assert dash.update(snap) is True
-        assert time.perf_counter() - t0 < 0.05  # never waits for the child
-        assert dash.update(snap) is False  # rate-limited
-        assert not dash.due()
+        dash.min_interval = 3600.0
+        assert dash.update(snap) is False and not dash.due()  # rate-limited (not counted as dropped)
         dash.min_interval = 0.0  # flood it: whatever the child does, no call may wait for it
-        worst = 0.0
-        for _ in range(200):
-            t0 = time.perf_counter()
-            dash.update(snap)
-            worst = max(worst, time.perf_counter() - t0)
-        assert worst < 0.05
+        child = dash._process.pid
+        flood = threading.Thread(target=lambda: [dash.update(snap) for _ in range(200)])
+        os.kill(child, signal.SIGSTOP)
+        try:
+            flood.start()
+            flood.join(120.0)
+            assert not flood.is_alive(), "update() waited for a stopped child"
+        finally:
+            os.kill(child, signal.SIGCONT)
+            flood.join()
         assert dash.sent + dash.dropped == 201
+        assert dash.sent <= 2  # into an empty pipe only: at most one more while the child was stopped
         dash.stop(final=snap)
         dash.stop()  # idempotent
     assert not dash.running
-    assert time.monotonic() - start < 12.0
     assert dash.update(snap) is False  # after stop: dropped, no error
     out = capfd.readouterr().out
     assert "-5.00" in out and "+1.234" in out  # the child's last frame

@@ -7,14 +7,21 @@ import time
 
 import pytest
 
+from redpar_hil.runners import pacer as pacer_module
 from redpar_hil.runners.pacer import LatenessHistogram, Pacer
 
 
-def test_a_boundary_in_the_past_returns_at_once_with_its_lateness() -> None:
+def test_a_boundary_in_the_past_returns_at_once_with_its_lateness(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A passed boundary is not waited for: no sleep (it would fail here), and the lateness returned
+    is the time since the boundary, measured (not how long the call took: that is the machine's)."""
     pacer = Pacer(0.002, busy_wait=0.0003, start_delay=-1.0)  # boundary 0 was a second ago
-    t0 = time.perf_counter()
+
+    def no_sleep(seconds: float) -> None:
+        raise AssertionError(f"slept {seconds} s for a boundary that had passed")
+
+    monkeypatch.setattr(pacer_module.time, "sleep", no_sleep)
     late = pacer.wait(0)
-    assert late >= 1.0 and time.perf_counter() - t0 < 0.5
+    assert 1.0 <= late <= time.perf_counter() - pacer.boundary(0)
     assert pacer.wait(500) >= 0.0  # boundary 500 is at t0 + 1 s - 1 s: also due
 
 

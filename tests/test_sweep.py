@@ -12,7 +12,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -225,24 +224,38 @@ def test_an_interrupted_sweep_resumes_without_rerunning_finished_runs(tmp_path: 
 
 def test_a_killed_sweep_keeps_its_rows_and_resumes(tmp_path: Path, serial) -> None:
     """SIGKILL (no clean-up at all) in the middle of `redpar-hil sweep`: the parts written so far
-    survive, and the next sweep runs only the rest."""
+    survive, and the next sweep runs only the rest.  The command kills itself once its journal holds
+    three parts (each row its own part here): a point in the sweep the test chooses.  Waiting for the
+    journal's first 2-s part from outside instead made the outcome the machine's - a fast one
+    finished all 8 runs before it."""
     out = tmp_path / "runs.parquet"
     parts = out.with_name(out.name + ".parts")
-    args = [sys.executable, "-m", "redpar_hil.cli", "sweep", "--law", "decentralized", "--law", "gpc"]
-    args += ["--tolerance", "0", "--tolerance", "0.001", "--seeds", "3", "--duration", "0.1"]
-    args += ["--workers", "1", "--out", str(out)]
-    proc = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + 120
-        while not list(parts.glob("*.parquet")) and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        proc.wait(timeout=30)
+    args = ["sweep", "--law", "decentralized", "--law", "gpc", "--tolerance", "0", "--tolerance", "0.001"]
+    args += ["--seeds", "3", "--duration", "0.1", "--workers", "1", "--out", str(out)]
+    command = f"""
+import os, signal, sys
+from redpar_hil.cli import main
+from redpar_hil.reports import sweep_store
+
+sweep_store.FLUSH_SECONDS = 0.0  # every row its own part
+add = sweep_store.ResultStore.add
+
+def add_then_die_at_three(self, row):
+    add(self, row)
+    if len(list(self.parts.glob("*.parquet"))) == 3:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+sweep_store.ResultStore.add = add_then_die_at_three
+sys.exit(main({args!r}))
+"""
+    proc = subprocess.run(
+        [sys.executable, "-c", command], cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
     import pyarrow.parquet as pq
 
     survived = [r for f in sorted(parts.glob("*.parquet")) for r in pq.read_table(f).to_pylist()]
-    assert survived and proc.returncode == -signal.SIGKILL and not out.exists()
+    assert proc.returncode == -signal.SIGKILL, proc.stdout + proc.stderr
+    assert len(survived) == 3 and not out.exists()
     resumed = run_sweep(replace(SMALL, out=out), Engine(workers=1))
     assert resumed.skipped == len(survived) and resumed.ran == N_SMALL - len(survived)
     kept = {r["run_id"]: r for r in resumed.rows}

@@ -23,7 +23,7 @@ import signal
 import struct
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -640,6 +640,7 @@ def run_monitor(
     message_set: MessageSet,
     *,
     stop_after: float | None = None,
+    stop: Callable[[], bool] | None = None,
     dashboard: bool = True,
     model: MonitorModel | None = None,
     refresh_per_second: float = 8.0,
@@ -647,7 +648,9 @@ def run_monitor(
 ) -> MonitorSnapshot:
     """The ``monitor`` role: feed every frame on ``bus`` to a model and show it until Ctrl-C.
 
-    Stops after ``stop_after`` seconds (wall clock) if given. Error frames count as bad frames; remote
+    Stops after ``stop_after`` seconds (wall clock) if given, or once ``stop()`` is true (asked after
+    every frame and every wait, e.g. a `runners.signals.StopRequest`); either way the last frame drawn
+    shows every frame taken. Error frames count as bad frames; remote
     frames carry no data and are skipped. The rates in the snapshots refer to the bus timestamps
     advanced by the wall time since the newest frame, so a silent bus shows 0 frames/s whatever
     clock the interface stamps with. Returns the final snapshot; the bus is left open (the caller owns it).
@@ -673,7 +676,7 @@ def run_monitor(
         with live if live is not None else contextlib.nullcontext():
             while True:
                 now = time.monotonic()
-                if now >= deadline:
+                if now >= deadline or (stop is not None and stop()):
                     break
                 msg = bus.recv(timeout=min(0.05, max(0.0, deadline - now)))
                 while msg is not None:
@@ -683,7 +686,7 @@ def run_monitor(
                         fid = msg.arbitration_id | EXTENDED_FLAG if msg.is_extended_id else msg.arbitration_id
                         model.feed(msg.timestamp, fid, msg.data)
                     last_mono = time.monotonic()
-                    if last_mono >= deadline or last_mono >= next_draw:
+                    if last_mono >= deadline or last_mono >= next_draw or (stop is not None and stop()):
                         break
                     msg = bus.recv(timeout=0.0)
                 if live is not None and time.monotonic() >= next_draw:
