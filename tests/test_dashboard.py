@@ -237,8 +237,13 @@ def test_the_boot_ups_sdo_periods_are_neither_unknown_frames_nor_missing_feedbac
     message_set: MessageSet,
 ) -> None:
     """During the controller's boot-up the drives are pre-operational: SYNCs go unanswered and the SDO
-    channels (0x600/0x580 + node, not in the DBC) carry the configuration. Neither is a fault."""
+    channels (0x600/0x580 + node, not in the DBC) carry the configuration. Neither is a fault - also
+    while the controller's and the rig's own nodes are operational already (they owe no TPDO1)."""
     model = MonitorModel(message_set)
+    for node in ("CONTROLLER", "RIG"):
+        model.feed(*_frame(message_set, f"HEARTBEAT_{node}", 0.0, 5))  # 5: operational
+    for node in range(1, 5):
+        model.feed(*_frame(message_set, f"HEARTBEAT_DRIVE{node}", 0.0, 127))  # 127: pre-operational
     for k in range(3):
         model.feed(*_frame(message_set, "SYNC", k * TS, k + 1))
         for node in range(1, 5):

@@ -99,6 +99,28 @@ def test_80x24_shows_torques_i_channels_unproductive_part_and_error(psd_run) -> 
     assert "run completed" in text and "ctrl running" in text
 
 
+def test_the_boot_ups_unanswered_syncs_are_not_missing_tpdo1(psd_run, message_set: MessageSet) -> None:
+    """The in-process run's last 80×24 frame says ``missing TPDO1 0``: during the boot-up the drives
+    are pre-operational and answer no SYNC (the controller's and the rig's nodes are operational then,
+    which made it 37).  Independently, from the CAN log: SYNC periods before the drives' first TPDO1
+    (there are some) and after it, each with its four TPDO1."""
+    _, _, sink, _, log = psd_run
+    tpdo1 = {message_set.frame(f"TPDO1_DRIVE{i}").frame_id for i in range(1, 5)}
+    sync = message_set.frame("SYNC").frame_id
+    answers: list[int] = []  # TPDO1 per SYNC period
+    with can.LogReader(str(log)) as reader:
+        for msg in reader:
+            if msg.arbitration_id == sync:
+                answers.append(0)
+            elif msg.arbitration_id in tpdo1 and answers:
+                answers[-1] += 1
+    first = next(k for k, n in enumerate(answers) if n)
+    assert first > 10 and not any(answers[:first])  # the boot-up: SYNCs nobody answers
+    assert all(n == 4 for n in answers[first:])
+    assert sink.final.missing_tpdo1 == 0
+    assert "missing TPDO1 0" in _text(sink.final, 80, 24)
+
+
 def test_the_full_layout_gives_every_sparkline_its_scale(psd_run) -> None:
     _, _, sink, _, _ = psd_run
     final = sink.final

@@ -312,7 +312,9 @@ class MonitorModel:
         self._bad = 0
         self._syncs = 0
         self._missing = 0
-        self._tpdo_mask = 0
+        self._tpdo_mask = 0  # the drives whose TPDO1 came since the last SYNC
+        self._operational = 0  # the drives known to be NMT operational (heartbeat, or a PDO seen)
+        self._owed = 0  # the drives operational at the last SYNC: each owes it a TPDO1
         self._last_ts: float | None = None
         self._first_ts: float | None = None
         self._window: deque[tuple[float, int]] = deque(maxlen=_WINDOW_MAXLEN)
@@ -406,11 +408,15 @@ class MonitorModel:
         pass
 
     def _on_sync(self, timestamp: float, raw: tuple[int, ...]) -> None:
-        # a SYNC is answered by operational drives only: the boot-up's periods owe no TPDO1
-        if self._syncs and self._tpdo_mask != 0b1111 and "operational" in self._nmt.values():
+        # CiA 301: only an operational node sends PDOs, so a SYNC is owed a TPDO1 by each drive that
+        # was operational when it came - not by the controller's or the rig's node, and not during
+        # the boot-up (drives pre-operational) nor in the period a drive was started in
+        owed = self._owed
+        if owed and self._tpdo_mask & owed != owed:
             self._missing += 1
         self._syncs += 1
         self._tpdo_mask = 0
+        self._owed = self._operational
 
     def _rpdo1_handler(self, i: int, cw: int, tq: int) -> Callable[[float, tuple[int, ...]], None]:
         cws, torques = self._cw, self._torque
@@ -431,6 +437,7 @@ class MonitorModel:
             self._tpdo_mask |= bit
             if nmt.get(node) != "operational":  # a PDO proves it: nodes send PDOs in operational only
                 nmt[node] = "operational"  # (the next heartbeat says so up to a second later)
+                self._operational |= bit
 
         return handler
 
@@ -450,10 +457,16 @@ class MonitorModel:
         idx = self._idx(codec, "nmt_state")
         names = codec.signal("nmt_state").choices
         nmt = self._nmt
+        drive = [i for i in range(N_DRIVES) if node == f"DRIVE{i + 1}"]
+        bit = 1 << drive[0] if drive else 0
 
         def handler(timestamp: float, raw: tuple[int, ...]) -> None:
             v = raw[idx]
-            nmt[node] = names.get(v, f"0x{v:02X}")
+            state = nmt[node] = names.get(v, f"0x{v:02X}")
+            if state == "operational":
+                self._operational |= bit
+            else:
+                self._operational &= ~bit
 
         return handler
 
