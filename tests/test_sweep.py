@@ -198,6 +198,64 @@ def test_a_sweep_run_is_the_hil_sim_run_bit_for_bit(tmp_path: Path) -> None:
     assert row["max_error"] == pytest.approx(np.hypot(*ends.T).max(), rel=1e-12)  # the row is that run
 
 
+# ---------------------------------------------------------------------------- a user's own law
+PD_FILE = ROOT / "examples" / "laws" / "pd_feedforward.py"
+
+
+def test_a_users_law_is_a_sweep_law_by_the_names_run_takes(tmp_path: Path, monkeypatch, capsys) -> None:
+    """`sweep --law examples/laws/pd_feedforward.py:PDFeedforward` (relative to the working directory,
+    as `run` takes it in a file relative to that file): one row per seed, labelled with the law's
+    `name`, each the `run` of that configuration (its max error, bit for bit)."""
+    monkeypatch.chdir(ROOT)
+    out = tmp_path / "F.parquet"
+    args = ["sweep", "--law", "examples/laws/pd_feedforward.py:PDFeedforward", "--tolerance", "0.0005"]
+    assert main([*args, "--seeds", "2", "--duration", "0.2", "--workers", "1", "--out", str(out)]) == 0
+    assert "pd_feedforward" in capsys.readouterr().out
+    import pyarrow.parquet as pq
+
+    rows = sorted(pq.read_table(out).to_pylist(), key=lambda r: r["seed"])
+    assert [(r["law"], r["tolerance"], r["seed"], r["ended_by"]) for r in rows] == [
+        ("pd_feedforward", 0.0005, seed, "completed") for seed in (0, 1)
+    ]
+    from redpar_hil.runners.run import RunOptions, run
+    from redpar_hil.settings import load_run_config
+
+    config = tmp_path / "run.toml"
+    config.write_text(
+        f'[controller]\nlaw = "{PD_FILE}:PDFeedforward"\n'
+        '[robot.inaccuracy]\nmode = "random"\ntolerance = 0.0005\nseed = 1\n'
+    )
+    cfg = load_run_config(config)
+    alone = run(cfg, RunOptions(mode="lockstep", periods=round(0.2 / cfg.robot.period)))
+    assert alone.stats.max_error == rows[1]["max_error"] and alone.stats.running_periods == rows[1]["periods"]
+
+
+def test_a_users_law_by_module_or_in_a_sweep_file_and_its_own_factors(tmp_path: Path, monkeypatch) -> None:
+    """module:Class works as in `run`; a sweep file's law file is relative to the sweep file; a
+    factor of the law's own table varies only its runs; an unknown name is one line with the valid ones."""
+    monkeypatch.syspath_prepend(str(PD_FILE.parent))
+    (tmp_path / "laws").mkdir()
+    (tmp_path / "laws" / "pd.py").write_text(PD_FILE.read_text())
+    f = tmp_path / "sweep.toml"
+    f.write_text(
+        '[sweep]\nlaws = ["gpc", "laws/pd.py:PDFeedforward", "pd_feedforward:PDFeedforward"]\n'
+        'tolerances = [0.0]\n[factors]\n"controller.pd_feedforward.kp" = [2000.0, 3000.0]\n'
+    )
+    defn = load_definition(f)
+    assert defn.laws[1] == f"{tmp_path / 'laws' / 'pd.py'}:PDFeedforward"
+    specs = expand(defn)
+    assert [(s.law, dict(s.factors).get("controller.pd_feedforward.kp")) for s in specs] == [
+        ("gpc", None),
+        *[("pd_feedforward", kp) for kp in (2000.0, 3000.0)] * 2,
+    ]
+    assert len({s.run_id for s in specs}) == 5  # the two specs of one law are two sets of runs
+    assert specs[1].config().custom_law.settings.kp == 2000.0
+    with pytest.raises(
+        ConfigError, match=r"law 'gcp' is not known; did you mean 'gpc'\? valid: decentralized"
+    ):
+        expand(replace(SMALL, laws=("gcp",)))
+
+
 # ---------------------------------------------------------------------------- results that survive
 def test_an_interrupted_sweep_resumes_without_rerunning_finished_runs(tmp_path: Path, serial) -> None:
     out = tmp_path / "runs.parquet"

@@ -19,6 +19,7 @@ target error needs for a fraction of the robots, the figure - are in sweep_answe
 from __future__ import annotations
 
 import argparse
+import difflib
 import hashlib
 import itertools
 import json
@@ -97,7 +98,7 @@ class SweepError(ConfigError):
 class RunSpec:
     """One run of a sweep: everything that decides its result and nothing else."""
 
-    law: str  # a compare.CONTROLLERS name
+    law: str  # a compare.CONTROLLERS name, or a user law's `name` (its table and label)
     tolerance: float  # m; 0 = the ideal (nominal) geometry
     seed: int | None  # the geometry draw; None for tolerance 0
     arithmetic: str
@@ -106,19 +107,22 @@ class RunSpec:
     faults: tuple[str, ...] = ()  # fault specs (redpar_hil.faults grammar)
     base: str = "{}"  # the base configuration file's contents, as canonical JSON
     source: str = field(default="sweep", compare=False)  # where relative paths in it are from
+    law_spec: str = ""  # a user's law as `run` names it (file.py:Class, module:Class, entry point)
 
     @property
     def run_id(self) -> str:
         """A hash of everything that decides the run (its row's key in the results file)."""
         ident = [self.law, self.tolerance, self.seed, self.arithmetic, self.periods]
         ident += [[list(kv) for kv in self.factors], list(self.faults), self.base]
+        if self.law_spec:  # (the shipped laws' ids are those of the sweeps before user laws)
+            ident.append(self.law_spec)
         text = json.dumps(ident, sort_keys=True, separators=(",", ":"), default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
     def overlay(self) -> dict[str, Any]:
         """The run's configuration as a `--config` file would hold it (over the shipped defaults)."""
         law = "decentralized" if self.law.startswith("decentralized") else self.law
-        controller: dict[str, Any] = {"law": law, "arithmetic": self.arithmetic}
+        controller: dict[str, Any] = {"law": self.law_spec or law, "arithmetic": self.arithmetic}
         if law == "decentralized":
             controller["decentralized"] = {"projection": self.law == "decentralized"}
         inaccuracy: dict[str, Any] = (
@@ -263,7 +267,10 @@ def load_definition(path: Path) -> SweepDefinition:
     defn = SweepDefinition(source=src)
     kw: dict[str, Any] = {}
     if s.has("laws"):
-        kw["laws"] = _str_list(s, "laws", CONTROLLERS)
+        value = s.value("laws")
+        if not isinstance(value, list) or not value or not all(isinstance(v, str) and v for v in value):
+            raise s.error("laws", f"expected a non-empty list of law names, got {value!r}")
+        kw["laws"] = tuple(dict.fromkeys(law_spec(v, here) for v in value))
     if s.has("tolerances"):
         kw["tolerances"] = _number_list(s, "tolerances", 0.0, MAX_TOLERANCE)
     kw["seeds"] = s.number("seeds", defn.seeds, integer=True, low=1, high=1_000_000)
@@ -385,6 +392,34 @@ def applies(key: str, law: str) -> bool:
     return True
 
 
+def law_spec(text: str, base: Path) -> str:
+    """A law of the sweep as given: a shipped name as it is, a user's ``FILE.py:Class`` with its file
+    made absolute against ``base`` (the sweep file's folder, or the working directory for --law), so
+    that a worker in another directory finds it."""
+    module, sep, attr = text.partition(":")
+    if sep and module.endswith(".py") and not Path(module).is_absolute():
+        return f"{(base / module).resolve()}:{attr}"
+    return text
+
+
+def law_name(spec: str, where: str) -> str:
+    """The name a law's rows carry: a shipped one's, or a user law's ``name`` (its own table, as in
+    `run`); SweepError (one line, the valid names) if there is no such law."""
+    from ..laws import entry_point_laws, law_class
+
+    if spec in CONTROLLERS:
+        return spec
+    if ":" not in spec and spec not in entry_point_laws():
+        choices = [*CONTROLLERS, *sorted(entry_point_laws())]
+        close = difflib.get_close_matches(spec, choices, n=1)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        raise SweepError(
+            f"{where} {spec!r} is not known; {hint}valid: {', '.join(choices)}, or your own as "
+            "FILE.py:Class or module:Class (docs/LAWS.md)"
+        )
+    return law_class(spec, where).name
+
+
 def expand(defn: SweepDefinition) -> list[RunSpec]:
     """Every run of the sweep, in table order (law, factors, arithmetic, faults, tolerance, seed),
     each distinct configuration checked first (bad keys and values end here, not on a worker)."""
@@ -394,7 +429,9 @@ def expand(defn: SweepDefinition) -> list[RunSpec]:
     base_json = json.dumps(base, sort_keys=True, separators=(",", ":"), default=str)
     source = str(defn.config) if defn.config else defn.source
     specs: dict[str, RunSpec] = {}
-    for law in defn.laws:
+    for spec_text in defn.laws:
+        law = law_name(spec_text, f"{defn.source}: law")
+        user_spec = "" if spec_text in CONTROLLERS else spec_text
         keys = [k for k, _ in defn.factors if applies(k, law)]
         grids = [v for k, v in defn.factors if applies(k, law)]
         for combo in itertools.product(*grids):
@@ -403,7 +440,9 @@ def expand(defn: SweepDefinition) -> list[RunSpec]:
                 seeds: Sequence[int | None] = (
                     [None] if tol == 0 else range(defn.first_seed, defn.first_seed + defn.seeds)
                 )
-                probe = RunSpec(law, tol, seeds[0], arith, None, factors, faults, base_json, source)
+                probe = RunSpec(
+                    law, tol, seeds[0], arith, None, factors, faults, base_json, source, user_spec
+                )
                 cfg = _checked(probe)
                 build_trajectory(cfg)  # TrajectoryError here, once, not on every worker
                 periods = max(1, round(defn.duration / cfg.robot.period)) if defn.duration else None
@@ -525,7 +564,7 @@ def definition_from_args(args: argparse.Namespace) -> SweepDefinition:
     defn = load_definition(args.definition) if args.definition else SweepDefinition()
     kw: dict[str, Any] = {}
     if args.law:
-        kw["laws"] = tuple(dict.fromkeys(args.law))
+        kw["laws"] = tuple(dict.fromkeys(law_spec(v, Path.cwd()) for v in args.law))
     if args.tolerance:
         kw["tolerances"] = tuple(dict.fromkeys(args.tolerance))
     for name in ("seeds", "first_seed", "duration", "config", "out", "recordings", "fraction"):
@@ -649,7 +688,11 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
     p.add_argument("definition", nargs="?", type=Path, metavar="SWEEP.toml", help="the sweep as data")
     g = p.add_argument_group("what to run")
     g.add_argument(
-        "--law", action="append", choices=CONTROLLERS, help="control law (repeatable; default: the three)"
+        "--law",
+        action="append",
+        metavar="LAW",
+        help=f"control law: {', '.join(CONTROLLERS)}, or your own as `run` names it: FILE.py:Class, "
+        "module:Class, an entry point (repeatable; default: the three shipped ones)",
     )
     g.add_argument(
         "--tolerance",
