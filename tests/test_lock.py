@@ -39,6 +39,9 @@ def test_the_lock_pins_every_dependency_and_extra_of_pyproject() -> None:
     for spec in map(Requirement, wanted):
         if spec.marker is not None and not spec.marker.evaluate():
             continue
+        if canonicalize_name(spec.name) == canonicalize_name(project["name"]):
+            assert set(spec.extras) <= set(project["optional-dependencies"]), spec
+            continue  # an extra naming others of this project (checked here themselves)
         name = canonicalize_name(spec.name)
         assert name in pins, f"{spec.name} is in pyproject.toml but not in {LOCK.name}: run `make lock`"
         assert spec.specifier.contains(pins[name], prereleases=True), (spec, pins[name])
