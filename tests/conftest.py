@@ -23,16 +23,15 @@ from firmware_model.codec import MessageSet
 HYPOTHESIS_PROFILE_VARIABLE = "REDPAR_HIL_HYPOTHESIS"
 settings.register_profile("derandomized", derandomize=True, database=None, print_blob=True)
 settings.register_profile("explore", derandomize=False, print_blob=True)
-
-
 _PROFILE = os.environ.get(HYPOTHESIS_PROFILE_VARIABLE, "").strip() or "derandomized"
-if _PROFILE in ("derandomized", "explore"):
+_KNOWN = _PROFILE in ("derandomized", "explore")
+if _KNOWN:
     settings.load_profile(_PROFILE)
 
 
 def pytest_configure(config: pytest.Config) -> None:
     """Refuse an unknown REDPAR_HIL_HYPOTHESIS in one line, before anything is collected."""
-    if _PROFILE not in ("derandomized", "explore"):
+    if not _KNOWN:
         raise pytest.UsageError(
             f"{HYPOTHESIS_PROFILE_VARIABLE}={_PROFILE!r} is not a profile: use 'explore' (random draws) "
             "or 'derandomized' (the default: the same draws on every machine)"
