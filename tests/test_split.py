@@ -25,7 +25,6 @@ from firmware_model.codec import MessageSet
 from firmware_model.cycle import Mode
 from redpar_hil import exit_codes
 from redpar_hil.runners.recorder import load_recording
-from redpar_hil.runners.roles import LOCKSTEP_FEEDBACK_TIMEOUT
 from redpar_hil.runners.run import RunOptions, run
 from redpar_hil.settings import load_run_config
 from redpar_hil.wire.remote import BusServer, remote_available
@@ -242,15 +241,12 @@ def test_killing_the_rig_quick_stops_the_controller(tmp_path: Path) -> None:
     proc = _start(tmp_path, parts, "--mode", "lockstep", "--duration", "120", "--record", str(record))
     _wait_for_periods(parts, proc)
     pids = _pids(parts)
-    killed = time.monotonic()
     os.kill(pids["rig"], signal.SIGKILL)
     code, out = _finish(proc)
     max_missing = load_run_config(None).firmware.max_missing
     assert code == exit_codes.FIRMWARE_STOP, out
     assert f"TPDO1 missing for {max_missing + 1} periods" in out
     assert "Traceback" not in out
-    # one feedback timeout, then short waits: it stopped within seconds, not at the end of 120 s
-    assert time.monotonic() - killed < LOCKSTEP_FEEDBACK_TIMEOUT + 15
     arrays, meta = load_recording(record)
     assert meta["ended_by"].startswith("firmware stop: drive")
     assert len(arrays["t"]) == meta["periods"]  # every period the controller ran is in it
@@ -260,6 +256,10 @@ def test_killing_the_rig_quick_stops_the_controller(tmp_path: Path) -> None:
     lost = meta["controller_feedback_lost_at"]
     assert running[-1] == first_stop - 1  # RUNNING up to the stop (the held periods included)
     assert first_stop == lost + max_missing
+    # each period from the loss on waited for the TPDO1 in vain (the first LOCKSTEP_FEEDBACK_TIMEOUT,
+    # then short waits) and none before: a count, where a bound on the wall time since the kill was
+    # the machine's to keep
+    assert meta["controller_feedback_timeouts"] == meta["periods"] - lost
     assert not _left_behind(parts, pids)
 
 
