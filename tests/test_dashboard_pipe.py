@@ -37,7 +37,8 @@ def test_render_process_writes_no_frame_to_a_non_terminal(
     message_set: MessageSet, capfd: pytest.CaptureFixture[str]
 ) -> None:
     snap = MonitorModel(message_set).snapshot()
-    with DashboardProcess(width=100, join_timeout=10.0) as dash:  # pytest's fd 1 is not a terminal
+    # the timeouts bound a hang (a loaded host may take seconds to spawn the child), they measure nothing
+    with DashboardProcess(width=100, join_timeout=60.0, ready_timeout=120.0) as dash:  # fd 1: no terminal
         assert dash.ready and not dash.to_terminal
         assert dash.update(snap)
         dash.stop(final=snap)
