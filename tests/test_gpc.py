@@ -642,8 +642,8 @@ def test_friction_feedforward_is_the_plants_friction_along_the_reference(precisi
 
 @settings(max_examples=8, deadline=None)
 @given(_coord, _coord, _speed, _speed, st.lists(_torque, min_size=4, max_size=4), st.integers(0, 2**31))
-# a slow previewed motion whose rows' wiggle reverses the mean velocity of [t_{k+1}, t_{k+2}] against
-# that of [t_{k+2}, t_{k+3}] (-1.3 vs +17 mm/s in x): the test once took the later period's
+# slow previewed motion, whose rows' wiggle makes the mean velocity over [t_{k+1}, t_{k+2}] -1.3 mm/s
+# in x and over the next period +17 mm/s: the test once took the next period's (rows 2 - 1) and failed
 @example(x=0.0, y=0.0, vx=0.0078125, vy=0.0, u_prev=[0.0] * 4, seed=195)
 def test_friction_compensation_is_a_feedforward_on_the_net_torque(
     x: float, y: float, vx: float, vy: float, u_prev: list[float], seed: int
