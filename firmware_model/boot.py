@@ -26,7 +26,6 @@ Every transfer is logged in :attr:`BootMaster.log`.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from .cia402 import NmtCommand, NmtState
@@ -313,9 +312,6 @@ class BootMaster:
     def _fail(self, nd: _Node, why: str) -> None:
         name = nd.name.lower().replace("drive", "drive ") if nd.name.startswith("DRIVE") else nd.name
         self.error = f"boot-up: {name} (node {nd.node}) {why}"
-
-    def heartbeat_ids(self) -> Iterable[int]:
-        return self._by_heartbeat
 
     def awaited(self) -> frozenset[int]:
         """The COB-IDs of the SDO responses the transfers under way wait for (a driver that waits for

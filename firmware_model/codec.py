@@ -11,6 +11,7 @@ classic CAN, standard or extended IDs, little-endian (Intel) integer signals, no
 
 from __future__ import annotations
 
+import functools
 import math
 import operator
 import os
@@ -30,9 +31,11 @@ __all__ = [
     "FrameCodec",
     "FrameError",
     "MessageSet",
+    "Saturator",
     "SignalSpec",
     "UnknownFrameError",
     "default_dbc_path",
+    "value_table",
 ]
 
 DBC_ENV_VAR = "REDPAR_HIL_DBC"
@@ -106,6 +109,43 @@ class SignalSpec:
         if not math.isfinite(phys):
             raise FrameError(f"signal {self.name!r}: value {phys!r} is not finite")
         return round((phys - self.offset) / self.scale)
+
+    def saturator(self) -> Saturator:
+        """phys -> raw saturated to :attr:`raw_range` (:class:`Saturator`), for informative signals."""
+        return Saturator(self)
+
+    @property
+    def values(self) -> dict[str, int]:
+        """The value table by name: name -> raw value (empty without one)."""
+        return {label: raw for raw, label in self.choices.items()}
+
+
+class Saturator:
+    """A physical value to the raw value of one signal, saturated to the signal's raw range: for the
+    informative signals (telemetry) whose values are sent at the range end rather than refused.
+
+    One rule, in the firmware (model and C) and the rig alike: ``round((phys - offset) / scale)``
+    (ties to even, as Python's ``round`` and C's ``nearbyint``), below the range its lower end, above
+    it its upper end, ``±inf`` the end it points to, NaN (no value) the raw value of 0.
+    Scaling and overflow: the quotient is compared with the range in float64 before it is rounded, so
+    no value overflows the raw word; within the range the error is at most 0.5 LSB (``scale``)."""
+
+    __slots__ = ("hi", "lo", "offset", "scale")
+
+    def __init__(self, spec: SignalSpec) -> None:
+        self.scale, self.offset = spec.scale, spec.offset
+        self.lo, self.hi = spec.raw_range
+
+    def raw(self, phys: float) -> int:
+        """The saturated raw value of ``phys`` (see the class docstring)."""
+        if phys != phys:  # NaN
+            phys = 0.0
+        q = (phys - self.offset) / self.scale
+        if q <= self.lo:
+            return self.lo
+        if q >= self.hi:
+            return self.hi
+        return round(q)
 
 
 def _signal_spec(sig: Signal) -> SignalSpec:
@@ -302,6 +342,18 @@ class FrameCodec:
     def decode(self, data: bytes | bytearray | memoryview) -> dict[str, float]:
         """Physical values by signal name (DBC scaling); FrameError if the DLC differs."""
         return {s.name: s.raw_to_phys(r) for s, r in zip(self.signals, self.decode_raw(data), strict=True)}
+
+
+def value_table(frame: str, signal: str) -> dict[str, int]:
+    """name -> raw value of one signal's value table in the default DBC (:func:`default_dbc_path`),
+    read once per DBC: what the code names symbolically (controller modes, law IDs) the DBC numbers."""
+    return dict(_value_tables(default_dbc_path())[frame, signal])
+
+
+@functools.cache
+def _value_tables(path: Path) -> dict[tuple[str, str], dict[str, int]]:
+    messages = MessageSet.load(path)
+    return {(f.name, s.name): s.values for f in messages.frames for s in f.signals if s.choices}
 
 
 class MessageSet:

@@ -41,7 +41,7 @@ from enum import IntEnum
 
 from .boot import BootConfig, BootMaster
 from .cia402 import SW_INTERNAL_LIMIT, Controlword, NmtCommand, NmtState, PowerState, decode_statusword
-from .codec import FrameCodec, FrameError, MessageSet
+from .codec import FrameCodec, FrameError, MessageSet, value_table
 from .estimator import ToolStateEstimator
 from .fixed_point import OverflowCounter
 from .friction import FrictionModel
@@ -61,19 +61,25 @@ _ENABLE_STEP = {
 }
 
 
+_STATE = value_table("CTRL_STATUS", "state")  # the DBC's value tables: name -> raw value
+LAW_IDS = value_table("CTRL_STATUS", "law")  # law name -> CTRL_STATUS.law of the laws the DBC lists
+OTHER_LAW_ID = LAW_IDS.pop("other")  # any other law (a user's own: docs/LAWS.md)
+
+
 class Mode(IntEnum):
-    """Controller state, as CTRL_STATUS.state carries it."""
+    """Controller state, as CTRL_STATUS.state carries it (values from the DBC's value table).
 
-    INIT = 0
-    ENABLING = 1
-    RUNNING = 2
-    QUICK_STOP = 3
-    FAULT = 4
-    STOPPED = 5
+    QUICK_STOP: the controller stopped the drives for what it measured or missed (TPDO1 missing,
+    heartbeat lost, encoder plausibility, workspace, reference, following error); FAULT: a drive
+    does not do what it must (EMCY, its statusword left operation enabled, its heartbeat left NMT
+    operational, it did not enable in time, the boot-up failed).  Both send quick stop to every
+    drive; only `fault_reset()` leaves them."""
 
-
-LAW_IDS = {"decentralized": 0, "decentralized_no_projection": 1, "centralized": 2, "gpc": 3}
-OTHER_LAW_ID = 255  # CTRL_STATUS.law of a law the DBC does not list (a user's own: docs/LAWS.md)
+    INIT = _STATE["init"]
+    ENABLING = _STATE["enabling"]
+    RUNNING = _STATE["running"]
+    QUICK_STOP = _STATE["quick_stop"]
+    FAULT = _STATE["fault"]
 
 
 @dataclass(frozen=True)
@@ -97,7 +103,7 @@ class FirmwareStatus:
     """Everything the cycle keeps between periods, inspectable by tests and the dashboard."""
 
     mode: Mode = Mode.INIT
-    period: int = 0  # periods since boot
+    periods: int = 0  # periods since boot (a count; CTRL_STATUS.cycle carries it modulo 65536)
     k: int = 0  # reference index (periods in the cyclic phase)
     enable_periods: int = 0
     missing: list[int] = field(default_factory=lambda: [0, 0, 0, 0])  # consecutive misses per drive
@@ -138,7 +144,7 @@ class Firmware:
         self.reference = reference
         self.mechanism = mechanism
         self.scaling = scaling
-        self.period = period
+        self.period = period  # Ts, s (status.periods counts them)
         self.settings = settings or FirmwareSettings()
         self.counter = counter if counter is not None else OverflowCounter()
         # friction: the drives' nominal friction, subtracted in the estimator's prediction (GPC)
@@ -148,7 +154,9 @@ class Firmware:
         self._sync_counter = 0
         self._q_age = 1  # periods between the last valid positions and the next ones
         self._fault_reset_pending = False
-        self._applied_prev = (0.0, 0.0, 0.0, 0.0)  # N·m acting during the period that just ended
+        # u_{k-2}, N·m: the command that acted during the period that just ended (the estimator's
+        # prediction uses it); u_{k-1}, the one in flight during this period, is status.command
+        self._u_acted = (0.0, 0.0, 0.0, 0.0)
         m = messages
         self._messages = messages
         self.boot = BootMaster(boot, messages) if boot is not None else None
@@ -163,7 +171,15 @@ class Firmware:
         self._sync = m.frame("SYNC")
         self._rpdo = [m.frame(f"RPDO1_DRIVE{i}") for i in range(1, 5)]
         self._heartbeat = m.frame("HEARTBEAT_CONTROLLER")
-        self._telemetry = (m.frame("CTRL_ICHANNEL"), m.frame("CTRL_TRACKING"), m.frame("CTRL_STATUS"))
+        self._telemetry = tuple(
+            _TelemetryEncoder(m.frame(name)) for name in ("CTRL_SCHANNEL", "CTRL_TRACKING", "CTRL_STATUS")
+        )
+        law_table = {**LAW_IDS, "other": OTHER_LAW_ID}
+        for name, table in (("state", {m.name.lower(): m.value for m in Mode}), ("law", law_table)):
+            if m.frame("CTRL_STATUS").signal(name).values != table:
+                raise FrameError(
+                    f"{m.path}: the value table of CTRL_STATUS.{name} is not the default DBC's ({table})"
+                )
         # dispatch: COB-ID -> (kind, drive index, codec); resolved once
         self._dispatch: dict[int, tuple[str, int, FrameCodec]] = {}
         for i in range(4):
@@ -183,7 +199,7 @@ class Firmware:
     def fault_reset(self) -> None:
         """Explicit recovery: fault-reset the drives and run the enable sequence again (the whole
         boot-up again if it had not finished)."""
-        if self.status.mode in (Mode.QUICK_STOP, Mode.FAULT, Mode.STOPPED):
+        if self.status.mode in (Mode.QUICK_STOP, Mode.FAULT):
             self._fault_reset_pending = True
             self._hb_last = [None, None, None, None]
             if self.boot is not None and not self.boot.done:
@@ -201,8 +217,9 @@ class Firmware:
         """The real-time runner reports a period whose deadline was missed."""
         self.status.overruns += 1
 
-    def quick_stop(self, reason: str, fault: bool = True) -> None:
-        """Stop all drives (quick stop, zero torque) and say why."""
+    def quick_stop(self, reason: str, fault: bool = False) -> None:
+        """Stop all drives (quick stop, zero torque) and say why: mode FAULT when a drive reported
+        the fault (``fault``), QUICK_STOP when the controller's own supervision found it."""
         st = self.status
         if st.mode not in (Mode.QUICK_STOP, Mode.FAULT):
             st.mode = Mode.FAULT if fault else Mode.QUICK_STOP
@@ -219,7 +236,7 @@ class Firmware:
             else:
                 out.append((self._nmt.frame_id, self._nmt.encode_raw(NmtCommand.START, 0)))
                 st.mode = Mode.ENABLING
-        if st.period % self.settings.heartbeat_periods == 0:
+        if st.periods % self.settings.heartbeat_periods == 0:
             out.append((self._heartbeat.frame_id, self._heartbeat.encode_raw(NmtState.OPERATIONAL)))
         self._sync_counter = self._sync_counter % 240 + 1
         out.append((self._sync.frame_id, self._sync.encode_raw(self._sync_counter)))
@@ -249,7 +266,7 @@ class Firmware:
             if kind == "tpdo1":
                 statuswords[i], positions[i] = values[0], values[1]
             elif kind == "emcy" and values[0] != 0:
-                self.quick_stop(f"drive {i + 1} reported EMCY 0x{values[0]:04X}")
+                self.quick_stop(f"drive {i + 1} reported EMCY 0x{values[0]:04X}", fault=True)
             elif kind == "hb":
                 self._drive_heartbeat(i, values[0])
                 if boot is not None:
@@ -272,7 +289,7 @@ class Firmware:
             out = self._run(positions)
         else:
             out = self._stopped_frames()
-        st.period += 1
+        st.periods += 1
         return out
 
     def _boot(self) -> list[Frame]:
@@ -282,30 +299,30 @@ class Firmware:
         out = boot.step()
         st.boot_periods += 1
         if boot.error:
-            self.quick_stop(boot.error)
+            self.quick_stop(boot.error, fault=True)
             return out + self._stopped_frames()
         if boot.done:
             st.mode = Mode.ENABLING
             st.enable_periods = 0
-        if st.period % self.settings.telemetry_divider == 0:
+        if st.periods % self.settings.telemetry_divider == 0:
             out.append(self._status_frame())
         return out
 
     def _drive_heartbeat(self, i: int, state: int) -> None:
         """A heartbeat of drive i: (re-)arm its consumer; leaving NMT operational stops the run."""
         st = self.status
-        self._hb_last[i] = st.period
+        self._hb_last[i] = st.periods
         if st.mode is Mode.RUNNING and state != NmtState.OPERATIONAL:
             name = NmtState(state).name if state in NmtState._value2member_map_ else f"0x{state:02X}"
-            self.quick_stop(f"drive {i + 1} left NMT operational (heartbeat: {name.lower()})")
+            self.quick_stop(f"drive {i + 1} left NMT operational (heartbeat: {name.lower()})", fault=True)
 
     def _check_heartbeats(self) -> None:
         st = self.status
         for i, last in enumerate(self._hb_last):
-            if last is not None and st.period - last > self._hb_timeout:
+            if last is not None and st.periods - last > self._hb_timeout:
                 self._hb_last[i] = None  # re-armed by the next heartbeat
                 why = (
-                    f"drive {i + 1}: heartbeat lost (none for {st.period - last} periods; "
+                    f"drive {i + 1}: heartbeat lost (none for {st.periods - last} periods; "
                     f"consumer time {self._hb_timeout} periods)"
                 )
                 if st.mode is Mode.INIT and self.boot is not None:
@@ -336,7 +353,7 @@ class Firmware:
                 for i in range(4)
                 if st.drive_states[i] is not PowerState.OPERATION_ENABLED
             ]
-            self.quick_stop(f"enable timeout after {st.enable_periods} periods ({'; '.join(waiting)})")
+            self.quick_stop(f"enable timeout after {st.enable_periods} periods ({'; '.join(waiting)})", True)
             return self._stopped_frames()
         return [(c.frame_id, c.encode_raw(w, 0)) for c, w in zip(self._rpdo, words, strict=True)]
 
@@ -348,7 +365,7 @@ class Firmware:
         st.q_inc = None
         self._q_age = 1
         st.command = (0, 0, 0, 0)
-        self._applied_prev = (0.0, 0.0, 0.0, 0.0)
+        self._u_acted = (0.0, 0.0, 0.0, 0.0)
         self.law.reset()
         self.following.reset()
 
@@ -368,17 +385,18 @@ class Firmware:
                 self._q_age += 1
             if st.q_inc is not None and self._estimate:
                 try:
-                    st.x_est = self.estimator.propagate(self._applied_prev)
+                    st.x_est = self.estimator.propagate(self._u_acted)
                 except WorkspaceError as exc:
                     self.quick_stop(f"predicted tool state leaves the workspace: {exc}")
                     return self._stopped_frames()
-            self._applied_prev = tuple(c * self._nm_per_permille for c in st.command)
+            self._u_acted = tuple(c * self._nm_per_permille for c in st.command)
             st.k += 1
             return self._rpdo_frames(st.command)
         st.missing = [0, 0, 0, 0]
         for i, ds in enumerate(st.drive_states):
             if ds is not PowerState.OPERATION_ENABLED:
-                self.quick_stop(f"drive {i + 1} left operation enabled ({ds.name if ds else 'unknown'})")
+                name = ds.name if ds else "unknown"
+                self.quick_stop(f"drive {i + 1} left operation enabled ({name})", fault=True)
                 return self._stopped_frames()
         q_inc = tuple(positions)  # type: ignore[arg-type]
         if st.q_inc is not None:
@@ -418,14 +436,14 @@ class Firmware:
             self.estimator.reset(x_meas)
             x_est = (x_meas[0], x_meas[1], 0.0, 0.0)
         elif self._estimate:
-            x_est = self.estimator.update(x_meas, self._applied_prev)
+            x_est = self.estimator.update(x_meas, self._u_acted)
         else:  # the law needs no model-based estimate: the measurement and its backward difference
             dt = self._q_age * self.period
             x_est = (x_meas[0], x_meas[1], (x_meas[0] - st.x_meas[0]) / dt, (x_meas[1] - st.x_meas[1]) / dt)
         nm = self._nm_per_permille
-        u_next = tuple([c * nm for c in st.command])
+        u_prev = tuple([c * nm for c in st.command])  # u_{k-1}: sent last period, acting during this one
         try:
-            inp = LawInput(st.k, q_inc, x_meas, pose, x_est, u_next, self.estimator.accel_bias)
+            inp = LawInput(st.k, q_inc, x_meas, pose, x_est, u_prev, self.estimator.accel_bias)
             output = self.law.step(inp, self.reference)
         except WorkspaceError as exc:
             self.quick_stop(f"reference unreachable: {exc}")
@@ -442,12 +460,12 @@ class Firmware:
         st.x_est = x_est
         st.forward_residual = residual
         st.last_output = output
-        self._applied_prev = u_next
+        self._u_acted = u_prev
         st.command = command
         out = self._rpdo_frames(command)
         # on the period (SYNC) count, as the status frame when stopped and the rig's telemetry: the
         # tracking frame and the rig's true position then describe the same SYNC (a monitor pairs them)
-        if st.period % self.settings.telemetry_divider == 0:
+        if st.periods % self.settings.telemetry_divider == 0:
             out.extend(self._telemetry_frames(output))
         st.k += 1
         return out
@@ -460,9 +478,9 @@ class Firmware:
     def _stopped_frames(self) -> list[Frame]:
         st = self.status
         st.command = (0, 0, 0, 0)
-        self._applied_prev = (0.0, 0.0, 0.0, 0.0)
+        self._u_acted = (0.0, 0.0, 0.0, 0.0)
         out = [(c.frame_id, c.encode_raw(Controlword.QUICK_STOP, 0)) for c in self._rpdo]
-        if st.period % self.settings.telemetry_divider == 0:
+        if st.periods % self.settings.telemetry_divider == 0:
             out.append(self._status_frame())
         return out
 
@@ -470,28 +488,24 @@ class Firmware:
         st = self.status
         out = st.last_output
         law_id = LAW_IDS.get(self.law.name, OTHER_LAW_ID)
-        unprod = out.i_unproductive if out else 0.0
-        return _encode_clamped(
-            self._telemetry[2],
+        unprod = out.s_unproductive if out else 0.0
+        return self._telemetry[2].frame(
             {
                 "state": int(st.mode),
                 "law": law_id,
                 "overruns": st.overruns,
-                "i_unproductive": unprod,
-                "cycle": st.period % 65536,
+                "s_unproductive": unprod,
+                "cycle": st.periods % 65536,
             },
         )
 
     def _telemetry_frames(self, output: LawOutput) -> list[Frame]:
         ich, trk, _ = self._telemetry
         st = self.status
-        i = output.i_channel
+        i = output.s_channel
         return [
-            _encode_clamped(
-                ich, {"i_channel_1": i[0], "i_channel_2": i[1], "i_channel_3": i[2], "i_channel_4": i[3]}
-            ),
-            _encode_clamped(
-                trk,
+            ich.frame({"s_channel_1": i[0], "s_channel_2": i[1], "s_channel_3": i[2], "s_channel_4": i[3]}),
+            trk.frame(
                 {
                     "x_des": output.x_des[0],
                     "y_des": output.x_des[1],
@@ -503,11 +517,13 @@ class Firmware:
         ]
 
 
-def _encode_clamped(codec: FrameCodec, values: dict[str, float]) -> Frame:
-    """Telemetry is informative: a value beyond its signal's range is sent saturated, not refused."""
-    raws = []
-    for name in codec.signal_names:
-        spec = codec.signal(name)
-        lo, hi = spec.raw_range
-        raws.append(max(lo, min(hi, spec.phys_to_raw(values[name]))))
-    return codec.frame_id, codec.encode_raw(*raws)
+class _TelemetryEncoder:
+    """One telemetry frame from physical values by signal name: informative, so a value beyond its
+    signal's range is sent saturated, not refused (codec.Saturator: one rule for NaN and inf)."""
+
+    def __init__(self, codec: FrameCodec) -> None:
+        self.codec = codec
+        self._signals = tuple((s.name, s.saturator().raw) for s in codec.signals)
+
+    def frame(self, values: dict[str, float]) -> Frame:
+        return self.codec.frame_id, self.codec.encode_raw(*[raw(values[name]) for name, raw in self._signals])

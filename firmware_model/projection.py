@@ -5,7 +5,7 @@ Both solve the same 2×2 normal equations (R1ᵀR1)·f = b.  For the four-drive,
 
 - projection  u_red = Aᵀ(AAᵀ)⁻¹A·u = R1·(R1ᵀR1)⁻¹·R1ᵀ·u  keeps the productive part of u (what moves
   the tool); u − u_red lies in the null space of A and is the *unproductive* part, which only
-  strains the mechanism (the I-channel windup of Figure 3);
+  strains the mechanism (the S-channel windup of Figure 3);
 - redistribution  M = R1·(R1ᵀR1)⁻¹·F  is the minimum-norm drive torque vector with R1ᵀM = F
   (virtual work, eqs. 15–17).
 

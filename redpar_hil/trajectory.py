@@ -1,6 +1,6 @@
 """Reference trajectories: line/arc paths, time parametrisation, preview windows (DESIGN.md §3).
 
-A :class:`Path` is a chain of :class:`LineSegment` and :class:`ArcSegment` pieces, checked to join
+A :class:`ToolPath` is a chain of :class:`LineSegment` and :class:`ArcSegment` pieces, checked to join
 (gap < 1e-9 m) and to be tangent-continuous (turn < 1e-6 rad) except at junctions marked as stops.
 :meth:`Trajectory.from_path` gives it a time law s(t) along the arc length and samples it at the
 control period Ts:
@@ -53,9 +53,9 @@ __all__ = [
     "ArcSegment",
     "LineSegment",
     "MotionLimits",
-    "Path",
     "Sample",
     "Segment",
+    "ToolPath",
     "Trajectory",
     "TrajectoryError",
     "check_start",
@@ -277,7 +277,7 @@ Segment: TypeAlias = LineSegment | ArcSegment
 
 
 @dataclass(frozen=True)
-class Path:
+class ToolPath:
     """Chain of segments, arc-length parametrised from 0 to :attr:`length`.
 
     ``stop_at_junction`` lists junction indices j (between segment j and j + 1) where the motion
@@ -558,7 +558,7 @@ class Trajectory:
     velocity: np.ndarray
     acceleration: np.ndarray
     hold_start_index: int
-    path: Path | None = None
+    path: ToolPath | None = None
     limits: MotionLimits | None = None
     _samples: list[Sample] = field(init=False, repr=False)
     _n: int = field(init=False, repr=False)
@@ -582,7 +582,9 @@ class Trajectory:
         object.__setattr__(self, "_closed", at_rest and gap < JUNCTION_GAP_TOLERANCE)
 
     @classmethod
-    def from_path(cls, path: Path, limits: MotionLimits | None = None, period: float = 0.002) -> Trajectory:
+    def from_path(
+        cls, path: ToolPath, limits: MotionLimits | None = None, period: float = 0.002
+    ) -> Trajectory:
         """Time-parametrise ``path`` within ``limits`` and sample it every ``period`` s."""
         limits = MotionLimits() if limits is None else limits
         period = _number(period, "period")
@@ -769,8 +771,8 @@ def _segment_from_table(table: Mapping[str, Any]) -> tuple[Segment, bool]:
 
 def load_path(
     source: str | os.PathLike[str] | Mapping[str, Any], *, workspace_half_width: float = WORKSPACE_HALF_WIDTH
-) -> Path:
-    """Path from a TOML file (or its parsed dict): a list of ``[[segment]]`` tables.
+) -> ToolPath:
+    """The path from a TOML file (or its parsed dict): a list of ``[[segment]]`` tables.
 
     ``type = "line"``: ``start``, ``end``. ``type = "arc"``: ``start``, ``center`` and exactly one
     of ``sweep`` (rad) / ``sweep_deg``, signed, ccw positive. Optional on both: ``stop_at_end``.
@@ -815,14 +817,14 @@ def load_path(
         if stop and i < len(tables) - 1:
             stops.append(i)
     try:
-        path = Path(tuple(segments), tuple(stops), name=str(data.get("name", "")))
+        path = ToolPath(tuple(segments), tuple(stops), name=str(data.get("name", "")))
         path.check_workspace(workspace_half_width)
     except TrajectoryError as exc:
         raise TrajectoryError(f"{where}: {exc}") from None
     return path
 
 
-def check_start(path: Path, where: str = "path", start: Sequence[float] = TOOL_START) -> None:
+def check_start(path: ToolPath, where: str = "path", start: Sequence[float] = TOOL_START) -> None:
     """Refuse a path that does not begin where the tool is (``start``, m): the first reference
     sample would be a step the drives can only answer saturated. No approach is planned: the
     message says which segment to put first."""
@@ -836,7 +838,7 @@ def check_start(path: Path, where: str = "path", start: Sequence[float] = TOOL_S
         )
 
 
-def reference_path(*, workspace_half_width: float = WORKSPACE_HALF_WIDTH) -> Path:
+def reference_path(*, workspace_half_width: float = WORKSPACE_HALF_WIDTH) -> ToolPath:
     """The shipped reference path (``redpar_hil/data/reference_path.toml``)."""
     ref = resources.files("redpar_hil").joinpath("data", "reference_path.toml")
     with resources.as_file(ref) as p:

@@ -24,7 +24,7 @@ from redpar_hil.ui.monitor import EXTENDED_FLAG, MonitorModel, MonitorSnapshot, 
 from redpar_hil.wire.busload import frame_bits
 
 TORQUES = (100, -250, 0, 2000)  # ‰ of rated motor torque -> 2, -5, 0, 40 N·m at the arm
-I_CHANNELS = (1.234, -0.5, 0.25, 2.0)  # N·m arm side
+S_CHANNELS = (1.234, -0.5, 0.25, 2.0)  # N·m arm side
 STATUS_OPERATION_ENABLED = 0x0027
 TS = 0.002
 
@@ -50,7 +50,7 @@ def _period(
         out.append(_frame(ms, f"RPDO1_DRIVE{i + 1}", t, 0x000F, tq))
     if telemetry:
         out += [
-            _frame(ms, "CTRL_ICHANNEL", t, **{f"i_channel_{i + 1}": v for i, v in enumerate(I_CHANNELS)}),
+            _frame(ms, "CTRL_SCHANNEL", t, **{f"s_channel_{i + 1}": v for i, v in enumerate(S_CHANNELS)}),
             _frame(ms, "CTRL_TRACKING", t, x_des=0.01, y_des=-0.02, err_x=12.5e-6, err_y=0.0),
             _frame(
                 ms,
@@ -59,7 +59,7 @@ def _period(
                 state="running",
                 law="decentralized",
                 overruns=3,
-                i_unproductive=0.123,
+                s_unproductive=0.123,
                 cycle=k % 65536,
             ),
             _frame(ms, "RIG_POSITION", t, x_true=0.01 - 4e-6, y_true=-0.02 + 3e-6),  # error (4, -3) µm
@@ -93,9 +93,9 @@ def test_snapshot_numbers(model_fed: tuple[MonitorModel, MonitorSnapshot]) -> No
     assert [d.controlword for d in snap.drives] == [0x000F] * 4
     assert [d.position_inc for d in snap.drives] == [1000, 2000, 3000, 4000]
     assert snap.drives[0].angle_rad == pytest.approx(1000 * 2 * math.pi / 655_360)
-    assert [d.i_channel for d in snap.drives] == pytest.approx(I_CHANNELS)
+    assert [d.s_channel for d in snap.drives] == pytest.approx(S_CHANNELS)
     assert (snap.controller_state, snap.law, snap.overruns) == ("running", "decentralized", 3)
-    assert snap.i_unproductive == pytest.approx(0.123)
+    assert snap.s_unproductive == pytest.approx(0.123)
     assert (snap.x_des, snap.y_des) == pytest.approx((0.01, -0.02))
     assert snap.err_ctrl_um == pytest.approx(12.5)
     assert (snap.err_ctrl_max_um, snap.err_ctrl_rms_um) == pytest.approx((12.5, 12.5))
@@ -136,19 +136,19 @@ def test_silent_bus_rates_drop_with_wall_time(model_fed: tuple[MonitorModel, Mon
 
 def test_trends_are_ring_buffers_of_trend_seconds(message_set: MessageSet) -> None:
     model = MonitorModel(message_set, trend_seconds=2.0)  # telemetry every 20 x 2 ms: 50 samples
-    ich = message_set.frame("CTRL_ICHANNEL")
+    ich = message_set.frame("CTRL_SCHANNEL")
     for k in range(120):
         model.feed(k * 0.04, ich.frame_id, ich.encode_raw(k, 0, 0, -k))
     raw = model.trends()
-    assert raw["i_channel_1"].maxlen == 50 and len(raw["i_channel_1"]) == 50
-    assert raw["i_channel_1"][-1] == pytest.approx(119 * 0.002) and raw["i_channel_1"][0] == pytest.approx(
+    assert raw["s_channel_1"].maxlen == 50 and len(raw["s_channel_1"]) == 50
+    assert raw["s_channel_1"][-1] == pytest.approx(119 * 0.002) and raw["s_channel_1"][0] == pytest.approx(
         70 * 0.002
     )
     snap = model.snapshot()
-    trend = snap.drives[0].i_trend
+    trend = snap.drives[0].s_trend
     assert len(trend) <= 48 + 1 and trend[-1] == pytest.approx(119 * 0.002, abs=0.002)
     assert trend == tuple(sorted(trend))  # a rising ramp stays rising through the block means
-    assert snap.drives[3].i_trend == tuple(sorted(snap.drives[3].i_trend, reverse=True))
+    assert snap.drives[3].s_trend == tuple(sorted(snap.drives[3].s_trend, reverse=True))
 
 
 def test_per_drive_split_matches_eq_11(model_fed: tuple[MonitorModel, MonitorSnapshot]) -> None:
@@ -156,12 +156,12 @@ def test_per_drive_split_matches_eq_11(model_fed: tuple[MonitorModel, MonitorSna
     mech = load_robot().nominal_mechanism()
     assert snap.x_est is not None and snap.y_est is not None
     r1 = mech.r1(mech.inverse(snap.x_est, snap.y_est))
-    expected = unproductive(r1, [d.i_channel or 0.0 for d in snap.drives])
-    assert [d.i_unproductive for d in snap.drives] == pytest.approx(expected)
+    expected = unproductive(r1, [d.s_channel or 0.0 for d in snap.drives])
+    assert [d.s_unproductive for d in snap.drives] == pytest.approx(expected)
     for d in snap.drives:
-        assert d.i_productive is not None and d.i_unproductive is not None and d.i_channel is not None
-        assert d.i_productive + d.i_unproductive == pytest.approx(d.i_channel)
-    assert snap.i_unproductive_split_norm == pytest.approx(math.sqrt(sum(v * v for v in expected)))
+        assert d.s_productive is not None and d.s_unproductive is not None and d.s_channel is not None
+        assert d.s_productive + d.s_unproductive == pytest.approx(d.s_channel)
+    assert snap.s_unproductive_split_norm == pytest.approx(math.sqrt(sum(v * v for v in expected)))
 
 
 def test_split_can_be_disabled(message_set: MessageSet) -> None:
@@ -169,8 +169,8 @@ def test_split_can_be_disabled(message_set: MessageSet) -> None:
     for t, fid, data in _stream(message_set, 1):
         model.feed(t, fid, data)
     snap = model.snapshot()
-    assert snap.drives[0].i_channel == pytest.approx(1.234)
-    assert snap.drives[0].i_unproductive is None and snap.i_unproductive_split_norm is None
+    assert snap.drives[0].s_channel == pytest.approx(1.234)
+    assert snap.drives[0].s_unproductive is None and snap.s_unproductive_split_norm is None
 
 
 def test_render_shows_the_stream(model_fed: tuple[MonitorModel, MonitorSnapshot]) -> None:
@@ -182,7 +182,7 @@ def test_render_shows_the_stream(model_fed: tuple[MonitorModel, MonitorSnapshot]
     assert len(lines) <= 30 and max(len(line) for line in lines) <= 100
     for shown in ("+2.00", "-5.00", "+0.00", "+40.00"):  # commanded torques, N·m arm side
         assert shown in text
-    for shown in ("+1.234", "-0.500", "+0.250", "+2.000"):  # I-channels, N·m
+    for shown in ("+1.234", "-0.500", "+0.250", "+2.000"):  # S-channels, N·m
         assert shown in text
     assert "12.5" in text  # controller tracking error, µm
     assert "5.0" in text  # true tracking error, µm
@@ -206,7 +206,7 @@ def test_bad_dlc_and_unknown_ids_are_counted(message_set: MessageSet) -> None:
     model = MonitorModel(message_set)
     tpdo1 = message_set.frame("TPDO1_DRIVE1")
     model.feed(0.0, tpdo1.frame_id, tpdo1.encode_raw(STATUS_OPERATION_ENABLED, 5)[:4])  # DLC 4, not 6
-    model.feed(0.001, message_set.frame("CTRL_ICHANNEL").frame_id, b"\x00" * 9)
+    model.feed(0.001, message_set.frame("CTRL_SCHANNEL").frame_id, b"\x00" * 9)
     model.feed(0.002, 0x555, b"\x01\x02")
     model.feed(0.003, 0x555, b"")
     model.feed(0.004, 0x181 | EXTENDED_FLAG, tpdo1.encode_raw(STATUS_OPERATION_ENABLED, 5))  # 29-bit 0x181
@@ -261,12 +261,12 @@ def test_reset_forgets_and_keeps_working(message_set: MessageSet) -> None:
         model.feed(*frame)
     model.reset()
     empty = model.snapshot()
-    assert empty.frames_total == 0 and empty.drives[1].torque_nm is None and empty.i_unproductive is None
+    assert empty.frames_total == 0 and empty.drives[1].torque_nm is None and empty.s_unproductive is None
     for frame in _stream(message_set, 1):
         model.feed(*frame)
     snap = model.snapshot()
     assert snap.drives[1].torque_nm == pytest.approx(-5.0) and snap.err_ctrl_um == pytest.approx(12.5)
-    assert snap.drives[0].i_channel == pytest.approx(1.234) and snap.syncs == 1
+    assert snap.drives[0].s_channel == pytest.approx(1.234) and snap.syncs == 1
 
 
 def test_emcy_and_heartbeat(message_set: MessageSet) -> None:

@@ -18,7 +18,7 @@ from redpar_hil.ui.monitor import MonitorModel, MonitorSnapshot
 from redpar_hil.wire.bus import BusSettings
 
 
-def test_replayed_can_log_shows_the_runs_torques_i_channels_and_error(tmp_path: Path) -> None:
+def test_replayed_can_log_shows_the_runs_torques_s_channels_and_error(tmp_path: Path) -> None:
     cfg = load_run_config()
     log, rec = tmp_path / "run.log", tmp_path / "run.npz"
     run(
@@ -39,16 +39,16 @@ def test_replayed_can_log_shows_the_runs_torques_i_channels_and_error(tmp_path: 
     # the last command of the run (the recording's last row) is what the dashboard shows
     last_cmd = arrays["torque_cmd"][-1]
     assert [d.torque_nm for d in snap.drives] == [round(v / 0.02) * 0.02 for v in last_cmd]
-    # I-channels: the last telemetry period (every 20th period, on the SYNC count, while running),
+    # S-channels: the last telemetry period (every 20th period, on the SYNC count, while running),
     # within the 2 mN·m wire LSB
     rows = np.flatnonzero((arrays["mode"] == 2) & (np.arange(len(arrays["mode"])) % 20 == 0))
-    i_sent = arrays["i_channel"][rows[-1]]
+    i_sent = arrays["s_channel"][rows[-1]]
     for d, v in zip(snap.drives, i_sent, strict=True):
-        assert abs(d.i_channel - v) <= 0.001 + 1e-12
+        assert abs(d.s_channel - v) <= 0.001 + 1e-12
     text = _rendered(snap)
     for d in snap.drives:
         assert f"{d.torque_nm:+.2f}" in text
-        assert f"{d.i_channel:+.3f}" in text
+        assert f"{d.s_channel:+.3f}" in text
     assert snap.err_ctrl_um is not None and f"{snap.err_ctrl_um:.1f}" in text
 
 

@@ -80,7 +80,7 @@ def _text(snapshot: MonitorSnapshot, width: int, height: int) -> str:
     return console.export_text()
 
 
-def test_80x24_shows_torques_i_channels_unproductive_part_and_error(psd_run) -> None:
+def test_80x24_shows_torques_s_channels_unproductive_part_and_error(psd_run) -> None:
     _, _, sink, rec, _ = psd_run
     final = sink.final
     assert final is not None
@@ -90,10 +90,10 @@ def test_80x24_shows_torques_i_channels_unproductive_part_and_error(psd_run) -> 
     arrays, _ = load_recording(rec)
     for v in arrays["torque_cmd"][-1]:  # the last command of the run, N·m, as the table prints it
         assert f"{v:+.2f}" in text
-    for d in final.drives:  # I-channel, its productive and its unproductive part, per drive
-        for v in (d.i_channel, d.i_productive, d.i_unproductive):
+    for d in final.drives:  # S-channel, its productive and its unproductive part, per drive
+        for v in (d.s_channel, d.s_productive, d.s_unproductive):
             assert v is not None and f"{v:+.3f}" in text
-    for head in ("τ cmd", "I prod", "I unprod", "‖I unprod‖", "error (µm)", "des−true", "op enabled"):
+    for head in ("τ cmd", "S prod", "S unprod", "‖S unprod‖", "error (µm)", "des−true", "op enabled"):
         assert head in text
     assert f"{final.err_true_um:.1f}" in text and f"{final.err_true_max_um:.1f}" in text
     assert "run completed" in text and "ctrl running" in text
@@ -104,9 +104,9 @@ def test_the_full_layout_gives_every_sparkline_its_scale(psd_run) -> None:
     final = sink.final
     text = _text(final, 100, 30)
     assert max(len(line) for line in text.splitlines()) <= 100
-    lo, hi = trend_scale(*(d.i_trend for d in final.drives))
-    assert f"one scale {lo:+.3g}…{hi:+.3g} N·m" in text  # the four I trends share it
-    assert "‖I unprod‖ " in text and re.search(r"internal τ [-\d.e]+…[-\d.e]+", text)
+    lo, hi = trend_scale(*(d.s_trend for d in final.drives))
+    assert f"one scale {lo:+.3g}…{hi:+.3g} N·m" in text  # the four S trends share it
+    assert "‖S unprod‖ " in text and re.search(r"internal τ [-\d.e]+…[-\d.e]+", text)
     assert "q arm" in text and "(rad)" in text
 
 
@@ -151,7 +151,7 @@ def test_a_law_without_s_channels_shows_n_a(tmp_path: Path) -> None:
         text = _text(final, width, height)
         rows = [line for line in text.splitlines() if re.match(r"[1-4] ", line)]
         assert len(rows) == 4
-        assert all(row.count("n/a") == 3 for row in rows)  # I, I prod, I unprod of each drive
+        assert all(row.count("n/a") == 3 for row in rows)  # S, S prod, S unprod of each drive
 
 
 def test_q_ends_the_run_at_a_period_boundary(tmp_path: Path) -> None:

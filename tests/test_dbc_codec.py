@@ -33,7 +33,7 @@ for _i in range(1, 5):
 EXPECTED |= {
     "HEARTBEAT_CONTROLLER": (0x710, 1),
     "HEARTBEAT_RIG": (0x720, 1),
-    "CTRL_ICHANNEL": (0x190, 8),
+    "CTRL_SCHANNEL": (0x190, 8),
     "CTRL_TRACKING": (0x290, 8),
     "CTRL_STATUS": (0x390, 8),
     "RIG_POSITION": (0x1A0, 8),
@@ -372,3 +372,46 @@ def test_codec_source_imports_neither_python_can_nor_redpar_hil() -> None:
             imported.add(node.module.split(".")[0])
     assert "cantools" in imported  # the walk sees imports at all
     assert not imported & {"can", "redpar_hil"}
+
+
+@given(st.floats(allow_nan=True, allow_infinity=True, width=64))
+@settings(max_examples=300)
+def test_saturated_telemetry_value_one_rule_for_range_nan_and_inf(value: float) -> None:
+    """codec.Saturator is the one phys -> raw rule of the informative signals (the firmware's
+    telemetry and the rig's): the DBC's nearest raw value within range, the range end beyond it and
+    for ±inf, the raw value of 0 for NaN - compared with the strict physical path, range-clamped."""
+    spec = MessageSet.load().frame("CTRL_TRACKING").signal("x_des")  # int16, 1e-5 m per LSB
+    lo, hi = spec.raw_range
+    raw = spec.saturator().raw(value)
+    assert lo <= raw <= hi and isinstance(raw, int)
+    if math.isnan(value):
+        assert raw == spec.phys_to_raw(0.0)
+    elif math.isinf(value):
+        assert raw == (hi if value > 0 else lo)
+    elif math.isfinite((value - spec.offset) / spec.scale):
+        assert raw == max(lo, min(hi, spec.phys_to_raw(value)))
+    else:  # finite, but beyond float64 once scaled: beyond the range
+        assert raw == (hi if value > 0 else lo)
+
+
+def test_status_value_tables_come_from_the_dbc(message_set: MessageSet, tmp_path: Path) -> None:
+    """The controller's modes and the law IDs are the DBC's value tables; a DBC that numbers them
+    otherwise is refused when the firmware is built on it, naming the signal."""
+    from firmware_model.cycle import LAW_IDS, OTHER_LAW_ID, Mode
+    from redpar_hil.runners.session import build_firmware, build_reference
+    from redpar_hil.settings import load_run_config
+
+    status = message_set.frame("CTRL_STATUS")
+    assert {m.name.lower(): int(m) for m in Mode} == status.signal("state").values
+    assert status.signal("law").values == {**LAW_IDS, "other": OTHER_LAW_ID}
+    assert status.signal("state").maximum == max(Mode)  # the range ends at the last state
+    text = DBC.read_text().replace(
+        'VAL_ 912 state 4 "fault" 3 "quick_stop"', 'VAL_ 912 state 3 "fault" 4 "quick_stop"'
+    )
+    assert text != DBC.read_text()
+    other = tmp_path / "renumbered.dbc"
+    other.write_text(text)
+    cfg = load_run_config()
+    _, reference = build_reference(cfg, None, False)
+    with pytest.raises(FrameError, match=r"CTRL_STATUS\.state"):
+        build_firmware(cfg, MessageSet.load(other), reference)

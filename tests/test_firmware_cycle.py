@@ -73,7 +73,7 @@ def test_a_drive_that_stops_answering_quick_stops_all_after_max_missing_periods(
     while hil.firmware.status.mode is Mode.RUNNING and periods < 5:
         hil.step()
         periods += 1
-    assert hil.firmware.status.mode is Mode.FAULT
+    assert hil.firmware.status.mode is Mode.QUICK_STOP  # the controller's own supervision (not a drive fault)
     assert periods <= hil.firmware.settings.max_missing + 1  # held max_missing periods, then stopped
     assert "drive 3" in hil.firmware.status.stop_reason and "TPDO1 missing" in hil.firmware.status.stop_reason
     hil.step()  # the quick stop reaches the drives at the next SYNC

@@ -72,7 +72,7 @@ def test_a_law_that_does_not_track_is_quick_stopped_with_its_own_reason(tmp_path
     result, rec, err = _gpc_run(tmp_path, "", 1900)
     assert result.ended_by.startswith(f"firmware stop: {FOLLOWING_ERROR}"), result.ended_by
     assert result.stop_reason.startswith(FOLLOWING_ERROR) and "5.00 mm window" in result.stop_reason
-    assert rec["mode"][-1] == int(Mode.FAULT)
+    assert rec["mode"][-1] == int(Mode.QUICK_STOP)  # the controller's own supervision
     assert np.all(rec["torque_cmd"][-1] == 0)
     # stopped within the time out of leaving the window: the true error was still near 5 mm
     # (measured and true points differ by the ±0.5 mm robot's ≤ 0.71 mm start offset)

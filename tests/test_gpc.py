@@ -27,7 +27,7 @@ from redpar_hil.config import ConfigError, deep_merge, load_robot, packaged_toml
 from redpar_hil.rig.plant import Plant
 from redpar_hil.runners.session import build_firmware, build_law
 from redpar_hil.settings import load_run_config, run_config_from_dict
-from redpar_hil.trajectory import ArcSegment, MotionLimits, Path, Trajectory, reference_trajectory
+from redpar_hil.trajectory import ArcSegment, MotionLimits, ToolPath, Trajectory, reference_trajectory
 
 ROBOT = load_robot().ideal()
 TS = ROBOT.period
@@ -435,7 +435,7 @@ def test_qp_wrapper_paths_agree_and_infeasibility_is_reported() -> None:
 
 def _circle(speed: float = 0.1, radius: float = 0.02) -> Trajectory:
     arc = ArcSegment.from_start((0.0, 0.0), (radius, 0.0), 2.0 * math.pi)
-    return Trajectory.from_path(Path((arc,)), MotionLimits(peak_speed=speed, hold=0.1), TS)
+    return Trajectory.from_path(ToolPath((arc,)), MotionLimits(peak_speed=speed, hold=0.1), TS)
 
 
 def _closed_loop(

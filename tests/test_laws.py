@@ -40,7 +40,7 @@ def test_projection_removes_the_unproductive_part_and_without_it_it_grows(arith:
     for _ in range(200):
         for p, law in laws.items():
             out = law.step(inp, TRAJ)
-            removed[p].append(out.i_unproductive)
+            removed[p].append(out.s_unproductive)
     r1 = MECH.r1(_input(0, offsets).pose)
     s_proj = laws[True].s_channels()
     assert np.linalg.norm(unproductive(r1, s_proj)) < 1e-4  # written back: only the productive part
@@ -81,7 +81,7 @@ def test_centralized_torques_realise_the_cartesian_force_with_no_internal_part(a
     tol = 1e-9 if arith == "float" else 2 * FORCE_LSB + 1e-3 * np.abs(expected).max()
     assert np.allclose(force, expected, atol=tol)
     assert np.linalg.norm(unproductive(MECH.r1(pose), out.torque)) < 1e-4 * np.linalg.norm(out.torque)
-    assert out.i_unproductive < 1e-6
+    assert out.s_unproductive < 1e-6
 
 
 @pytest.mark.parametrize("soft_start", [0.0, 0.1])

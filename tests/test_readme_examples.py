@@ -128,14 +128,14 @@ def test_no_projection_records_and_plots_the_windup_of_fig3(capsys, tmp_path: Pa
     rec, meta = load_recording(tmp_path / "run.npz")
     assert meta["law"] == "decentralized_no_projection"
     figs = sorted(p.name for p in (tmp_path / "figs").iterdir())
-    assert "i_channels.png" in figs, figs  # the S-channels over time: Fig. 3's windup
-    unproductive = rec["i_unproductive"]
+    assert "s_channels.png" in figs, figs  # the S-channels over time: Fig. 3's windup
+    unproductive = rec["s_unproductive"]
     assert unproductive[-1] > 1.5 * unproductive[len(unproductive) // 2] > 0  # growing: the windup
     # the same second with the projection (the default): below 0.04 N·m, as the README says
     args = ["--record", "with.npz", "--mode", "lockstep", "--duration", "1.0", "--no-dashboard"]
     code, text = _run(capsys, args, cwd=tmp_path)
     assert code == exit_codes.COMPLETED, text
-    with_projection = load_recording(tmp_path / "with.npz")[0]["i_unproductive"]
+    with_projection = load_recording(tmp_path / "with.npz")[0]["s_unproductive"]
     assert with_projection.max() < 0.04 and unproductive[-1] > 1.0  # N·m
     # "redpar-hil plot run.npz --out figs/": the figures of that recording, again
     for f in (tmp_path / "figs").iterdir():
@@ -209,5 +209,5 @@ def test_plot_and_replay_the_outputs_of_a_run(capsys, tmp_path: Path) -> None:
         assert main(shlex.split("replay run.log --speed 10")) == 0
     out = capsys.readouterr().out
     figs = sorted(p.name for p in (tmp_path / "figs").iterdir())
-    assert figs == ["i_channels.png", "path.png", "torques.png", "tracking_error.png"]
+    assert figs == ["path.png", "s_channels.png", "torques.png", "tracking_error.png"]
     assert re.search(r"replayed \d+ frames of run\.log", out) and "τ cmd" in out

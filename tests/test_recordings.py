@@ -84,7 +84,7 @@ def test_plot_draws_the_figures_of_a_recording(outputs: dict[str, Path], tmp_pat
     out = tmp_path / "figs"
     assert main(["plot", str(outputs["npz"]), "--out", str(out)]) == 0
     pngs = sorted(out.glob("*.png"))
-    assert [p.name for p in pngs] == ["i_channels.png", "path.png", "torques.png", "tracking_error.png"]
+    assert [p.name for p in pngs] == ["path.png", "s_channels.png", "torques.png", "tracking_error.png"]
     for p in pngs:
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
 
@@ -170,3 +170,13 @@ def test_gitignore_covers_what_the_readme_examples_write() -> None:
     )
     ignored = {line.strip() for line in proc.stdout.splitlines()}
     assert ignored == written
+
+
+def test_a_recording_from_before_the_s_channel_rename_loads_under_todays_names(tmp_path: Path) -> None:
+    path = tmp_path / "old.npz"
+    np.savez(
+        path, meta=np.array("{}"), i_channel=np.ones((3, 4)), i_unproductive=np.zeros(3), t=np.arange(3.0)
+    )
+    arrays, _ = load_recording(path)
+    assert sorted(arrays) == ["s_channel", "s_unproductive", "t"]
+    assert np.array_equal(arrays["s_channel"], np.ones((3, 4)))

@@ -34,7 +34,7 @@ def _results(with_series: bool = False) -> list[CaseResult]:
     if with_series:
         t = tuple(i * 0.002 for i in range(50))
         series = {"t": t, "torque": tuple((1.0, -2.0, 3.0, -4.0) for _ in t)}
-        series |= {"i_channel_1": tuple(0.1 for _ in t), "i_unproductive": tuple(0.01 for _ in t)}
+        series |= {"s_channel_1": tuple(0.1 for _ in t), "s_unproductive": tuple(0.01 for _ in t)}
     for c in (*CONTROLLERS, "my_own_longer_law_name"):
         for tol in (0.0, 0.0005):
             for a in ("fixed", "float"):

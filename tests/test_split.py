@@ -240,7 +240,7 @@ def test_killing_the_rig_quick_stops_the_controller(tmp_path: Path) -> None:
     assert len(arrays["t"]) == meta["periods"]  # every period the controller ran is in it
     mode = arrays["mode"]
     running = np.flatnonzero(mode == int(Mode.RUNNING))
-    first_stop = int(np.flatnonzero(mode == int(Mode.FAULT))[0])
+    first_stop = int(np.flatnonzero(mode == int(Mode.QUICK_STOP))[0])
     lost = meta["controller_feedback_lost_at"]
     assert running[-1] == first_stop - 1  # RUNNING up to the stop (the held periods included)
     assert first_stop == lost + max_missing

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import re
-from pathlib import Path as FsPath
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,7 +21,7 @@ from redpar_hil.trajectory import (
     ArcSegment,
     LineSegment,
     MotionLimits,
-    Path,
+    ToolPath,
     Trajectory,
     TrajectoryError,
     load_path,
@@ -106,7 +106,7 @@ def test_reference_toml_matches_hand_built_path():
         ArcSegment((-0.02, -0.03), r, -HALF_PI, HALF_PI),
         LineSegment((0, -0.03), (0, 0)),
     ]
-    hand = Path(segs)
+    hand = ToolPath(segs)
     shipped = reference_path()
     assert shipped.stop_at_junction == ()
     for s in np.linspace(0.0, hand.length, 997):
@@ -334,7 +334,7 @@ def test_wrapping_and_repetition(ref):
 
 
 def test_open_path_refuses_to_wrap():
-    traj = Trajectory.from_path(Path([LineSegment((0, 0), (0.01, 0))]), period=TS)
+    traj = Trajectory.from_path(ToolPath([LineSegment((0, 0), (0.01, 0))]), period=TS)
     assert not traj.is_closed
     with pytest.raises(TrajectoryError, match="start point"):
         traj.sample_wrapped(0)
@@ -355,7 +355,7 @@ def test_open_path_refuses_to_wrap():
 )
 def test_single_line_rest_to_rest(length, angle, ts):
     end = (length * math.cos(angle), length * math.sin(angle))
-    traj = Trajectory.from_path(Path([LineSegment((0.0, 0.0), end)]), period=ts)
+    traj = Trajectory.from_path(ToolPath([LineSegment((0.0, 0.0), end)]), period=ts)
     speed = np.hypot(*traj.velocity.T)
     assert speed.max() <= V_MAX + 1e-12
     assert np.abs(np.diff(speed) / ts).max() <= A_MAX + 1e-9
@@ -368,7 +368,7 @@ def test_single_line_rest_to_rest(length, angle, ts):
 
 
 def test_short_path_does_not_reach_peak_speed():
-    traj = Trajectory.from_path(Path([LineSegment((0, 0), (0.005, 0))]), period=TS)
+    traj = Trajectory.from_path(ToolPath([LineSegment((0, 0), (0.005, 0))]), period=TS)
     speed = np.hypot(*traj.velocity.T)
     assert 0.0 < speed.max() < V_MAX
     _check_finite_differences(traj)
@@ -402,7 +402,7 @@ def test_corners_marked_as_stops_are_driven_through_rest():
 
 def test_tight_arc_lowers_speed_to_keep_acceleration_bounded():
     r = 0.005
-    path = Path(
+    path = ToolPath(
         [
             LineSegment((0, 0), (0.03, 0)),
             ArcSegment((0.03, r), r, -HALF_PI, math.pi),
@@ -432,7 +432,7 @@ def test_motion_limits_are_used_and_validated():
 # loading and validation
 
 
-def test_load_from_file_equals_dict(tmp_path: FsPath):
+def test_load_from_file_equals_dict(tmp_path: Path):
     text = """
 name = "two"
 [[segment]]
@@ -525,7 +525,7 @@ def test_error_tangent_break_unless_stop():
     corner[0]["stop_at_end"] = True
     assert load_path({"segment": corner}).stop_at_junction == (0,)
     with pytest.raises(TrajectoryError, match="stop_at_junction 5 out of range"):
-        Path([LineSegment((0, 0), (0.01, 0))], stop_at_junction=(5,))
+        ToolPath([LineSegment((0, 0), (0.01, 0))], stop_at_junction=(5,))
 
 
 def test_error_leaving_the_workspace():
@@ -545,7 +545,7 @@ def test_error_leaving_the_workspace():
         reference_path(workspace_half_width=0.06)
 
 
-def test_error_file_problems(tmp_path: FsPath):
+def test_error_file_problems(tmp_path: Path):
     assert "cannot read path file" in _errmsg(tmp_path / "missing.toml")
     bad = tmp_path / "bad.toml"
     bad.write_text("[[segment]\ntype = 'line'\n")

@@ -43,7 +43,7 @@ class PDFeedforward:
     Settings = PDFeedforwardSettings
     n_tuning_parameters = 2  # kp, kd
     uses_estimate = False  # works on the encoders; the cycle need not run its state estimator
-    has_s_channels = False  # no integrator: the dashboard shows n/a for the I-channels
+    has_s_channels = False  # no integrator: the dashboard shows n/a for the S-channels
 
     def __init__(self, context: LawContext, settings: PDFeedforwardSettings):
         self.mechanism = context.mechanism
@@ -78,4 +78,4 @@ class PDFeedforward:
         torque = tuple(
             rnd(s.kp * (pose_d.q1[i] - q[i]) + s.kd * (qd_rate[i] - q_rate[i]) + ff[i]) for i in range(4)
         )
-        return LawOutput(torque=torque, x_des=(xd, yd))  # no S-channels: i_channel stays zero
+        return LawOutput(torque=torque, x_des=(xd, yd))  # no S-channels: s_channel stays zero

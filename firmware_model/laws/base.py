@@ -42,7 +42,7 @@ class LawInput:
     # model-based estimate (x, y, ẋ, ẏ); for a law with uses_estimate False, x_meas and its backward
     # difference (the cycle does not run the estimator for a law that ignores it)
     x_est: tuple[float, float, float, float]
-    u_next: tuple[float, ...]  # the torque that acts during this period (sent last period), N·m
+    u_prev: tuple[float, ...]  # u_{k-1} (N·m): the command sent last period, acting during this one
     accel_bias: tuple[float, float] = (0.0, 0.0)  # m/s² the estimator sees the model miss (friction, ...)
 
 
@@ -52,8 +52,8 @@ class LawOutput:
 
     torque: tuple[float, ...]  # arm-side N·m per drive (quantised by the cycle)
     x_des: tuple[float, float]  # desired tool point this period (m)
-    i_channel: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)  # S-channel per drive, N·m arm side
-    i_unproductive: float = 0.0  # norm of the S-channel part in the null space of A = R1ᵀ (N·m)
+    s_channel: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)  # S-channel per drive, N·m arm side
+    s_unproductive: float = 0.0  # norm of the S-channel part in the null space of A = R1ᵀ (N·m)
 
 
 class ControlLaw(Protocol):

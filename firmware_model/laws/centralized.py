@@ -109,11 +109,11 @@ class CentralizedPSD:
             force_s = [s.s_channel for s in self.states_float]
         r1 = self.mechanism.r1(inp.pose)
         torque = redistribute(r1, force, self._rnd)
-        i_channel = redistribute(r1, force_s, self._rnd)
-        removed = unproductive(r1, i_channel)
+        s_channel = redistribute(r1, force_s, self._rnd)
+        removed = unproductive(r1, s_channel)
         return LawOutput(
             torque=tuple(torque),
             x_des=(xd, yd),
-            i_channel=tuple(i_channel),
-            i_unproductive=sum(v * v for v in removed) ** 0.5,
+            s_channel=tuple(s_channel),
+            s_unproductive=sum(v * v for v in removed) ** 0.5,
         )

@@ -130,6 +130,6 @@ class DecentralizedPSD:
         return LawOutput(
             torque=tuple(torque),
             x_des=(xd, yd),
-            i_channel=tuple(s),
-            i_unproductive=math.sqrt(sum(v * v for v in removed)),
+            s_channel=tuple(s),
+            s_unproductive=math.sqrt(sum(v * v for v in removed)),
         )

@@ -722,5 +722,5 @@ class GPCLaw:
             ox, oy = self._offset
             shares = np.array([self._blend(inp.k + 1 + j) for j in range(len(w))])
             w = np.asarray(w) + np.outer(shares, (ox, oy))
-        torque = self.gpc.step((x, y), (vx, vy), inp.u_next, w, inp.accel_bias)
+        torque = self.gpc.step((x, y), (vx, vy), inp.u_prev, w, inp.accel_bias)
         return LawOutput(torque=tuple(torque), x_des=(xd, yd))

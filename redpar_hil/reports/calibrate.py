@@ -211,7 +211,7 @@ STUDY_HEADERS = (
 def hold_growth(r: CaseResult, hold: float) -> float:
     """Growth of the unproductive I part through the final hold (N·m/s)."""
     n = round(hold / r.period)
-    u = r.i_unproductive
+    u = r.s_unproductive
     if n < 1 or len(u) <= n:
         return math.nan
     return (u[-1] - u[-1 - n]) / hold

@@ -85,8 +85,8 @@ class CaseResult:
     tuning_parameters: int = 0  # as the law declares it (the paper counts 3, 12 and 2)
     t: tuple[float, ...] = ()  # series for the figures (every period of the run)
     torque: tuple[tuple[float, ...], ...] = ()
-    i_channel_1: tuple[float, ...] = ()
-    i_unproductive: tuple[float, ...] = ()
+    s_channel_1: tuple[float, ...] = ()
+    s_unproductive: tuple[float, ...] = ()
 
 
 def run_case(case: Case, keep_series: bool = False) -> CaseResult:
@@ -121,15 +121,15 @@ def run_case(case: Case, keep_series: bool = False) -> CaseResult:
         result = run(cfg, opts)
         arrays, _ = load_recording(rec)
     running = running_rows(arrays)
-    unprod = arrays["i_unproductive"][running]
+    unprod = arrays["s_unproductive"][running]
     final_unproductive, unproductive_quarter, max_unproductive = unproductive_figures(unprod)
     series = {}
     if keep_series:
         series = {
             "t": tuple(arrays["t"][running]),
             "torque": tuple(tuple(r) for r in arrays["torque_cmd"][running]),
-            "i_channel_1": tuple(arrays["i_channel"][running, 0]),
-            "i_unproductive": tuple(unprod),
+            "s_channel_1": tuple(arrays["s_channel"][running, 0]),
+            "s_unproductive": tuple(unprod),
         }
     st = result.stats
     return CaseResult(
@@ -368,7 +368,7 @@ def write_results_markdown(results: Sequence[CaseResult], path: Path, command: s
 
 # ---------------------------------------------------------------------------- figures
 def write_figures(results: Sequence[CaseResult], out_dir: Path) -> list[Path]:
-    """Paper Fig. 6 (path, velocity, acceleration), Fig. 8 (torques per controller), Fig. 3 (I-channel
+    """Paper Fig. 6 (path, velocity, acceleration), Fig. 8 (torques per controller), Fig. 3 (S-channel
     of drive 1 in the stop sequence with and without projection)."""
     import matplotlib.pyplot as plt
 
@@ -430,8 +430,8 @@ def write_figures(results: Sequence[CaseResult], out_dir: Path) -> list[Path]:
         fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
         for ax, name in zip(axes, ("decentralized_no_projection", "decentralized"), strict=True):
             r = pair[name]
-            ax.plot(r.t, r.i_channel_1, label="S-channel of drive 1")
-            ax.plot(r.t, r.i_unproductive, label="unproductive part (norm, 4 drives)")
+            ax.plot(r.t, r.s_channel_1, label="S-channel of drive 1")
+            ax.plot(r.t, r.s_unproductive, label="unproductive part (norm, 4 drives)")
             ax.set(ylabel="[N·m]", title=("without" if "no_" in name else "with") + " projection (eq. 11)")
             ax.legend()
         axes[1].set_xlabel("t [s] (the last second is the stop sequence)")

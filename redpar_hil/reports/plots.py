@@ -1,4 +1,4 @@
-"""PNG figures of a recorded run: the path, the drive torques (paper Fig. 8), the I-channels with and
+"""PNG figures of a recorded run: the path, the drive torques (paper Fig. 8), the S-channels with and
 without their unproductive part (Fig. 3) and the tracking error."""
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ from firmware_model.projection import project
 from ..runners.recorder import running_rows
 
 
-def productive_i_channels(arrays: dict[str, np.ndarray], mechanism: Mechanism) -> np.ndarray:
+def productive_s_channels(arrays: dict[str, np.ndarray], mechanism: Mechanism) -> np.ndarray:
     """The productive part (eq. 11) of the recorded S-channels at the recorded `x_est` (for the PSD laws
     the measured tool point: where the law itself projected)."""
-    out = np.zeros_like(arrays["i_channel"])
-    for k, (x, s) in enumerate(zip(arrays["x_est"], arrays["i_channel"], strict=True)):
+    out = np.zeros_like(arrays["s_channel"])
+    for k, (x, s) in enumerate(zip(arrays["x_est"], arrays["s_channel"], strict=True)):
         try:
             out[k] = project(mechanism.r1(mechanism.inverse(float(x[0]), float(x[1]))), list(s))
         except WorkspaceError:
@@ -61,17 +61,17 @@ def write_run_plots(
     fig.suptitle(f"drive torques (arm side) - {label} - {_geometry(meta)}")
     files.append(save_figure(fig, out / "torques.png"))
 
-    prod = productive_i_channels({k: v[run] for k, v in arrays.items()}, mechanism)
+    prod = productive_s_channels({k: v[run] for k, v in arrays.items()}, mechanism)
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     for i in range(4):
-        axes[0].plot(t, arrays["i_channel"][run, i], lw=0.8, color=f"C{i}", label=f"drive {i + 1}")
+        axes[0].plot(t, arrays["s_channel"][run, i], lw=0.8, color=f"C{i}", label=f"drive {i + 1}")
         axes[1].plot(t, prod[:, i], lw=0.8, color=f"C{i}")
-    axes[0].plot(t, arrays["i_unproductive"][run], "k", lw=1.2, label="unproductive norm")
+    axes[0].plot(t, arrays["s_unproductive"][run], "k", lw=1.2, label="unproductive norm")
     axes[0].set(ylabel="S-channel [N·m]", title="S-channels (integrator states)")
     axes[1].set(ylabel="[N·m]", xlabel="t [s]", title="their productive part (eq. 11 projection)")
     _figure_legend(fig, axes)
     fig.suptitle(f"I/S-channels of this run - {label} - {_geometry(meta)}")
-    files.append(save_figure(fig, out / "i_channels.png"))
+    files.append(save_figure(fig, out / "s_channels.png"))
 
     err = np.linalg.norm(arrays["x_true"][run] - arrays["x_des"][run], axis=1)
     fig, ax = plt.subplots(figsize=(8, 3.5))

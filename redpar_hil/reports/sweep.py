@@ -200,7 +200,7 @@ def run_one(spec: RunSpec, recordings: str | None = None, metrics: Sequence[str]
         if result.ended_by == "interrupted":
             raise RunInterrupted(f"run {spec.run_id} was interrupted")
         arrays, _ = load_recording(record)
-    final, quarter, peak = unproductive_figures(arrays["i_unproductive"][running_rows(arrays)])
+    final, quarter, peak = unproductive_figures(arrays["s_unproductive"][running_rows(arrays)])
     st = result.stats
     values = {
         "max_error": st.max_error,

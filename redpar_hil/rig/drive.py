@@ -468,11 +468,6 @@ class Drive:
     def in_fault(self) -> bool:
         return self.state.power in _FAULTED
 
-    @property
-    def rpdo1_id(self) -> int:
-        """The COB-ID RPDO1 is received on now."""
-        return self.rpdos.layouts[0].cob_id
-
     def rx_ids(self) -> dict[int, tuple[str, int]]:
         """What this drive receives now: COB-ID -> ("rpdo", PDO index) or ("sdo", 0) (the rig's dispatch)."""
         self.rx_changed = False

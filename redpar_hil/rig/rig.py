@@ -60,7 +60,7 @@ from types import TracebackType
 import can
 
 from firmware_model.cia402 import EmcyCode, NmtState
-from firmware_model.codec import FrameError, MessageSet, SignalSpec
+from firmware_model.codec import FrameError, MessageSet
 
 from ..config import ConfigError, RobotConfig
 from ..wire.bus import data_frame
@@ -204,9 +204,9 @@ class Rig:
             if codec.is_extended_frame:
                 raise ValueError(f"frame {codec.name}: the rig sends standard (11-bit) CANopen IDs only")
         self._pos_id, self._pos_pack = pos.frame_id, pos.encode_raw
-        self._pos_scale = [_Scaler(pos.signal(n)) for n in ("x_true", "y_true")]
+        self._pos_scale = [pos.signal(n).saturator() for n in ("x_true", "y_true")]
         self._int_id, self._int_pack = internal.frame_id, internal.encode_raw
-        self._int_scale = [_Scaler(internal.signal(n)) for n in ("internal_torque", "sim_time")]
+        self._int_scale = [internal.signal(n).saturator() for n in ("internal_torque", "sim_time")]
         self._heartbeat = heartbeat
         self._next_heartbeat = 1.0
         self._ideal = _is_ideal(robot)
@@ -514,23 +514,6 @@ class Rig:
 
 
 _NO_RATES = (None, None, None, None)
-
-
-class _Scaler:
-    """Physical value → raw integer of one signal, saturated to its DBC range (telemetry)."""
-
-    __slots__ = ("hi", "inv", "lo", "offset")
-
-    def __init__(self, spec: SignalSpec) -> None:
-        self.inv = 1.0 / spec.scale
-        self.offset = spec.offset
-        self.lo, self.hi = spec.raw_range
-
-    def raw(self, value: float) -> int:
-        if not math.isfinite(value):
-            return 0
-        r = round((value - self.offset) * self.inv)
-        return self.lo if r < self.lo else self.hi if r > self.hi else r
 
 
 def _check_scaling(message_set: MessageSet, robot: RobotConfig) -> None:

@@ -25,8 +25,8 @@ COLUMNS: dict[str, tuple[int, Any]] = {
     "x_est": (2, np.float64),  # m, the controller's view: GPC its estimator, PSD the measured point
     "q_enc": (4, np.float64),  # rad at the arm, as the controller decoded it
     "torque_cmd": (4, np.float64),  # N·m at the arm, as sent
-    "i_channel": (4, np.float64),  # N·m, S-channels (zeros for laws without)
-    "i_unproductive": (0, np.float64),  # N·m, norm of their unproductive part
+    "s_channel": (4, np.float64),  # N·m, S-channels (zeros for laws without)
+    "s_unproductive": (0, np.float64),  # N·m, norm of their unproductive part
     "internal_torque": (0, np.float64),  # N·m, from the true mechanism
     "late": (0, np.bool_),  # real time only: the period started late
     "mode": (0, np.int8),  # controller mode (firmware_model.cycle.Mode)
@@ -103,9 +103,13 @@ def running_rows(arrays: dict[str, np.ndarray]) -> np.ndarray:
     return arrays["mode"] == int(Mode.RUNNING)
 
 
+# columns renamed since: a recording made before reads back under today's names
+_RENAMED = {"i_channel": "s_channel", "i_unproductive": "s_unproductive"}
+
+
 def load_recording(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Read a recording back: (columns, meta)."""
     with np.load(path, allow_pickle=False) as data:
-        arrays = {k: data[k] for k in data.files if k != "meta"}
+        arrays = {_RENAMED.get(k, k): data[k] for k in data.files if k != "meta"}
         meta = json.loads(str(data["meta"]))
     return arrays, meta

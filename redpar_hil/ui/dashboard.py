@@ -145,13 +145,13 @@ _DRIVE_COLUMNS: tuple[tuple[str, str, int, str], ...] = (
     ("command", "", 13, "<"),  # second header line: the full scale, filled in per snapshot
     ("CiA 402", "state", 11, "<"),
     ("q arm", "(rad)", 7, ">"),
-    ("I", "(N·m)", 8, ">"),
-    ("I prod", "(N·m)", 8, ">"),
-    ("I unprod", "(N·m)", 8, ">"),
-    ("I trend", "", 10, "<"),  # second header line: the trend span
+    ("S", "(N·m)", 8, ">"),
+    ("S prod", "(N·m)", 8, ">"),
+    ("S unprod", "(N·m)", 8, ">"),
+    ("S trend", "", 10, "<"),  # second header line: the trend span
     ("EMCY", "code", 5, "<"),
 )
-_COMPACT_DROP = {"q arm", "I trend"}  # what an 80-column terminal leaves out of the drive table
+_COMPACT_DROP = {"q arm", "S trend"}  # what an 80-column terminal leaves out of the drive table
 _NA = "n/a"
 
 
@@ -159,15 +159,15 @@ def _drive_lines(snap: MonitorSnapshot, compact: bool = False) -> list[Text]:
     lim = snap.torque_limit_nm
     cols = list(_DRIVE_COLUMNS)
     cols[2] = ("command", f"±{lim:g} N·m", 13, "<")
-    cols[8] = ("I trend", f"{snap.trend_seconds:g} s", 10, "<")
+    cols[8] = ("S trend", f"{snap.trend_seconds:g} s", 10, "<")
     keep = [i for i, c in enumerate(cols) if not (compact and c[0] in _COMPACT_DROP)]
     s_ch = snap.s_channels
-    scale = trend_scale(*(d.i_trend for d in snap.drives)) if s_ch else None
+    scale = trend_scale(*(d.s_trend for d in snap.drives)) if s_ch else None
     title = Text("drives", style="bold")
     title.append(f" · arm side · command bar ±{lim:g} N·m", style="")
     if not compact:
         shared = _scale_text(scale, "+.3g", "N·m") if s_ch else _NA
-        title.append(f" · I trends {snap.trend_seconds:g} s on one scale {shared}")
+        title.append(f" · S trends {snap.trend_seconds:g} s on one scale {shared}")
     head1 = Text(_GAP.join(_fit(cols[i][0], cols[i][2], cols[i][3]) for i in keep), style="bold")
     head2 = Text(_GAP.join(_fit(cols[i][1], cols[i][2], cols[i][3]) for i in keep), style="bold")
     rule = Text("─" * len(head1.plain), style="dim")
@@ -185,9 +185,9 @@ def _drive_lines(snap: MonitorSnapshot, compact: bool = False) -> list[Text]:
             label, style = _STATE_LABELS.get(d.state, (f"? 0x{d.statusword or 0:04X}", "red"))
             cells[3] = Text(_fit(label, w[3]), style=style)
         cells[4] = Text(_fit(_num(d.angle_rad, "+.3f"), w[4], ">"))
-        for j, v in ((5, d.i_channel), (6, d.i_productive), (7, d.i_unproductive)):
+        for j, v in ((5, d.s_channel), (6, d.s_productive), (7, d.s_unproductive)):
             cells[j] = Text(_fit(_num(v, "+.3f") if s_ch else _NA, w[j], ">"), style="" if s_ch else "dim")
-        cells[8] = Text(_fit(sparkline(d.i_trend, w[8], scale) if s_ch else "", w[8]), style="cyan")
+        cells[8] = Text(_fit(sparkline(d.s_trend, w[8], scale) if s_ch else "", w[8]), style="cyan")
         if d.emcy_code is None:
             cells[9] = Text(_fit(_DASH, w[9]), style="dim")
         elif d.emcy_code == 0:
@@ -227,14 +227,14 @@ def _channels_body(snap: MonitorSnapshot) -> list[Text]:
             text.append(sparkline(trend, 16), style="magenta")
         return text
 
-    unprod = _scale_text(trend_scale(snap.i_unproductive_trend), ".2g") if s_ch else _NA
+    unprod = _scale_text(trend_scale(snap.s_unproductive_trend), ".2g") if s_ch else _NA
     internal = _scale_text(trend_scale(snap.internal_torque_trend), ".2g")
     return [
-        row("‖I unprod‖ (N·m)", snap.i_unproductive, snap.i_unproductive_trend, na=not s_ch),
-        row("  recomputed (N·m)", snap.i_unproductive_split_norm, None, na=not s_ch),
+        row("‖S unprod‖ (N·m)", snap.s_unproductive, snap.s_unproductive_trend, na=not s_ch),
+        row("  recomputed (N·m)", snap.s_unproductive_split_norm, None, na=not s_ch),
         row("internal τ (N·m)", snap.internal_torque, snap.internal_torque_trend),
         Text(f"trend scales ({snap.trend_seconds:g} s), N·m:", style="dim"),
-        Text(f"  ‖I unprod‖ {unprod} · internal τ {internal}", style="dim"),
+        Text(f"  ‖S unprod‖ {unprod} · internal τ {internal}", style="dim"),
     ]
 
 
@@ -345,11 +345,11 @@ def _compact_body(snap: MonitorSnapshot) -> list[Text]:
     s_ch = snap.s_channels
     mm = 1e3
     ich = Text()
-    ich.append("‖I unprod‖ ", style="bold")
+    ich.append("‖S unprod‖ ", style="bold")
     if s_ch:
-        ich.append(f"{_num(snap.i_unproductive, '.3f')} N·m ")
-        ich.append(sparkline(snap.i_unproductive_trend, 16), style="magenta")
-        ich.append(f" {_scale_text(trend_scale(snap.i_unproductive_trend), '.2g', 'N·m')}", style="dim")
+        ich.append(f"{_num(snap.s_unproductive, '.3f')} N·m ")
+        ich.append(sparkline(snap.s_unproductive_trend, 16), style="magenta")
+        ich.append(f" {_scale_text(trend_scale(snap.s_unproductive_trend), '.2g', 'N·m')}", style="dim")
     else:
         ich.append(_NA + " (the law has no S-channels)", style="dim")
     internal = Text()
@@ -386,7 +386,7 @@ def render(
 ) -> RenderableType:
     """The dashboard for one snapshot; pure, no I/O.  At least 100 columns × 27 lines (or no size
     given): the full layout; a smaller console (80 × 24) gets the compact one, which keeps the
-    torques, the I-channels with their productive and unproductive parts, the error, the states and
+    torques, the S-channels with their productive and unproductive parts, the error, the states and
     the EMCY and leaves out the angles and the per-drive trends.
 
     Lines are cropped (not wrapped) on a narrower console, so the layout never falls apart.

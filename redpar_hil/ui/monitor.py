@@ -1,7 +1,7 @@
 """The monitor's state, built from decoded CAN frames alone (DESIGN.md §1, §4).
 
 :class:`MonitorModel` is fed every frame seen on the bus -- ``feed(timestamp, frame_id, data)`` -- and
-keeps what the dashboard shows: per-drive commands and CiA 402 states, the controller's I-channels and
+keeps what the dashboard shows: per-drive commands and CiA 402 states, the controller's S-channels and
 tracking error, the rig's truth (simulation only), emergencies, heartbeats, frame counters and the bus
 load.  Because it needs nothing but the frames, the same code monitors the simulated rig and real
 hardware.  ``snapshot()`` returns a small, picklable, frozen :class:`MonitorSnapshot` of plain numbers,
@@ -30,12 +30,12 @@ What is computed, and from what:
   and exact to the wire's 10 µm x_des LSB; max and RMS of its norm over those samples.  CTRL_TRACKING
   comes only from periods in which the law ran, so after a stop no new sample is formed, and while
   CTRL_STATUS reports the controller not running there is no "now" error (no desired point).
-- per-drive productive/unproductive split of the I-channels: the telemetry carries only the four
-  I values and the norm of their unproductive part.  The split is eq. (11) recomputed here: A = R1ᵀ
+- per-drive productive/unproductive split of the S-channels: the telemetry carries only the four
+  S values and the norm of their unproductive part.  The split is eq. (11) recomputed here: A = R1ᵀ
   of the *nominal* mechanism (what the controller knows) at the controller's estimated tool point,
   productive = R1(R1ᵀR1)⁻¹R1ᵀ·I, unproductive = I − productive.  Its norm is reported next to the
-  controller's own (``i_unproductive_split_norm`` vs ``i_unproductive``) as a cross-check; they differ
-  by the wire quantisation (2 mN·m I LSB, 10 µm x_des LSB) only.  Disable with ``split=False``.
+  controller's own (``s_unproductive_split_norm`` vs ``s_unproductive``) as a cross-check; they differ
+  by the wire quantisation (2 mN·m S LSB, 10 µm x_des LSB) only.  Disable with ``split=False``.
 - missing TPDO1: SYNC periods after which not all four TPDO1 arrived before the next SYNC.
 """
 
@@ -89,10 +89,10 @@ class DriveSnapshot:
     state: str | None  # PowerState name, "UNDEFINED" for a pattern CiA 402 does not define
     position_inc: int | None  # TPDO1 position actual (motor encoder increments)
     angle_rad: float | None  # the same at the arm (rad)
-    i_channel: float | None  # CTRL_ICHANNEL, N·m arm side
-    i_productive: float | None  # computed split (see module doc), N·m
-    i_unproductive: float | None
-    i_trend: tuple[float, ...]  # I-channel over the last trend_seconds (downsampled), N·m
+    s_channel: float | None  # CTRL_SCHANNEL, N·m arm side
+    s_productive: float | None  # computed split (see module doc), N·m
+    s_unproductive: float | None
+    s_trend: tuple[float, ...]  # S-channel over the last trend_seconds (downsampled), N·m
     emcy_code: int | None  # last EMCY error code (0 = error reset)
     emcy_name: str | None  # its name in the DBC value table, or hex
     emcy_register: int | None
@@ -123,9 +123,9 @@ class MonitorSnapshot:
     law: str | None
     overruns: int | None  # late control periods
     cycle: int | None
-    i_unproductive: float | None  # the controller's unproductive S-channel norm (N·m)
-    i_unproductive_trend: tuple[float, ...]
-    i_unproductive_split_norm: float | None  # norm of the split computed here (cross-check)
+    s_unproductive: float | None  # the controller's unproductive S-channel norm (N·m)
+    s_unproductive_trend: tuple[float, ...]
+    s_unproductive_split_norm: float | None  # norm of the split computed here (cross-check)
     # tool point (m) and tracking errors (µm)
     x_des: float | None
     y_des: float | None
@@ -244,9 +244,9 @@ class MonitorModel:
         """Resolve every frame of ``message_set`` once.
 
         ``period``: control period Ts (s). ``scaling`` / ``mechanism``: drive constants and the nominal
-        mechanism for the per-drive I split; both default to the packaged reference robot.
+        mechanism for the per-drive S split; both default to the packaged reference robot.
         ``bus_load``: precomputed worst-case load fraction to show. ``telemetry_divider``: telemetry
-        every n-th period (default: the DBC's CTRL_ICHANNEL / SYNC cycle-time ratio), sets the trend length.
+        every n-th period (default: the DBC's CTRL_SCHANNEL / SYNC cycle-time ratio), sets the trend length.
         ``trend_points``: how many block means of each trend a snapshot carries.
         ``law_name``: what to show for a law CTRL_STATUS calls "other" (a user's own law, by its name).
         ``s_channels``: whether the law has S-channels (None: all but GPC have, by CTRL_STATUS.law).
@@ -297,7 +297,7 @@ class MonitorModel:
     def _dbc_telemetry_divider(message_set: MessageSet) -> int:
         try:
             base = message_set.frame("SYNC").cycle_time
-            tele = message_set.frame("CTRL_ICHANNEL").cycle_time
+            tele = message_set.frame("CTRL_SCHANNEL").cycle_time
         except FrameError:
             return 20
         if not base or not tele:
@@ -386,7 +386,7 @@ class MonitorModel:
             if codec.name.startswith("HEARTBEAT_"):
                 self._add(codec, self._heartbeat_handler(codec))
         self._add(self._frame("SYNC"), self._on_sync)
-        self._add(self._frame("CTRL_ICHANNEL"), self._ichannel_handler())
+        self._add(self._frame("CTRL_SCHANNEL"), self._schannel_handler())
         self._add(self._frame("CTRL_STATUS"), self._status_handler())
         self._add(self._frame("CTRL_TRACKING"), self._tracking_handler())
         self._add(self._frame("RIG_POSITION"), self._rig_position_handler())
@@ -457,10 +457,10 @@ class MonitorModel:
 
         return handler
 
-    def _ichannel_handler(self) -> Callable[[float, tuple[int, ...]], None]:
-        c = self._frame("CTRL_ICHANNEL")
+    def _schannel_handler(self) -> Callable[[float, tuple[int, ...]], None]:
+        c = self._frame("CTRL_SCHANNEL")
         assert c is not None
-        cols = tuple(self._idx(c, f"i_channel_{k + 1}") for k in range(N_DRIVES))
+        cols = tuple(self._idx(c, f"s_channel_{k + 1}") for k in range(N_DRIVES))
         scales = tuple(c.signals[j].scale for j in cols)
         offsets = tuple(c.signals[j].offset for j in cols)
         ich, trends = self._ich, self._ich_trend
@@ -476,7 +476,7 @@ class MonitorModel:
     def _status_handler(self) -> Callable[[float, tuple[int, ...]], None]:
         c = self._frame("CTRL_STATUS")
         assert c is not None
-        iu = self._idx(c, "i_unproductive")
+        iu = self._idx(c, "s_unproductive")
         s = c.signals[iu]
         scale, offset = s.scale, s.offset
 
@@ -601,8 +601,8 @@ class MonitorModel:
 
     def trends(self) -> dict[str, deque[float]]:
         """The raw trend ring buffers (telemetry rate, the last ``trend_seconds``), by name."""
-        out = {f"i_channel_{k + 1}": t.samples for k, t in enumerate(self._ich_trend)}
-        out["i_unproductive"] = self._unprod_trend.samples
+        out = {f"s_channel_{k + 1}": t.samples for k, t in enumerate(self._ich_trend)}
+        out["s_unproductive"] = self._unprod_trend.samples
         out["internal_torque"] = self._internal_trend.samples
         out["err_ctrl_um"] = self._ctrl.trend.samples
         out["err_true_um"] = self._true.trend.samples
@@ -649,7 +649,7 @@ class MonitorModel:
         return now_rtf, mean
 
     def _split(self) -> tuple[float, ...] | None:
-        """Per-drive unproductive part of the I-channels, recomputed (see module doc); cached."""
+        """Per-drive unproductive part of the S-channels, recomputed (see module doc); cached."""
         if self.mechanism is None or any(v != v for v in self._ich) or self._err[0] != self._err[0]:
             return None
         key = (*self._ich, *self._des, *self._err)
@@ -695,10 +695,10 @@ class MonitorModel:
                     state=state,
                     position_inc=pos,
                     angle_rad=pos * self._rad_per_inc if pos is not None else None,
-                    i_channel=_opt(ich),
-                    i_productive=ich - unprod_i if unprod_i is not None else None,
-                    i_unproductive=unprod_i,
-                    i_trend=self._ich_trend[i].points(),
+                    s_channel=_opt(ich),
+                    s_productive=ich - unprod_i if unprod_i is not None else None,
+                    s_unproductive=unprod_i,
+                    s_trend=self._ich_trend[i].points(),
                     emcy_code=emcy[0] if emcy else None,
                     emcy_name=emcy[2] if emcy else None,
                     emcy_register=emcy[1] if emcy else None,
@@ -737,9 +737,9 @@ class MonitorModel:
             law=law,
             overruns=overruns,
             cycle=cycle,
-            i_unproductive=_opt(self._unprod),
-            i_unproductive_trend=self._unprod_trend.points(),
-            i_unproductive_split_norm=math.sqrt(sum(v * v for v in unprod_split)) if unprod_split else None,
+            s_unproductive=_opt(self._unprod),
+            s_unproductive_trend=self._unprod_trend.points(),
+            s_unproductive_split_norm=math.sqrt(sum(v * v for v in unprod_split)) if unprod_split else None,
             x_des=_opt(des[0]),
             y_des=_opt(des[1]),
             x_est=des[0] - err[0] if have_est else None,
