@@ -8,7 +8,6 @@ import os
 import pickle
 import signal
 import threading
-import time
 import uuid
 from dataclasses import FrozenInstanceError
 
@@ -24,7 +23,7 @@ from redpar_hil.ui.monitor import EXTENDED_FLAG, MonitorModel, MonitorSnapshot, 
 from redpar_hil.wire.busload import frame_bits
 
 TORQUES = (100, -250, 0, 2000)  # ‰ of rated motor torque -> 2, -5, 0, 40 N·m at the arm
-I_CHANNELS = (1.234, -0.5, 0.25, 2.0)  # N·m arm side
+S_CHANNELS = (1.234, -0.5, 0.25, 2.0)  # N·m arm side
 STATUS_OPERATION_ENABLED = 0x0027
 TS = 0.002
 
@@ -50,7 +49,7 @@ def _period(
         out.append(_frame(ms, f"RPDO1_DRIVE{i + 1}", t, 0x000F, tq))
     if telemetry:
         out += [
-            _frame(ms, "CTRL_ICHANNEL", t, **{f"i_channel_{i + 1}": v for i, v in enumerate(I_CHANNELS)}),
+            _frame(ms, "CTRL_SCHANNEL", t, **{f"s_channel_{i + 1}": v for i, v in enumerate(S_CHANNELS)}),
             _frame(ms, "CTRL_TRACKING", t, x_des=0.01, y_des=-0.02, err_x=12.5e-6, err_y=0.0),
             _frame(
                 ms,
@@ -59,7 +58,7 @@ def _period(
                 state="running",
                 law="decentralized",
                 overruns=3,
-                i_unproductive=0.123,
+                s_unproductive=0.123,
                 cycle=k % 65536,
             ),
             _frame(ms, "RIG_POSITION", t, x_true=0.01 - 4e-6, y_true=-0.02 + 3e-6),  # error (4, -3) µm
@@ -93,9 +92,9 @@ def test_snapshot_numbers(model_fed: tuple[MonitorModel, MonitorSnapshot]) -> No
     assert [d.controlword for d in snap.drives] == [0x000F] * 4
     assert [d.position_inc for d in snap.drives] == [1000, 2000, 3000, 4000]
     assert snap.drives[0].angle_rad == pytest.approx(1000 * 2 * math.pi / 655_360)
-    assert [d.i_channel for d in snap.drives] == pytest.approx(I_CHANNELS)
+    assert [d.s_channel for d in snap.drives] == pytest.approx(S_CHANNELS)
     assert (snap.controller_state, snap.law, snap.overruns) == ("running", "decentralized", 3)
-    assert snap.i_unproductive == pytest.approx(0.123)
+    assert snap.s_unproductive == pytest.approx(0.123)
     assert (snap.x_des, snap.y_des) == pytest.approx((0.01, -0.02))
     assert snap.err_ctrl_um == pytest.approx(12.5)
     assert (snap.err_ctrl_max_um, snap.err_ctrl_rms_um) == pytest.approx((12.5, 12.5))
@@ -136,19 +135,19 @@ def test_silent_bus_rates_drop_with_wall_time(model_fed: tuple[MonitorModel, Mon
 
 def test_trends_are_ring_buffers_of_trend_seconds(message_set: MessageSet) -> None:
     model = MonitorModel(message_set, trend_seconds=2.0)  # telemetry every 20 x 2 ms: 50 samples
-    ich = message_set.frame("CTRL_ICHANNEL")
+    ich = message_set.frame("CTRL_SCHANNEL")
     for k in range(120):
         model.feed(k * 0.04, ich.frame_id, ich.encode_raw(k, 0, 0, -k))
     raw = model.trends()
-    assert raw["i_channel_1"].maxlen == 50 and len(raw["i_channel_1"]) == 50
-    assert raw["i_channel_1"][-1] == pytest.approx(119 * 0.002) and raw["i_channel_1"][0] == pytest.approx(
+    assert raw["s_channel_1"].maxlen == 50 and len(raw["s_channel_1"]) == 50
+    assert raw["s_channel_1"][-1] == pytest.approx(119 * 0.002) and raw["s_channel_1"][0] == pytest.approx(
         70 * 0.002
     )
     snap = model.snapshot()
-    trend = snap.drives[0].i_trend
+    trend = snap.drives[0].s_trend
     assert len(trend) <= 48 + 1 and trend[-1] == pytest.approx(119 * 0.002, abs=0.002)
     assert trend == tuple(sorted(trend))  # a rising ramp stays rising through the block means
-    assert snap.drives[3].i_trend == tuple(sorted(snap.drives[3].i_trend, reverse=True))
+    assert snap.drives[3].s_trend == tuple(sorted(snap.drives[3].s_trend, reverse=True))
 
 
 def test_per_drive_split_matches_eq_11(model_fed: tuple[MonitorModel, MonitorSnapshot]) -> None:
@@ -156,12 +155,12 @@ def test_per_drive_split_matches_eq_11(model_fed: tuple[MonitorModel, MonitorSna
     mech = load_robot().nominal_mechanism()
     assert snap.x_est is not None and snap.y_est is not None
     r1 = mech.r1(mech.inverse(snap.x_est, snap.y_est))
-    expected = unproductive(r1, [d.i_channel or 0.0 for d in snap.drives])
-    assert [d.i_unproductive for d in snap.drives] == pytest.approx(expected)
+    expected = unproductive(r1, [d.s_channel or 0.0 for d in snap.drives])
+    assert [d.s_unproductive for d in snap.drives] == pytest.approx(expected)
     for d in snap.drives:
-        assert d.i_productive is not None and d.i_unproductive is not None and d.i_channel is not None
-        assert d.i_productive + d.i_unproductive == pytest.approx(d.i_channel)
-    assert snap.i_unproductive_split_norm == pytest.approx(math.sqrt(sum(v * v for v in expected)))
+        assert d.s_productive is not None and d.s_unproductive is not None and d.s_channel is not None
+        assert d.s_productive + d.s_unproductive == pytest.approx(d.s_channel)
+    assert snap.s_unproductive_split_norm == pytest.approx(math.sqrt(sum(v * v for v in expected)))
 
 
 def test_split_can_be_disabled(message_set: MessageSet) -> None:
@@ -169,8 +168,8 @@ def test_split_can_be_disabled(message_set: MessageSet) -> None:
     for t, fid, data in _stream(message_set, 1):
         model.feed(t, fid, data)
     snap = model.snapshot()
-    assert snap.drives[0].i_channel == pytest.approx(1.234)
-    assert snap.drives[0].i_unproductive is None and snap.i_unproductive_split_norm is None
+    assert snap.drives[0].s_channel == pytest.approx(1.234)
+    assert snap.drives[0].s_unproductive is None and snap.s_unproductive_split_norm is None
 
 
 def test_render_shows_the_stream(model_fed: tuple[MonitorModel, MonitorSnapshot]) -> None:
@@ -182,7 +181,7 @@ def test_render_shows_the_stream(model_fed: tuple[MonitorModel, MonitorSnapshot]
     assert len(lines) <= 30 and max(len(line) for line in lines) <= 100
     for shown in ("+2.00", "-5.00", "+0.00", "+40.00"):  # commanded torques, N·m arm side
         assert shown in text
-    for shown in ("+1.234", "-0.500", "+0.250", "+2.000"):  # I-channels, N·m
+    for shown in ("+1.234", "-0.500", "+0.250", "+2.000"):  # S-channels, N·m
         assert shown in text
     assert "12.5" in text  # controller tracking error, µm
     assert "5.0" in text  # true tracking error, µm
@@ -206,7 +205,7 @@ def test_bad_dlc_and_unknown_ids_are_counted(message_set: MessageSet) -> None:
     model = MonitorModel(message_set)
     tpdo1 = message_set.frame("TPDO1_DRIVE1")
     model.feed(0.0, tpdo1.frame_id, tpdo1.encode_raw(STATUS_OPERATION_ENABLED, 5)[:4])  # DLC 4, not 6
-    model.feed(0.001, message_set.frame("CTRL_ICHANNEL").frame_id, b"\x00" * 9)
+    model.feed(0.001, message_set.frame("CTRL_SCHANNEL").frame_id, b"\x00" * 9)
     model.feed(0.002, 0x555, b"\x01\x02")
     model.feed(0.003, 0x555, b"")
     model.feed(0.004, 0x181 | EXTENDED_FLAG, tpdo1.encode_raw(STATUS_OPERATION_ENABLED, 5))  # 29-bit 0x181
@@ -238,8 +237,13 @@ def test_the_boot_ups_sdo_periods_are_neither_unknown_frames_nor_missing_feedbac
     message_set: MessageSet,
 ) -> None:
     """During the controller's boot-up the drives are pre-operational: SYNCs go unanswered and the SDO
-    channels (0x600/0x580 + node, not in the DBC) carry the configuration. Neither is a fault."""
+    channels (0x600/0x580 + node, not in the DBC) carry the configuration. Neither is a fault - also
+    while the controller's and the rig's own nodes are operational already (they owe no TPDO1)."""
     model = MonitorModel(message_set)
+    for node in ("CONTROLLER", "RIG"):
+        model.feed(*_frame(message_set, f"HEARTBEAT_{node}", 0.0, 5))  # 5: operational
+    for node in range(1, 5):
+        model.feed(*_frame(message_set, f"HEARTBEAT_DRIVE{node}", 0.0, 127))  # 127: pre-operational
     for k in range(3):
         model.feed(*_frame(message_set, "SYNC", k * TS, k + 1))
         for node in range(1, 5):
@@ -261,12 +265,12 @@ def test_reset_forgets_and_keeps_working(message_set: MessageSet) -> None:
         model.feed(*frame)
     model.reset()
     empty = model.snapshot()
-    assert empty.frames_total == 0 and empty.drives[1].torque_nm is None and empty.i_unproductive is None
+    assert empty.frames_total == 0 and empty.drives[1].torque_nm is None and empty.s_unproductive is None
     for frame in _stream(message_set, 1):
         model.feed(*frame)
     snap = model.snapshot()
     assert snap.drives[1].torque_nm == pytest.approx(-5.0) and snap.err_ctrl_um == pytest.approx(12.5)
-    assert snap.drives[0].i_channel == pytest.approx(1.234) and snap.syncs == 1
+    assert snap.drives[0].s_channel == pytest.approx(1.234) and snap.syncs == 1
 
 
 def test_emcy_and_heartbeat(message_set: MessageSet) -> None:
@@ -331,10 +335,15 @@ def test_run_monitor_on_a_virtual_bus(message_set: MessageSet, channel: str) -> 
         tx.send(can.Message(arbitration_id=0x181, data=b"\x00", is_extended_id=False))  # bad DLC
         tx.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))  # unknown
         out = io.StringIO()
-        start = time.monotonic()
-        snap = run_monitor(rx, message_set, stop_after=0.3, console=Console(file=out, width=100))
-        assert time.monotonic() - start < 2.0
-    assert snap.frames_total == len(frames) + 2
+        model = MonitorModel(message_set)
+        taken = len(frames) + 2
+        # until it has taken every frame (stop_after only bounds a hang: how long the frames take to
+        # drain is the machine's, not the test's)
+        stop = lambda: model.frames_total >= taken  # noqa: E731
+        snap = run_monitor(
+            rx, message_set, stop_after=600, stop=stop, model=model, console=Console(file=out, width=100)
+        )
+    assert snap.frames_total == taken
     assert (snap.bad_frames, snap.unknown_frames, snap.syncs) == (1, 1, 40)
     assert [d.torque_nm for d in snap.drives] == pytest.approx([2.0, -5.0, 0.0, 40.0])
     assert snap.err_ctrl_um == pytest.approx(12.5)
@@ -348,57 +357,74 @@ def test_run_monitor_without_dashboard(message_set: MessageSet, channel: str) ->
         can.Bus(interface="virtual", channel=channel) as tx,
     ):
         tx.send(can.Message(arbitration_id=0x80, data=b"\x01", is_extended_id=False))
-        snap = run_monitor(rx, message_set, stop_after=0.1, dashboard=False)
+        model = MonitorModel(message_set)
+        snap = run_monitor(
+            rx,
+            message_set,
+            stop_after=600,
+            stop=lambda: model.frames_total >= 1,
+            model=model,
+            dashboard=False,
+        )
     assert snap.syncs == 1 and snap.frames_total == 1
 
 
+class _CtrlCAfterEachFrame(MonitorModel):
+    """The real model, and Ctrl-C pressed as soon as a frame has been taken: a point in the run
+    the test chooses, not one a timer on a loaded machine lands on."""
+
+    def feed(self, timestamp: float, frame_id: int, data: bytes | bytearray | memoryview) -> None:
+        super().feed(timestamp, frame_id, data)
+        signal.raise_signal(signal.SIGINT)
+
+
 def test_run_monitor_stops_cleanly_on_ctrl_c(message_set: MessageSet, channel: str) -> None:
+    """Ctrl-C ends the monitor with the snapshot of what it took (stop_after, 600 s, only bounds a hang)."""
     with (
         can.Bus(interface="virtual", channel=channel) as rx,
         can.Bus(interface="virtual", channel=channel) as tx,
     ):
         tx.send(can.Message(arbitration_id=0x80, data=b"\x01", is_extended_id=False))
-        timer = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT))
-        start = time.monotonic()
-        timer.start()
-        try:
-            snap = run_monitor(
-                rx, message_set, stop_after=10.0, console=Console(file=io.StringIO(), width=100)
-            )
-        finally:
-            timer.cancel()
-        assert time.monotonic() - start < 5.0
-    assert snap.syncs == 1
+        tx.send(can.Message(arbitration_id=0x80, data=b"\x02", is_extended_id=False))
+        out = io.StringIO()
+        model = _CtrlCAfterEachFrame(message_set)
+        snap = run_monitor(rx, message_set, stop_after=600, model=model, console=Console(file=out, width=100))
+    assert snap.syncs == 1 and snap.frames_total == 1  # the second SYNC was never taken
 
 
 def test_dashboard_process_smoke(
     model_fed: tuple[MonitorModel, MonitorSnapshot], capfd: pytest.CaptureFixture[str]
 ) -> None:
+    """The render child is fed without the caller ever waiting for it: with the child stopped
+    (SIGSTOP: it takes nothing) a flood of updates still returns, one snapshot in the pipe and every
+    other dropped.  No timing is asserted (a loaded machine may pause either process at any time);
+    the timeouts are generous bounds on a hang."""
     _, snap = model_fed
-    dash = DashboardProcess(width=100, join_timeout=10.0, terminal_only=False)  # frames into capfd
+    dash = DashboardProcess(width=100, join_timeout=60.0, ready_timeout=120.0, terminal_only=False)
     assert not dash.due() and dash.update(snap) is False  # not started: nothing sent
-    start = time.monotonic()
     assert not dash.ready
     with dash:
         assert dash.running and dash.ready  # start() returned once the child had drawn its first frame
         assert dash.due()
-        t0 = time.perf_counter()
         assert dash.update(snap) is True
-        assert time.perf_counter() - t0 < 0.05  # never waits for the child
-        assert dash.update(snap) is False  # rate-limited
-        assert not dash.due()
+        dash.min_interval = 3600.0
+        assert dash.update(snap) is False and not dash.due()  # rate-limited (not counted as dropped)
         dash.min_interval = 0.0  # flood it: whatever the child does, no call may wait for it
-        worst = 0.0
-        for _ in range(200):
-            t0 = time.perf_counter()
-            dash.update(snap)
-            worst = max(worst, time.perf_counter() - t0)
-        assert worst < 0.05
+        child = dash._process.pid
+        flood = threading.Thread(target=lambda: [dash.update(snap) for _ in range(200)])
+        os.kill(child, signal.SIGSTOP)
+        try:
+            flood.start()
+            flood.join(120.0)
+            assert not flood.is_alive(), "update() waited for a stopped child"
+        finally:
+            os.kill(child, signal.SIGCONT)
+            flood.join()
         assert dash.sent + dash.dropped == 201
+        assert dash.sent <= 2  # into an empty pipe only: at most one more while the child was stopped
         dash.stop(final=snap)
         dash.stop()  # idempotent
     assert not dash.running
-    assert time.monotonic() - start < 12.0
     assert dash.update(snap) is False  # after stop: dropped, no error
     out = capfd.readouterr().out
     assert "-5.00" in out and "+1.234" in out  # the child's last frame
