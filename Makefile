@@ -13,7 +13,7 @@ LOCK_PURE := requirements/lock-pure.txt
 UV_COMPILE = $(PY) -m uv pip compile pyproject.toml requirements/build.in --all-extras --universal \
 	--generate-hashes --python-version 3.11 --no-header --custom-compile-command "make lock" --quiet
 
-.PHONY: run test lint bench lock clean
+.PHONY: run test lint bench lock clean firmware pil
 
 $(STAMP): pyproject.toml Makefile $(LOCK) $(LOCK_PURE)
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,17 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
+
+# The C firmware's host build (cffi, firmware/build_ffi.py) again, after editing firmware/: the install
+# builds it once where a C compiler exists; the binding refuses a build of other sources.
+firmware: $(STAMP)
+	$(PY) firmware/build_ffi.py
+
+# Processor-in-the-loop: the C firmware cross-compiled for a Cortex-M4F (arm-none-eabi-gcc -Werror) and
+# run under QEMU (mps2-an386) on each law's recorded reference run, its frames compared with the model's
+# (apt: gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm; docs/FIRMWARE.md).
+pil: $(STAMP)
+	$(PY) -m redpar_hil.cli pil $(ARGS)
 
 bench: $(STAMP)
 	$(PY) -m redpar_hil.cli bench $(ARGS)

@@ -1,6 +1,10 @@
-"""Build hook: the repository's run-time data directories (firmware_model.resources.DATA_DIRS,
+"""Build hooks: the repository's run-time data directories (firmware_model.resources.DATA_DIRS,
 e.g. dbc/) are copied into the wheel as firmware_model/_data/<dir>/, so that an installed package
-finds them while the checkout keeps the one source. Everything else is in pyproject.toml."""
+finds them while the checkout keeps the one source; and the C firmware (firmware/, through cffi:
+firmware/build_ffi.py) is built as the extension firmware_model._firmware_c where a C compiler
+exists - an optional extension, so that an install without a compiler succeeds and
+``[firmware] implementation = "c"`` is refused there in one line. Everything else is in
+pyproject.toml."""
 
 from __future__ import annotations
 
@@ -44,4 +48,21 @@ class BuildPyWithData(build_py):
             shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
 
 
-setup(cmdclass={"build_py": BuildPyWithData})
+def _firmware_extension() -> list:
+    """The C firmware's cffi extension (optional: a failed compile skips it), or none without cffi."""
+    try:
+        import importlib.util
+
+        spec = importlib.util.spec_from_file_location("build_ffi", ROOT / "firmware" / "build_ffi.py")
+        if spec is None or spec.loader is None:
+            return []
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    except ImportError:  # no cffi: the model only
+        return []
+    ext = module.ffibuilder.distutils_extension(tmpdir="build/cffi")  # paths relative to the checkout
+    ext.optional = True
+    return [ext]
+
+
+setup(cmdclass={"build_py": BuildPyWithData}, ext_modules=_firmware_extension())

@@ -230,6 +230,27 @@ class FrameCodec:
 
     # -- raw path (hot loop) -------------------------------------------------------------------
 
+    def indices(self, *names: str) -> tuple[int, ...]:
+        """Where the signals ``names`` are in :meth:`decode_raw`'s tuple: fields bound by DBC name."""
+        return tuple(self._position(n) for n in names)
+
+    def packer(self, *names: str) -> Callable[..., bytes]:
+        """:meth:`encode_raw` taking the raw values in the order of ``names`` (every signal of the
+        frame, by DBC name): the caller binds fields by name, not by the DBC's bit order."""
+        if sorted(names) != sorted(self.signal_names):
+            raise FrameError(
+                f"frame {self.name}: a packer names every signal once; valid: {', '.join(self.signal_names)}"
+            )
+        if names == self.signal_names:
+            return self.encode_raw
+        take = tuple(names.index(n) for n in self.signal_names)
+        encode = self.encode_raw
+        return lambda *raw: encode(*[raw[i] for i in take])
+
+    def _position(self, name: str) -> int:
+        self.signal(name)  # FrameError naming the valid signals
+        return self.signal_names.index(name)
+
     def encode_raw(self, *raw: int) -> bytes:
         """Payload from raw integers in :attr:`signal_names` order; FrameError if one overflows its bits."""
         try:

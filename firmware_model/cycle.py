@@ -4,9 +4,14 @@ Each period has two entry points, as the target's two interrupts would:
 
 - `start_period()` at the period boundary (timer interrupt): SYNC, plus NMT start at boot and the
   controller heartbeat.  The drives latch their encoders on this SYNC.
-- `finish_period(frames)` once the drives have answered (TPDO1 complete or deadline): decode →
-  checks → state estimate → control law → encode: four RPDO1 (controlword + target torque) and,
-  every n-th period, the telemetry frames.  The drives apply these torques at the next SYNC.
+- `finish_period(frames)` once the drives have answered (TPDO1 complete or deadline), in named
+  stages - the C firmware (firmware/) has the same stages, and tests compare them one by one:
+  **decode** (frames → `Feedback`, fields bound by DBC signal name) → **react** (EMCY, heartbeats,
+  statuswords) → **checks** (one function each: `check_drive_states`, `check_encoder_jump`,
+  `check_forward_residual`, `check_workspace`, following error) around **measure** (forward
+  kinematics) → **estimate** → **control** (the law) → **encode**: four RPDO1 (controlword + target
+  torque) and, every n-th period, the telemetry frames.  The drives apply these torques at the next
+  SYNC.  A check that fails returns a `stops.Stop`: the stop reason is data, worded in one place.
 
 Start-up over the wire: the boot-up of the drives (`boot.BootMaster`, CiA 302 style: NMT reset,
 boot-ups, identity, mode, PDO mapping, SYNC cycle and heartbeats over SDO, NMT start; a drive that
@@ -46,7 +51,8 @@ from .estimator import ToolStateEstimator
 from .fixed_point import OverflowCounter
 from .friction import FrictionModel
 from .laws.base import ControlLaw, LawInput, LawOutput, Reference
-from .mechanism import Mechanism, WorkspaceError
+from .mechanism import ForwardResult, Mechanism, WorkspaceError
+from .stops import NO_STATE, Stop, StopCode
 from .supervision import FollowingErrorMonitor
 from .units import DriveScaling
 
@@ -96,6 +102,17 @@ class FirmwareSettings:
     max_forward_residual: float = 0.0  # m: encoders no tool point explains -> encoder fault (0 = off)
     following_error_window: float = 0.005  # m: |x_des - x_meas| beyond this ... (0 = off; supervision.py)
     following_error_periods: int = 10  # ... for more than this many periods (20 ms at 2 ms) -> quick stop
+    implementation: str = "model"  # "model": this cycle; "c": the C firmware (native.CFirmware)
+
+
+@dataclass
+class Feedback:
+    """One period's frames, decoded (the decode stage): per drive the TPDO1's statusword and
+    position (None: no valid TPDO1 this period), and the EMCY and heartbeat events in frame order."""
+
+    statusword: list[int | None] = field(default_factory=lambda: [None, None, None, None])
+    position: list[int | None] = field(default_factory=lambda: [None, None, None, None])
+    events: list[tuple[str, int, int]] = field(default_factory=list)  # ("emcy"|"heartbeat", drive, value)
 
 
 @dataclass
@@ -112,7 +129,8 @@ class FirmwareStatus:
     foreign_frames: int = 0
     overruns: int = 0
     torque_limited: list[int] = field(default_factory=lambda: [0, 0, 0, 0])  # periods with bit 11
-    stop_reason: str = ""
+    stop: Stop | None = None  # why the drives were stopped (None while not stopped)
+    stop_reason: str = ""  # the same in words (stop.reason)
     drive_states: list[PowerState | None] = field(default_factory=lambda: [None] * 4)
     q_inc: tuple[int, ...] | None = None  # last valid encoder counts
     command: tuple[int, ...] = (0, 0, 0, 0)  # last target torques sent (‰)
@@ -150,6 +168,7 @@ class Firmware:
         # friction: the drives' nominal friction, subtracted in the estimator's prediction (GPC)
         self.estimator = ToolStateEstimator(mechanism, period, precision=precision, friction=friction)
         self._estimate = getattr(law, "uses_estimate", True)  # a law that does not say gets one
+        self._pose_angles = getattr(law, "uses_pose_angles", True)  # LawInput.pose with its angles
         self.status = FirmwareStatus()
         self._sync_counter = 0
         self._q_age = 1  # periods between the last valid positions and the next ones
@@ -167,10 +186,15 @@ class Firmware:
         hb_ms = boot.heartbeat_timeout_ms if boot is not None else 0
         self._hb_timeout = math.ceil(hb_ms * 1e-3 / period - 1e-9) if hb_ms else 0
         self._hb_last: list[int | None] = [None, None, None, None]
+        # encode: every field by its DBC signal name
         self._nmt = m.frame("NMT")
+        self._nmt_pack = self._nmt.packer("command", "node_id")
         self._sync = m.frame("SYNC")
+        self._sync_pack = self._sync.packer("counter")
         self._rpdo = [m.frame(f"RPDO1_DRIVE{i}") for i in range(1, 5)]
+        self._rpdo_pack = [(c.frame_id, c.packer("controlword", "target_torque")) for c in self._rpdo]
         self._heartbeat = m.frame("HEARTBEAT_CONTROLLER")
+        self._heartbeat_pack = self._heartbeat.packer("nmt_state")
         self._telemetry = tuple(
             _TelemetryEncoder(m.frame(name)) for name in ("CTRL_SCHANNEL", "CTRL_TRACKING", "CTRL_STATUS")
         )
@@ -180,12 +204,15 @@ class Firmware:
                 raise FrameError(
                     f"{m.path}: the value table of CTRL_STATUS.{name} is not the default DBC's ({table})"
                 )
-        # dispatch: COB-ID -> (kind, drive index, codec); resolved once
-        self._dispatch: dict[int, tuple[str, int, FrameCodec]] = {}
+        self.law_id = LAW_IDS.get(law.name, OTHER_LAW_ID)  # CTRL_STATUS.law
+        # decode: COB-ID -> (kind, drive index, codec, the fields it is read for); resolved once
+        fields = {"tpdo1": ("statusword", "position_actual"), "tpdo2": (), "emcy": ("error_code",)}
+        fields["hb"] = ("nmt_state",)
+        self._dispatch: dict[int, tuple[str, int, FrameCodec, tuple[int, ...]]] = {}
         for i in range(4):
             for kind, name in (("tpdo1", "TPDO1"), ("tpdo2", "TPDO2"), ("emcy", "EMCY"), ("hb", "HEARTBEAT")):
                 codec = m.frame(f"{name}_DRIVE{i + 1}")
-                self._dispatch[codec.frame_id] = (kind, i, codec)
+                self._dispatch[codec.frame_id] = (kind, i, codec, codec.indices(*fields[kind]))
         # the COB-IDs of the four TPDO1 the cycle waits for each period (for the driver side)
         self.feedback_ids = frozenset(fid for fid, entry in self._dispatch.items() if entry[0] == "tpdo1")
         self._max_jump = self.settings.max_joint_speed * period / scaling.rad_per_increment
@@ -202,28 +229,31 @@ class Firmware:
         if self.status.mode in (Mode.QUICK_STOP, Mode.FAULT):
             self._fault_reset_pending = True
             self._hb_last = [None, None, None, None]
+            st = self.status
+            st.stop, st.stop_reason = None, ""
             if self.boot is not None and not self.boot.done:
                 self.boot = BootMaster(self.boot.config, self._messages)
-                self.status.mode = Mode.INIT
-                self.status.stop_reason = ""
+                st.mode = Mode.INIT
                 return
-            self.status.mode = Mode.ENABLING
-            self.status.enable_periods = 0
-            self.status.stop_reason = ""
-            self.status.missing = [0, 0, 0, 0]
+            st.mode = Mode.ENABLING
+            st.enable_periods = 0
+            st.missing = [0, 0, 0, 0]
             self.law.reset()
 
     def note_overrun(self) -> None:
         """The real-time runner reports a period whose deadline was missed."""
         self.status.overruns += 1
 
-    def quick_stop(self, reason: str, fault: bool = False) -> None:
-        """Stop all drives (quick stop, zero torque) and say why: mode FAULT when a drive reported
-        the fault (``fault``), QUICK_STOP when the controller's own supervision found it."""
+    def quick_stop(self, stop: Stop | str) -> None:
+        """Stop all drives (quick stop, zero torque) and say why: mode FAULT for a drive fault,
+        QUICK_STOP for the controller's own stop (StopCode.fault); a reason in words is a stop asked
+        for from outside the cycle (StopCode.EXTERNAL).  The first stop stays."""
+        if isinstance(stop, str):
+            stop = Stop(StopCode.EXTERNAL, text=stop)
         st = self.status
         if st.mode not in (Mode.QUICK_STOP, Mode.FAULT):
-            st.mode = Mode.FAULT if fault else Mode.QUICK_STOP
-            st.stop_reason = reason
+            st.mode = Mode.FAULT if stop.code.fault else Mode.QUICK_STOP
+            st.stop, st.stop_reason = stop, stop.reason
 
     # ------------------------------------------------------------------ period boundary
     def start_period(self) -> list[Frame]:
@@ -234,21 +264,40 @@ class Firmware:
             if self.boot is not None:
                 out += self.boot.start_frames()
             else:
-                out.append((self._nmt.frame_id, self._nmt.encode_raw(NmtCommand.START, 0)))
+                out.append((self._nmt.frame_id, self._nmt_pack(NmtCommand.START, 0)))
                 st.mode = Mode.ENABLING
         if st.periods % self.settings.heartbeat_periods == 0:
-            out.append((self._heartbeat.frame_id, self._heartbeat.encode_raw(NmtState.OPERATIONAL)))
+            out.append((self._heartbeat.frame_id, self._heartbeat_pack(NmtState.OPERATIONAL)))
         self._sync_counter = self._sync_counter % 240 + 1
-        out.append((self._sync.frame_id, self._sync.encode_raw(self._sync_counter)))
+        out.append((self._sync.frame_id, self._sync_pack(self._sync_counter)))
         return out
 
     # ------------------------------------------------------------------ after the feedback
     def finish_period(self, received: Iterable[Frame]) -> list[Frame]:
         """Decode this period's feedback, run the law, and return the frames to send."""
         st = self.status
-        positions: list[int | None] = [None, None, None, None]
-        statuswords: list[int | None] = [None, None, None, None]
         boot = self.boot if st.mode is Mode.INIT else None
+        fb = self.decode(received, boot)
+        self.react(fb)
+        if st.mode is Mode.INIT and self.boot is not None:
+            out = self._boot()
+        elif st.mode is Mode.ENABLING:
+            out = self._enable(fb.statusword)
+            if st.mode is Mode.RUNNING:  # enabled this period: the first command goes out now
+                out = self._run(fb.position)
+        elif st.mode is Mode.RUNNING:
+            out = self._run(fb.position)
+        else:
+            out = self._stopped_frames()
+        st.periods += 1
+        return out
+
+    def decode(self, received: Iterable[Frame], boot: BootMaster | None = None) -> Feedback:
+        """The decode stage: this period's frames by COB-ID and DBC signal name.  The boot-up's SDO
+        responses and the heartbeats go to ``boot`` (during the boot-up); unknown IDs (or the
+        controller's own, sent by someone else) count as foreign, wrong lengths as rejected."""
+        st = self.status
+        fb = Feedback()
         for frame_id, data in received:
             if boot is not None and frame_id in self._boot_ids:
                 boot.on_frame(frame_id, data)
@@ -257,40 +306,39 @@ class Firmware:
             if entry is None:  # unknown, or one of our own IDs sent by someone else
                 st.foreign_frames += 1
                 continue
-            kind, i, codec = entry
+            kind, i, codec, at = entry
             try:
                 values = codec.decode_raw(data)
             except FrameError:
                 st.rejected_frames += 1
                 continue
             if kind == "tpdo1":
-                statuswords[i], positions[i] = values[0], values[1]
-            elif kind == "emcy" and values[0] != 0:
-                self.quick_stop(f"drive {i + 1} reported EMCY 0x{values[0]:04X}", fault=True)
+                fb.statusword[i], fb.position[i] = values[at[0]], values[at[1]]
+            elif kind == "emcy":
+                fb.events.append(("emcy", i, values[at[0]]))
             elif kind == "hb":
-                self._drive_heartbeat(i, values[0])
+                fb.events.append(("heartbeat", i, values[at[0]]))
                 if boot is not None:
                     boot.on_frame(frame_id, data)
+        return fb
+
+    def react(self, fb: Feedback) -> None:
+        """The reactions to what the frames report: an EMCY with an error code and a heartbeat that
+        left NMT operational stop the drives; the heartbeat consumer; the statuswords' states."""
+        st = self.status
+        for kind, i, value in fb.events:
+            if kind == "emcy":
+                if value != 0:
+                    self.quick_stop(Stop(StopCode.EMCY, i + 1, (value,)))
+            else:
+                self._drive_heartbeat(i, value)
         if self._hb_timeout:
             self._check_heartbeats()
-        for i, sw in enumerate(statuswords):
+        for i, sw in enumerate(fb.statusword):
             if sw is not None:
                 st.drive_states[i] = decode_statusword(sw)
                 if sw & SW_INTERNAL_LIMIT:
                     st.torque_limited[i] += 1
-
-        if st.mode is Mode.INIT and self.boot is not None:
-            out = self._boot()
-        elif st.mode is Mode.ENABLING:
-            out = self._enable(statuswords)
-            if st.mode is Mode.RUNNING:  # enabled this period: the first command goes out now
-                out = self._run(positions)
-        elif st.mode is Mode.RUNNING:
-            out = self._run(positions)
-        else:
-            out = self._stopped_frames()
-        st.periods += 1
-        return out
 
     def _boot(self) -> list[Frame]:
         st = self.status
@@ -299,7 +347,7 @@ class Firmware:
         out = boot.step()
         st.boot_periods += 1
         if boot.error:
-            self.quick_stop(boot.error, fault=True)
+            self.quick_stop(Stop(StopCode.BOOT, text=boot.error))
             return out + self._stopped_frames()
         if boot.done:
             st.mode = Mode.ENABLING
@@ -313,27 +361,23 @@ class Firmware:
         st = self.status
         self._hb_last[i] = st.periods
         if st.mode is Mode.RUNNING and state != NmtState.OPERATIONAL:
-            name = NmtState(state).name if state in NmtState._value2member_map_ else f"0x{state:02X}"
-            self.quick_stop(f"drive {i + 1} left NMT operational (heartbeat: {name.lower()})", fault=True)
+            self.quick_stop(Stop(StopCode.LEFT_NMT, i + 1, (state,)))
 
     def _check_heartbeats(self) -> None:
         st = self.status
         for i, last in enumerate(self._hb_last):
             if last is not None and st.periods - last > self._hb_timeout:
                 self._hb_last[i] = None  # re-armed by the next heartbeat
-                why = (
-                    f"drive {i + 1}: heartbeat lost (none for {st.periods - last} periods; "
-                    f"consumer time {self._hb_timeout} periods)"
-                )
+                stop = Stop(StopCode.HEARTBEAT_LOST, i + 1, (st.periods - last, self._hb_timeout))
                 if st.mode is Mode.INIT and self.boot is not None:
-                    self.boot.error = self.boot.error or f"boot-up: {why}"
+                    self.boot.error = self.boot.error or f"boot-up: {stop.reason}"
                 else:
-                    self.quick_stop(why)
+                    self.quick_stop(stop)
 
     def _enable(self, statuswords: list[int | None]) -> list[Frame]:
         st = self.status
         st.enable_periods += 1
-        # this period's states (finish_period decoded them into drive_states); None: no TPDO1
+        # this period's states (react decoded them into drive_states); None: no TPDO1
         states = [st.drive_states[i] if sw is not None else None for i, sw in enumerate(statuswords)]
         words = []
         for state in states:
@@ -348,14 +392,9 @@ class Firmware:
             self._fault_reset_pending = False
             self._begin_cyclic()
         elif st.enable_periods >= self.settings.enable_timeout:
-            waiting = [
-                f"drive {i + 1}: {st.drive_states[i].name if st.drive_states[i] else 'no TPDO1'}"
-                for i in range(4)
-                if st.drive_states[i] is not PowerState.OPERATION_ENABLED
-            ]
-            self.quick_stop(f"enable timeout after {st.enable_periods} periods ({'; '.join(waiting)})", True)
-            return self._stopped_frames()
-        return [(c.frame_id, c.encode_raw(w, 0)) for c, w in zip(self._rpdo, words, strict=True)]
+            known = [NO_STATE if s is None else int(s) for s in st.drive_states]
+            return self._stop(Stop(StopCode.ENABLE_TIMEOUT, ints=(st.enable_periods,), states=tuple(known)))
+        return [(fid, pack(w, 0)) for (fid, pack), w in zip(self._rpdo_pack, words, strict=True)]
 
     def _begin_cyclic(self) -> None:
         st = self.status
@@ -369,100 +408,52 @@ class Firmware:
         self.law.reset()
         self.following.reset()
 
+    # ------------------------------------------------------------------ the cyclic phase
     def _run(self, positions: list[int | None]) -> list[Frame]:
+        """One period of the cyclic phase: checks, measure, estimate, control, encode."""
         st = self.status
         if None in positions:
-            st.missing_total += 1
-            for i, p in enumerate(positions):
-                st.missing[i] = 0 if p is not None else st.missing[i] + 1
-            worst = max(range(4), key=lambda i: st.missing[i])
-            if st.missing[worst] > self.settings.max_missing:
-                self.quick_stop(f"drive {worst + 1}: TPDO1 missing for {st.missing[worst]} periods")
-                return self._stopped_frames()
-            # hold the last command: nothing is computed from stale or missing data; the estimate
-            # (if the law uses one) follows the model over the period, with the torque that acted
-            if st.q_inc is not None:
-                self._q_age += 1
-            if st.q_inc is not None and self._estimate:
-                try:
-                    st.x_est = self.estimator.propagate(self._u_acted)
-                except WorkspaceError as exc:
-                    self.quick_stop(f"predicted tool state leaves the workspace: {exc}")
-                    return self._stopped_frames()
-            self._u_acted = tuple(c * self._nm_per_permille for c in st.command)
-            st.k += 1
-            return self._rpdo_frames(st.command)
+            return self._hold(positions)
         st.missing = [0, 0, 0, 0]
-        for i, ds in enumerate(st.drive_states):
-            if ds is not PowerState.OPERATION_ENABLED:
-                name = ds.name if ds else "unknown"
-                self.quick_stop(f"drive {i + 1} left operation enabled ({name})", fault=True)
-                return self._stopped_frames()
         q_inc = tuple(positions)  # type: ignore[arg-type]
-        if st.q_inc is not None:
-            age = self._q_age
-            for i in range(4):
-                if abs(q_inc[i] - st.q_inc[i]) > self._max_jump * age:
-                    self.quick_stop(
-                        f"drive {i + 1}: encoder jump of {q_inc[i] - st.q_inc[i]} increments "
-                        f"in {age} period{'s' if age > 1 else ''} (more than the mechanism can move: "
-                        f"{self._max_jump * age:.0f})"
-                    )
-                    return self._stopped_frames()
-        guess = st.x_meas if st.q_inc is not None else (0.0, 0.0)
-        angle = self.scaling.arm_angle  # each count read at the middle of its increment
-        fwd = self.mechanism.forward([angle(q) for q in q_inc], guess)
+        stop = check_drive_states(st.drive_states)
+        if stop is None and st.q_inc is not None:
+            stop = check_encoder_jump(q_inc, st.q_inc, self._q_age, self._max_jump)
+        if stop is not None:
+            return self._stop(stop)
+        fwd = self._measure(q_inc)
         x_meas = (fwd.x, fwd.y)
-        max_res = self.settings.max_forward_residual
-        residual = fwd.residual_norm
-        if max_res and not residual <= max_res:
-            worst = max(range(4), key=lambda i: abs(fwd.residual[i]))
-            self.quick_stop(
-                f"encoder fault: the four positions disagree by {residual * 1e3:.2f} mm "
-                f"(forward-kinematics residual; limit {max_res * 1e3:.2f} mm, largest on arm {worst + 1}): "
-                "a stuck or slipping encoder"
-            )
-            return self._stopped_frames()
         lim = self.settings.workspace_half_width + self.settings.workspace_margin
-        if not (math.isfinite(fwd.x) and math.isfinite(fwd.y)) or abs(fwd.x) > lim or abs(fwd.y) > lim:
-            self.quick_stop(f"tool estimate ({fwd.x:.4f}, {fwd.y:.4f}) m is outside the workspace")
-            return self._stopped_frames()
+        stop = check_forward_residual(fwd, self.settings.max_forward_residual) or check_workspace(fwd, lim)
+        if stop is not None:
+            return self._stop(stop)
         try:
-            pose = self.mechanism.inverse(*x_meas)
+            pose = self.mechanism.inverse(*x_meas, angles=self._pose_angles)
         except WorkspaceError as exc:
-            self.quick_stop(f"tool estimate near a singularity: {exc}")
-            return self._stopped_frames()
-        if st.q_inc is None:
-            self.estimator.reset(x_meas)
-            x_est = (x_meas[0], x_meas[1], 0.0, 0.0)
-        elif self._estimate:
-            x_est = self.estimator.update(x_meas, self._u_acted)
-        else:  # the law needs no model-based estimate: the measurement and its backward difference
-            dt = self._q_age * self.period
-            x_est = (x_meas[0], x_meas[1], (x_meas[0] - st.x_meas[0]) / dt, (x_meas[1] - st.x_meas[1]) / dt)
-        nm = self._nm_per_permille
-        u_prev = tuple([c * nm for c in st.command])  # u_{k-1}: sent last period, acting during this one
+            return self._stop(Stop.from_workspace(StopCode.SINGULAR, exc))
+        try:
+            x_est = self._state_estimate(x_meas)
+        except WorkspaceError as exc:  # the model's prediction from the last estimate
+            return self._stop(Stop.from_workspace(StopCode.PREDICTION, exc))
+        u_prev = tuple([c * self._nm_per_permille for c in st.command])  # u_{k-1}: acting during this one
         try:
             inp = LawInput(st.k, q_inc, x_meas, pose, x_est, u_prev, self.estimator.accel_bias)
             output = self.law.step(inp, self.reference)
         except WorkspaceError as exc:
-            self.quick_stop(f"reference unreachable: {exc}")
-            return self._stopped_frames()
-        following = self.following.check(output.x_des, x_meas)
-        if following is not None:
-            self.quick_stop(following)
-            return self._stopped_frames()
-        lim_pm = self._limit
-        command = tuple([max(-lim_pm, min(lim_pm, round(t / nm))) for t in output.torque])
+            return self._stop(Stop.from_workspace(StopCode.REFERENCE, exc))
+        stop = self.following.check(output.x_des, x_meas)
+        if stop is not None:
+            return self._stop(stop)
+        command = self._quantise(output.torque)
         st.q_inc = q_inc
         self._q_age = 1
         st.x_meas = x_meas
         st.x_est = x_est
-        st.forward_residual = residual
+        st.forward_residual = fwd.residual_norm
         st.last_output = output
         self._u_acted = u_prev
         st.command = command
-        out = self._rpdo_frames(command)
+        out = self._rpdo_frames(Controlword.ENABLE_OPERATION, command)
         # on the period (SYNC) count, as the status frame when stopped and the rig's telemetry: the
         # tracking frame and the rig's true position then describe the same SYNC (a monitor pairs them)
         if st.periods % self.settings.telemetry_divider == 0:
@@ -470,16 +461,66 @@ class Firmware:
         st.k += 1
         return out
 
-    # ------------------------------------------------------------------ encoding
-    def _rpdo_frames(self, command: tuple[int, ...]) -> list[Frame]:
-        cw = Controlword.ENABLE_OPERATION
-        return [(c.frame_id, c.encode_raw(cw, t)) for c, t in zip(self._rpdo, command, strict=True)]
+    def _hold(self, positions: list[int | None]) -> list[Frame]:
+        """A period with a TPDO1 missing: nothing is computed from stale or missing data - the last
+        command goes out again and the estimate (if the law uses one) follows the model over the
+        period with the torque that acted - until a drive has missed more than `max_missing`."""
+        st = self.status
+        st.missing_total += 1
+        for i, p in enumerate(positions):
+            st.missing[i] = 0 if p is not None else st.missing[i] + 1
+        worst = max(range(4), key=lambda i: st.missing[i])
+        if st.missing[worst] > self.settings.max_missing:
+            return self._stop(Stop(StopCode.TPDO1_MISSING, worst + 1, (st.missing[worst],)))
+        if st.q_inc is not None:
+            self._q_age += 1
+        if st.q_inc is not None and self._estimate:
+            try:
+                st.x_est = self.estimator.propagate(self._u_acted)
+            except WorkspaceError as exc:
+                return self._stop(Stop.from_workspace(StopCode.PREDICTION, exc))
+        self._u_acted = tuple(c * self._nm_per_permille for c in st.command)
+        st.k += 1
+        return self._rpdo_frames(Controlword.ENABLE_OPERATION, st.command)
+
+    def _measure(self, q_inc: tuple[int, ...]) -> ForwardResult:
+        """The measure stage: the tool point from the four counts by the nominal forward
+        kinematics (each count read at the middle of its increment), started at the last one."""
+        st = self.status
+        guess = st.x_meas if st.q_inc is not None else (0.0, 0.0)
+        angle = self.scaling.arm_angle
+        return self.mechanism.forward([angle(q) for q in q_inc], guess)
+
+    def _state_estimate(self, x_meas: tuple[float, float]) -> tuple[float, float, float, float]:
+        """The estimate stage: the model-based estimate for a law that uses one, else the
+        measurement and its backward difference; at the first measurement the tool at rest there."""
+        st = self.status
+        if st.q_inc is None:
+            self.estimator.reset(x_meas)
+            return (x_meas[0], x_meas[1], 0.0, 0.0)
+        if self._estimate:
+            return self.estimator.update(x_meas, self._u_acted)
+        dt = self._q_age * self.period
+        return (x_meas[0], x_meas[1], (x_meas[0] - st.x_meas[0]) / dt, (x_meas[1] - st.x_meas[1]) / dt)
+
+    def _quantise(self, torque: tuple[float, ...]) -> tuple[int, ...]:
+        """The law's N·m to the wire's per-mille: nearest (ties to even), limited to the drive's limit."""
+        lim, nm = self._limit, self._nm_per_permille
+        return tuple([max(-lim, min(lim, round(t / nm))) for t in torque])
+
+    def _stop(self, stop: Stop) -> list[Frame]:
+        self.quick_stop(stop)
+        return self._stopped_frames()
+
+    # ------------------------------------------------------------------ encode
+    def _rpdo_frames(self, controlword: int, command: tuple[int, ...]) -> list[Frame]:
+        return [(fid, pack(controlword, t)) for (fid, pack), t in zip(self._rpdo_pack, command, strict=True)]
 
     def _stopped_frames(self) -> list[Frame]:
         st = self.status
         st.command = (0, 0, 0, 0)
         self._u_acted = (0.0, 0.0, 0.0, 0.0)
-        out = [(c.frame_id, c.encode_raw(Controlword.QUICK_STOP, 0)) for c in self._rpdo]
+        out = self._rpdo_frames(Controlword.QUICK_STOP, st.command)
         if st.periods % self.settings.telemetry_divider == 0:
             out.append(self._status_frame())
         return out
@@ -487,24 +528,22 @@ class Firmware:
     def _status_frame(self) -> Frame:
         st = self.status
         out = st.last_output
-        law_id = LAW_IDS.get(self.law.name, OTHER_LAW_ID)
-        unprod = out.s_unproductive if out else 0.0
         return self._telemetry[2].frame(
             {
                 "state": int(st.mode),
-                "law": law_id,
+                "law": self.law_id,
                 "overruns": st.overruns,
-                "s_unproductive": unprod,
+                "s_unproductive": out.s_unproductive if out else 0.0,
                 "cycle": st.periods % 65536,
             },
         )
 
     def _telemetry_frames(self, output: LawOutput) -> list[Frame]:
-        ich, trk, _ = self._telemetry
+        sch, trk, _ = self._telemetry
         st = self.status
-        i = output.s_channel
+        s = output.s_channel
         return [
-            ich.frame({"s_channel_1": i[0], "s_channel_2": i[1], "s_channel_3": i[2], "s_channel_4": i[3]}),
+            sch.frame({"s_channel_1": s[0], "s_channel_2": s[1], "s_channel_3": s[2], "s_channel_4": s[3]}),
             trk.frame(
                 {
                     "x_des": output.x_des[0],
@@ -515,6 +554,47 @@ class Firmware:
             ),
             self._status_frame(),
         ]
+
+
+# ---------------------------------------------------------------------- the checks
+def check_drive_states(states: list[PowerState | None]) -> Stop | None:
+    """Every drive must be in "operation enabled" while the law runs (a drive fault, a quick stop
+    or a corrupted statusword otherwise)."""
+    for i, ds in enumerate(states):
+        if ds is not PowerState.OPERATION_ENABLED:
+            return Stop(StopCode.LEFT_ENABLED, i + 1, (NO_STATE if ds is None else int(ds),))
+    return None
+
+
+def check_encoder_jump(
+    q_inc: tuple[int, ...], q_last: tuple[int, ...], age: int, max_jump: float
+) -> Stop | None:
+    """No count may move further than the mechanism can in the ``age`` periods since the last valid
+    one (``max_jump`` increments per period: max_joint_speed·Ts)."""
+    limit = max_jump * age
+    for i in range(4):
+        delta = q_inc[i] - q_last[i]
+        if abs(delta) > limit:
+            return Stop(StopCode.ENCODER_JUMP, i + 1, (delta, age), (limit,))
+    return None
+
+
+def check_forward_residual(fwd: ForwardResult, limit: float) -> Stop | None:
+    """Four counts that no tool point explains (the forward kinematics' residual beyond ``limit``,
+    m; 0 = off): a stuck or slipping encoder.  A NaN residual fails too."""
+    residual = fwd.residual_norm
+    if limit and not residual <= limit:
+        worst = max(range(4), key=lambda i: abs(fwd.residual[i]))
+        return Stop(StopCode.FORWARD_RESIDUAL, worst + 1, reals=(residual, limit))
+    return None
+
+
+def check_workspace(fwd: ForwardResult, limit: float) -> Stop | None:
+    """The measured tool point must be finite and within |x|, |y| <= ``limit`` (m)."""
+    x, y = fwd.x, fwd.y
+    if not (math.isfinite(x) and math.isfinite(y)) or abs(x) > limit or abs(y) > limit:
+        return Stop(StopCode.WORKSPACE, reals=(x, y))
+    return None
 
 
 class _TelemetryEncoder:

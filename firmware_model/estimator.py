@@ -206,7 +206,7 @@ class ToolStateEstimator:
         (f1, f2), Mr as (a, b, c) with det = ac − b², and the rows of R1."""
         s = self._s
         _, (m11, m12, m22), (n1, n2), r1_rows = self.mechanism.model_terms(
-            float(self.x), float(self.y), float(self.vx), float(self.vy)
+            float(self.x), float(self.y), float(self.vx), float(self.vy), angles=False
         )
         f1, f2 = -s(n1), -s(n2)
         r1 = []

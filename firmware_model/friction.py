@@ -17,9 +17,10 @@ with L(z) = |z| + log1p(exp(−2|z|)) − ln 2 (no overflow), tanh of the midpoi
 0.05·β (error below 2e-4·τc), and plain ±τc when both rates are beyond 20·β on the same side (tanh is
 1 to double precision there) - the common case, which needs no transcendental function.
 
-Precision.  ``precision="float32"`` evaluates with ``numpy.float32`` scalars (and numpy's float32
-exp/log1p/tanh), as a single-precision FPU; the difference L(z1) − L(z0) loses about |z|·6e-8 absolute,
-i.e. below 1e-4·τc for rates up to 10 rad/s.
+Precision.  ``precision="float32"`` evaluates with ``numpy.float32`` scalars and the firmware's own
+float32 exp/log1p/tanh (elementary.py: the C firmware computes them bit for bit alike), as a
+single-precision FPU; the difference L(z1) − L(z0) loses about |z|·6e-8 absolute, i.e. below 1e-4·τc
+for rates up to 10 rad/s.
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from .elementary import expf, log1pf, tanhf
 
 __all__ = ["FrictionModel"]
 
@@ -80,9 +83,9 @@ class _Evaluator:
         if precision == "float64":
             s: Callable[[Any], Any] = float
             self._tanh, self._exp, self._log1p, self._abs = math.tanh, math.exp, math.log1p, abs
-        elif precision == "float32":
+        elif precision == "float32":  # the firmware's own functions: the C computes them alike
             s = np.float32
-            self._tanh, self._exp, self._log1p, self._abs = np.tanh, np.exp, np.log1p, np.abs
+            self._tanh, self._exp, self._log1p, self._abs = tanhf, expf, log1pf, abs
         else:
             raise ValueError(f"precision must be 'float64' or 'float32', got {precision!r}")
         self._s = s

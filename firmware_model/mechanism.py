@@ -6,13 +6,17 @@ tool point P = x:  f_i(s) = B_i + l1·u(q1_i) + l2·u(q2_i) - x = 0,  with u(θ)
 
 Physical coordinates s = (x, y, q1_1..q1_4, q2_1..q2_4) (10), constraints f = 0 (8), so the tool
 point x (2) is the independent coordinate.  The same code serves the controller (nominal geometry)
-and the plant (true geometry): it is written once, here, on the firmware side (DESIGN.md §5).
+and the plant (true geometry): it is written once, here, on the firmware side (DESIGN.md §5).  Its
+transcendental functions (sin, cos, atan2, acos) are a parameter: the C library's for the plant,
+the firmware's own for the controller (elementary.py), which the C firmware computes bit for bit
+alike; the rest is +, −, ×, ÷ and √, exactly rounded everywhere.
 
 The per-cycle paths (`inverse`, `r1`, `forward`, `reduced_dynamics`) use plain Python floats: on
 arrays of 2-10 elements numpy costs 5-30x more per operation.  The numpy matrix forms (`mass_matrix`,
 `constraint_jacobian`, `null_space_basis`, `accel_dae`) are the reference the tests hold them to.
 `dynamics_terms` is the plant's fused form of `inverse` + `reduced_dynamics` + `r1` (no Pose, no
-angles, the trigonometry by rotation): the integrator evaluates it four times per control period.
+angles; the same rotation as `inverse`, the same operations): the integrator evaluates it four times
+per control period.
 """
 
 from __future__ import annotations
@@ -23,11 +27,32 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from .elementary import LIBM, ElementaryFunctions
+
 N_ARMS = 4
 
 
 class WorkspaceError(ValueError):
-    """A tool point the mechanism cannot reach, or reaches only close to a singularity."""
+    """A tool point the mechanism cannot reach, or reaches only close to a singularity.
+
+    The values behind the message are kept (the C firmware reports them, the message is made here):
+    ``kind`` "reach" (``value`` = the distance to the arm's base, ``limits`` = (l1, l2)) or
+    "singular" (``value`` = sin(q2 - q1), ``limits`` = (min_sin_elbow,)), ``arm`` 0-based."""
+
+    def __init__(self, kind: str, x: float, y: float, arm: int, value: float, limits: tuple[float, ...]):
+        self.kind, self.x, self.y, self.arm, self.value, self.limits = kind, x, y, arm, value, limits
+        if kind == "reach":
+            l1, l2 = limits
+            text = (
+                f"tool point ({x:.6f}, {y:.6f}) m is out of reach of arm {arm + 1}: distance "
+                f"{value:.6f} m to its base, reachable range ({abs(l1 - l2):.6f}, {l1 + l2:.6f}) m"
+            )
+        else:
+            text = (
+                f"tool point ({x:.6f}, {y:.6f}) m is too close to a singularity of arm {arm + 1}: "
+                f"|sin(q2-q1)| = {abs(value):.3f}, the margin requires >= {limits[0]:.3f}"
+            )
+        super().__init__(text)
 
 
 @dataclass(frozen=True)
@@ -125,16 +150,28 @@ class ForwardResult:
 
     @property
     def residual_norm(self) -> float:
-        return math.sqrt(sum(r * r for r in self.residual))
+        acc = 0.0  # summed in order (sum() of floats is compensated from Python 3.12 on; the C is not)
+        for r in self.residual:
+            acc += r * r
+        return math.sqrt(acc)
 
 
 class Mechanism:
     """Kinematics and dynamics of one geometry (nominal for the controller, true for the plant)."""
 
-    def __init__(self, geometry: Geometry, masses: MassModel | None = None, min_sin_elbow: float = 0.2):
+    def __init__(
+        self,
+        geometry: Geometry,
+        masses: MassModel | None = None,
+        min_sin_elbow: float = 0.2,
+        functions: ElementaryFunctions = LIBM,
+    ):
         self.geometry = geometry
         self.masses = masses
         self.min_sin_elbow = min_sin_elbow
+        # the transcendental functions: the C library's (the plant), or the firmware's own, which the
+        # C firmware computes bit for bit alike (the controller: elementary.FIRMWARE)
+        self.functions = functions
         self._arms = tuple(
             (b[0], b[1], l1, l2)
             for b, l1, l2 in zip(
@@ -144,7 +181,7 @@ class Mechanism:
         self._coef = (
             tuple(masses.arm_coefficients(l1) for l1 in geometry.proximal_lengths) if masses else None
         )
-        self._model_key: tuple[float, ...] | None = None  # model_terms' memo
+        self._model_key: tuple[float | bool, ...] | None = None  # model_terms' memo
         self._model_terms: Any = None
         # per-arm constants of the hot paths: (bx, by, l1, l2, l1², l2², 2·l1) and (l1, l2, a, b, c)
         self._kin = tuple((bx, by, l1, l2, l1 * l1, l2 * l2, 2.0 * l1) for bx, by, l1, l2 in self._arms)
@@ -155,31 +192,40 @@ class Mechanism:
         )
 
     # ------------------------------------------------------------------ kinematics
-    def inverse(self, x: float, y: float) -> Pose:
+    def inverse(self, x: float, y: float, angles: bool = True) -> Pose:
         """Drive and passive angles for tool point (x, y) on the configured elbow branch.
 
+        The sines and cosines come by rotation, with square roots only (as in `dynamics_terms`, the
+        same operations): u(q1) is the unit vector B→P turned by the elbow angle (its cosine from the
+        law of cosines), u(q2) = (P − E)/|P − E|.  The angles themselves (q1 = atan2(B→P) ± the elbow
+        angle, q2 = atan2(P − E)) take the mechanism's `functions`; ``angles=False`` leaves them out
+        (empty) for a caller that needs only the Jacobians.
         Raises WorkspaceError naming the point, the arm and the margin if an arm cannot reach it or
         would be closer to its stretched/folded singularity than `min_sin_elbow`."""
         elbow = self.geometry.elbow
         min_se = self.min_sin_elbow
-        sqrt, atan2, acos, cos, sin = math.sqrt, math.atan2, math.acos, math.cos, math.sin
+        sqrt = math.sqrt
+        atan2, acos = self.functions.atan2, self.functions.acos
         q1s, q2s, c1s, s1s, c2s, s2s, ses = [], [], [], [], [], [], []
         for i, (bx, by, l1, l2, l1sq, l2sq, l1x2) in enumerate(self._kin):
             dx, dy = x - bx, y - by
             r2 = dx * dx + dy * dy
             r = sqrt(r2)
-            cos_alpha = (r2 + l1sq - l2sq) / (r * l1x2) if r > 0 else 2.0
-            if not -1.0 < cos_alpha < 1.0:
+            ca = (r2 + l1sq - l2sq) / (r * l1x2) if r > 0 else 2.0
+            if not -1.0 < ca < 1.0:
                 raise _out_of_reach(x, y, i, r, l1, l2)
-            q1 = atan2(dy, dx) + elbow * acos(cos_alpha)
-            c1, s1 = cos(q1), sin(q1)
-            q2 = atan2(y - (by + l1 * s1), x - (bx + l1 * c1))
-            c2, s2 = cos(q2), sin(q2)
+            sa = elbow * sqrt(1.0 - ca * ca)
+            ux, uy = dx / r, dy / r
+            c1, s1 = ux * ca - uy * sa, uy * ca + ux * sa
+            ex, ey = dx - l1 * c1, dy - l1 * s1  # P - E
+            d = sqrt(ex * ex + ey * ey)
+            c2, s2 = ex / d, ey / d
             se = s2 * c1 - c2 * s1
             if abs(se) < min_se:
                 raise _too_singular(x, y, i, se, min_se)
-            q1s.append(q1)
-            q2s.append(q2)
+            if angles:
+                q1s.append(atan2(dy, dx) + elbow * acos(ca))
+                q2s.append(atan2(ey, ex))
             c1s.append(c1)
             s1s.append(s1)
             c2s.append(c2)
@@ -220,11 +266,11 @@ class Mechanism:
 
         Each drive angle puts its elbow E_i; the tool point should lie at distance l2 from every
         elbow.  Minimises Σ(|x - E_i| - l2_i)², started from `guess` (the last estimate in a loop)."""
-        cos, sin, sqrt = math.cos, math.sin, math.sqrt
-        elbows = [
-            (bx + l1 * cos(q), by + l1 * sin(q), l2)
-            for (bx, by, l1, l2), q in zip(self._arms, q1, strict=True)
-        ]
+        sincos, sqrt = self.functions.sincos, math.sqrt
+        elbows = []
+        for (bx, by, l1, l2), q in zip(self._arms, q1, strict=True):
+            s, c = sincos(q)
+            elbows.append((bx + l1 * c, by + l1 * s, l2))
         x, y = guess
         it = 0
         for it in range(1, max_iter + 1):  # noqa: B007 - the count is reported
@@ -246,8 +292,10 @@ class Mechanism:
             y -= sy
             if sx * sx + sy * sy < tol * tol:
                 break
-        hypot = math.hypot
-        res = [hypot(x - ex, y - ey) - l2 for ex, ey, l2 in elbows]
+        res = []
+        for ex, ey, l2 in elbows:
+            dx, dy = x - ex, y - ey
+            res.append(sqrt(dx * dx + dy * dy) - l2)
         return ForwardResult(x, y, tuple(res), it)
 
     def closure_jacobians(
@@ -304,16 +352,17 @@ class Mechanism:
         return _reduced_terms(self.masses.end_effector_mass, arms, vx, vy)
 
     def model_terms(
-        self, x: float, y: float, vx: float, vy: float
+        self, x: float, y: float, vx: float, vy: float, angles: bool = True
     ) -> tuple[Pose, tuple[float, float, float], tuple[float, float], tuple[tuple[float, float], ...]]:
-        """(pose, Mr, n, R1) at a state: what a model-based law or estimator linearises with.
+        """(pose, Mr, n, R1) at a state: what a model-based law or estimator linearises with
+        (``angles=False``: the pose without its angles, see `inverse`).
 
         The last evaluation is kept (a pure memo, same results): the estimator's prediction in
         period k starts from the state the GPC linearised at in period k−1, so it costs nothing."""
-        key = (x, y, vx, vy)
+        key = (x, y, vx, vy, angles)
         if key == self._model_key:
             return self._model_terms
-        pose = self.inverse(x, y)
+        pose = self.inverse(x, y, angles)
         m11, m12, m22, n1, n2, r1x, r1y, _ = self._pose_terms(pose, vx, vy)  # R1 as `r1(pose)` has it
         terms = (pose, (m11, m12, m22), (n1, n2), tuple(zip(r1x, r1y, strict=True)))
         self._model_key, self._model_terms = key, terms
@@ -448,17 +497,11 @@ class Mechanism:
 
 
 def _out_of_reach(x: float, y: float, i: int, r: float, l1: float, l2: float) -> WorkspaceError:
-    return WorkspaceError(
-        f"tool point ({x:.6f}, {y:.6f}) m is out of reach of arm {i + 1}: distance "
-        f"{r:.6f} m to its base, reachable range ({abs(l1 - l2):.6f}, {l1 + l2:.6f}) m"
-    )
+    return WorkspaceError("reach", x, y, i, r, (l1, l2))
 
 
 def _too_singular(x: float, y: float, i: int, se: float, min_se: float) -> WorkspaceError:
-    return WorkspaceError(
-        f"tool point ({x:.6f}, {y:.6f}) m is too close to a singularity of arm {i + 1}: "
-        f"|sin(q2-q1)| = {abs(se):.3f}, the margin requires >= {min_se:.3f}"
-    )
+    return WorkspaceError("singular", x, y, i, se, (min_se,))
 
 
 def _reduced_terms(

@@ -14,10 +14,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["FOLLOWING_ERROR", "FollowingErrorMonitor"]
+from .stops import FOLLOWING_ERROR, Stop, StopCode
 
-#: First words of the stop reason, so that a report or a test can tell this stop from the others.
-FOLLOWING_ERROR = "following error"
+__all__ = ["FOLLOWING_ERROR", "FollowingErrorMonitor"]
 
 
 @dataclass
@@ -41,10 +40,12 @@ class FollowingErrorMonitor:
         self.error = 0.0
         self.peak = 0.0
 
-    def check(self, desired: tuple[float, float], measured: tuple[float, float]) -> str | None:
-        """This period's reference and measured tool point (m): the stop reason once the error has
-        stayed beyond the window for more than ``periods`` periods, else None."""
-        e = math.hypot(desired[0] - measured[0], desired[1] - measured[1])
+    def check(self, desired: tuple[float, float], measured: tuple[float, float]) -> Stop | None:
+        """This period's reference and measured tool point (m): the stop once the error has stayed
+        beyond the window for more than ``periods`` periods, else None.  The distance is
+        √(dx² + dy²) (not math.hypot, whose own algorithm the C firmware does not share)."""
+        dx, dy = desired[0] - measured[0], desired[1] - measured[1]
+        e = math.sqrt(dx * dx + dy * dy)
         self.error = e
         if e > self.peak:
             self.peak = e
@@ -54,8 +55,6 @@ class FollowingErrorMonitor:
         self.over += 1
         if self.over <= self.periods:
             return None
-        return (
-            f"{FOLLOWING_ERROR}: the tool is {e * 1e3:.2f} mm from the reference, beyond the "
-            f"{self.window * 1e3:.2f} mm window for {self.over} periods "
-            f"({self.over * self.period * 1e3:.0f} ms; time out {self.periods * self.period * 1e3:.0f} ms)"
+        return Stop(
+            StopCode.FOLLOWING_ERROR, ints=(self.over, self.periods), reals=(e, self.window, self.period)
         )

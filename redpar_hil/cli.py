@@ -21,6 +21,7 @@ from rich.markup import escape
 
 from firmware_model.codec import FrameError
 from firmware_model.mechanism import WorkspaceError
+from firmware_model.native import IMPLEMENTATIONS
 
 from . import exit_codes
 from .argtypes import at_least, bounded
@@ -29,7 +30,7 @@ from .faults import KINDS, parse_fault
 from .runners.recorder import RecorderError
 from .runners.roles import RoleError
 from .runners.signals import stop_on_signals
-from .settings import ARITHMETICS, LAWS, RunConfig, load_run_config
+from .settings import ARITHMETICS, LAWS, RunConfig, implementation_problem, load_run_config
 from .trajectory import TrajectoryError
 from .wire.bus import BusOpenError, BusSettings
 from .wire.busload import BusLoadError
@@ -84,6 +85,7 @@ REPORT_COMMANDS = (
     ("plot", "recordings"),
     ("replay", "recordings"),
     ("sweep", "sweep"),
+    ("pil", "pil"),
 )
 
 
@@ -183,6 +185,12 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         choices=ARITHMETICS,
         help="fixed: integer PSD, float32 matrix work (the MCU); float: float64 reference",
     )
+    g.add_argument(
+        "--firmware",
+        choices=IMPLEMENTATIONS,
+        help="model: the Python firmware model; c: the C firmware (firmware/, bit-identical; "
+        "docs/FIRMWARE.md). Default: [firmware] implementation, model",
+    )
     g = p.add_argument_group("robot and run")
     g.add_argument(
         "--config",
@@ -265,6 +273,13 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         cfg = cfg.with_law("decentralized", projection=False)
     if args.arith:
         cfg = replace(cfg, arithmetic=args.arith)
+    if args.firmware:
+        cfg = replace(cfg, firmware=replace(cfg.firmware, implementation=args.firmware))
+    why = implementation_problem(cfg)  # also after --controller / --arith
+    if why:
+        raise UsageError(
+            f"--firmware c: {why}" if args.firmware == "c" else f"[firmware] implementation: {why}"
+        )
     robot = cfg.robot
     if args.seed is not None:
         robot = robot.with_inaccuracy(robot.inaccuracy.tolerance or 0.0005, args.seed)

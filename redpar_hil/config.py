@@ -16,6 +16,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from firmware_model.elementary import FIRMWARE
 from firmware_model.mechanism import Geometry, MassModel, Mechanism, WorkspaceError
 from firmware_model.units import DriveScaling
 
@@ -262,8 +263,9 @@ class RobotConfig:
         return Mechanism(self.nominal, self.masses, self.min_sin_elbow)
 
     def controller_mechanism(self) -> Mechanism:
-        """The firmware's model: `controller_geometry` with the nominal masses."""
-        return Mechanism(self.controller_geometry, self.masses, self.min_sin_elbow)
+        """The firmware's model: `controller_geometry` with the nominal masses, computed with the
+        firmware's own elementary functions (the C firmware's, bit for bit)."""
+        return Mechanism(self.controller_geometry, self.masses, self.min_sin_elbow, functions=FIRMWARE)
 
     def true_mechanism(self) -> Mechanism:
         # the plant may move slightly closer to a singularity than the controller allows itself

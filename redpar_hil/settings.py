@@ -25,9 +25,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from firmware_model import native
 from firmware_model.cycle import FirmwareSettings
 from firmware_model.laws.centralized import AxisGains, CentralizedSettings
 from firmware_model.laws.decentralized import DecentralizedSettings
+from firmware_model.native import IMPLEMENTATIONS
 from firmware_model.psd import PSDGains, coefficient_limits
 
 from .boot_config import BootOptions, boot_options
@@ -204,6 +206,7 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         following_error_periods=round(
             f.number("following_error_time", FOLLOWING_ERROR_TIME, low=0.0, high=60.0) / robot.period
         ),
+        implementation=f.choice("implementation", IMPLEMENTATIONS, "model"),
     )
     f.finish()
     r = top.table("rig")
@@ -246,8 +249,30 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
     faults = faults_from_toml(top.value("fault", None), robot.period, source)
     boot = boot_options(top.table("boot", required=False))
     top.finish()
-    return RunConfig(
+    cfg = RunConfig(
         robot, law, arith, dec, cen, gpc, fw, rig, bus, traj, faults, residual_auto, source, custom, boot
+    )
+    why = implementation_problem(cfg)
+    if why:
+        raise f.error("implementation", why)
+    return cfg
+
+
+def implementation_problem(cfg: RunConfig) -> str | None:
+    """Why ``[firmware] implementation = "c"`` cannot run this configuration (None: it can, or the
+    model runs): the C firmware is not built here, or the configuration uses what is model-only."""
+    if cfg.firmware.implementation != "c":
+        return None
+    g = cfg.gpc
+    return (
+        native.unsupported(
+            cfg.law,
+            cfg.arithmetic,
+            user_law=cfg.custom_law is not None and cfg.law == cfg.custom_law.name,
+            gpc_qp=g.constrained or g.anti_backlash_preload > 0,
+            horizon=g.horizon,
+        )
+        or native.available()
     )
 
 

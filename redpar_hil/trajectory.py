@@ -680,6 +680,11 @@ class Trajectory:
         out.setflags(write=False)
         return out
 
+    def table(self) -> tuple[np.ndarray, int]:
+        """The positions (N, 2) and where the reference ends (N: the last sample held after it), for
+        the C firmware, which reads a table instead of calling `sample` (laws/base.Reference)."""
+        return self.position, self._n
+
     def preview_wrapped(self, k: int, horizon: int) -> np.ndarray:
         """Like :meth:`preview` but continuing into the next lap (indices mod N); needs :attr:`is_closed`."""
         if not self._closed:

@@ -374,13 +374,16 @@ def test_codec_source_imports_neither_python_can_nor_redpar_hil() -> None:
     assert not imported & {"can", "redpar_hil"}
 
 
+_X_DES = MessageSet.load().frame("CTRL_TRACKING").signal("x_des")
+
+
 @given(st.floats(allow_nan=True, allow_infinity=True, width=64))
 @settings(max_examples=300)
 def test_saturated_telemetry_value_one_rule_for_range_nan_and_inf(value: float) -> None:
     """codec.Saturator is the one phys -> raw rule of the informative signals (the firmware's
     telemetry and the rig's): the DBC's nearest raw value within range, the range end beyond it and
     for ±inf, the raw value of 0 for NaN - compared with the strict physical path, range-clamped."""
-    spec = MessageSet.load().frame("CTRL_TRACKING").signal("x_des")  # int16, 1e-5 m per LSB
+    spec = _X_DES  # int16, 1e-5 m per LSB
     lo, hi = spec.raw_range
     raw = spec.saturator().raw(value)
     assert lo <= raw <= hi and isinstance(raw, int)

@@ -27,8 +27,10 @@ def test_the_monitor_trips_only_after_the_time_out_beyond_the_window() -> None:
     assert mon.check((0.0, 0.0), near) is None and mon.over == 0  # back inside: the time restarts
     for _ in range(3):
         assert mon.check((0.0, 0.0), far) is None
-    reason = mon.check((0.0, 0.0), far)  # the 4th consecutive period beyond the window
-    assert reason is not None and reason.startswith(FOLLOWING_ERROR)
+    stop = mon.check((0.0, 0.0), far)  # the 4th consecutive period beyond the window
+    assert stop is not None and not stop.code.fault  # the controller's own stop: QUICK_STOP
+    reason = stop.reason
+    assert reason.startswith(FOLLOWING_ERROR)
     assert "6.00 mm" in reason and "5.00 mm window" in reason and "4 periods" in reason
     assert mon.peak == pytest.approx(0.006, rel=1e-12)
     off = FollowingErrorMonitor(window=0.0, periods=0, period=0.002)

@@ -252,7 +252,7 @@ class _LinearMechanism:
         return self.mr, (0.0, 0.0), [0.0] * 4
 
     def model_terms(
-        self, x: float, y: float, vx: float, vy: float
+        self, x: float, y: float, vx: float, vy: float, angles: bool = True
     ) -> tuple[None, tuple[float, float, float], tuple[float, float], tuple[tuple[float, float], ...]]:
         return None, self.mr, (0.0, 0.0), self.r1_rows
 
@@ -501,10 +501,14 @@ def test_closed_loop_float32_firmware_mode() -> None:
 # and then (1 ‰ = 0.02 N·m; one increment ≈ 3 µm at the tool). The loop is stable, so flips do not
 # accumulate: the figures stay within GOLDEN_TOLERANCE, far below what a change of the law shows (the
 # friction compensation below moves them by tens of per cent). Bit-identity is a property of one machine
-# and install: the test after this one checks it by running twice.
+# and install: the test after this one checks it by running twice.  The float32 figures were recorded
+# again when the law's two N-sized products got a defined order (sums over the inner index in sequence,
+# the C firmware's loops, instead of BLAS; issue 22): max error unchanged, RMS +0.2 %, Σ|u| −1.3 %
+# (5172.07 before) - the float32 law's internal-torque dither of about 1 ‰ on drives 1 and 3, which
+# moves nothing; the float64 figures did not move.
 _BEFORE_FRICTION_COMPENSATION = {
     "float64": (8.90461270533012e-06, 2.3182392845282672e-06, 5059.822955183681),
-    "float32": (8.824844225097646e-06, 2.3385238086195763e-06, 5172.071857352625),
+    "float32": (8.824844225097646e-06, 2.342296511071184e-06, 5107.358707355568),
 }
 # (max error, RMS error, Σ|u|): one encoder increment at the tool; 2 % of RMS; 100 flipped ‰ steps of
 # Σ|u| ≈ 5000 N·m over 2851 periods × 4 drives.

@@ -30,6 +30,9 @@ class Reference(Protocol):
         """Desired positions of periods k+1 .. k+horizon, shape (horizon, 2)."""
         ...
 
+    # optional, for the C firmware (native.py), which reads a table: ``table() -> (positions (N, 2),
+    # end)``, sample k being position ``min(k, end - 1) mod N`` (end 0: ``k mod N``, lapped forever)
+
 
 @dataclass(frozen=True, slots=True)
 class LawInput:
@@ -62,6 +65,9 @@ class ControlLaw(Protocol):
     name: str
     n_tuning_parameters: int
     uses_estimate: bool  # whether the cycle must run its state estimator for this law
+    # optional, True if absent: whether the law reads the angles of LawInput.pose (q1, q2); the
+    # shipped laws need only its sines and cosines (R1) and spare the cycle the atan2/acos
+    uses_pose_angles: bool
 
     def reset(self) -> None: ...
 

@@ -11,6 +11,7 @@ steps; the redistribution runs in float32.  `float` is the float64 reference.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from ..fixed_point import OverflowCounter
@@ -47,6 +48,7 @@ class CentralizedPSD:
     name = "centralized"
     n_tuning_parameters = 6
     uses_estimate = False  # PSD on the measured tool point
+    uses_pose_angles = False  # R1 of the pose only
 
     def __init__(
         self,
@@ -110,10 +112,12 @@ class CentralizedPSD:
         r1 = self.mechanism.r1(inp.pose)
         torque = redistribute(r1, force, self._rnd)
         s_channel = redistribute(r1, force_s, self._rnd)
-        removed = unproductive(r1, s_channel)
+        removed_sq = 0.0  # |unproductive part|², summed in order (as the C firmware does)
+        for v in unproductive(r1, s_channel):
+            removed_sq += v * v
         return LawOutput(
             torque=tuple(torque),
             x_des=(xd, yd),
             s_channel=tuple(s_channel),
-            s_unproductive=sum(v * v for v in removed) ** 0.5,
+            s_unproductive=math.sqrt(removed_sq),
         )

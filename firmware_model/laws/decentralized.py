@@ -47,6 +47,7 @@ class DecentralizedPSD:
 
     n_tuning_parameters = 3
     uses_estimate = False  # PSD on the encoder counts
+    uses_pose_angles = False  # R1 of the pose only
 
     def __init__(
         self,
@@ -119,7 +120,9 @@ class DecentralizedPSD:
         s = self.s_channels()
         r1 = self.mechanism.r1(inp.pose)
         productive = project(r1, s, self._rnd)
-        removed = [a - b for a, b in zip(s, productive, strict=True)]
+        removed_sq = 0.0  # |s − productive|², summed in order (as the C firmware does)
+        for a, b in zip(s, productive, strict=True):
+            removed_sq += (a - b) * (a - b)
         if self.settings.projection:
             if self.fixed:
                 for state, value in zip(self.states, productive, strict=True):
@@ -131,5 +134,5 @@ class DecentralizedPSD:
             torque=tuple(torque),
             x_des=(xd, yd),
             s_channel=tuple(s),
-            s_unproductive=math.sqrt(sum(v * v for v in removed)),
+            s_unproductive=math.sqrt(removed_sq),
         )

@@ -96,8 +96,11 @@ it is 7.7 µm; on the reference path 14.9 vs 11.2 µm (8.9 µm without preload).
 
 Precision.  ``precision="float32"`` does the law's own matrix work in IEEE single precision, as an
 MCU with a single-precision FPU: the per-period scalar work (B_c, d, the 2×2 eigen-problem, the
-prediction of X(k+1)) in ``numpy.float32`` scalars, the N-sized products with float32 arrays (the
-constant factors are computed in float64 once and stored rounded to float32).  The inputs from
+prediction of X(k+1)) in ``numpy.float32`` scalars, the N-sized products with float32 arrays summed
+over their inner index in sequence (a defined order, not BLAS's: the C firmware's loops give the same
+bits; the constant factors are computed in float64 once and stored rounded to float32), the 2×2
+eigenvector by square roots alone (no trigonometry, whose last bits differ between libraries).  The
+inputs from
 the shared mechanism code (Mr, n, R1 in float64) are rounded on entry.  The QP data are formed
 in float32, but DAQP's Python binding solves in double (its C code builds in single precision).
 The friction feedforward's joint rates and means are float32 too; only the reference's position
@@ -223,10 +226,7 @@ class GPC:
         s = self._s
         self._ts, self._half_ts2 = s(ts), s(0.5 * ts * ts)
         self.period_inverse = 1.0 / ts
-        if self._f32:
-            self._sqrt, self._atan2, self._cos, self._sin = np.sqrt, np.arctan2, np.cos, np.sin
-        else:
-            self._sqrt, self._atan2, self._cos, self._sin = math.sqrt, math.atan2, math.cos, math.sin
+        self._sqrt = np.sqrt if self._f32 else math.sqrt
         th = np.linspace(0.0, _TWO_PI, 720, endpoint=False)
         self._circle = np.vstack((np.cos(th), np.sin(th)))
         self.reset()
@@ -265,7 +265,7 @@ class GPC:
         s = self._s
         mech = self.mechanism
         pose, (m11, m12, m22), (n1, n2), r1_rows = mech.model_terms(
-            float(x_est[0]), float(x_est[1]), float(v_est[0]), float(v_est[1])
+            float(x_est[0]), float(x_est[1]), float(v_est[0]), float(v_est[1]), angles=False
         )
         a, b, c = s(m11), s(m12), s(m22)
         det = a * c - b * b
@@ -381,7 +381,7 @@ class GPC:
             x1, v1 = self._next_state(x_est, v_est, u_prev, bc, d)
         self.last_state_next = (float(x1[0]), float(x1[1]), float(v1[0]), float(v1[1]))
 
-        # B_c = Y·diag(σ)·Zᵀ from the 2×2 B_c·B_cᵀ (closed form; MCU: sqrtf, atan2f, cosf, sinf)
+        # B_c = Y·diag(σ)·Zᵀ from the 2×2 B_c·B_cᵀ (closed form, square roots only)
         b0, b1 = bc
         g00 = b0[0] * b0[0] + b0[1] * b0[1] + b0[2] * b0[2] + b0[3] * b0[3]
         g01 = b0[0] * b1[0] + b0[1] * b1[1] + b0[2] * b1[2] + b0[3] * b1[3]
@@ -389,8 +389,7 @@ class GPC:
         half_sum, half_diff = (g00 + g11) * s(0.5), (g00 - g11) * s(0.5)
         rad = self._sqrt(half_diff * half_diff + g01 * g01)
         sig2 = np.array((half_sum + rad, max(half_sum - rad, s(0.0))), dtype=dt)  # σ1², σ2²
-        theta = self._atan2(g01 * s(2.0), g00 - g11) * s(0.5)
-        cs, sn = self._cos(theta), self._sin(theta)  # Y = [[cs, -sn], [sn, cs]]
+        cs, sn = self._eigenvector(half_diff, g01, rad)  # Y = [[cs, -sn], [sn, cs]]
         yt_bc = (
             [cs * b0[j] + sn * b1[j] for j in range(4)],  # Yᵀ·B_c = diag(σ)·Zᵀ
             [cs * b1[j] - sn * b0[j] for j in range(4)],
@@ -413,11 +412,16 @@ class GPC:
 
         # first row only: u_k = Σ_j c_j·(Yᵀ·B_c)_j,  c_j = h_jᵀ·(W − F)·Y_j,  h_j = P·(q0 ⊙ s/(s²σ_j² + λ));
         # W − F = W_rel − F_basis·[ẋ(k+1); d] with W_rel = W − x(k+1) (small float32 cancellation)
+        # The two products are sums over their inner index in order (np.add.accumulate is a sequential
+        # scan; each element-wise float32 operation is exactly rounded): the arithmetic is defined, and
+        # the C firmware does the same loops (no BLAS, whose order and FMA use are its own).
         self.last_qp = None
         buf = self._buf  # [W_rel | F_basis], N×4
         np.subtract(ref[1 : n + 1] if not self._f32 else ref[1 : n + 1].astype(dt), x1, out=buf[:, :2])
-        h = self._pt_t @ (self._q0s_col / (self._sv2_col * sig2 + self._lam))  # N×2
-        (hw00, hw01, hf00, hf01), (hw10, hw11, hf10, hf11) = (h.T @ buf).tolist()
+        g = self._q0s_col / (self._sv2_col * sig2 + self._lam)  # N×2
+        h = np.add.accumulate(self._pt_t[:, :, None] * g[None, :, :], axis=1)[:, -1, :]  # P·g, N×2
+        hb = np.add.accumulate(h[:, :, None] * buf[:, None, :], axis=0)[-1]  # hᵀ·buf, 2×4
+        (hw00, hw01, hf00, hf01), (hw10, hw11, hf10, hf11) = hb.tolist()
         vx1, vy1 = v1
         d0, d1 = d
         e00 = s(hw00) - s(hf00) * vx1 - s(hf01) * d0  # (h_0ᵀ(W − F))_x
@@ -430,6 +434,23 @@ class GPC:
         if ff is not None:
             return [float(c0 * r0[j] + c1 * r1[j] + ff[j]) for j in range(4)]
         return [float(c0 * r0[j] + c1 * r1[j]) for j in range(4)]
+
+    def _eigenvector(self, half_diff: Any, g01: Any, rad: Any) -> tuple[Any, Any]:
+        """(cos θ, sin θ) of the rotation Y that diagonalises [[g00, g01], [g01, g11]], θ =
+        atan2(2·g01, g00 − g11)/2 in (−π/2, π/2], without trigonometry: cos 2θ = half_diff/rad,
+        sin 2θ = g01/rad, then the half angle from the larger of cos θ (half_diff ≥ 0) or |sin θ|
+        (its sign that of g01), the other by sin 2θ = 2·sin θ·cos θ."""
+        s = self._s
+        if rad == s(0.0):  # B_c·B_cᵀ a multiple of I: any rotation, θ = 0 as atan2(0, 0)
+            return s(1.0), s(0.0)
+        half = s(0.5)
+        if half_diff >= s(0.0):
+            cs = self._sqrt((s(1.0) + half_diff / rad) * half)
+            return cs, g01 / rad * half / cs
+        sn = self._sqrt((s(1.0) - half_diff / rad) * half)
+        if g01 < s(0.0):
+            sn = -sn
+        return g01 / rad * half / sn, sn
 
     def _friction_feedforward(self, ref: np.ndarray, jac: list[tuple[Any, Any]]) -> tuple[Any, ...]:
         """Mean friction torque per drive over [t_{k+1}, t_{k+2}] - the period u_k acts in - along the
@@ -693,6 +714,7 @@ class GPCLaw:
     name = "gpc"
     n_tuning_parameters = 2
     uses_estimate = True  # predicts from the estimated state
+    uses_pose_angles = False  # linearises at the estimate, not at the measured pose
 
     def __init__(self, gpc: GPC, soft_start_periods: int = 50):
         self.gpc = gpc

@@ -3,7 +3,9 @@
 Sections (``--only`` picks some; every figure is a median over ``--repeats`` runs unless said otherwise):
 
 - **lockstep**: simulated seconds per wall second of each controller on the reference trajectory, the
-  full CAN path over python-can's ``virtual`` bus, fixed and float arithmetic.  Also the speed on the
+  full CAN path over python-can's ``virtual`` bus, fixed and float arithmetic, with the firmware model
+  and, side by side in the same interleaved runs, the C firmware (``[firmware] implementation = "c"``,
+  fixed arithmetic: the same recording, bit for bit, tests/test_firmware_c.py).  Also the speed on the
   process's CPU time (less sensitive to other programs on a shared machine), the median period, and a
   fixed pure-Python workload timed before each run (how fast the machine was at that moment).
 - **breakdown**: one instrumented lockstep run per controller: every piece of a period is timed where it
@@ -86,6 +88,7 @@ class BenchSettings:
     long_seconds: float = 600.0
     rt_priority: int | None = None  # SCHED_FIFO priority for the real-time runs (Linux, privileged)
     busy_waits: tuple[float | None, ...] = (None,)  # real-time pacers: None spins the whole period
+    firmwares: tuple[str, ...] = ("model", "c")  # lockstep: the firmware model and the C firmware
 
     @classmethod
     def quick(cls, **changes: Any) -> BenchSettings:
@@ -100,11 +103,11 @@ class BenchSettings:
         return replace(base, **changes)
 
 
-def _cfg(law: str, arithmetic: str = "fixed", period: float | None = None) -> Any:
+def _cfg(law: str, arithmetic: str = "fixed", period: float | None = None, firmware: str = "model") -> Any:
     from ..settings import load_run_config
 
     cfg = load_run_config().with_law(law)
-    cfg = replace(cfg, arithmetic=arithmetic)
+    cfg = replace(cfg, arithmetic=arithmetic, firmware=replace(cfg.firmware, implementation=firmware))
     if period is not None:
         cfg = replace(cfg, robot=replace(cfg.robot, period=period))
     return cfg
@@ -167,11 +170,13 @@ def _percentile(sorted_values: Sequence[float], q: float) -> float:
 
 
 # ---------------------------------------------------------------------------- lockstep speed
-def lockstep_once(law: str, arithmetic: str, periods: int | None = None, cfg: Any = None) -> dict[str, float]:
+def lockstep_once(
+    law: str, arithmetic: str, periods: int | None = None, cfg: Any = None, firmware: str = "model"
+) -> dict[str, float]:
     """One lockstep run: speed on wall and CPU time, and the per-period wall time distribution."""
     from ..runners.run import RunOptions, run
 
-    cfg = cfg if cfg is not None else _cfg(law, arithmetic)
+    cfg = cfg if cfg is not None else _cfg(law, arithmetic, firmware=firmware)
     step_times: list[float] = []
     cpu0: list[float] = []
 
@@ -232,20 +237,34 @@ def reference_work_ms(repeats: int = 3) -> float:
 def lockstep_speeds(settings: BenchSettings, progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
     """Median lockstep figures of every controller × arithmetic (runs interleaved across cases, so a
     slow spell of the machine spreads over all of them), each run next to `reference_work_ms`."""
-    cases = [(law, a) for law in settings.controllers for a in settings.arithmetics]
-    runs: dict[tuple[str, str], list[dict[str, float]]] = defaultdict(list)
+    from firmware_model import native
+
+    firmwares = list(settings.firmwares)
+    if "c" in firmwares and native.available() is not None:
+        progress(f"lockstep: no C firmware here ({native.available()})")
+        firmwares.remove("c")
+    cases = [
+        (law, a, fw)
+        for law in settings.controllers
+        for a in settings.arithmetics
+        for fw in firmwares
+        if fw == "model" or a == "fixed"  # the C firmware runs the fixed-point datapath only
+    ]
+    runs: dict[tuple[str, str, str], list[dict[str, float]]] = defaultdict(list)
     for r in range(settings.repeats):
-        for law, a in cases:
-            progress(f"lockstep {law}/{a} run {r + 1}/{settings.repeats}")
+        for law, a, fw in cases:
+            progress(f"lockstep {law}/{a}/{fw} run {r + 1}/{settings.repeats}")
             reference = reference_work_ms()
-            runs[(law, a)].append(lockstep_once(law, a, settings.periods) | {"reference_ms": reference})
+            figures = lockstep_once(law, a, settings.periods, firmware=fw)
+            runs[(law, a, fw)].append(figures | {"reference_ms": reference})
     out = []
-    for law, a in cases:
-        rs = runs[(law, a)]
+    for law, a, fw in cases:
+        rs = runs[(law, a, fw)]
         out.append(
             {
                 "controller": law,
                 "arithmetic": a,
+                "firmware": fw,
                 "repeats": len(rs),
                 "periods": rs[0]["periods"],
                 "speed_median": _median([x["speed"] for x in rs]),
@@ -711,6 +730,7 @@ def tables(results: dict[str, Any]) -> list[Table]:
         for h in (
             "controller",
             "arith",
+            "firmware",
             "periods",
             "speed ×",
             "CPU speed ×",
@@ -725,6 +745,7 @@ def tables(results: dict[str, Any]) -> list[Table]:
             t.add_row(
                 r["controller"],
                 r["arithmetic"],
+                r.get("firmware", "model"),
                 str(r["periods"]),
                 f"{r['speed_median']:.2f}",
                 f"{r['cpu_speed_median']:.2f}",
@@ -872,7 +893,15 @@ def settings_from_args(args: argparse.Namespace) -> BenchSettings:
     """BenchSettings from the command line (``--quick`` first, explicit options over it)."""
     s = BenchSettings.quick() if args.quick else BenchSettings()
     changes: dict[str, Any] = {}
-    for name in ("repeats", "periods", "realtime_seconds", "long_seconds", "controllers", "horizons"):
+    for name in (
+        "repeats",
+        "periods",
+        "realtime_seconds",
+        "long_seconds",
+        "controllers",
+        "horizons",
+        "firmwares",
+    ):
         v = getattr(args, name)
         if v is not None:
             changes[name] = v
@@ -909,6 +938,12 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
     p.add_argument("--repeats", type=int, help="runs per figure, medians reported (default 5)")
     p.add_argument("--periods", type=int, help="periods per lockstep run (default: the reference trajectory)")
     p.add_argument("--controllers", type=_names(CONTROLLERS), help="comma-separated (default: all three)")
+    p.add_argument(
+        "--firmware",
+        dest="firmwares",
+        type=_names(("model", "c")),
+        help="lockstep: the firmware model and/or the C firmware, comma-separated (default: model,c)",
+    )
     p.add_argument(
         "--horizons",
         type=lambda s: tuple(int(v) for v in s.split(",")),

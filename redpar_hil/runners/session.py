@@ -20,6 +20,7 @@ from firmware_model.laws.base import ControlLaw, LawContext, Reference
 from firmware_model.laws.centralized import CentralizedPSD
 from firmware_model.laws.decentralized import DecentralizedPSD
 from firmware_model.mechanism import Mechanism
+from firmware_model.native import CFirmware
 
 from ..boot_config import boot_config
 from ..rig.drive import DriveConfig
@@ -41,6 +42,10 @@ class LapReference:
         if self.end is not None and k >= self.end:
             return self.trajectory.sample(k)  # past the end: the final, held sample
         return self.trajectory.sample_wrapped(k)
+
+    def table(self) -> tuple[np.ndarray, int]:
+        """One lap's positions and the period the laps end (0: lapped forever), for the C firmware."""
+        return self.trajectory.position, self.end or 0
 
     def preview(self, k: int, horizon: int) -> np.ndarray:
         traj = self.trajectory
@@ -121,12 +126,15 @@ def build_law(cfg: RunConfig, counter: OverflowCounter, mechanism: Mechanism | N
     return GPCLaw(gpc, soft_start_periods=round(g.soft_start / robot.period))
 
 
-def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -> Firmware:
+def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -> Firmware | CFirmware:
+    """The controller of the configuration: the model's cycle, or the C firmware built on the same
+    objects (``[firmware] implementation``)."""
     counter = OverflowCounter()
     mechanism = cfg.robot.controller_mechanism()  # one model for the cycle, the estimator and the law
     law = build_law(cfg, counter, mechanism)
     fw_settings = replace(cfg.firmware, workspace_half_width=cfg.robot.workspace_half_width)
-    return Firmware(
+    cls = CFirmware if cfg.firmware.implementation == "c" else Firmware
+    return cls(
         messages,
         law,
         reference,
