@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import struct
 from collections.abc import Iterable
 from functools import cache
 from pathlib import Path
@@ -38,6 +39,8 @@ from .units import DriveScaling
 __all__ = ["IMPLEMENTATIONS", "CFirmware", "FirmwareUnavailable", "available", "unsupported"]
 
 IMPLEMENTATIONS = ("model", "c")
+_FRAME = struct.Struct("<IB8s3x")  # fw_can_frame_t: COB-ID, DLC, 8 data bytes, padding
+_MAX_IN = 256  # frames handed to the C per call
 MAX_HORIZON = 40  # FW_GPC_MAX_HORIZON
 _FIRMWARE_DIR = Path(__file__).resolve().parents[1] / "firmware"
 
@@ -144,10 +147,15 @@ class CFirmware:
         _fill_config(ffi, self._cfg, model, law, mechanism, scaling, period, friction, len(positions), end)
         self._st = ffi.new("fw_state_t *")
         lib.fw_init(self._st, self._cfg, self._ref)
-        self._in = ffi.new("fw_can_frame_t[]", 256)
+        # the frames in and out as packed bytes over the C arrays (struct.pack_into / iter_unpack: one
+        # call per frame instead of one per field)
+        if ffi.sizeof("fw_can_frame_t") != _FRAME.size:
+            raise FirmwareUnavailable("the C firmware's fw_can_frame_t is not 16 bytes: rebuild it")
+        self._in_bytes = bytearray(_FRAME.size * _MAX_IN)
+        self._in = ffi.cast("fw_can_frame_t *", ffi.from_buffer(self._in_bytes))
         self._out = ffi.new("fw_can_frame_t[]", lib.FW_MAX_FRAMES)
+        self._out_bytes = ffi.buffer(self._out)
         self._fb = ffi.new("fw_feedback_t *")
-        self._buffer = ffi.buffer
         self._boot_text = ""
         self._external_text = ""
         self.status = CStatus(self)
@@ -186,9 +194,10 @@ class CFirmware:
 
     def finish_period(self, received: Iterable[Frame]) -> list[Frame]:
         """Decode this period's feedback, run the C step, and return the frames to send."""
-        lib, st, buf = self._lib, self._st, self._in
+        lib, st, buf, packed = self._lib, self._st, self._in, self._in_bytes
         boot = self.boot if st.mode == lib.FW_MODE_INIT else None
         n_in = 0
+        pack = _FRAME.pack_into
         for frame_id, data in received:
             if boot is not None:
                 if frame_id in self._boot_ids:
@@ -196,14 +205,11 @@ class CFirmware:
                     continue
                 if self._hb_dlc.get(frame_id) == len(data):
                     boot.on_frame(frame_id, data)
-            if n_in == len(buf):  # more than a period ever carries: decode what came so far
+            if n_in == _MAX_IN:  # more than a period ever carries: decode what came so far
                 lib.fw_decode(st, buf, n_in, self._fb)
                 lib.fw_react(st, self._fb)
                 n_in = 0
-            f = buf[n_in]
-            f.id = frame_id
-            f.dlc = min(len(data), 255)
-            self._buffer(f.data)[: min(len(data), 8)] = data[:8]
+            pack(packed, n_in * 16, frame_id, min(len(data), 255), bytes(data[:8]))
             n_in += 1
         if boot is None:
             return self._frames(lib.fw_finish_period(st, buf, n_in, self._out))
@@ -222,8 +228,8 @@ class CFirmware:
         return out + self._frames(lib.fw_boot_period(st, result, self._out))
 
     def _frames(self, n: int) -> list[Frame]:
-        out, buffer = self._out, self._buffer
-        return [(out[i].id, bytes(buffer(out[i].data, out[i].dlc))) for i in range(n)]
+        raw = self._out_bytes[: n * 16]
+        return [(fid, data[:dlc]) for fid, dlc, data in _FRAME.iter_unpack(raw)]
 
 
 class CStatus:
@@ -309,12 +315,11 @@ class CStatus:
 
     @property
     def last_output(self) -> LawOutput | None:
-        st = self._st
-        if not st.has_output:
+        key = self._st.outputs  # counts the periods the law ran (0: it has not yet)
+        if not key:
             return None
-        key = st.outputs  # counts the periods the law ran
         if key != self._output_key:
-            o = st.output
+            o = self._st.output
             self._output = LawOutput(
                 tuple(o.torque),
                 tuple(o.x_des),
