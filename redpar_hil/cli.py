@@ -84,7 +84,7 @@ REPORT_COMMANDS = (
     ("calibrate", "calibrate"),
     ("plot", "recordings"),
     ("replay", "recordings"),
-    ("sweep", "sweep"),
+    ("sweep", "sweep_command"),
     ("pil", "pil"),
 )
 

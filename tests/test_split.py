@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -24,7 +25,6 @@ from firmware_model.codec import MessageSet
 from firmware_model.cycle import Mode
 from redpar_hil import exit_codes
 from redpar_hil.runners.recorder import load_recording
-from redpar_hil.runners.roles import LOCKSTEP_FEEDBACK_TIMEOUT
 from redpar_hil.runners.run import RunOptions, run
 from redpar_hil.settings import load_run_config
 from redpar_hil.wire.remote import BusServer, remote_available
@@ -194,8 +194,20 @@ def test_split_lockstep_reference_trajectory_is_bit_identical_to_the_in_process_
 def test_split_real_time_runs_and_reports_lateness(tmp_path: Path) -> None:
     """Real time across processes: the periods are paced by the controller's wall clock and the
     lateness and missed deadlines are reported.  The loopback bus server is not a real-time bus
-    (docs/HARDWARE.md): on a busy machine the TPDO1 can come later than the period allows, and
-    then the firmware quick-stops on the missing feedback - never on feedback from an old period."""
+    (docs/HARDWARE.md): how late its frames come depends on the machine and its load, so whether the
+    run completes, and which timeout trips first if not, is not the test's to fix.  What is
+    deterministic, and asserted: the run ends completed or by a firmware stop; the report and the
+    recording agree period for period; and a stop is a reaction to frames that came too late - never
+    one to feedback from an old period taken as new (an encoder jump, a following error, the
+    workspace).  Those reactions, each a timeout the firmware or a drive keeps:
+
+    - running: a drive's TPDO1 missing for more than max_missing periods;
+    - enabling: the enable timeout (250 periods), whatever state it names.  A period without a
+      drive's statusword commands that drive a shutdown (cycle.py ``_enable``), so feedback that
+      keeps missing its period sends the drive back to ready to switch on, and it never gets through;
+    - boot-up: no boot-up or no SDO answer within the boot configuration's periods; heartbeats
+      later than the consumer time;
+    - the drives' own watchdogs: no SYNC (EMCY 0x8100) or no RPDO1 (EMCY 0x8250) in time."""
     record = tmp_path / "rt.npz"
     res = _split(
         tmp_path, "--mode", "realtime", "--duration", "1", "--busy-wait", "0.0005", "--record", str(record)
@@ -208,9 +220,12 @@ def test_split_real_time_runs_and_reports_lateness(tmp_path: Path) -> None:
     assert int(arrays["late"].sum()) == meta["late_periods"]
     assert f"{meta['late_periods']} of {meta['periods']} periods late" in line
     if res.returncode == exit_codes.FIRMWARE_STOP:  # the reactions to a late bus, nothing else
-        # no feedback while running or while enabling, the drives' SYNC / RPDO watchdog
-        late_bus = ("TPDO1 missing", "no TPDO1", "EMCY 0x8100", "EMCY 0x8250")
-        assert any(r in meta["ended_by"] for r in late_bus), meta["ended_by"]
+        late_bus = (
+            r"firmware stop: (drive \d: TPDO1 missing for \d+ periods|enable timeout after \d+ periods"
+            r"|boot-up: .* within \d+ periods.*|drive \d: heartbeat lost.*"
+            r"|drive \d reported EMCY 0x(8100|8250))"
+        )
+        assert re.match(late_bus, meta["ended_by"]), meta["ended_by"]
     else:
         assert (arrays["mode"][-10:] == int(Mode.RUNNING)).all()
 
@@ -226,15 +241,12 @@ def test_killing_the_rig_quick_stops_the_controller(tmp_path: Path) -> None:
     proc = _start(tmp_path, parts, "--mode", "lockstep", "--duration", "120", "--record", str(record))
     _wait_for_periods(parts, proc)
     pids = _pids(parts)
-    killed = time.monotonic()
     os.kill(pids["rig"], signal.SIGKILL)
     code, out = _finish(proc)
     max_missing = load_run_config(None).firmware.max_missing
     assert code == exit_codes.FIRMWARE_STOP, out
     assert f"TPDO1 missing for {max_missing + 1} periods" in out
     assert "Traceback" not in out
-    # one feedback timeout, then short waits: it stopped within seconds, not at the end of 120 s
-    assert time.monotonic() - killed < LOCKSTEP_FEEDBACK_TIMEOUT + 15
     arrays, meta = load_recording(record)
     assert meta["ended_by"].startswith("firmware stop: drive")
     assert len(arrays["t"]) == meta["periods"]  # every period the controller ran is in it
@@ -244,6 +256,10 @@ def test_killing_the_rig_quick_stops_the_controller(tmp_path: Path) -> None:
     lost = meta["controller_feedback_lost_at"]
     assert running[-1] == first_stop - 1  # RUNNING up to the stop (the held periods included)
     assert first_stop == lost + max_missing
+    # each period from the loss on waited for the TPDO1 in vain (the first LOCKSTEP_FEEDBACK_TIMEOUT,
+    # then short waits) and none before: a count, where a bound on the wall time since the kill was
+    # the machine's to keep
+    assert meta["controller_feedback_timeouts"] == meta["periods"] - lost
     assert not _left_behind(parts, pids)
 
 
