@@ -662,3 +662,39 @@ def test_a_stop_asked_for_from_outside_is_the_same_on_both() -> None:
         for fw in (shadow.model, shadow.c):  # type: ignore[attr-defined]
             assert fw.status.mode is Mode.QUICK_STOP
             assert fw.status.stop_reason == "foreign frames on the bus: SYNC 0x080"
+
+
+@needs_c
+@pytest.mark.slow
+def test_the_split_controller_runs_the_c_firmware_with_the_models_recording(tmp_path: Path) -> None:
+    """`--role split --firmware c`: the controller process runs the C firmware; in lockstep the split's
+    recording is the in-process model run's, array for array."""
+    import os
+    import subprocess
+    import sys
+
+    from redpar_hil.wire.remote import remote_available
+
+    if not remote_available():
+        pytest.skip("python-can-remote is not installed")
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, TMPDIR=str(tmp_path), PYTHONPATH=str(root))
+    env.pop("CAN_INTERFACE", None)
+    env.pop("CAN_CHANNEL", None)
+    split = tmp_path / "split.npz"
+    cmd = [sys.executable, "-m", "redpar_hil.cli", "run", "--role", "split", "--no-dashboard", "--mode"]
+    cmd += ["lockstep", "--firmware", "c", "--duration", "1", "--record", str(split)]
+    proc = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path, check=False
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    a, a_meta = load_recording(split)
+    assert a_meta["firmware"]["implementation"] == "c"
+    model = tmp_path / "model.npz"
+    opts = RunOptions(mode="lockstep", periods=500, record=model, bus=BusSettings("virtual", "split-c"))
+    run(CFG.resolved(), opts)
+    b, _ = load_recording(model)
+    n = min(len(a["t"]), len(b["t"]))
+    assert n > 500
+    for name in a:
+        assert a[name][:n].tobytes() == b[name][:n].tobytes(), name

@@ -106,6 +106,7 @@ def _forward(args: argparse.Namespace) -> list[str]:
     for flag, value in (
         ("--controller", args.controller),
         ("--arith", args.arith),
+        ("--firmware", args.firmware),
         ("--config", str(Path(args.config).resolve()) if args.config else None),
         ("--seed", args.seed),
         ("--mode", args.mode),
