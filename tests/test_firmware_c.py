@@ -366,7 +366,11 @@ def test_stop_codes_modes_and_cia402_constants_agree() -> None:
     from firmware_model.cia402 import Controlword
 
     for cw in Controlword:
-        assert getattr(lib, f"FW_CW_{cw.name}", cw.value) == cw.value
+        assert getattr(lib, f"FW_CW_{cw.name}") == cw.value
+    from firmware_model.cia402 import SW_INTERNAL_LIMIT, NmtCommand, NmtState
+
+    assert (lib.FW_NMT_START, lib.FW_NMT_OPERATIONAL) == (NmtCommand.START, NmtState.OPERATIONAL)
+    assert lib.FW_SW_INTERNAL_LIMIT == SW_INTERNAL_LIMIT
     for state in PowerState:
         assert getattr(lib, f"FW_PS_{state.name}") == state.value
     for sw in range(0, 0x10000, 7):
