@@ -60,7 +60,7 @@ def _firmware_extension() -> list:
         spec.loader.exec_module(module)
     except ImportError:  # no cffi: the model only
         return []
-    ext = module.ffibuilder.distutils_extension(tmpdir="build/cffi")  # paths relative to the checkout
+    ext = module.builder().distutils_extension(tmpdir="build/cffi")  # paths relative to the checkout
     ext.optional = True
     return [ext]
 

@@ -82,8 +82,6 @@ def builder(absolute: bool = False) -> FFI:
     return ffi
 
 
-ffibuilder = builder()
-
 if __name__ == "__main__":  # `make firmware`: build in build/cffi, then next to the package's sources
     import shutil
 
