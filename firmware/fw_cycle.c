@@ -211,6 +211,7 @@ void fw_init(fw_state_t *st, const fw_config_t *cfg, const double *ref_xy)
     for (i = 0; i < FW_DRIVES; i++) {
         st->hb_last[i] = -1;
         st->drive_states[i] = -1;
+        st->enable_word[i] = FW_CW_SHUTDOWN;
     }
     fw_law_reset(st);
     fw_estimator_reset(&st->est, 0.0, 0.0);
@@ -237,6 +238,7 @@ void fw_fault_reset(fw_state_t *st, int reboot)
     st->fault_reset_pending = 1;
     for (i = 0; i < FW_DRIVES; i++) {
         st->hb_last[i] = -1;
+        st->enable_word[i] = FW_CW_SHUTDOWN;
     }
     stop_init(&st->stop, FW_STOP_NONE, 0);
     if (reboot) {
@@ -511,6 +513,8 @@ static int enable(fw_state_t *st, const fw_feedback_t *fb, fw_can_frame_t *out)
         if (state == FW_PS_FAULT && st->fault_reset_pending) {
             /* bit 7 acts on its rising edge: pulse it every other period until the drive leaves fault */
             words[i] = st->enable_periods % 2 ? FW_CW_FAULT_RESET : FW_CW_DISABLE_VOLTAGE;
+        } else if (!((fb->present >> i) & 1u)) { /* no TPDO1: hold the drive's last step */
+            words[i] = st->enable_word[i];
         } else if (state == FW_PS_SWITCH_ON_DISABLED) {
             words[i] = FW_CW_SHUTDOWN;
         } else if (state == FW_PS_READY_TO_SWITCH_ON) {
@@ -521,6 +525,9 @@ static int enable(fw_state_t *st, const fw_feedback_t *fb, fw_can_frame_t *out)
             words[i] = FW_CW_SHUTDOWN;
         }
         all = all && state == FW_PS_OPERATION_ENABLED;
+    }
+    for (i = 0; i < FW_DRIVES; i++) {
+        st->enable_word[i] = words[i];
     }
     if (all) {
         st->fault_reset_pending = 0;

@@ -130,6 +130,7 @@ typedef struct {
     int8_t drive_states[FW_DRIVES]; /* CiA 402 power state of each drive (-1: unknown) */
     int32_t q_inc[FW_DRIVES];
     int32_t command[FW_DRIVES]; /* the last target torques sent (per-mille) */
+    int32_t enable_word[FW_DRIVES]; /* the enable sequence's last controlword, held without a TPDO1 */
     double u_acted[FW_DRIVES];  /* N.m: the command that acted during the period that just ended */
     double x_meas[2];
     double x_est[4];

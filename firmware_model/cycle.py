@@ -173,6 +173,9 @@ class Firmware:
         self._sync_counter = 0
         self._q_age = 1  # periods between the last valid positions and the next ones
         self._fault_reset_pending = False
+        # the enable sequence's last controlword per drive: held through a period without its TPDO1
+        # (a late bus), rather than sending it back to SHUTDOWN
+        self._enable_words: list[int] = [Controlword.SHUTDOWN] * 4
         # u_{k-2}, N·m: the command that acted during the period that just ended (the estimator's
         # prediction uses it); u_{k-1}, the one in flight during this period, is status.command
         self._u_acted = (0.0, 0.0, 0.0, 0.0)
@@ -229,6 +232,7 @@ class Firmware:
         if self.status.mode in (Mode.QUICK_STOP, Mode.FAULT):
             self._fault_reset_pending = True
             self._hb_last = [None, None, None, None]
+            self._enable_words = [Controlword.SHUTDOWN] * 4
             st = self.status
             st.stop, st.stop_reason = None, ""
             if self.boot is not None and not self.boot.done:
@@ -380,14 +384,18 @@ class Firmware:
         # this period's states (react decoded them into drive_states); None: no TPDO1
         states = [st.drive_states[i] if sw is not None else None for i, sw in enumerate(statuswords)]
         words = []
-        for state in states:
+        for i, state in enumerate(states):
             if state is PowerState.FAULT and self._fault_reset_pending:
                 # bit 7 acts on its rising edge: pulse it (every other period) until the drive
                 # leaves fault - its cause may outlast the first edge - or the enable timeout
                 odd = st.enable_periods % 2
                 words.append(Controlword.FAULT_RESET if odd else Controlword.DISABLE_VOLTAGE)
                 continue
+            if state is None and statuswords[i] is None:  # no TPDO1: hold the drive's last step
+                words.append(self._enable_words[i])
+                continue
             words.append(_ENABLE_STEP.get(state, Controlword.SHUTDOWN))  # type: ignore[arg-type]
+        self._enable_words = words
         if all(s is PowerState.OPERATION_ENABLED for s in states):
             self._fault_reset_pending = False
             self._begin_cyclic()

@@ -702,3 +702,28 @@ def test_the_split_controller_runs_the_c_firmware_with_the_models_recording(tmp_
     assert n > 500
     for name in a:
         assert a[name][:n].tobytes() == b[name][:n].tobytes(), name
+
+
+def test_a_tpdo1_missing_while_enabling_holds_that_drives_controlword() -> None:
+    """A late bus during the enable sequence: the drive without a TPDO1 this period is sent its last
+    controlword again (not SHUTDOWN, which would walk it back); the drives enable. Both firmwares."""
+    from firmware_model.cia402 import Controlword
+
+    if WHY is not None:
+        pytest.skip(f"C firmware: {WHY}")
+    rpdo2 = MESSAGES.frame("RPDO1_DRIVE2")
+    words: list[tuple[int, bool]] = []  # (controlword to drive 2, its TPDO1 in that period)
+    tpdo2 = MESSAGES.frame("TPDO1_DRIVE2").frame_id
+    with _shadow_loop(CFG, ("drop:TPDO1_DRIVE2@39,for=1",)) as loop:
+        shadow = loop.firmware
+        while shadow.model.status.mode is not Mode.RUNNING and loop.n < 200:  # type: ignore[attr-defined]
+            loop.step()
+            got = any(fid == tpdo2 for fid, _ in loop.received)
+            for fid, data in loop.sent_after_rig:
+                if fid == rpdo2.frame_id and shadow.model.status.mode is Mode.ENABLING:  # type: ignore[attr-defined]
+                    words.append((rpdo2.decode_raw(data)[0], got))
+    assert shadow.model.status.mode is Mode.RUNNING  # type: ignore[attr-defined]
+    held = [i for i, (_, got) in enumerate(words) if not got and i > 0]
+    assert held, words  # the drop fell into the enable sequence
+    assert all(words[i][0] == words[i - 1][0] for i in held)  # the last step held ...
+    assert any(words[i][0] != Controlword.SHUTDOWN for i in held)  # ... where SHUTDOWN would go back
