@@ -285,6 +285,10 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
             raise UsageError(
                 f"faults are injected between the parties of one process: use --role all, not {args.role}"
             )
+        if args.role == "split":
+            from .runners.split import run_split
+
+            return run_split(cfg, bus, args, console)
         from .runners.roles import run_role
 
         return run_role(args.role, cfg, bus, args, console)

@@ -74,7 +74,9 @@ from .config import ConfigError, Table
 from .rig.drive import tx_codecs
 
 if TYPE_CHECKING:
-    from .runners.loop import HilLoop
+    from firmware_model.cycle import Firmware
+
+    from .rig.rig import Rig
 
 __all__ = [
     "KINDS",
@@ -506,7 +508,8 @@ class FaultInjector:
         self.per_fault: list[Counter[str]] = [Counter() for _ in self.faults]
         self.events: deque[FaultEvent] = deque(maxlen=EVENT_LOG_LENGTH)
         self.n = -1
-        self.loop: HilLoop | None = None
+        self.rig: Rig | None = None
+        self.firmware: Firmware | None = None
         self._rules: list[_FrameRule] = []
         for i, f in enumerate(self.faults):
             rng = random.Random(f"redpar-hil-fault/{f.seed}/{i}")
@@ -530,11 +533,15 @@ class FaultInjector:
         self.rig_off = False
 
     # ------------------------------------------------------------------ wiring
-    def attach(self, loop: HilLoop) -> None:
-        """Hook into the loop's rig (tx/rx filters); the loop calls the rest itself."""
-        self.loop = loop
-        loop.rig.tx_filter = self.rig_tx
-        loop.rig.rx_filter = self.rig_rx
+    def attach(self, rig: Rig | None = None, firmware: Firmware | None = None) -> None:
+        """The parties the injector acts on in this process: the rig (its tx/rx filters and drive
+        hooks) and the firmware (the operator's fault reset); the driver calls the rest itself."""
+        if rig is not None:
+            self.rig = rig
+            rig.tx_filter = self.rig_tx
+            rig.rx_filter = self.rig_rx
+        if firmware is not None:
+            self.firmware = firmware
 
     def _log(self, index: int, what: str) -> None:
         self.events.append(FaultEvent(self.n, index, what))
@@ -543,26 +550,25 @@ class FaultInjector:
     def begin_period(self, n: int) -> None:
         """Period ``n`` begins (before its SYNC): start and end faults, one-shot actions, hooks."""
         self.n = n
-        loop = self.loop
+        rig, fw = self.rig, self.firmware
         for i, f in enumerate(self.faults):
             if n == f.start:
                 self._log(i, f"start {f.spec()}")
-                if loop is not None and f.kind == "emcy":
-                    loop.rig.drive_fault(f.drive_index or 0, f.code, i)
+                if rig is not None and f.kind == "emcy":
+                    rig.drive_fault(f.drive_index or 0, f.code, i)
                     self.per_fault[i]["emcy_sent"] += 1
-                elif loop is not None and f.kind == "fault_reset":
-                    before = loop.firmware.status.mode.name
-                    loop.firmware.fault_reset()
-                    self._log(i, f"fault reset: firmware {before} -> {loop.firmware.status.mode.name}")
+                elif fw is not None and f.kind == "fault_reset":
+                    before = fw.status.mode.name
+                    fw.fault_reset()
+                    self._log(i, f"fault reset: firmware {before} -> {fw.status.mode.name}")
             elif n == f.end:
                 self._log(i, f"end {f.spec()}")
         self._active = [r for r in self._rules if r.fault.active(n)]
         parties = {f.target for f in self.faults if f.kind == "bus_off" and f.active(n)}
         self.controller_off = "controller" in parties
         self.rig_off = "rig" in parties
-        if loop is None:
+        if rig is None:
             return
-        rig = loop.rig
         for i in range(4):
             off = _DRIVES[i] in parties
             if off != self._offline[i]:

@@ -99,7 +99,7 @@ class HilLoop:
         self.internal_torque = 0.0
         self.injector = injector
         if injector is not None:
-            injector.attach(self)
+            injector.attach(rig, firmware)
 
     @property
     def t(self) -> float:

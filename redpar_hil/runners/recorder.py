@@ -37,17 +37,37 @@ class RecorderError(OSError):
     """The recording cannot be written where it was asked for."""
 
 
-def check_writable(path: str | Path) -> Path:
-    """Fail before the run, not after it, if the recording cannot be written."""
+CAN_LOG_SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".trc")
+"""CAN log formats python-can writes and reads back (can.Logger / can.LogReader)."""
+
+
+def check_writable(path: str | Path, what: str = "record to") -> Path:
+    """Fail before the run, not after it, if the file cannot be written."""
     p = Path(path)
     parent = p.parent if str(p.parent) else Path(".")
+    if p.is_dir():
+        raise RecorderError(f"cannot {what} {p}: it is a directory")
     if not parent.is_dir():
-        raise RecorderError(f"cannot record to {p}: directory {parent} does not exist")
+        raise RecorderError(f"cannot {what} {p}: directory {parent} does not exist")
     if not os.access(parent, os.W_OK):
-        raise RecorderError(f"cannot record to {p}: directory {parent} is not writable")
+        raise RecorderError(f"cannot {what} {p}: directory {parent} is not writable")
     if p.exists() and not os.access(p, os.W_OK):
-        raise RecorderError(f"cannot record to {p}: the file exists and is not writable")
+        raise RecorderError(f"cannot {what} {p}: the file exists and is not writable")
     return p
+
+
+def check_outputs(record: Path | None, can_log: Path | None) -> None:
+    """The run's output files, refused before anything runs (RecorderError, one line): the one check
+    of every role (`all`, controller, rig, split)."""
+    if record is not None:
+        check_writable(record, "record to")
+    if can_log is not None:
+        check_writable(can_log, "log CAN frames to")
+        if can_log.suffix.lower() not in CAN_LOG_SUFFIXES:
+            raise RecorderError(
+                f"cannot log CAN frames to {can_log}: unknown format {can_log.suffix!r}; "
+                f"use one of {', '.join(CAN_LOG_SUFFIXES)}"
+            )
 
 
 class Recorder:

@@ -52,8 +52,8 @@ from ..settings import RunConfig
 from ..wire.bus import BusSettings, data_frame, open_bus, resolve_bus_settings
 from ..wire.remote import BUS_ERRORS, describe_bus_error, no_delay, shutdown_quietly
 from .pacer import LatenessHistogram, Pacer
-from .recorder import Recorder, RecorderError
-from .run import CAN_LOG_SUFFIXES, RunOptions, _CanLog, _check_output, _recorder_observer, run_meta
+from .recorder import Recorder, check_outputs
+from .run import RunOptions, _CanLog, _recorder_observer, run_meta
 from .session import build_firmware, build_reference, build_rig
 from .signals import StopRequest, stop_on_signals
 
@@ -80,11 +80,7 @@ class RoleError(ValueError):
 
 
 def run_role(role: str, cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, console: Console) -> int:
-    """Run one party (or, for `split`, all three as processes); its exit code."""
-    if role == "split":
-        from .split import run_split
-
-        return run_split(cfg, bus, args, console)
+    """Run one party (controller, rig or monitor) on a shared bus; its exit code."""
     settings = resolve_bus_settings(bus, BusSettings(cfg.bus.interface, cfg.bus.channel, cfg.bus.bitrate))
     if settings.interface == "virtual":
         raise RoleError(
@@ -133,15 +129,7 @@ class _Outputs:
             raise RoleError(
                 "the monitor role records nothing: --record / --can-log go to the controller or rig"
             )
-        if record is not None:
-            _check_output(record, "record to")
-        if can_log is not None:
-            _check_output(can_log, "log CAN frames to")
-            if can_log.suffix.lower() not in CAN_LOG_SUFFIXES:
-                raise RecorderError(
-                    f"cannot log CAN frames to {can_log}: unknown format {can_log.suffix!r}; "
-                    f"use one of {', '.join(CAN_LOG_SUFFIXES)}"
-                )
+        check_outputs(record, can_log)
         return cls(record, can_log, Path(frames) if frames else None)
 
 

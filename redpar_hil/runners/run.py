@@ -38,7 +38,7 @@ from ..settings import RunConfig
 from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
 from .loop import HilLoop, LoopStats
 from .pacer import LatenessHistogram, Pacer
-from .recorder import Recorder, RecorderError, check_writable
+from .recorder import Recorder, RecorderError, check_outputs
 from .session import build_firmware, build_reference, build_rig, configured_bus_load
 from .signals import stop_on_signals
 
@@ -232,15 +232,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
     once the outputs are written, so the caller stops too."""
     if opts.mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {opts.mode!r}")
-    if opts.record is not None:
-        _check_output(opts.record, "record to")
-    if opts.can_log is not None:
-        _check_output(opts.can_log, "log CAN frames to")
-        if opts.can_log.suffix.lower() not in CAN_LOG_SUFFIXES:
-            raise RecorderError(
-                f"cannot log CAN frames to {opts.can_log}: unknown format {opts.can_log.suffix!r}; "
-                f"use one of {', '.join(CAN_LOG_SUFFIXES)}"
-            )
+    check_outputs(opts.record, opts.can_log)
     cfg = cfg.resolved()
     bus_settings = resolve_bus_settings(
         opts.bus, BusSettings(cfg.bus.interface, cfg.bus.channel, cfg.bus.bitrate)
@@ -373,17 +365,6 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             final_tool_speed=math.hypot(rig.plant.state.vx, rig.plant.state.vy),
         )
     raise AssertionError("unreachable")  # pragma: no cover
-
-
-CAN_LOG_SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".trc")
-"""CAN log formats python-can writes and reads back (can.Logger / can.LogReader)."""
-
-
-def _check_output(path: Path, what: str) -> None:
-    """Refuse an output path before anything runs (RecorderError, one line)."""
-    if path.is_dir():
-        raise RecorderError(f"cannot {what} {path}: it is a directory")
-    check_writable(path)
 
 
 class _Finished:

@@ -43,8 +43,8 @@ from .. import exit_codes
 from ..settings import RunConfig
 from ..wire.bus import BusSettings, resolve_bus_settings, socketcan_available
 from ..wire.remote import BusServer, BusServerError, die_with_parent
-from .recorder import Recorder, RecorderError, load_recording, running_rows
-from .roles import CAN_LOG_SUFFIXES, LOCKSTEP_SYNC_SILENCE, FrameList, RoleError, _check_output
+from .recorder import Recorder, RecorderError, check_outputs, load_recording, running_rows
+from .roles import LOCKSTEP_SYNC_SILENCE, FrameList, RoleError
 from .run import _CanLog
 from .signals import StopRequest, stop_on_signals
 
@@ -144,14 +144,7 @@ def run_split(cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, consol
     """Start the parties, supervise them, merge what they wrote; the exit code."""
     if args.plot:
         raise SplitError("--plot is not available with --role split: plot the --record file afterwards")
-    for path, what in ((args.record, "record to"), (args.can_log, "log CAN frames to")):
-        if path is not None:
-            _check_output(path, what)
-    if args.can_log is not None and args.can_log.suffix.lower() not in CAN_LOG_SUFFIXES:
-        raise RecorderError(
-            f"cannot log CAN frames to {args.can_log}: unknown format {args.can_log.suffix!r}; "
-            f"use one of {', '.join(CAN_LOG_SUFFIXES)}"
-        )
+    check_outputs(args.record, args.can_log)
     cfg = cfg.resolved()
     shared = _shared_bus(bus, cfg)
     keep = getattr(args, "split_dir", None)
