@@ -359,12 +359,10 @@ def run_progress(console: Console | None = None, transient: bool = True) -> Prog
 
 # ---------------------------------------------------------------------------- CLI
 def add_engine_options(p: Any) -> None:
-    """--workers N (alias --jobs) | --scheduler tcp://HOST:PORT, for every command that runs many runs."""
+    """--workers N | --scheduler tcp://HOST:PORT, for every command that runs many runs."""
     g = p.add_mutually_exclusive_group()
     g.add_argument(
         "--workers",
-        "--jobs",
-        dest="workers",
         type=_positive_int,
         metavar="N",
         help="local worker processes (default: one per core; 1 runs in this process)",

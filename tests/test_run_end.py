@@ -202,7 +202,7 @@ def test_sigterm_and_sighup_end_a_run_as_ctrl_c_does(tmp_path: Path, signum: int
 def test_a_command_of_many_runs_stops_on_a_signal_instead_of_going_on(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """`compare` runs its cases one after another here (--jobs 1): a signal inside the first run
+    """`compare` runs its cases one after another here (--workers 1): a signal inside the first run
     ends the command (exit 128 + signal), it does not go on with the next case."""
     from redpar_hil.cli import main
 
@@ -215,7 +215,7 @@ def test_a_command_of_many_runs_stops_on_a_signal_instead_of_going_on(
         step(self)
 
     monkeypatch.setattr(HilLoop, "step", step_and_signal)
-    code = main(["compare", "--jobs", "1", "--arith", "fixed"])
+    code = main(["compare", "--workers", "1", "--arith", "fixed"])
     assert code == 130, capsys.readouterr().out
     assert next(steps) <= 101  # the period the signal came in, no other, no further run
     assert "interrupted" in capsys.readouterr().err

@@ -47,6 +47,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from ..argtypes import at_least, bounded
 from ..settings import ARITHMETICS, LAWS
 
 SECTIONS = ("lockstep", "breakdown", "gpc", "realtime", "memory")
@@ -899,6 +900,16 @@ def cmd_bench(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+_seconds = bounded(
+    float, "a number of seconds", lambda v: 0 < v <= 86400, "must be in (0, 86400] s, got {text}"
+)
+_horizon = at_least(1)
+
+
+def _horizons(text: str) -> tuple[int, ...]:
+    return tuple(_horizon(v) for v in text.split(","))
+
+
 def register(sub: argparse._SubParsersAction, name: str) -> None:
     """Add the `bench` subcommand."""
     p = sub.add_parser(name, help="benchmarks: lockstep speed, per-period breakdown, GPC, real time, memory")
@@ -906,16 +917,31 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
     p.add_argument(
         "--only", type=_sections, metavar="SECTIONS", help=f"comma-separated of {', '.join(SECTIONS)}"
     )
-    p.add_argument("--repeats", type=int, help="runs per figure, medians reported (default 5)")
-    p.add_argument("--periods", type=int, help="periods per lockstep run (default: the reference trajectory)")
+    p.add_argument("--repeats", type=at_least(1), help="runs per figure, medians reported (default 5)")
+    p.add_argument(
+        "--periods",
+        type=at_least(1),
+        help="cyclic periods per lockstep run, after the boot-up (default: the reference trajectory)",
+    )
     p.add_argument("--controllers", type=_names(CONTROLLERS), help="comma-separated (default: all three)")
     p.add_argument(
         "--horizons",
-        type=lambda s: tuple(int(v) for v in s.split(",")),
-        help="GPC horizons (default 10,20,40)",
+        type=_horizons,
+        metavar="N,N,...",
+        help="GPC horizons N to time, comma-separated (default 10,20,40)",
     )
-    p.add_argument("--realtime-seconds", type=float, help="length of each real-time run (default 60 s)")
-    p.add_argument("--long-seconds", type=float, help="simulated length of the memory run (default 600 s)")
+    p.add_argument(
+        "--realtime-seconds",
+        type=_seconds,
+        metavar="S",
+        help="length of each real-time run (default 60 s)",
+    )
+    p.add_argument(
+        "--long-seconds",
+        type=_seconds,
+        metavar="S",
+        help="simulated length of the memory run (default 600 s)",
+    )
     p.add_argument("--no-dashboard", action="store_true", help="real-time runs without the dashboard only")
     p.add_argument(
         "--rt-priority",

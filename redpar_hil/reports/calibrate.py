@@ -377,7 +377,7 @@ def _study(args: argparse.Namespace, console: Console) -> int:
     cfg = _config(args)
     plan = _plan(args)
     seeds = args.seeds or [cfg.robot.inaccuracy.seed]
-    cals, results = run_study(cfg, plan, seeds, args.jobs, console)
+    cals, results = run_study(cfg, plan, seeds, args.workers, console)
     hold = cfg.trajectory.hold
     rows = study_rows(results, hold)
     console.print(
@@ -456,5 +456,7 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
     p.add_argument("--seeds", type=_count(0, 2**31), nargs="+", metavar="SEED", help="--study: the robots")
     p.add_argument("--markdown", type=Path, metavar="FILE.md", help="also write the tables as Markdown")
     p.add_argument("--plot", type=Path, metavar="DIR", help="--study: write the figures")
-    p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
+    p.add_argument(
+        "--workers", type=_count(1, 1024), help="--study: local worker processes (default: one per core)"
+    )
     p.set_defaults(func=cmd_calibrate)

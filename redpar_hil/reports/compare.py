@@ -31,6 +31,7 @@ from firmware_model.laws.decentralized import DecentralizedPSD
 from firmware_model.laws.gpc import GPCLaw
 from firmware_model.mechanism import Geometry
 
+from ..argtypes import bounded
 from ..engine import Engine, add_engine_options, engine_from_args, map_ordered
 from .plots import _figure_legend, save_figure
 
@@ -592,7 +593,7 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
         p = sub.add_parser("tolerance", help="the comparison over a range of geometric inaccuracy")
         p.add_argument(
             "--tolerances",
-            type=float,
+            type=_tolerance_mm,
             nargs="+",
             default=[0.0, 0.1, 0.5, 1.0, 2.0],
             metavar="MM",
@@ -609,5 +610,9 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
         add_engine_options(p)
         p.set_defaults(func=cmd_tolerance)
 
+
+_tolerance_mm = bounded(
+    float, "a number of millimetres", lambda v: 0 <= v <= 10, "must be within 0 .. 10 mm, got {text}"
+)
 
 __all__ = ["Case", "CaseResult", "comparison_cases", "run_case", "run_cases"]

@@ -20,6 +20,7 @@ from rich.table import Table
 
 from firmware_model.laws.centralized import AxisGains
 
+from ..argtypes import at_least
 from ..engine import add_engine_options, engine_from_args, map_ordered
 
 GRIDS = {
@@ -113,7 +114,10 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
     )
     p.add_argument("--law", choices=tuple(GRIDS), default="decentralized", help="the PSD law to tune")
     p.add_argument(
-        "--top", type=int, default=15, help="rows to show, best first (the shipped row is shown in any case)"
+        "--top",
+        type=at_least(1),
+        default=15,
+        help="rows to show, best first (default 15; the shipped row is shown in any case)",
     )
     add_engine_options(p)
     p.set_defaults(func=cmd_tune)

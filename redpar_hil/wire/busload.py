@@ -108,7 +108,7 @@ class BusLoadReport:
             raise BusLoadError(
                 f"worst-case CAN bus load {self.load:.1%} at {self.bitrate / 1000:g} kbit/s and Ts = "
                 f"{self.period_s * 1e3:g} ms exceeds 100 %; raise the bitrate, lengthen Ts or the "
-                "telemetry dividers, or force it"
+                "telemetry dividers, or run it anyway with `redpar-hil run --force`"
             )
         return self.warning
 
