@@ -153,6 +153,9 @@ def test_split_lockstep_reference_trajectory_is_bit_identical_to_the_in_process_
     for role in ("controller", "rig", "monitor"):
         assert f"{role}:" in res.stdout
     assert "Traceback" not in res.stdout + res.stderr
+    # the controller ends the run as a CANopen master does (NMT stop): no watchdog takes it for a loss
+    assert "rig: the run ended normally: the controller stopped drives 1, 2, 3, 4 (NMT stop)" in res.stdout
+    assert "SYNC watchdog" not in res.stdout
 
     cfg = load_run_config(None)
     ref = run(

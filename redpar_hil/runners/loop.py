@@ -27,6 +27,8 @@ from typing import TYPE_CHECKING
 
 import can
 
+from firmware_model.cia402 import NmtCommand
+from firmware_model.codec import MessageSet
 from firmware_model.cycle import Firmware, Mode
 
 from ..rig.rig import Rig
@@ -36,6 +38,12 @@ if TYPE_CHECKING:
     from ..faults import FaultInjector
 
 Observer = Callable[["HilLoop", int], None]
+
+
+def end_of_run_frame(messages: MessageSet) -> tuple[int, bytes]:
+    """NMT stop to all nodes: how a controller that ends its run tells the drives (CiA 301)."""
+    nmt = messages.frame("NMT")
+    return nmt.frame_id, nmt.encode_raw(NmtCommand.STOP, 0)
 
 
 @dataclass
@@ -203,3 +211,13 @@ class HilLoop:
     @property
     def stopped(self) -> bool:
         return self.firmware.status.mode in (Mode.QUICK_STOP, Mode.FAULT)
+
+    def end(self) -> list[tuple[int, bytes]]:
+        """The run is over: tell the drives as a CANopen master does (NMT stop to all nodes: they
+        leave operational, the power stage off, and their SYNC watchdogs do not take it for a lost
+        controller); what went on the wire, as the last period's last frames (none before period 0)."""
+        if not self.n:
+            return []
+        out = self._send([end_of_run_frame(self.rig.message_set)], "post")
+        self.sent_after_rig = self.sent_after_rig + out
+        return out

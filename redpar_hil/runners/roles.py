@@ -51,6 +51,7 @@ from .. import exit_codes
 from ..settings import RunConfig
 from ..wire.bus import BusSettings, data_frame, open_bus, resolve_bus_settings
 from ..wire.remote import BUS_ERRORS, describe_bus_error, no_delay, shutdown_quietly
+from .loop import end_of_run_frame
 from .pacer import LatenessHistogram, Pacer
 from .recorder import Recorder, check_outputs
 from .run import RunOptions, _CanLog, _recorder_observer, run_meta
@@ -202,6 +203,7 @@ class ControllerRole:
     ) -> None:
         self.cfg = cfg
         self.bus = bus
+        self.messages = messages
         self.console = console
         self.outputs = outputs
         self.lockstep = args.mode == "lockstep"
@@ -405,6 +407,7 @@ class ControllerRole:
             elif self.stopped:
                 ended_by = f"firmware stop: {fw.status.stop_reason}"
                 code = exit_codes.FIRMWARE_STOP
+            self._end()
         except _BootTimeout as exc:
             ended_by = f"firmware stop: {exc}"
             code = exit_codes.FIRMWARE_STOP
@@ -426,6 +429,18 @@ class ControllerRole:
     @property
     def stopped(self) -> bool:
         return self.firmware.status.mode in (Mode.QUICK_STOP, Mode.FAULT)
+
+    def _end(self) -> None:
+        """NMT stop to all nodes once the run is over: the drives leave operational (power stage
+        off) and know the controller ended the run; logged as the last period's last frames."""
+        if not self.n:
+            return
+        out = [end_of_run_frame(self.messages)]
+        self._send(out)
+        if self.outputs.frames is not None:
+            self.frames.add(self.n - 1, 2, out)
+        if self.canlog is not None:
+            self.canlog.log_end(out)
 
     def _save(self, ended_by: str, stop: StopRequest) -> str:
         """Write what was recorded; a note for the last line."""
@@ -559,6 +574,7 @@ class RigRole:
         self.rows: dict[str, list[Any]] = {"t": [], "x_true": [], "internal_torque": []}
         self.meta: dict[str, Any] = {"role": "rig", "mode": args.mode, "period": self.period}
         self.messages = messages
+        self.ended_normally = False  # the controller's NMT stop came
 
     def run(self, stop: StopRequest) -> int:
         console = self.console
@@ -594,6 +610,7 @@ class RigRole:
         rows = self.rows
         plant = rig.plant
         faulted = [False] * 4
+        nmt_id = self.messages.frame("NMT").frame_id
         t0 = time.perf_counter()
         last_sync = time.monotonic()
         while not stop():
@@ -609,6 +626,8 @@ class RigRole:
                     rows["internal_torque"].append(plant.internal_torque_norm())
                     last_sync = time.monotonic()
                 rig.process(msg)
+                if msg.arbitration_id == nmt_id:
+                    self._report_nmt_stop(rig)
             if not self.lockstep:
                 bus.period = rig.stats.syncs
                 rig.on_time(time.perf_counter() - t0)
@@ -618,6 +637,18 @@ class RigRole:
                 rig.on_time(rig.now + (self.cfg.rig.sync_timeout + 1) * period)
                 last_sync = math.inf  # once
             self._report_sync_loss(rig, faulted)
+
+    def _report_nmt_stop(self, rig: Any) -> None:
+        """One line when the controller ends the run as a CANopen master does (NMT stop)."""
+        stopped = [d.state.nmt is NmtState.STOPPED for d in rig.drives]
+        if all(stopped) and not self.ended_normally:
+            self.ended_normally = True
+            self.console.print(
+                f"rig: the run ended normally: the controller stopped drives 1, 2, 3, 4 (NMT stop) after "
+                f"{rig.stats.syncs} SYNCs",
+                highlight=False,
+                soft_wrap=True,
+            )
 
     def _report_sync_loss(self, rig: Any, faulted: list[bool]) -> None:
         """One line when drives fault on their SYNC watchdog (the controller has gone)."""

@@ -169,29 +169,37 @@ class _CanLog:
         self.lockstep = lockstep
         self.period = period
         self.frames = 0
+        self._last: int | None = None  # the last period logged
         self.origin = time.time() if lockstep and path.suffix.lower() == ".asc" else 0.0
 
     def __call__(self, loop: HilLoop, n: int) -> None:
+        self._last = n
         stamp = self.origin + n * self.period if self.lockstep else time.time()
-        log = self.logger
-        for frames, sender in (
-            (loop.sent_before_rig, "controller"),
-            (loop.received, "rig"),
-            (loop.sent_after_rig, "controller"),
-        ):
-            rx = sender != "controller"
-            for fid, data in frames:
-                log(
-                    can.Message(
-                        timestamp=stamp,
-                        arbitration_id=fid,
-                        data=data,
-                        is_extended_id=False,
-                        channel=sender,
-                        is_rx=rx,
-                    )
+        self._write(stamp, loop.sent_before_rig, "controller")
+        self._write(stamp, loop.received, "rig")
+        self._write(stamp, loop.sent_after_rig, "controller")
+
+    def log_end(self, frames: list[tuple[int, bytes]]) -> None:
+        """The controller's frames after its last period (the NMT stop that ends the run), stamped
+        as the last period's last frames."""
+        if frames and self._last is not None:
+            stamp = self.origin + self._last * self.period if self.lockstep else time.time()
+            self._write(stamp, frames, "controller")
+
+    def _write(self, stamp: float, frames: list[tuple[int, bytes]], sender: str) -> None:
+        log, rx = self.logger, sender != "controller"
+        for fid, data in frames:
+            log(
+                can.Message(
+                    timestamp=stamp,
+                    arbitration_id=fid,
+                    data=data,
+                    is_extended_id=False,
+                    channel=sender,
+                    is_rx=rx,
                 )
-        self.frames += len(loop.sent_before_rig) + len(loop.received) + len(loop.sent_after_rig)
+            )
+        self.frames += len(frames)
 
     def close(self) -> None:
         self.logger.stop()
@@ -297,6 +305,9 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
                 ended_by = f"firmware stop: {firmware.status.stop_reason}"
             elif getattr(dashboard, "quit_requested", False):
                 ended_by = "quit"  # q on the live dashboard: a normal end, at a period boundary
+            ended = loop.end()  # NMT stop: the drives are told the run is over
+            if canlog is not None:
+                canlog.log_end(ended)
         except KeyboardInterrupt:
             if not stop():
                 stop.note(signal.SIGINT)
