@@ -235,7 +235,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     # internal, for --role split: the parties' start-up handshake and their parts of the outputs
     g.add_argument("--ready-file", type=Path, help=argparse.SUPPRESS)
     g.add_argument("--frames-file", type=Path, help=argparse.SUPPRESS)
-    g.add_argument("--wait-boot", action="store_true", help=argparse.SUPPRESS)
+    g.add_argument("--split-faults", action="store_true", help=argparse.SUPPRESS)
     g.add_argument("--split-dir", type=Path, help=argparse.SUPPRESS)
     g.add_argument("--force", action="store_true", help="run even if the bus load exceeds 100 %%")
     g = p.add_argument_group("output")
@@ -281,9 +281,9 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     cfg = config_from_args(args)
     bus = BusSettings(args.interface, args.channel, args.bitrate)
     if args.role != "all":
-        if args.fault or cfg.faults:
+        if args.role == "monitor" and (args.fault or cfg.faults):
             raise UsageError(
-                f"faults are injected between the parties of one process: use --role all, not {args.role}"
+                "the monitor only listens: give --fault to the controller, the rig or --role split"
             )
         if args.role == "split":
             from .runners.split import run_split

@@ -84,6 +84,7 @@ __all__ = [
     "FaultError",
     "FaultEvent",
     "FaultInjector",
+    "fault_party",
     "faults_from_toml",
     "parse_fault",
     "parse_time",
@@ -496,14 +497,59 @@ class InjectorCounters:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-class FaultInjector:
-    """Applies a fault schedule to one HIL loop; build it from a list of :class:`Fault`, pass it to
-    ``HilLoop(..., injector=...)``, inspect :attr:`counters`, :attr:`per_fault` and :attr:`events`."""
+PARTIES = ("controller", "rig")
 
-    def __init__(self, faults: Sequence[Fault], messages: MessageSet) -> None:
+
+def fault_party(fault: Fault, messages: MessageSet) -> str | None:
+    """Where a fault acts: in the controller, in the rig, or (None) on the frames of both."""
+    spec = KINDS[fault.kind]
+    if spec.target == "frames":
+        return resolve_frames(fault.target, messages).sender
+    if fault.kind in ("sync_stall", "fault_reset") or (
+        fault.kind == "bus_off" and fault.target == "controller"
+    ):
+        return "controller"
+    return "rig"
+
+
+class FaultInjector:
+    """Applies a fault schedule to the parties of one process; build it from a list of
+    :class:`Fault`, pass it to ``HilLoop(..., injector=...)`` (or a role's driver / rig), inspect
+    :attr:`counters`, :attr:`per_fault` and :attr:`events`.
+
+    ``local``: the parties in this process (the `all` role: both).  A fault acts where its party is:
+    frame faults on the sending side, drive faults in the rig.  With one party here, the frames of
+    the other (a real controller board, real drives) are faulted as they are received - unless
+    ``peer_at_source``: the other party is a process of the same run that applies its own faults
+    (``--role split``), and the faults of that party are skipped here.  A fault that can act only
+    in an absent party (a drive fault without the rig, the operator's fault reset without the
+    firmware) is refused with a FaultError naming the role that can take it."""
+
+    def __init__(
+        self,
+        faults: Sequence[Fault],
+        messages: MessageSet,
+        local: Sequence[str] = PARTIES,
+        peer_at_source: bool = False,
+    ) -> None:
         self.faults: tuple[Fault, ...] = tuple(faults)
         check_targets(self.faults, messages)
         self.messages = messages
+        self.local = frozenset(local)
+        remote = [p for p in PARTIES if p not in self.local]
+        self.remote: str | None = remote[0] if len(remote) == 1 and not peer_at_source else None
+        self.elsewhere = [False] * len(self.faults)  # applied by the other process of the run
+        for i, f in enumerate(self.faults):
+            party = fault_party(f, messages)
+            if party is None or party in self.local:
+                continue
+            if peer_at_source:
+                self.elsewhere[i] = True
+            elif KINDS[f.kind].target not in ("frames",) and f.kind != "sync_stall":
+                raise FaultError(
+                    f"{f.spec()}: a {f.kind} fault acts in the {party}, which this process does not "
+                    f"run; give it to --role {party} (or --role split / all)"
+                )
         self.counters = InjectorCounters()
         self.per_fault: list[Counter[str]] = [Counter() for _ in self.faults]
         self.events: deque[FaultEvent] = deque(maxlen=EVENT_LOG_LENGTH)
@@ -512,6 +558,8 @@ class FaultInjector:
         self.firmware: Firmware | None = None
         self._rules: list[_FrameRule] = []
         for i, f in enumerate(self.faults):
+            if self.elsewhere[i]:
+                continue
             rng = random.Random(f"redpar-hil-fault/{f.seed}/{i}")
             if KINDS[f.kind].target == "frames":
                 self._rules.append(_FrameRule(i, f, resolve_frames(f.target, messages), rng))
@@ -525,7 +573,11 @@ class FaultInjector:
         self._active: list[_FrameRule] = []
         self._held: list[_Held] = []
         self._hook_drives = sorted(
-            {f.drive_index for f in self.faults if KINDS[f.kind].target == "drive" and f.kind != "silent"}
+            {
+                f.drive_index
+                for i, f in enumerate(self.faults)
+                if KINDS[f.kind].target == "drive" and f.kind != "silent" and not self.elsewhere[i]
+            }
             - {None}
         )  # type: ignore[type-var]
         self._offline = [False] * 4
@@ -564,7 +616,11 @@ class FaultInjector:
             elif n == f.end:
                 self._log(i, f"end {f.spec()}")
         self._active = [r for r in self._rules if r.fault.active(n)]
-        parties = {f.target for f in self.faults if f.kind == "bus_off" and f.active(n)}
+        parties = {
+            f.target
+            for i, f in enumerate(self.faults)
+            if f.kind == "bus_off" and f.active(n) and not self.elsewhere[i]
+        }
         self.controller_off = "controller" in parties
         self.rig_off = "rig" in parties
         if rig is None:
@@ -621,6 +677,13 @@ class FaultInjector:
             return frames
         return self._apply(frames, "rig", "rig")
 
+    def received(self, frame: Frame) -> list[Frame]:
+        """A frame of the other party as this process receives it (``remote``: that party is not
+        faulted at its source here): lost, corrupted, or held back until :meth:`release` ``"rx"``."""
+        if self.remote is None or not self._active:
+            return [frame]
+        return self._apply([frame], self.remote, "rx")
+
     def rig_rx(self, msg: can.Message) -> bool:
         """The rig's rx filter: whether the rig receives ``msg``."""
         if self.rig_off:
@@ -630,7 +693,8 @@ class FaultInjector:
 
     def release(self, phase: str) -> list[Frame]:
         """Held frames due now at this point of the period (``"rig"``: the loop sends them on the
-        rig's handle before the rig answers)."""
+        rig's handle before the rig answers; ``"rx"``: received frames held back, delivered at the
+        start of the period by a lone controller, after the SYNC by a lone rig)."""
         if not self._held:
             return []
         due = [h for h in self._held if h.due <= self.n and h.phase == phase]
@@ -688,6 +752,7 @@ class FaultInjector:
         return {
             "faults": [f.spec() for f in self.faults],
             "reached": [self.n >= f.start for f in self.faults],  # False: the run ended before it
+            "elsewhere": self.elsewhere,  # True: the other process of the run applies it
             "counters": self.counters.as_dict(),
             "per_fault": [dict(c) for c in self.per_fault],
             "events": [str(e) for e in self.events],

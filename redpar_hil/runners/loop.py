@@ -1,49 +1,35 @@
-"""One HIL period for the `all` role: frames between the firmware and the rig over a real bus.
+"""One HIL period for the `all` role: the firmware and the rig in one process, each on its own
+handle of one real bus, through the controller driver every role uses (runners/driver.py):
 
     start_period()  ->  SYNC on the controller's bus handle
     rig.poll()      ->  the rig takes last period's RPDO1s, then the SYNC: latches, sends TPDO1s,
                         advances the plant by Ts
-    drain           ->  the controller's handle reads the TPDO1s (and telemetry, EMCY, ...)
+    read            ->  the controller's handle reads the TPDO1s (and telemetry, EMCY, ...)
     finish_period() ->  RPDO1s (and telemetry) on the controller's handle; the rig reads them at
                         the start of the next period, before the next SYNC
 
 Observers (recorder, CAN log, dashboard feed, statistics) see each period once it is complete.
-The lockstep and real-time runners differ only in what happens between two periods.
-
-The controller's CAN driver takes standard data frames only (an MCU's acceptance filter):
-extended-ID, remote and error frames are dropped before the firmware sees them and counted in
-`LoopStats.filtered_frames`.  A `FaultInjector` (redpar_hil.faults), if given, starts its faults
-at each period boundary and decides what the controller sends and receives; `sent_before_rig`,
+The lockstep and real-time runners differ only in what happens between two periods.  A
+`FaultInjector` (redpar_hil.faults), if given, starts its faults at each period boundary and
+decides what the controller sends and receives and what the rig sends; `sent_before_rig`,
 `received` and `sent_after_rig` are what actually went over the wire.
 """
 
 from __future__ import annotations
 
 import math
-import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import can
 
-from firmware_model.cia402 import NmtCommand
-from firmware_model.codec import MessageSet
 from firmware_model.cycle import Firmware, Mode
 
 from ..rig.rig import Rig
-from ..wire.bus import data_frame
+from .driver import ControllerDriver
 
 if TYPE_CHECKING:
     from ..faults import FaultInjector
-
-Observer = Callable[["HilLoop", int], None]
-
-
-def end_of_run_frame(messages: MessageSet) -> tuple[int, bytes]:
-    """NMT stop to all nodes: how a controller that ends its run tells the drives (CiA 301)."""
-    nmt = messages.frame("NMT")
-    return nmt.frame_id, nmt.encode_raw(NmtCommand.STOP, 0)
 
 
 @dataclass
@@ -79,8 +65,9 @@ class LoopStats:
         return [math.sqrt(s / n) for s in self.sum_sq_torque]
 
 
-class HilLoop:
-    """The firmware and the rig, each on its own handle of one bus."""
+class HilLoop(ControllerDriver):
+    """The firmware and the rig, each on its own handle of one bus; ``feedback_timeout``: s to wait
+    for the answers after the rig has run (0 on `virtual`: the rig answers at once)."""
 
     def __init__(
         self,
@@ -90,94 +77,42 @@ class HilLoop:
         feedback_timeout: float = 0.0,
         injector: FaultInjector | None = None,
     ):
-        self.firmware = firmware
+        super().__init__(
+            firmware,
+            controller_bus,
+            rig.message_set,
+            answer_timeout=feedback_timeout or None,
+            injector=injector,
+        )
         self.rig = rig
-        self.bus = controller_bus
-        self.period = firmware.period
-        self.feedback_timeout = feedback_timeout  # s to wait for the 4th TPDO1 (0 on `virtual`)
+        self.feedback_timeout = feedback_timeout
         self.stats = LoopStats()
-        self.observers: list[Observer] = []
-        self._tpdo1_ids = firmware.feedback_ids
-        self.n = 0  # periods done
-        self.received: list[tuple[int, bytes]] = []  # this period's frames to the controller
-        self.sent_before_rig: list[tuple[int, bytes]] = []  # SYNC (+ NMT, heartbeat)
-        self.sent_after_rig: list[tuple[int, bytes]] = []  # RPDO1s (+ telemetry)
-        self.late = False  # set by the real-time pacer for the period about to run
         self.x_true = (rig.plant.state.x, rig.plant.state.y)
         self.internal_torque = 0.0
-        self.injector = injector
         if injector is not None:
             injector.attach(rig, firmware)
 
-    @property
-    def t(self) -> float:
-        """Simulated time of the current period's SYNC (s)."""
-        return self.n * self.period
+    def begin(self) -> None:
+        super().begin()
+        self.rig.on_time(self.t)
 
-    def _send(self, frames: list[tuple[int, bytes]], phase: str) -> list[tuple[int, bytes]]:
-        """Send the controller's frames (through the injector, if any); what went on the wire."""
-        if self.injector is not None:
-            frames = self.injector.controller_tx(frames, phase)
-        send = self.bus.send
-        for fid, data in frames:
-            send(data_frame(fid, data))
-        self.stats.frames_from_controller += len(frames)
-        return frames
-
-    def _drain(self) -> list[tuple[int, bytes]]:
-        frames: list[tuple[int, bytes]] = []
-        recv = self.bus.recv
-        tpdo1 = self._tpdo1_ids
-        seen = 0
-        deadline = time.perf_counter() + self.feedback_timeout if self.feedback_timeout else 0.0
-        while True:
-            msg = recv(0.0)
-            if msg is None:
-                if seen >= 4 or not deadline:
-                    break
-                remaining = deadline - time.perf_counter()
-                if remaining <= 0:
-                    break
-                msg = recv(remaining)
-                if msg is None:
-                    break
-            if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
-                self.stats.filtered_frames += 1
-                continue
-            if msg.arbitration_id in tpdo1:
-                seen += 1
-            frames.append((msg.arbitration_id, bytes(msg.data)))
-        inj = self.injector
-        if inj is not None and not inj.controller_listens:  # bus-off: nothing reaches the firmware
-            inj.controller_rx_blocked(len(frames))
-            frames = []
-        self.stats.frames_to_controller += len(frames)
-        return frames
-
-    def step(self) -> None:
-        """One control period."""
-        fw, rig, inj = self.firmware, self.rig, self.injector
-        if inj is not None:
-            inj.begin_period(self.n)
-        rig.on_time(self.t)
-        first = self._send(fw.start_period(), "pre")
-        plant = rig.plant
+    def answer(self) -> None:
+        plant = self.rig.plant
         # the true state at this SYNC, before the rig advances the plant past it
         self.x_true = (plant.state.x, plant.state.y)
         self.internal_torque = plant.internal_torque_norm()
-        if inj is not None:
-            rig.transmit(inj.release("rig"))  # the rig's frames held back from earlier periods
-        rig.poll()
-        self.received = self._drain()
-        out = self._send(fw.finish_period(self.received), "post")
-        self.sent_before_rig, self.sent_after_rig = first, out
-        self._account()
-        for obs in self.observers:
-            obs(self, self.n)
-        self.n += 1
+        if self.injector is not None:
+            self.rig.transmit(self.injector.release("rig"))  # the rig's frames held back from earlier periods
+        self.rig.poll()
 
-    def _account(self) -> None:
+    def on_late(self) -> None:
+        self.rig.deadline_missed = True
+
+    def account(self) -> None:
         st = self.stats
+        ds = self.driver_stats
+        st.frames_from_controller, st.frames_to_controller = ds.sent, ds.received
+        st.filtered_frames = ds.filtered
         st.periods += 1
         fw = self.firmware
         mode = fw.status.mode
@@ -207,17 +142,3 @@ class HilLoop:
         out = self.firmware.status.last_output
         if out is not None:
             st.stop_max_error = max(st.stop_max_error, math.dist(out.x_des, self.x_true))
-
-    @property
-    def stopped(self) -> bool:
-        return self.firmware.status.mode in (Mode.QUICK_STOP, Mode.FAULT)
-
-    def end(self) -> list[tuple[int, bytes]]:
-        """The run is over: tell the drives as a CANopen master does (NMT stop to all nodes: they
-        leave operational, the power stage off, and their SYNC watchdogs do not take it for a lost
-        controller); what went on the wire, as the last period's last frames (none before period 0)."""
-        if not self.n:
-            return []
-        out = self._send([end_of_run_frame(self.rig.message_set)], "post")
-        self.sent_after_rig = self.sent_after_rig + out
-        return out

@@ -1,25 +1,28 @@
-"""The single-party roles for a bus shared between processes (SocketCAN, the loopback bus server of
-`--role split`, or any real interface):
+"""The single-party roles for a bus shared between processes (SocketCAN, the interface-local
+udp_multicast bus or the loopback bus server of `--role split`, or any real interface):
 
-- `controller`: the firmware alone.  Real time: periods paced by the wall clock, the four TPDO1
-  awaited until 0.6 Ts after the boundary.  Lockstep: it first waits for the drives' boot-up, then
-  each period waits for the four TPDO1 (``LOCKSTEP_FEEDBACK_TIMEOUT`` of wall time; a timeout is
-  the firmware's missing-TPDO1 fault, never a hang), so simulated time advances only with SYNC.
-  While the firmware boots and configures the drives it waits for the SDO responses the firmware
-  expects instead (pre-operational drives answer no SYNC).
-  Feedback from an earlier period is never used for this period's torque: a TPDO1 that arrives
-  before the period's SYNC went out, or that answers an earlier SYNC (a drive answers every SYNC
-  with one TPDO1, in order: the controller counts both per drive), is dropped and counted as
-  stale; the firmware holds, then stops.  Honours --record (x_true and internal_torque are NaN:
-  no plant here) and --can-log (what it sent and received, as the `all` role logs it);
+- `controller`: the firmware alone, through the controller driver every role uses
+  (runners/driver.py): the NMT master and SYNC producer.  Real time: periods paced by the wall
+  clock (it sleeps until ``ROLE_BUSY_WAIT`` before each boundary and waits for frames in the
+  kernel, so it leaves the other CPU to the rig), the answers awaited until 0.6 Ts after the
+  boundary.  Lockstep: each period waits for its answers (2 s of wall time; a timeout is a missing
+  answer, never a hang), and the SYNC after the NMT reset waits for the drives' boot-ups for the
+  configured boot time (``[boot] boot_timeout``), so the rig may start before or after it.
+  Feedback from an earlier period is never used (the driver counts SYNCs and TPDO1 per drive).
+  Honours --record (x_true and internal_torque are NaN: no plant here) and --can-log;
 - `rig`: the plant and the four simulated drives alone, driven by the SYNCs of another controller
   (the firmware model in another process, or a real controller board: HIL).  Real time: its clock
   is the wall clock (SYNC and RPDO watchdogs run on it).  Lockstep: time advances only with SYNC;
   once SYNCs have come and then none for ``LOCKSTEP_SYNC_SILENCE`` s of wall time the controller
   is gone, and the rig's clock moves on by the SYNC watchdog time, so the drives fault on it (as
-  they would in real time).  --record writes the plant's truth per SYNC (t, x_true,
+  they would in real time).  It ends by itself ``RIG_GONE_AFTER`` s after the last SYNC, or when
+  its clock reaches --duration.  --record writes the plant's truth per SYNC (t, x_true,
   internal_torque) - what `--role split` merges into the controller's recording;
 - `monitor`: listen, decode, show (the dashboard).
+
+Faults (--fault, [[fault]]) act where their party is: the rig's in the rig role, the controller's
+in the controller role; the other party's frames are faulted as they are received (a real board
+or real drives on the other end), except in `--role split`, where each party applies its own.
 
 Each ends on SIGINT/SIGTERM/SIGHUP cleanly (exit code 128 + signal, files written), and on a bus
 error of any interface (redpar_hil.wire.remote.BUS_ERRORS) with one line and exit code BUS_LOST,
@@ -43,37 +46,26 @@ import can
 import numpy as np
 from rich.console import Console
 
-from firmware_model.cia402 import NmtState, PowerState
+from firmware_model.cia402 import NmtState
 from firmware_model.codec import MessageSet
-from firmware_model.cycle import Firmware, Mode
 
 from .. import exit_codes
+from ..faults import FaultInjector, parse_fault
 from ..settings import RunConfig
 from ..wire.bus import BusSettings, data_frame, open_bus, resolve_bus_settings
 from ..wire.remote import BUS_ERRORS, describe_bus_error, no_delay, shutdown_quietly
-from .loop import end_of_run_frame
-from .pacer import LatenessHistogram, Pacer
+from .driver import LOCKSTEP_ANSWER_TIMEOUT, READ_BUDGET, REALTIME_ANSWER_WINDOW, ControllerDriver, EndRule
+from .pacer import Pacer
 from .recorder import Recorder, check_outputs
 from .run import RunOptions, _CanLog, _recorder_observer, run_meta
 from .session import build_firmware, build_reference, build_rig
 from .signals import StopRequest, stop_on_signals
 
-LOCKSTEP_FEEDBACK_TIMEOUT = 2.0  # s of wall time the lockstep controller waits for the four TPDO1
-LOCKSTEP_QUIET_WAIT = 0.02  # s: after a timeout, until TPDO1 come again (a dead rig costs little)
-BOOT_TIMEOUT = 30.0  # s of wall time the lockstep controller waits for the drives' boot-up
 LOCKSTEP_SYNC_SILENCE = 5.0  # s of wall time without SYNC after which the lockstep rig's drives fault
 # (with 1.5 s, a live controller's SYNCs came that far apart on a 2-CPU machine at load 9: the rig moved
 # its clock on by the watchdog time, and its telemetry's sim_time was 10 ms ahead of the in-process run)
-REALTIME_FEEDBACK_WINDOW = 0.6  # of Ts after the boundary: the real-time controller's TPDO1 deadline
-_ZERO_TORQUE_STATES = frozenset(
-    {
-        PowerState.NOT_READY_TO_SWITCH_ON,
-        PowerState.SWITCH_ON_DISABLED,
-        PowerState.READY_TO_SWITCH_ON,
-        PowerState.SWITCHED_ON,
-        PowerState.FAULT,
-    }
-)
+RIG_GONE_AFTER = LOCKSTEP_SYNC_SILENCE + 1.0  # s of wall time after the last SYNC the rig role ends
+ROLE_BUSY_WAIT = 0.0005  # s the real-time controller role spins before a boundary (it sleeps before)
 
 
 class RoleError(ValueError):
@@ -81,18 +73,27 @@ class RoleError(ValueError):
 
 
 def run_role(role: str, cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, console: Console) -> int:
-    """Run one party (controller, rig or monitor) on a shared bus; its exit code."""
+    """Run one party (controller, rig or monitor) on a shared bus; its exit code.
+
+    Everything slow (the firmware's law, the plant) is built before the bus is opened, and the
+    party reads the bus from the moment it is open: traffic of other nodes at start-up cannot fill
+    the receive queue and push out the NMT reset or the boot-ups."""
     settings = resolve_bus_settings(bus, BusSettings(cfg.bus.interface, cfg.bus.channel, cfg.bus.bitrate))
     if settings.interface == "virtual":
         raise RoleError(
             f"role {role!r} needs a bus shared with another process, but {settings} is python-can's "
             "in-process virtual bus; use --interface socketcan --channel vcan0 (or a real interface), "
-            "--role split (starts a loopback bus server), or --role all"
+            "--role split (starts the parties on a bus of this machine), or --role all"
         )
     cfg = cfg.resolved()
     outputs = _Outputs.check(args, role)
     messages = MessageSet.load()
     ready = getattr(args, "ready_file", None)
+    party: ControllerRole | RigRole | None = None
+    if role == "controller":
+        party = ControllerRole(cfg, messages, settings, args, outputs, console)
+    elif role == "rig":
+        party = RigRole(cfg, messages, args, outputs, console)
     # SIGINT/SIGTERM/SIGHUP: a stop request the party takes at its next period (runners.signals);
     # the monitor's loop ends on KeyboardInterrupt, so there every signal raises it at once
     with stop_on_signals(defer=role != "monitor") as stop:
@@ -104,10 +105,8 @@ def run_role(role: str, cfg: RunConfig, bus: BusSettings, args: argparse.Namespa
         try:
             if ready:
                 Path(ready).touch()  # for `--role split`: this party is on the bus
-            if role == "controller":
-                return ControllerRole(cfg, messages, handle, settings, args, outputs, console).run(stop)
-            if role == "rig":
-                return RigRole(cfg, messages, handle, args, outputs, console).run(stop)
+            if party is not None:
+                return party.run(handle, stop)
             return _monitor(messages, handle, args, console, stop)
         finally:
             shutdown_quietly(handle)
@@ -187,230 +186,84 @@ def _bus_lost(who: str, exc: BaseException, console: Console, saved: str) -> int
 
 
 # ---------------------------------------------------------------------------------- controller
-class ControllerRole:
-    """The firmware as its own party; the loop attributes the recorder and CAN log read (the
-    same observers the `all` role uses)."""
+class ControllerRole(ControllerDriver):
+    """The firmware as its own party, through the driver every role uses (runners/driver.py); the
+    recorder and CAN log observers of the `all` role read it."""
 
     def __init__(
         self,
         cfg: RunConfig,
         messages: MessageSet,
-        bus: can.BusABC,
         settings: BusSettings,
         args: argparse.Namespace,
         outputs: _Outputs,
         console: Console,
     ) -> None:
+        lockstep = args.mode == "lockstep"
+        period = cfg.robot.period
+        periods = round(args.duration / period) if args.duration else None
+        traj, reference = build_reference(cfg, periods, args.repeat)
+        firmware = build_firmware(cfg, messages, reference)
+        super().__init__(
+            firmware,
+            _NO_BUS,
+            messages,
+            answer_timeout=LOCKSTEP_ANSWER_TIMEOUT if lockstep else None,
+            count_answers=True,  # frames cross processes: a TPDO1 can come a period late
+            boot_hold=cfg.boot.boot_timeout if lockstep and cfg.boot.enabled else 0.0,
+            injector=_injector(args, cfg, messages, "controller"),
+        )
+        if self.injector is not None:
+            self.injector.attach(firmware=firmware)
         self.cfg = cfg
-        self.bus = bus
-        self.messages = messages
         self.console = console
         self.outputs = outputs
-        self.lockstep = args.mode == "lockstep"
-        self.period = cfg.robot.period
-        periods = round(args.duration / self.period) if args.duration else None
-        traj, reference = build_reference(cfg, periods, args.repeat)
+        self.lockstep = lockstep
         self.periods = periods if periods is not None else (None if args.repeat else traj.n_samples)
-        self.firmware: Firmware = build_firmware(cfg, messages, reference)
-        self.busy_wait = getattr(args, "busy_wait", None)
-        self.wait_boot = self.lockstep or bool(getattr(args, "wait_boot", False))
-        self._tpdo1 = self.firmware.feedback_ids
-        self._owed = dict.fromkeys(self._tpdo1, 0)  # per drive: SYNCs sent minus TPDO1 received
-        self._boot_ids = frozenset(messages.frame(f"HEARTBEAT_DRIVE{i}").frame_id for i in range(1, 5))
-        # what the recorder and CAN log observers of the `all` role read
-        self.n = 0
-        self.late = False
-        self.x_true = (math.nan, math.nan)  # no plant in this process
-        self.internal_torque = math.nan
-        self.sent_before_rig: list[tuple[int, bytes]] = []
-        self.received: list[tuple[int, bytes]] = []
-        self.sent_after_rig: list[tuple[int, bytes]] = []
-        self.stale_feedback = 0  # TPDO1 that arrived after their period: dropped
-        self.filtered_frames = 0
-        # periods in which the four TPDO1 did not come (lockstep: timeout; real time: by 0.6 Ts)
-        self.feedback_timeouts = 0
-        self.feedback_lost_at: int | None = None  # the first period without all four TPDO1
-        self.lateness = LatenessHistogram(late_threshold=0.5 * self.period)
+        busy_wait = getattr(args, "busy_wait", None)
+        self.busy_wait = ROLE_BUSY_WAIT if busy_wait is None else busy_wait
         self.frames = FrameList()
-        self._pending: list[tuple[int, bytes]] = []
         opts = RunOptions(
             mode=args.mode, periods=periods, repeat=args.repeat, record=outputs.record, bus=settings
         )
         self.meta = run_meta(cfg, opts, settings)
         self.meta["role"] = "controller"
         self.recorder = Recorder(outputs.record, self.meta) if outputs.record else None
-        self.canlog = _CanLog(outputs.can_log, self.lockstep, self.period) if outputs.can_log else None
-        self.observers: list[Any] = []
+        self.canlog = _CanLog(outputs.can_log, lockstep, period) if outputs.can_log else None
         if self.recorder is not None:
-            self.observers.append(_recorder_observer(self.recorder, self.firmware.scaling))
+            self.observers.append(_recorder_observer(self.recorder, firmware.scaling))
         if self.canlog is not None:
             self.observers.append(self.canlog)
+        if outputs.frames is not None:
+            self.observers.append(self._note_frames)
 
-    @property
-    def t(self) -> float:
-        return self.n * self.period
+    def _note_frames(self, _driver: ControllerDriver, n: int) -> None:
+        self.frames.add(n, 0, self.sent_before_rig)
+        self.frames.add(n, 2, self.sent_after_rig)
+        if not self.lockstep:
+            self.frames.stamps[n] = time.time()
 
-    # -------------------------------------------------------------- wire
-    def _send(self, frames: list[tuple[int, bytes]]) -> None:
-        send = self.bus.send
-        for fid, data in frames:
-            send(data_frame(fid, data))
-
-    def _take(self, msg: can.Message, into: list[tuple[int, bytes]]) -> bool:
-        """Keep a received frame (standard data frames only); whether it is a TPDO1 answering the
-        SYNC just sent.  A drive answers every SYNC with one TPDO1, in order: a TPDO1 while that
-        drive still owes answers to later SYNCs is an old one (it came more than a period late)
-        and is dropped, counted in ``stale_feedback``."""
-        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
-            self.filtered_frames += 1
-            return False
-        fid = msg.arbitration_id
-        owed = self._owed.get(fid)
-        if owed is not None:
-            self._owed[fid] = max(0, owed - 1)
-            if owed != 1:  # an answer to an earlier SYNC (or to none)
-                self.stale_feedback += 1
-                return False
-        into.append((fid, bytes(msg.data)))
-        return owed is not None
-
-    def _before_sync(self) -> list[tuple[int, bytes]]:
-        """What arrived since the last period: kept for the firmware, except a TPDO1 - it answers
-        an earlier SYNC than the one about to go out (dropped, counted as stale)."""
-        got: list[tuple[int, bytes]] = self._pending
-        self._pending = []
-        recv = self.bus.recv
-        while (msg := recv(0.0)) is not None:
-            self._take(msg, got)
-        kept = [f for f in got if f[0] not in self._tpdo1]
-        self.stale_feedback += len(got) - len(kept)
-        return kept
-
-    def _feedback(self, deadline: float) -> tuple[list[tuple[int, bytes]], bool]:
-        """The frames until all four TPDO1 are in (then what else is there) or the deadline."""
-        frames: list[tuple[int, bytes]] = []
-        seen: set[int] = set()
-        recv = self.bus.recv
-        clock = time.perf_counter
-        while len(seen) < 4:
-            remaining = deadline - clock()
-            if remaining <= 0:
-                break
-            msg = recv(remaining)
-            if msg is None:
-                break
-            if self._take(msg, frames):
-                seen.add(msg.arbitration_id)
-        while (msg := recv(0.0)) is not None:
-            self._take(msg, frames)
-        return frames, len(seen) == 4
-
-    def _boot_feedback(self, deadline: float) -> tuple[list[tuple[int, bytes]], bool]:
-        """During the boot-up: the frames until the SDO responses the firmware waits for are in
-        (then what else is there) or the deadline."""
-        boot = self.firmware.boot
-        assert boot is not None
-        awaited = set(boot.awaited())
-        frames: list[tuple[int, bytes]] = []
-        recv = self.bus.recv
-        clock = time.perf_counter
-        while awaited:
-            remaining = deadline - clock()
-            if remaining <= 0:
-                break
-            msg = recv(remaining)
-            if msg is None:
-                break
-            self._take(msg, frames)
-            awaited.discard(msg.arbitration_id)
-        while (msg := recv(0.0)) is not None:
-            self._take(msg, frames)
-        return frames, not awaited
-
-    def _await_boot(self, stop: StopRequest) -> None:
-        """Lockstep: the rig answers SYNC 0 only once it is there; wait for the four boot-ups
-        (kept: the firmware gets them in period 0, as in the `all` role)."""
-        booted: set[int] = set()
-        deadline = time.monotonic() + BOOT_TIMEOUT
-        recv = self.bus.recv
-        while len(booted) < 4 and not stop():
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise _BootTimeout(4 - len(booted))
-            msg = recv(min(remaining, 0.5))
-            if msg is None:
-                continue
-            self._take(msg, self._pending)
-            if msg.arbitration_id in self._boot_ids and msg.data[:1] == bytes([NmtState.BOOT_UP]):
-                booted.add(msg.arbitration_id)
-
-    # -------------------------------------------------------------- periods
-    def _period(self, pacer: Pacer | None, wait: float) -> bool:
-        """One control period; whether the four TPDO1 came."""
-        fw = self.firmware
-        if pacer is not None:
-            late = pacer.wait(self.n)
-            self.lateness.add(late)
-            self.late = late > 0.5 * self.period
-            if self.late:
-                fw.note_overrun()
-            deadline = pacer.boundary(self.n) + REALTIME_FEEDBACK_WINDOW * self.period
-        earlier = self._before_sync()
-        first = fw.start_period()
-        self._send(first)
-        booting = fw.status.mode is Mode.INIT and fw.boot is not None
-        if not booting:  # pre-operational drives (the boot-up) answer no SYNC
-            for fid in self._owed:  # each drive owes one TPDO1 for this SYNC
-                self._owed[fid] += 1
-        if pacer is None:
-            deadline = time.perf_counter() + wait
-        if booting:
-            got, complete = self._boot_feedback(deadline)
-        else:
-            got, complete = self._feedback(deadline)
-        if not complete and self.feedback_lost_at is None and self.firmware.status.mode is Mode.RUNNING:
-            self.feedback_lost_at = self.n
-        self.received = earlier + got
-        out = fw.finish_period(self.received)
-        self._send(out)
-        self.sent_before_rig, self.sent_after_rig = first, out
-        if self.outputs.frames is not None:
-            n = self.n
-            self.frames.add(n, 0, first)
-            self.frames.add(n, 2, out)
-            if not self.lockstep:
-                self.frames.stamps[n] = time.time()
-        for obs in self.observers:
-            obs(self, self.n)
-        self.n += 1
-        self.late = False
-        return complete
-
-    def run(self, stop: StopRequest) -> int:
+    def run(self, bus: can.BusABC, stop: StopRequest) -> int:  # type: ignore[override]
+        """The periods on ``bus`` until the end rule or a stop request; the exit code."""
+        self.bus = bus
         console, fw = self.console, self.firmware
-        ended_by = "completed"
-        code = exit_codes.COMPLETED
-        finished = _ControllerFinished(self.periods, self.cfg.rig.rpdo_timeout, self.cfg.rig.sync_timeout)
+        ended_by, code = "completed", exit_codes.COMPLETED
+        finished = EndRule.for_rig(self.periods, self.cfg.rig, should_stop=stop)
+        self.should_stop = stop
         wall0 = time.perf_counter()
         try:
-            if self.wait_boot:
-                self._await_boot(stop)
             pacer = None if self.lockstep else Pacer(self.period, self.busy_wait, start_delay=0.05)
-            wait = LOCKSTEP_FEEDBACK_TIMEOUT
-            wall0 = time.perf_counter()
-            while not stop() and not finished(self):
-                complete = self._period(pacer, wait)
-                self.feedback_timeouts += not complete
-                wait = LOCKSTEP_FEEDBACK_TIMEOUT if complete else LOCKSTEP_QUIET_WAIT
+            super().run(finished, pacer)
             if stop():
                 ended_by, code = "interrupted", stop.exit_code or code
             elif self.stopped:
                 ended_by = f"firmware stop: {fw.status.stop_reason}"
                 code = exit_codes.FIRMWARE_STOP
-            self._end()
-        except _BootTimeout as exc:
-            ended_by = f"firmware stop: {exc}"
-            code = exit_codes.FIRMWARE_STOP
+            ended = self.end()  # NMT stop: the drives are told the run is over
+            if self.outputs.frames is not None and ended:
+                self.frames.add(self.n - 1, 2, ended)
+            if self.canlog is not None:
+                self.canlog.log_end(ended)
         except KeyboardInterrupt:  # a second signal: the loop did not come round in time
             if not stop():
                 stop.note(signal.SIGINT)
@@ -426,25 +279,9 @@ class ControllerRole:
         self._summary(ended_by if ended_by != "interrupted" else f"interrupted ({stop.name})", wall, saved)
         return code
 
-    @property
-    def stopped(self) -> bool:
-        return self.firmware.status.mode in (Mode.QUICK_STOP, Mode.FAULT)
-
-    def _end(self) -> None:
-        """NMT stop to all nodes once the run is over: the drives leave operational (power stage
-        off) and know the controller ended the run; logged as the last period's last frames."""
-        if not self.n:
-            return
-        out = [end_of_run_frame(self.messages)]
-        self._send(out)
-        if self.outputs.frames is not None:
-            self.frames.add(self.n - 1, 2, out)
-        if self.canlog is not None:
-            self.canlog.log_end(out)
-
     def _save(self, ended_by: str, stop: StopRequest) -> str:
         """Write what was recorded; a note for the last line."""
-        fw = self.firmware
+        fw, ds = self.firmware, self.driver_stats
         written = []
         if self.canlog is not None:
             self.canlog.close()
@@ -453,13 +290,15 @@ class ControllerRole:
             self.recorder.save(
                 ended_by=ended_by,
                 periods=self.n,
-                faults={},
+                faults=self.injector.summary() if self.injector else {},
                 controller_rejected=fw.status.rejected_frames,
                 controller_foreign=fw.status.foreign_frames,
-                controller_filtered=self.filtered_frames,
-                controller_stale_feedback=self.stale_feedback,
-                controller_feedback_timeouts=self.feedback_timeouts,
-                controller_feedback_lost_at=self.feedback_lost_at,
+                controller_filtered=ds.filtered,
+                controller_stale_feedback=ds.stale_feedback,
+                controller_unsolicited_feedback=ds.unsolicited_feedback,
+                controller_feedback_timeouts=ds.feedback_timeouts,
+                controller_feedback_lost_at=ds.feedback_lost_at,
+                controller_cpu_per_period=self.cpu_per_period(),
                 lateness=self.lateness.percentiles() if len(self.lateness) else {},
                 late_periods=self.lateness.late,
                 signal=stop.name if ended_by == "interrupted" else None,
@@ -470,23 +309,36 @@ class ControllerRole:
         return f"; written: {', '.join(written)}" if written else ""
 
     def _summary(self, ended_by: str, wall: float, saved: str) -> None:
-        st = self.firmware.status
+        st, ds = self.firmware.status, self.driver_stats
         speed = self.n * self.period / wall if wall > 0 else math.inf
         parts = [f"controller: {self.n} periods, {ended_by}, mode {st.mode.name}"]
         if self.lockstep:
             parts.append(f"{speed:.2f}× real time")
-            if self.feedback_timeouts:
-                parts.append(f"{self.feedback_timeouts} periods without the four TPDO1")
+            if ds.feedback_timeouts:
+                parts.append(f"{ds.feedback_timeouts} periods without the four TPDO1")
         elif len(self.lateness):
             p = self.lateness.percentiles()
             parts.append(
                 f"lateness p50/p99/max {p['p50'] * 1e6:.0f}/{p['p99'] * 1e6:.0f}/{p['max'] * 1e6:.0f} µs, "
                 f"{self.lateness.late} of {len(self.lateness)} periods late (> Ts/2), "
-                f"{self.feedback_timeouts} without the four TPDO1 by {REALTIME_FEEDBACK_WINDOW:g} Ts"
+                f"{ds.feedback_timeouts} without the four TPDO1 by {REALTIME_ANSWER_WINDOW:g} Ts"
             )
-        if self.stale_feedback:
-            parts.append(f"{self.stale_feedback} stale TPDO1 dropped")
+        if self.n:
+            parts.append(_cpu_text(ds.cpu, self.n, self.period))
+        for count, what in (
+            (ds.stale_feedback, "stale TPDO1 dropped"),
+            (ds.unsolicited_feedback, "TPDO1 answering no SYNC dropped"),
+            (ds.over_budget, f"periods that read {READ_BUDGET} frames"),
+        ):
+            if count:
+                parts.append(f"{count} {what}")
         self.console.print(", ".join(parts) + saved, highlight=False, soft_wrap=True)
+
+
+def _cpu_text(cpu: float, periods: int, period: float) -> str:
+    """'CPU 0.41 ms per period (21 %)': a party's own CPU time over its periods."""
+    per = cpu / periods
+    return f"CPU {per * 1e3:.2f} ms per period ({per / period:.0%})"
 
 
 class _Reason(Exception):
@@ -496,59 +348,56 @@ class _Reason(Exception):
         return str(self.args[0])
 
 
-class _BootTimeout(Exception):
-    def __init__(self, missing: int) -> None:
-        super().__init__(
-            f"{missing} of 4 drives sent no boot-up within {BOOT_TIMEOUT:g} s (lockstep starts at the "
-            "drives' boot-up: start the rig after the controller, or use --mode realtime)"
-        )
+class _NoBus(can.BusABC):
+    """The bus before the party opened its own (nothing is sent or read until then)."""
+
+    channel_info = "not yet open"
+
+    def __init__(self) -> None:
+        pass
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError("the bus is not open yet")
 
 
-class _ControllerFinished:
-    """The `all` role's end rule from what reaches the controller: its periods done (counted from
-    the start of the cyclic phase), or - after a firmware stop - every drive reporting a
-    zero-torque state, or the drives' watchdog time plus two periods."""
-
-    def __init__(self, periods: int | None, rpdo_timeout: int, sync_timeout: int) -> None:
-        self.periods = periods
-        self.grace = max(rpdo_timeout, sync_timeout) + 2
-        self.started_at: int | None = None
-        self.stopped_at: int | None = None
-
-    def __call__(self, loop: ControllerRole) -> bool:
-        st = loop.firmware.status
-        if self.started_at is None and st.mode is Mode.RUNNING:
-            self.started_at = loop.n - st.k
-        if loop.stopped:
-            if self.stopped_at is None:
-                self.stopped_at = loop.n
-            reported = {fid for fid, _ in loop.received if fid in loop._tpdo1}
-            safe = len(reported) == 4 and all(s in _ZERO_TORQUE_STATES for s in st.drive_states)
-            return safe or loop.n - self.stopped_at >= self.grace
-        self.stopped_at = None
-        return self.periods is not None and loop.n - (self.started_at or 0) >= self.periods
+_NO_BUS: Any = _NoBus()
 
 
 # ---------------------------------------------------------------------------------- rig
 class _LoggingBus:
-    """The rig's bus handle with a note of every frame it sends and the period it belongs to."""
+    """The rig's bus handle with a note of every frame it sends and the period it belongs to; what
+    the rig sends before the bus is open (its power-on boot-ups) goes out once it is."""
 
-    def __init__(self, bus: can.BusABC, frames: FrameList | None) -> None:
-        self.bus = bus
+    def __init__(self, frames: FrameList | None) -> None:
+        self.bus: can.BusABC | None = None
         self.frames = frames
         self.period = 0
-        self.channel_info = bus.channel_info
+        self._pending: list[can.Message] = []
+
+    @property
+    def channel_info(self) -> str:
+        return self.bus.channel_info if self.bus is not None else "not yet open"
+
+    def attach(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        pending, self._pending = self._pending, []
+        for msg in pending:
+            self.send(msg)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.bus is None:
+            self._pending.append(msg)
+            return
         self.bus.send(msg, timeout)
         if self.frames is not None:
             self.frames.add(self.period, 1, [(msg.arbitration_id, bytes(msg.data))])
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        return self.bus.recv(timeout)
+        return self.bus.recv(timeout) if self.bus is not None else None
 
     def shutdown(self) -> None:
-        shutdown_quietly(self.bus)
+        if self.bus is not None:
+            shutdown_quietly(self.bus)
 
 
 class RigRole:
@@ -558,7 +407,6 @@ class RigRole:
         self,
         cfg: RunConfig,
         messages: MessageSet,
-        bus: can.BusABC,
         args: argparse.Namespace,
         outputs: _Outputs,
         console: Console,
@@ -568,80 +416,120 @@ class RigRole:
         self.outputs = outputs
         self.lockstep = args.mode == "lockstep"
         self.period = cfg.robot.period
+        self.duration: float | None = args.duration
         self.frames = FrameList() if outputs.frames is not None else None
-        self.bus = _LoggingBus(bus, self.frames)
+        self.bus = _LoggingBus(self.frames)
+        self.messages = messages
         self.sync_id = messages.frame("SYNC").frame_id
+        self.nmt_id = messages.frame("NMT").frame_id
         self.rows: dict[str, list[Any]] = {"t": [], "x_true": [], "internal_torque": []}
         self.meta: dict[str, Any] = {"role": "rig", "mode": args.mode, "period": self.period}
-        self.messages = messages
         self.ended_normally = False  # the controller's NMT stop came
+        self.rig = build_rig(cfg, self.bus, messages)  # type: ignore[arg-type]  # boot-ups: pending
+        self.rig.realtime = not self.lockstep
+        self.injector = _injector(args, cfg, messages, "rig")
+        if self.injector is not None:
+            self.injector.attach(rig=self.rig)
+        self.cpu = 0.0
 
-    def run(self, stop: StopRequest) -> int:
-        console = self.console
+    def run(self, bus: can.BusABC, stop: StopRequest) -> int:
+        console, rig = self.console, self.rig
         ended_by, code, error = "interrupted", exit_codes.COMPLETED, None
-        rig = None
+        cpu0 = time.process_time()
         try:
-            rig = build_rig(self.cfg, self.bus, self.messages)  # type: ignore[arg-type]
-            rig.realtime = not self.lockstep
+            self.bus.attach(bus)  # the drives power on: their boot-ups go out now
             console.print(
-                f"rig: serving drives 1-4 on {self.bus.channel_info}; Ctrl-C stops",
+                f"rig: serving drives 1-4 on {self.bus.channel_info}; ends "
+                f"{f'after {self.duration:g} s, ' if self.duration else ''}"
+                f"{RIG_GONE_AFTER:g} s after the last SYNC, or on Ctrl-C",
                 highlight=False,
                 soft_wrap=True,
             )
-            self._serve(rig, stop)
+            ended_by = self._serve(stop)
         except KeyboardInterrupt:
             if not stop():
                 stop.note(signal.SIGINT)
         except BUS_ERRORS as exc:
             ended_by, code, error = f"bus lost: {describe_bus_error(exc)}", exit_codes.BUS_LOST, exc
+        self.cpu = time.process_time() - cpu0
         if error is None:
             code = stop.exit_code or code
         with stop.shield():
-            saved = self._save(rig, ended_by)
+            saved = self._save(ended_by)
         if error is not None:
             return _bus_lost("rig", error, console, saved)
-        syncs = rig.stats.syncs if rig is not None else 0
-        console.print(f"rig: stopped after {syncs} SYNCs{saved}", highlight=False, soft_wrap=True)
+        syncs = rig.stats.syncs
+        cpu = f", {_cpu_text(self.cpu, syncs, self.period)}" if syncs else ""
+        console.print(f"rig: {ended_by} after {syncs} SYNCs{cpu}{saved}", highlight=False, soft_wrap=True)
         return code
 
-    def _serve(self, rig: Any, stop: StopRequest) -> None:
-        recv = self.bus.recv
-        period, sync_id, bus = self.period, self.sync_id, self.bus
+    def _serve(self, stop: StopRequest) -> str:
+        """Frames until a stop request, ``--duration`` of the rig's clock, or the controller gone;
+        how it ended.  One frame at a time: a flood of frames delays the plant, never the stop."""
+        rig, recv, bus, inj = self.rig, self.bus.recv, self.bus, self.injector
+        period, sync_id, nmt_id = self.period, self.sync_id, self.nmt_id
         rows = self.rows
         plant = rig.plant
         faulted = [False] * 4
-        nmt_id = self.messages.frame("NMT").frame_id
         t0 = time.perf_counter()
         last_sync = time.monotonic()
+        moved_on = False
+        wait = 0.05 if self.lockstep else 0.001
         while not stop():
-            msg = recv(0.05 if self.lockstep else 0.001)
+            msg = recv(wait)
             if msg is not None:
                 bus.period = rig.stats.syncs
                 if msg.arbitration_id == sync_id and not msg.is_extended_id:
+                    n = rig.stats.syncs + rig.stats.coasted  # the period this SYNC begins
+                    if inj is not None:
+                        inj.begin_period(n)
+                        rig.transmit(inj.release("rig"))  # the rig's frames held back
                     if self.lockstep:
-                        rig.on_time((rig.stats.syncs + rig.stats.coasted) * period)
+                        rig.on_time(n * period)
                     # the plant's truth at this SYNC, before the rig advances it (as the `all` loop records)
                     rows["t"].append(rig.stats.syncs * period)
                     rows["x_true"].append((plant.state.x, plant.state.y))
                     rows["internal_torque"].append(plant.internal_torque_norm())
                     last_sync = time.monotonic()
-                rig.process(msg)
-                if msg.arbitration_id == nmt_id:
-                    self._report_nmt_stop(rig)
+                    moved_on = False
+                    self._deliver(msg)
+                    if inj is not None and inj.remote is not None:
+                        for fid, data in inj.release("rx"):  # the controller's frames held back
+                            rig.process(data_frame(fid, data))
+                else:
+                    self._deliver(msg)
+                    if msg.arbitration_id == nmt_id:
+                        self._report_nmt_stop()
             if not self.lockstep:
                 bus.period = rig.stats.syncs
                 rig.on_time(time.perf_counter() - t0)
-            elif rig.stats.syncs and time.monotonic() - last_sync > LOCKSTEP_SYNC_SILENCE:
+            elif rig.stats.syncs and not moved_on and time.monotonic() - last_sync > LOCKSTEP_SYNC_SILENCE:
                 # the controller is gone: its missing SYNCs are the drives' watchdog time
                 bus.period = rig.stats.syncs
                 rig.on_time(rig.now + (self.cfg.rig.sync_timeout + 1) * period)
-                last_sync = math.inf  # once
-            self._report_sync_loss(rig, faulted)
+                moved_on = True  # once per silence
+            self._report_sync_loss(faulted)
+            if self.duration is not None and rig.now >= self.duration:
+                return f"ended after --duration {self.duration:g} s"
+            if rig.stats.syncs and time.monotonic() - last_sync > RIG_GONE_AFTER:
+                return "ended: the controller is gone" + (
+                    " (its NMT stop came)" if self.ended_normally else ""
+                )
+        return "interrupted"
 
-    def _report_nmt_stop(self, rig: Any) -> None:
+    def _deliver(self, msg: can.Message) -> None:
+        """One frame to the rig, through the receive-side faults of a rig without its controller."""
+        inj = self.injector
+        if inj is None or inj.remote is None:
+            self.rig.process(msg)
+            return
+        for fid, data in inj.received((msg.arbitration_id, bytes(msg.data))):
+            self.rig.process(data_frame(fid, data))
+
+    def _report_nmt_stop(self) -> None:
         """One line when the controller ends the run as a CANopen master does (NMT stop)."""
-        stopped = [d.state.nmt is NmtState.STOPPED for d in rig.drives]
-        if all(stopped) and not self.ended_normally:
+        rig = self.rig
+        if not self.ended_normally and all(d.state.nmt is NmtState.STOPPED for d in rig.drives):
             self.ended_normally = True
             self.console.print(
                 f"rig: the run ended normally: the controller stopped drives 1, 2, 3, 4 (NMT stop) after "
@@ -650,9 +538,10 @@ class RigRole:
                 soft_wrap=True,
             )
 
-    def _report_sync_loss(self, rig: Any, faulted: list[bool]) -> None:
+    def _report_sync_loss(self, faulted: list[bool]) -> None:
         """One line when drives fault on their SYNC watchdog (the controller has gone)."""
-        new = [i for i, d in enumerate(rig.drives) if not faulted[i] and d.state.counters.sync_timeouts]
+        drives = self.rig.drives
+        new = [i for i, d in enumerate(drives) if not faulted[i] and d.state.counters.sync_timeouts]
         if not new:
             return
         for i in new:
@@ -665,26 +554,28 @@ class RigRole:
             soft_wrap=True,
         )
 
-    def _save(self, rig: Any, ended_by: str) -> str:
+    def _save(self, ended_by: str) -> str:
         written = []
         if self.outputs.record is not None:
-            self._save_record(rig, ended_by)
+            self._save_record(ended_by)
             written.append(str(self.outputs.record))
         if self.frames is not None and self.outputs.frames is not None:
             self.frames.save(self.outputs.frames)
         return f"; written: {', '.join(written)}" if written else ""
 
-    def _save_record(self, rig: Any, ended_by: str) -> None:
+    def _save_record(self, ended_by: str) -> None:
         import json
 
+        rig = self.rig
         meta = dict(self.meta, ended_by=ended_by)
-        if rig is not None:
-            meta["syncs"] = rig.stats.syncs
-            meta["coasted"] = rig.stats.coasted
-            meta["rig_rejected"] = dict(rig.stats.rejected)
-            meta["rig_rejections"] = [str(r) for r in rig.stats.rejection_log]
-            meta["sync_timeouts"] = [d.state.counters.sync_timeouts for d in rig.drives]
-            meta["drive_faults"] = [d.state.counters.faults for d in rig.drives]
+        meta["syncs"] = rig.stats.syncs
+        meta["coasted"] = rig.stats.coasted
+        meta["rig_rejected"] = dict(rig.stats.rejected)
+        meta["rig_rejections"] = [str(r) for r in rig.stats.rejection_log]
+        meta["sync_timeouts"] = [d.state.counters.sync_timeouts for d in rig.drives]
+        meta["drive_faults"] = [d.state.counters.faults for d in rig.drives]
+        meta["cpu_per_period"] = self.cpu / rig.stats.syncs if rig.stats.syncs else 0.0
+        meta["faults"] = self.injector.summary() if self.injector is not None else {}
         n = len(self.rows["t"])
         path = self.outputs.record
         assert path is not None
@@ -695,6 +586,21 @@ class RigRole:
             x_true=np.asarray(self.rows["x_true"], dtype=np.float64).reshape(n, 2),
             internal_torque=np.asarray(self.rows["internal_torque"], dtype=np.float64),
         )
+
+
+def _injector(
+    args: argparse.Namespace, cfg: RunConfig, messages: MessageSet, party: str
+) -> FaultInjector | None:
+    """The faults of ``--fault`` and ``[[fault]]`` for a single party; in ``--role split`` (hidden
+    ``--split-faults``) the other party applies its own faults, else this party faults the other
+    party's frames as it receives them."""
+    specs = getattr(args, "fault", None) or []
+    faults = (*cfg.faults, *(parse_fault(spec, cfg.robot.period, messages) for spec in specs))
+    if not faults:
+        return None
+    return FaultInjector(
+        faults, messages, local=(party,), peer_at_source=bool(getattr(args, "split_faults", False))
+    )
 
 
 # ---------------------------------------------------------------------------------- monitor

@@ -29,13 +29,13 @@ from typing import Any
 import can
 
 from firmware_model.codec import MessageSet
-from firmware_model.cycle import Mode
 from firmware_model.units import DriveScaling
 
 from .. import __version__, exit_codes
 from ..faults import Fault, FaultInjector
 from ..settings import RunConfig
 from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
+from .driver import EndRule
 from .loop import HilLoop, LoopStats
 from .pacer import LatenessHistogram, Pacer
 from .recorder import Recorder, RecorderError, check_outputs
@@ -279,26 +279,24 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         if dashboard is not None:
             loop.observers.append(dashboard)
 
-        lateness = LatenessHistogram(late_threshold=0.5 * cfg.robot.period)
+        lateness = loop.lateness
         ended_by = "completed"
         failed = False
         reraise = False
-        finished = _Finished(
+        finished = EndRule.for_rig(
             periods,
-            lambda: (
+            cfg.rig,
+            stop_on_fault=opts.stop_on_fault,
+            should_stop=lambda: (
                 stop()
                 or bool(should_stop and should_stop())
-                or bool(getattr(dashboard, "quit_requested", False))
-            ),  # q on the dashboard
-            opts.stop_on_fault,
-            cfg.rig,
+                or bool(getattr(dashboard, "quit_requested", False))  # q on the dashboard
+            ),
         )
+        loop.should_stop = finished.should_stop
         wall0 = time.perf_counter()
         try:
-            if lockstep:
-                _lockstep(loop, finished)
-            else:
-                _realtime(loop, finished, lateness, opts.busy_wait)
+            loop.run(finished, None if lockstep else Pacer(loop.period, opts.busy_wait))
             if stop():
                 ended_by = "interrupted"
             elif loop.stopped:
@@ -376,62 +374,3 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             final_tool_speed=math.hypot(rig.plant.state.vx, rig.plant.state.vy),
         )
     raise AssertionError("unreachable")  # pragma: no cover
-
-
-class _Finished:
-    """When a run ends: its periods done (counted from the start of the cyclic phase, in simulated
-    time: a stop does not stretch the run), asked to stop, or - with stop_on_fault - the firmware
-    stopped and the drives are safe (zero torque) or had their watchdog time to get there."""
-
-    def __init__(
-        self,
-        periods: int | None,
-        should_stop: Callable[[], bool] | None,
-        stop_on_fault: bool,
-        rig: Any,
-    ) -> None:
-        self.periods = periods
-        self.should_stop = should_stop
-        self.stop_on_fault = stop_on_fault
-        self.grace = max(rig.rpdo_timeout, rig.sync_timeout) + 2
-        self.stopped_at: int | None = None
-        self.started_at: int | None = None  # loop period in which the cyclic phase began
-
-    def __call__(self, loop: HilLoop) -> bool:
-        st = loop.firmware.status
-        if self.started_at is None and st.mode is Mode.RUNNING:
-            self.started_at = loop.n - st.k
-        if loop.stopped:
-            if self.stopped_at is None:
-                self.stopped_at = loop.n
-            if self.stop_on_fault:
-                safe = all(d.state.active_torque == 0 for d in loop.rig.drives)
-                return safe or loop.n - self.stopped_at >= self.grace
-        else:
-            self.stopped_at = None
-        if self.periods is not None and loop.n - (self.started_at or 0) >= self.periods:
-            return True
-        return bool(self.should_stop and self.should_stop())
-
-
-def _lockstep(loop: HilLoop, finished: Callable[[HilLoop], bool]) -> None:
-    """Simulated time only: one period after another, as fast as the machine allows."""
-    while not finished(loop):
-        loop.step()
-
-
-def _realtime(
-    loop: HilLoop, finished: Callable[[HilLoop], bool], lateness: LatenessHistogram, busy_wait: float | None
-) -> None:
-    """Periods paced by the wall clock (runners.pacer); the lateness of each period is kept."""
-    pacer = Pacer(loop.period, busy_wait)
-    half = 0.5 * loop.period
-    while not finished(loop):
-        late = pacer.wait(loop.n)
-        lateness.add(late)
-        loop.late = late > half
-        if loop.late:
-            loop.firmware.note_overrun()
-            loop.rig.deadline_missed = True
-        loop.step()
-        loop.late = False

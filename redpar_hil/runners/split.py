@@ -1,16 +1,21 @@
 """`--role split`: the controller, the rig and the monitor as three OS processes on one shared bus.
 
 The bus: the one given (--interface/--channel, not `virtual`), else SocketCAN `vcan0` when it is
-up, else a python-can-remote bus server this command starts on 127.0.0.1 and a free port
-(redpar_hil.wire.remote) and stops at the end.  Start order: monitor and controller, then - once
-both are on the bus - the rig, whose boot-up the controller waits for (so SYNC 0 reaches it).
+up, else python-can's udp_multicast on an interface-local IPv6 group of its own (``ff11:…``: the
+datagrams never leave this machine; redpar_hil.wire.udp), else - where no interface can carry the
+group, or with ``--interface remote`` - a python-can-remote bus server this command starts on
+127.0.0.1 and a free port (redpar_hil.wire.remote) and stops at the end.  Start order: the monitor,
+then the rig (the drives power up first, as on a machine), then the controller: as NMT master it
+resets the drives and waits for their boot-ups (any order works: docs/HARDWARE.md).
 
 Each party runs `redpar-hil run --role R` with the same options, in its own process group, with
-SIGTERM sent to it should this command die in any way (PR_SET_PDEATHSIG), so none is left behind.
+SIGTERM sent to it should this command die in any way (PR_SET_PDEATHSIG), so none is left behind;
+the monitor runs at a lower priority (nice), so that drawing the dashboard never delays the rig.
 The monitor draws the dashboard on this terminal; the controller's and the rig's lines are shown
 at the end.  The run ends when the controller ends (its periods done, or a firmware stop, or a
 bus loss); then the rig and the monitor get SIGTERM, then the server.  Ctrl-C / SIGTERM / SIGHUP
-here stop the controller first (its recording is written), then the others.
+here stop the controller first (its recording is written), then the others.  Faults (--fault) go
+to both parties, and each applies those that act in it.
 
 A party that dies is reported by the others through the wire: the rig gone - the firmware's
 missing-TPDO1 quick stop (exit code FIRMWARE_STOP); the controller gone - the drives fault on
@@ -41,8 +46,9 @@ from rich.console import Console
 
 from .. import exit_codes
 from ..settings import RunConfig
-from ..wire.bus import BusSettings, resolve_bus_settings, socketcan_available
-from ..wire.remote import BusServer, BusServerError, die_with_parent
+from ..wire.bus import BusOpenError, BusSettings, open_bus, resolve_bus_settings, socketcan_available
+from ..wire.remote import BusServer, BusServerError, die_with_parent, shutdown_quietly
+from ..wire.udp import interface_local_group
 from .recorder import Recorder, RecorderError, check_outputs, load_recording, running_rows
 from .roles import LOCKSTEP_SYNC_SILENCE, FrameList, RoleError
 from .run import _CanLog
@@ -52,7 +58,8 @@ READY_TIMEOUT = 60.0  # s for a party to start and open the bus (imports on a bu
 STOP_TIMEOUT = 10.0  # s a party has to end after SIGTERM before it is killed
 BUS_LOSS_TIMEOUT = 10.0  # s the parties have to notice a dead bus server by themselves
 CONTROLLER_LOSS_WAIT = LOCKSTEP_SYNC_SILENCE + 0.5  # s the rig gets to react to a dead controller
-PARTIES = ("monitor", "controller", "rig")
+PARTIES = ("monitor", "rig", "controller")  # in the order they start
+MONITOR_NICE = 10  # the monitor (and its dashboard) yields the CPU to the controller and the rig
 
 
 class SplitError(RoleError):
@@ -100,8 +107,9 @@ class Party:
         return [ln for ln in text if ln.strip()][-limit:]
 
 
-def _forward(args: argparse.Namespace) -> list[str]:
-    """The options every party gets: the run's configuration, not its outputs or bus."""
+def _forward(args: argparse.Namespace, configured_faults: bool) -> list[str]:
+    """The options every party gets: the run's configuration and faults, not its outputs or bus
+    (--duration is the controller's: it ends the run)."""
     out: list[str] = []
     for flag, value in (
         ("--controller", args.controller),
@@ -109,16 +117,18 @@ def _forward(args: argparse.Namespace) -> list[str]:
         ("--config", str(Path(args.config).resolve()) if args.config else None),
         ("--seed", args.seed),
         ("--mode", args.mode),
-        ("--duration", repr(args.duration) if args.duration else None),
         ("--busy-wait", repr(args.busy_wait) if args.busy_wait is not None else None),
         ("--bitrate", args.bitrate),
     ):
         if value is not None:
             out += [flag, str(value)]
+    for spec in args.fault or ():
+        out += ["--fault", spec]
+    if args.fault or configured_faults:
+        out.append("--split-faults")  # each party applies the faults that act in it
     for flag, on in (
         ("--no-projection", args.no_projection),
         ("--ideal", args.ideal),
-        ("--repeat", args.repeat),
         ("--force", args.force),
     ):
         if on:
@@ -126,18 +136,39 @@ def _forward(args: argparse.Namespace) -> list[str]:
     return out
 
 
-def _shared_bus(bus: BusSettings, cfg: RunConfig) -> BusSettings | None:
+def _shared_bus(bus: BusSettings, cfg: RunConfig, console: Console) -> BusSettings | None:
     """The bus the parties share, or None: start a loopback bus server."""
     settings = resolve_bus_settings(bus, BusSettings(cfg.bus.interface, cfg.bus.channel, cfg.bus.bitrate))
-    if settings.interface != "virtual":
+    if bus.interface == "remote" and not bus.channel:
+        return None  # asked for the loopback server
+    if bus.interface == "udp_multicast" and not bus.channel:
+        settings = BusSettings("udp_multicast", interface_local_group(), settings.bitrate)
+    elif settings.interface != "virtual":
         return settings
-    if bus.interface == "virtual":
+    elif bus.interface == "virtual":
         raise SplitError(
             "--role split needs a bus shared between processes, not python-can's in-process virtual "
-            "bus; leave out --interface (SocketCAN vcan0 if present, else a loopback bus server)"
+            "bus; leave out --interface (SocketCAN vcan0 if present, else an interface-local "
+            "udp_multicast group, else a loopback bus server)"
         )
-    ok, _ = socketcan_available()
-    return BusSettings("socketcan", "vcan0", settings.bitrate) if ok else None
+    else:
+        ok, _ = socketcan_available()
+        if ok:
+            return BusSettings("socketcan", "vcan0", settings.bitrate)
+        settings = BusSettings("udp_multicast", interface_local_group(), settings.bitrate)
+    try:  # can this machine carry the group? (a host with loopback only cannot)
+        shutdown_quietly(open_bus(settings))
+    except BusOpenError as exc:
+        if bus.interface == "udp_multicast":
+            raise SplitError(str(exc)) from None
+        console.print(
+            f"split: no interface-local multicast here ({str(exc).split(': ', 1)[-1]}): "
+            "using a loopback bus server instead",
+            highlight=False,
+            soft_wrap=True,
+        )
+        return None
+    return settings
 
 
 def run_split(cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, console: Console) -> int:
@@ -146,7 +177,7 @@ def run_split(cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, consol
         raise SplitError("--plot is not available with --role split: plot the --record file afterwards")
     check_outputs(args.record, args.can_log)
     cfg = cfg.resolved()
-    shared = _shared_bus(bus, cfg)
+    shared = _shared_bus(bus, cfg, console)
     keep = getattr(args, "split_dir", None)
     work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="redpar-split-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -160,7 +191,7 @@ def run_split(cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, consol
                 server = BusServer(log=work / "bus-server.log").start()
                 shared = BusSettings("remote", server.channel, bus.bitrate or cfg.bus.bitrate)
             console.print(f"split: {', '.join(PARTIES)} on {shared}", highlight=False, soft_wrap=True)
-            parties = _start(args, shared, work, server, stop)
+            parties = _start(args, shared, work, server, stop, bool(cfg.faults))
             code = _supervise(parties, server, console, stop)
         except KeyboardInterrupt:  # a second signal while a step did not come round
             code = stop.exit_code or exit_codes.interrupted(signal.SIGINT)
@@ -200,16 +231,21 @@ def run_split(cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, consol
 
 
 def _start(
-    args: argparse.Namespace, shared: BusSettings, work: Path, server: BusServer | None, stop: StopRequest
+    args: argparse.Namespace,
+    shared: BusSettings,
+    work: Path,
+    server: BusServer | None,
+    stop: StopRequest,
+    configured_faults: bool,
 ) -> dict[str, Party]:
-    base = [sys.executable, "-m", "redpar_hil.cli", "run", *_forward(args)]
+    base = [sys.executable, "-m", "redpar_hil.cli", "run", *_forward(args, configured_faults)]
     base += ["--interface", str(shared.interface), "--channel", str(shared.channel)]
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     parties: dict[str, Party] = {}
 
-    def spawn(role: str, extra: list[str], terminal: bool) -> Party:
+    def spawn(role: str, extra: list[str], terminal: bool, nice: int = 0) -> Party:
         ready = work / f"{role}.ready"
         ready.unlink(missing_ok=True)
         log = None if terminal else work / f"{role}.out"
@@ -222,28 +258,32 @@ def _start(
             stderr=out if out is not None else None,
             env=env,
             start_new_session=True,  # Ctrl-C reaches this command only; it stops the parties in order
-            preexec_fn=die_with_parent,
+            preexec_fn=(lambda: (die_with_parent(), os.nice(nice))) if nice else die_with_parent,
         )
         party = Party(role, proc, log, ready, _log_file=out)
         parties[role] = party
         return party
 
     dashboard = not args.no_dashboard
-    spawn("monitor", [] if dashboard else ["--no-dashboard"], terminal=dashboard)
-    ctrl = ["--no-dashboard", "--wait-boot"]
-    if args.record:
-        ctrl += ["--record", str(work / "controller.npz")]
-    if args.can_log:
-        ctrl += ["--frames-file", str(work / "controller-frames.npz")]
-    spawn("controller", ctrl, terminal=False)
-    _await_ready(parties, ("monitor", "controller"), server, stop)
+    spawn("monitor", [] if dashboard else ["--no-dashboard"], terminal=dashboard, nice=MONITOR_NICE)
     rig = ["--no-dashboard"]
     if args.record:
         rig += ["--record", str(work / "rig.npz")]
     if args.can_log:
         rig += ["--frames-file", str(work / "rig-frames.npz")]
     spawn("rig", rig, terminal=False)
-    _await_ready(parties, ("rig",), server, stop)
+    _await_ready(parties, ("monitor", "rig"), server, stop)
+    ctrl = ["--no-dashboard"]
+    if args.duration:
+        ctrl += ["--duration", repr(args.duration)]
+    if args.repeat:
+        ctrl.append("--repeat")
+    if args.record:
+        ctrl += ["--record", str(work / "controller.npz")]
+    if args.can_log:
+        ctrl += ["--frames-file", str(work / "controller-frames.npz")]
+    spawn("controller", ctrl, terminal=False)
+    _await_ready(parties, ("controller",), server, stop)
     (work / "parties.json").write_text(
         json.dumps(
             {
@@ -349,7 +389,15 @@ def merge_recording(controller: Path, rig: Path, out: Path) -> Path:
                 raise RecorderError(f"cannot merge {rig} into {controller}: the SYNC times differ")
             x_true[:m] = z["x_true"][:m]
             internal[:m] = z["internal_torque"][:m]
-        for key in ("rig_rejected", "rig_rejections", "sync_timeouts", "drive_faults", "syncs"):
+        for key in (
+            "rig_rejected",
+            "rig_rejections",
+            "sync_timeouts",
+            "drive_faults",
+            "syncs",
+            "cpu_per_period",
+            "faults",
+        ):
             if key in rig_meta:
                 meta[f"rig_{key}" if not key.startswith("rig_") else key] = rig_meta[key]
     arrays["x_true"] = x_true

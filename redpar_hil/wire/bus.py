@@ -233,7 +233,9 @@ def open_bus(settings: BusSettings, *, receive_own_messages: bool = False) -> ca
     """Open the bus (resolving missing settings first); BusOpenError with one clear line on failure.
 
     The result is a python-can bus: a context manager whose ``shutdown()`` is idempotent.  On
-    ``virtual`` it is python-can's VirtualBus with a cheaper copy of each delivered frame.
+    ``virtual`` it is python-can's VirtualBus with a cheaper copy of each delivered frame; on
+    ``udp_multicast`` with an IPv6 group, :class:`redpar_hil.wire.udp.MulticastBus` (python-can's
+    datagrams, bound to the group, no echo of its own frames).
     """
     if settings.interface is None or settings.channel is None:
         settings = resolve_bus_settings(settings, None)
@@ -247,6 +249,10 @@ def open_bus(settings: BusSettings, *, receive_own_messages: bool = False) -> ca
     try:
         if settings.interface == "virtual":
             return _VirtualBus(settings.channel, **kwargs)
+        if settings.interface == "udp_multicast" and ":" in str(settings.channel):  # an IPv6 group
+            from .udp import MulticastBus
+
+            return MulticastBus(str(settings.channel), **kwargs)
         return can.Bus(interface=settings.interface, channel=settings.channel, ignore_config=True, **kwargs)
     except Exception as exc:  # drivers raise OSError, CanError, NameError, ... when hardware is absent
         reason = " ".join(f"{type(exc).__name__}: {exc}".split())
