@@ -281,7 +281,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     cfg = config_from_args(args)
     bus = BusSettings(args.interface, args.channel, args.bitrate)
     if args.role != "all":
-        if args.role == "monitor" and (args.fault or cfg.faults):
+        if args.role == "monitor" and args.fault:
             raise UsageError(
                 "the monitor only listens: give --fault to the controller, the rig or --role split"
             )

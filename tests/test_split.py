@@ -1,15 +1,19 @@
 """`--role split`: the controller, the rig and the monitor as separate OS processes on one bus -
-here the loopback bus server of python-can-remote (no SocketCAN in this kernel) - started by one
-command, compared with the in-process `all` run, and each party killed in turn.
+the bus the split picks (SocketCAN vcan0 where it is up, else the interface-local udp_multicast
+group), or the loopback bus server of python-can-remote where a test asks for it - started by one
+command, compared with the in-process `all` run, each party killed in turn; the roles started by
+hand in either order; a fault given to the rig against a controller in another process.
 
 Every wait is bounded (subprocess timeouts, polling deadlines); the runs are shortened with
---duration where the full trajectory is not the point.
+--duration where the full trajectory is not the point.  What depends on the wall clock (real-time
+lateness, late feedback) is reported, not asserted.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -24,12 +28,13 @@ from firmware_model.codec import MessageSet
 from firmware_model.cycle import Mode
 from redpar_hil import exit_codes
 from redpar_hil.runners.recorder import load_recording
-from redpar_hil.runners.roles import LOCKSTEP_FEEDBACK_TIMEOUT
 from redpar_hil.runners.run import RunOptions, run
 from redpar_hil.settings import load_run_config
-from redpar_hil.wire.remote import BusServer, remote_available
+from redpar_hil.wire.bus import BusOpenError, BusSettings, open_bus, socketcan_available
+from redpar_hil.wire.remote import BusServer, remote_available, shutdown_quietly
+from redpar_hil.wire.udp import interface_local_group
 
-pytestmark = pytest.mark.skipif(not remote_available(), reason="python-can-remote is not installed")
+needs_server = pytest.mark.skipif(not remote_available(), reason="python-can-remote is not installed")
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN_TIMEOUT = 120.0  # s: a split run (start-up of four interpreters included) on a busy 2-CPU machine
@@ -105,6 +110,18 @@ def _finish(proc: subprocess.Popen[str]) -> tuple[int, str]:
     return proc.returncode, out
 
 
+def _shared_bus() -> tuple[str, str]:
+    """The bus the split picks here: SocketCAN vcan0 where it is up, else an interface-local group."""
+    if socketcan_available()[0]:
+        return "socketcan", "vcan0"
+    settings = BusSettings("udp_multicast", interface_local_group(), 1_000_000)
+    try:
+        shutdown_quietly(open_bus(settings))
+    except BusOpenError as exc:
+        pytest.skip(f"no bus between processes here: {exc}")
+    return "udp_multicast", str(settings.channel)
+
+
 def _wait_for_periods(parts: Path, proc: subprocess.Popen[str], syncs: int = 100) -> None:
     """Let the run get going: a fifth client on the bus counts the controller's SYNCs."""
     info = _pids(parts)
@@ -146,10 +163,11 @@ def test_split_lockstep_reference_trajectory_is_bit_identical_to_the_in_process_
     )
     assert res.returncode == exit_codes.COMPLETED, res.stdout + res.stderr
     pids = json.loads((parts / "parties.json").read_text())
-    assert pids["interface"] == "remote" and pids["channel"].startswith("ws://127.0.0.1:")
+    # the bus the split picked: vcan0 where it is up, else an interface-local group of its own
+    assert (pids["interface"], pids["channel"][:5]) in {("socketcan", "vcan0"), ("udp_multicast", "ff11:")}
     pids = {k: v for k, v in pids.items() if isinstance(v, int)}
-    assert set(pids) == {"server", "controller", "rig", "monitor"}
-    assert len(set(pids.values())) == 4 and os.getpid() not in pids.values()
+    assert set(pids) == {"controller", "rig", "monitor"}  # and no server
+    assert len(set(pids.values())) == 3 and os.getpid() not in pids.values()
     for role in ("controller", "rig", "monitor"):
         assert f"{role}:" in res.stdout
     assert "Traceback" not in res.stdout + res.stderr
@@ -185,23 +203,64 @@ def test_split_lockstep_reference_trajectory_is_bit_identical_to_the_in_process_
     tpdo1_ids = {message_set.frame(f"TPDO1_DRIVE{i}").frame_id for i in range(1, 5)}
     tpdo1 = [i for i, m in enumerate(tail) if m.arbitration_id in tpdo1_ids]
     in_flight = sum(m.arbitration_id not in known for m in tail[tpdo1[-1] + 1 :])
+    # ... and the rig powered up before the controller was on the bus (the split's order): its own
+    # power-on heartbeat (node 0x20, foreign to the firmware) went by before the controller listened
+    before = 1
     assert (
-        a_meta["controller_foreign"] - in_flight
+        a_meta["controller_foreign"] - before - in_flight
         <= s_meta["controller_foreign"]
-        <= a_meta["controller_foreign"]
+        <= a_meta["controller_foreign"] - before
     )
     assert not _left_behind(parts, pids)
 
 
 @pytest.mark.slow
+def test_split_real_time_over_the_interface_local_bus_completes_10_s(tmp_path: Path) -> None:
+    """Real time across processes at Ts = 2 ms, 10 s of the trajectory repeated: the controller
+    sleeps before each boundary and waits for frames in the kernel, the monitor runs niced, so no
+    party starves another and the run completes.  How late the periods and the feedback came is
+    the machine's (reported here, not asserted); the report and the recording agree period for
+    period, and each party says its CPU time per period."""
+    record = tmp_path / "rt.npz"
+    res = _split(tmp_path, "--mode", "realtime", "--duration", "10", "--record", str(record))
+    line = next((ln for ln in res.stdout.splitlines() if ln.startswith("controller:")), "")
+    print("\n" + line)  # lateness, late periods, feedback later than 0.6 Ts: reported
+    assert res.returncode == exit_codes.COMPLETED, res.stdout + res.stderr
+    assert "lateness p50/p99/max" in line and "periods late (> Ts/2)" in line, line
+    assert re.search(r"\d+ without the four TPDO1 by 0.6 Ts", line), line
+    assert re.search(r"CPU \d+\.\d+ ms per period", line), line
+    rig_line = next(ln for ln in res.stdout.splitlines() if ln.startswith("rig:") and "CPU" in ln)
+    assert re.search(r"CPU \d+\.\d+ ms per period", rig_line), rig_line
+    arrays, meta = load_recording(record)
+    assert len(arrays["t"]) == meta["periods"] > 5000  # the boot-up, then 10 s of cyclic periods
+    assert int(arrays["late"].sum()) == meta["late_periods"]
+    assert f"{meta['late_periods']} of {meta['periods']} periods late" in line
+    assert (arrays["mode"][-10:] == int(Mode.RUNNING)).all()
+    assert np.isfinite(arrays["x_true"]).all()  # the rig's truth for every period: no SYNC lost
+
+
+@pytest.mark.slow
 def test_split_real_time_runs_and_reports_lateness(tmp_path: Path) -> None:
-    """Real time across processes: the periods are paced by the controller's wall clock and the
-    lateness and missed deadlines are reported.  The loopback bus server is not a real-time bus
-    (docs/HARDWARE.md): on a busy machine the TPDO1 can come later than the period allows, and
-    then the firmware quick-stops on the missing feedback - never on feedback from an old period."""
+    """The same over the loopback bus server, which is not a real-time bus (docs/HARDWARE.md): how
+    late its frames come depends on the machine and its load, so whether the run completes, and
+    which timeout trips first if not, is not the test's to fix.  What is deterministic, and
+    asserted: the run ends completed or by a firmware stop; the report and the recording agree
+    period for period; and a stop is a reaction to frames that came too late - never one to
+    feedback from an old period taken as new (an encoder jump, a following error, the workspace).
+    Those reactions, each a timeout the firmware or a drive keeps:
+
+    - running: a drive's TPDO1 missing for more than max_missing periods;
+    - enabling: the enable timeout (250 periods), whatever state it names.  A period without a
+      drive's statusword commands that drive a shutdown (cycle.py ``_enable``), so feedback that
+      keeps missing its period sends the drive back to ready to switch on, and it never gets through;
+    - boot-up: no boot-up or no SDO answer within the boot configuration's periods; heartbeats
+      later than the consumer time;
+    - the drives' own watchdogs: no SYNC (EMCY 0x8100) or no RPDO1 (EMCY 0x8250) in time."""
+    if not remote_available():
+        pytest.skip("python-can-remote is not installed")
     record = tmp_path / "rt.npz"
     res = _split(
-        tmp_path, "--mode", "realtime", "--duration", "1", "--busy-wait", "0.0005", "--record", str(record)
+        tmp_path, "--mode", "realtime", "--duration", "1", "--interface", "remote", "--record", str(record)
     )
     assert res.returncode in (exit_codes.COMPLETED, exit_codes.FIRMWARE_STOP), res.stdout + res.stderr
     line = next(ln for ln in res.stdout.splitlines() if ln.startswith("controller:"))
@@ -211,9 +270,12 @@ def test_split_real_time_runs_and_reports_lateness(tmp_path: Path) -> None:
     assert int(arrays["late"].sum()) == meta["late_periods"]
     assert f"{meta['late_periods']} of {meta['periods']} periods late" in line
     if res.returncode == exit_codes.FIRMWARE_STOP:  # the reactions to a late bus, nothing else
-        # no feedback while running or while enabling, the drives' SYNC / RPDO watchdog
-        late_bus = ("TPDO1 missing", "no TPDO1", "EMCY 0x8100", "EMCY 0x8250")
-        assert any(r in meta["ended_by"] for r in late_bus), meta["ended_by"]
+        late_bus = (
+            r"firmware stop: (drive \d: TPDO1 missing for \d+ periods|enable timeout after \d+ periods"
+            r"|boot-up: .* within \d+ periods.*|drive \d: heartbeat lost.*"
+            r"|drive \d reported EMCY 0x(8100|8250))"
+        )
+        assert re.match(late_bus, meta["ended_by"]), meta["ended_by"]
     else:
         assert (arrays["mode"][-10:] == int(Mode.RUNNING)).all()
 
@@ -229,15 +291,12 @@ def test_killing_the_rig_quick_stops_the_controller(tmp_path: Path) -> None:
     proc = _start(tmp_path, parts, "--mode", "lockstep", "--duration", "120", "--record", str(record))
     _wait_for_periods(parts, proc)
     pids = _pids(parts)
-    killed = time.monotonic()
     os.kill(pids["rig"], signal.SIGKILL)
     code, out = _finish(proc)
     max_missing = load_run_config(None).firmware.max_missing
     assert code == exit_codes.FIRMWARE_STOP, out
     assert f"TPDO1 missing for {max_missing + 1} periods" in out
     assert "Traceback" not in out
-    # one feedback timeout, then short waits: it stopped within seconds, not at the end of 120 s
-    assert time.monotonic() - killed < LOCKSTEP_FEEDBACK_TIMEOUT + 15
     arrays, meta = load_recording(record)
     assert meta["ended_by"].startswith("firmware stop: drive")
     assert len(arrays["t"]) == meta["periods"]  # every period the controller ran is in it
@@ -247,6 +306,10 @@ def test_killing_the_rig_quick_stops_the_controller(tmp_path: Path) -> None:
     lost = meta["controller_feedback_lost_at"]
     assert running[-1] == first_stop - 1  # RUNNING up to the stop (the held periods included)
     assert first_stop == lost + max_missing
+    # each period from the loss on waited for the TPDO1 in vain (the first LOCKSTEP_ANSWER_TIMEOUT,
+    # then short waits) and none before: a count, where a bound on the wall time since the kill was
+    # the machine's to keep
+    assert meta["controller_feedback_timeouts"] == meta["periods"] - lost
     assert not _left_behind(parts, pids)
 
 
@@ -270,10 +333,14 @@ def test_killing_the_controller_faults_the_drives_on_their_sync_watchdog(tmp_pat
 
 
 @pytest.mark.slow
+@needs_server
 def test_killing_the_bus_server_ends_every_party_with_one_line(tmp_path: Path) -> None:
+    """The loopback bus server (`--interface remote` without a channel starts one) killed: every
+    party says "CAN bus lost" once and writes its files."""
     parts = tmp_path / "parts"
     record = tmp_path / "r.npz"
-    proc = _start(tmp_path, parts, "--mode", "lockstep", "--duration", "120", "--record", str(record))
+    args = ("--mode", "lockstep", "--duration", "120", "--interface", "remote", "--record", str(record))
+    proc = _start(tmp_path, parts, *args)
     _wait_for_periods(parts, proc)
     pids = _pids(parts)
     os.kill(pids["server"], signal.SIGKILL)
@@ -322,6 +389,7 @@ def test_killing_the_split_command_leaves_no_party_behind(tmp_path: Path) -> Non
 
 
 # ------------------------------------------------------------------------------ pieces
+@needs_server
 def test_bus_server_binds_loopback_only(tmp_path: Path) -> None:
     with BusServer(log=tmp_path / "server.log") as server:
         assert server.channel.startswith("ws://127.0.0.1:")
@@ -346,11 +414,13 @@ def test_single_party_roles_need_a_shared_bus(tmp_path: Path) -> None:
     assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
 
 
-def _role(tmp: Path, role: str, channel: str, *args: str) -> subprocess.Popen[str]:
+def _role(
+    tmp: Path, role: str, bus: tuple[str, str], *args: str, mode: str = "lockstep"
+) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [
             *(sys.executable, "-m", "redpar_hil.cli", "run", "--role", role),
-            *("--interface", "remote", "--channel", channel, "--no-dashboard", "--mode", "lockstep"),
+            *("--interface", bus[0], "--channel", bus[1], "--no-dashboard", "--mode", mode),
             *args,
         ],
         stdout=subprocess.PIPE,
@@ -361,16 +431,25 @@ def _role(tmp: Path, role: str, channel: str, *args: str) -> subprocess.Popen[st
     )
 
 
+def _await_file(path: Path, proc: subprocess.Popen[str], timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        assert time.monotonic() < deadline and proc.poll() is None, f"no {path.name}"
+        time.sleep(0.05)
+
+
 @pytest.mark.slow
+@needs_server
 def test_single_party_roles_on_a_bus_server_record_and_log(tmp_path: Path) -> None:
     """The roles by hand on the loopback server (the docs' recipe): the controller honours --record
     and --can-log on its own, the rig records the plant's truth at every SYNC."""
     with BusServer(log=tmp_path / "server.log") as server:
+        bus = ("remote", server.channel)
         ready = tmp_path / "controller.ready"
         ctrl = _role(
             tmp_path,
             "controller",
-            server.channel,
+            bus,
             "--duration",
             "0.2",
             "--record",
@@ -379,12 +458,11 @@ def test_single_party_roles_on_a_bus_server_record_and_log(tmp_path: Path) -> No
             str(tmp_path / "ctrl.asc"),
             "--ready-file",
             str(ready),
+            "--config",
+            str(_long_boot(tmp_path)),
         )
-        deadline = time.monotonic() + 60
-        while not ready.exists():  # the controller first: lockstep starts at the drives' boot-up
-            assert time.monotonic() < deadline and ctrl.poll() is None
-            time.sleep(0.05)
-        rig = _role(tmp_path, "rig", server.channel, "--record", str(tmp_path / "rig.npz"))
+        _await_file(ready, ctrl)  # the controller first: its first SYNC waits for the drives' boot-up
+        rig = _role(tmp_path, "rig", bus, "--record", str(tmp_path / "rig.npz"))
         code, out = _finish(ctrl)
         rig.send_signal(signal.SIGTERM)
         rig_code, rig_out = _finish(rig)
@@ -402,25 +480,152 @@ def test_single_party_roles_on_a_bus_server_record_and_log(tmp_path: Path) -> No
         assert np.array_equal(z["t"], arrays["t"])
 
 
-def test_a_tpdo1_answering_an_earlier_sync_is_never_used(tmp_path: Path, message_set: MessageSet) -> None:
-    """The per-drive count of SYNCs and TPDO1: with an answer still owed for an earlier SYNC, the
-    next TPDO1 is that old answer - dropped, counted; the one after it is this period's."""
-    import argparse
+def _long_boot(tmp: Path, seconds: float = 60.0) -> Path:
+    """A run file whose controller waits `seconds` for its drives' boot-up (CiA 302 boot time):
+    long enough for a rig process started after it on a busy machine."""
+    path = tmp / "long_boot.toml"
+    path.write_text(f"[boot]\nboot_timeout = {seconds}\n")
+    return path
 
-    from rich.console import Console
 
-    from redpar_hil.runners.roles import ControllerRole, _Outputs
-    from redpar_hil.wire.bus import BusSettings, open_bus
+# ------------------------------------------------------------------------------ start order
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.parametrize("first", ["rig", "controller"])
+def test_the_roles_start_in_either_order(tmp_path: Path, mode: str, first: str) -> None:
+    """Rig first (the order hardware powers up): the controller's NMT reset boots the drives that
+    are already up.  Controller first: it resets the bus, waits its boot time for the boot-ups, and
+    boots the drives when they come.  Either way the run completes, and in lockstep the rig saw
+    every SYNC (its rows are the controller's periods)."""
+    bus = _shared_bus()
+    ready = {r: tmp_path / f"{r}.ready" for r in ("rig", "controller")}
+    args = {
+        "rig": ["--record", str(tmp_path / "rig.npz")],
+        "controller": ["--duration", "0.3", "--record", str(tmp_path / "ctrl.npz")],
+    }
+    args["controller"] += ["--config", str(_long_boot(tmp_path))]
+    second = "controller" if first == "rig" else "rig"
+    procs = {first: _role(tmp_path, first, bus, *args[first], "--ready-file", str(ready[first]), mode=mode)}
+    _await_file(ready[first], procs[first])
+    procs[second] = _role(tmp_path, second, bus, *args[second], mode=mode)
+    code, out = _finish(procs["controller"])
+    procs["rig"].send_signal(signal.SIGTERM)
+    _rig_code, rig_out = _finish(procs["rig"])
+    assert code == exit_codes.COMPLETED, out + rig_out
+    assert "Traceback" not in out + rig_out
+    assert "rig: the run ended normally" in rig_out, rig_out
+    arrays, _meta = load_recording(tmp_path / "ctrl.npz")
+    assert (arrays["mode"][-10:] == int(Mode.RUNNING)).all()
+    with np.load(tmp_path / "rig.npz") as z:
+        if mode == "lockstep":
+            assert np.array_equal(z["t"], arrays["t"])
+        else:  # real time: the controller-first SYNCs before the rig was up went to no one
+            assert 0 < len(z["t"]) <= len(arrays["t"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_controller_whose_drives_never_come_says_so_in_one_line(tmp_path: Path, mode: str) -> None:
+    """No rig on the bus: the controller waits its boot time (here 0.2 s) for the boot-ups, then
+    stops with the firmware-stop code and one line naming the drive."""
+    bus = _shared_bus()
+    config = _long_boot(tmp_path, 0.2)
+    ctrl = _role(tmp_path, "controller", bus, "--duration", "5", "--config", str(config), mode=mode)
+    code, out = _finish(ctrl)
+    assert code == exit_codes.FIRMWARE_STOP, out
+    lines = [ln for ln in out.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in out, out
+    assert re.search(r"firmware stop: boot-up: drive 1 \(node 1\) did not boot within 100 periods", out), out
+
+
+# ------------------------------------------------------------------------------ faults in every role
+@pytest.mark.slow
+def test_a_fault_given_to_the_rig_stops_a_separate_controller_as_in_the_all_role(tmp_path: Path) -> None:
+    """`--role rig --fault "emcy:drive3@1s,code=0x2310"` against a controller in another process:
+    drive 3 faults at its 500th SYNC, and the controller stops on the EMCY in the same period and
+    with the same reason as the in-process run with the same fault."""
+    spec = "emcy:drive3@1s,code=0x2310"
+    ref = run(
+        load_run_config(None),
+        RunOptions(mode="lockstep", faults=(_fault(spec),), record=tmp_path / "all.npz"),
+    )
+    assert ref.ended_by == "firmware stop: drive 3 reported EMCY 0x2310"
+    bus = _shared_bus()
+    ready = tmp_path / "rig.ready"
+    rig = _role(tmp_path, "rig", bus, "--fault", spec, "--ready-file", str(ready))
+    _await_file(ready, rig)
+    ctrl = _role(tmp_path, "controller", bus, "--record", str(tmp_path / "ctrl.npz"))
+    code, out = _finish(ctrl)
+    rig.send_signal(signal.SIGTERM)
+    _, rig_out = _finish(rig)
+    assert code == exit_codes.FIRMWARE_STOP, out + rig_out
+    assert "firmware stop: drive 3 reported EMCY 0x2310" in out
+    a, _ = load_recording(tmp_path / "all.npz")
+    c, meta = load_recording(tmp_path / "ctrl.npz")
+    assert meta["ended_by"] == ref.ended_by
+    first_stop = {
+        name: int(np.flatnonzero(x["mode"] == int(Mode.FAULT))[0]) for name, x in (("a", a), ("c", c))
+    }
+    assert first_stop["a"] == first_stop["c"] == 500  # the period of the fault's SYNC
+    assert a["torque_cmd"].tobytes() == c["torque_cmd"].tobytes()  # the same commands throughout
+
+
+@pytest.mark.slow
+def test_the_split_takes_faults_and_each_party_applies_its_own(tmp_path: Path) -> None:
+    """`--role split --fault …`: the drive fault acts in the rig process, the dropped RPDO1 in the
+    controller's; the lockstep recording is the in-process run's with the same faults."""
+    specs = ("drop:RPDO1_DRIVE1@300+2", "emcy:drive3@1s,code=0x2310")
+    res = _split(
+        tmp_path,
+        "--mode",
+        "lockstep",
+        *(a for sp in specs for a in ("--fault", sp)),
+        "--record",
+        str(tmp_path / "s.npz"),
+    )
+    assert res.returncode == exit_codes.FIRMWARE_STOP, res.stdout + res.stderr
+    ref = run(
+        load_run_config(None),
+        RunOptions(mode="lockstep", faults=tuple(_fault(sp) for sp in specs), record=tmp_path / "a.npz"),
+    )
+    a, _ = load_recording(tmp_path / "a.npz")
+    s, meta = load_recording(tmp_path / "s.npz")
+    assert meta["ended_by"] == ref.ended_by == "firmware stop: drive 3 reported EMCY 0x2310"
+    for name in a:
+        assert a[name].tobytes() == s[name].tobytes(), name
+    assert meta["faults"]["per_fault"][0] == {"dropped": 2}  # the controller's part
+    assert meta["rig_faults"]["per_fault"][1] == {"emcy_sent": 1}  # the rig's
+
+
+def _fault(spec: str):  # type: ignore[no-untyped-def]
+    from redpar_hil.faults import parse_fault
+
+    return parse_fault(spec, load_run_config(None).robot.period)
+
+
+# ------------------------------------------------------------------------------ the driver's count
+def test_a_tpdo1_answering_an_earlier_sync_is_never_used(message_set: MessageSet) -> None:
+    """The per-drive count of SYNCs and TPDO1 when frames cross processes: with an answer still owed
+    for an earlier SYNC, the next TPDO1 is that old answer - dropped, counted; the one after it is
+    this period's; one more answers no SYNC (another node's) - dropped, counted, named."""
+    from redpar_hil.runners.driver import ControllerDriver
+    from redpar_hil.runners.session import build_firmware, build_reference
 
     cfg = load_run_config(None).resolved()
-    args = argparse.Namespace(mode="lockstep", duration=0.1, repeat=False, busy_wait=None, wait_boot=False)
-    settings = BusSettings("virtual", "stale-test", 1_000_000)
-    with open_bus(settings) as bus:
-        role = ControllerRole(cfg, message_set, bus, settings, args, _Outputs(None, None, None), Console())
+    _, reference = build_reference(cfg, None, False)
+    fw = build_firmware(cfg, message_set, reference)
+    with open_bus(BusSettings("virtual", "stale-test", 1_000_000)) as bus:
+        driver = ControllerDriver(fw, bus, message_set, count_answers=True)
         fid = message_set.frame("TPDO1_DRIVE2").frame_id
         msg = can.Message(arbitration_id=fid, data=bytes(6), is_extended_id=False)
-        role._owed[fid] = 2  # two SYNCs sent, no answer yet: the first TPDO1 is the older one's
+        driver.expected.operational = {2}
+        driver.expected.owed[fid] = 2  # two SYNCs sent, no answer yet: the first TPDO1 is the older one's
         frames: list[tuple[int, bytes]] = []
-        assert role._take(msg, frames) is False and frames == [] and role.stale_feedback == 1
-        assert role._take(msg, frames) is True and frames == [(fid, bytes(6))]
-        assert role._take(msg, frames) is False and role.stale_feedback == 2  # answers no SYNC
+        driver._take(msg, frames, window=True)
+        assert frames == [] and driver.driver_stats.stale_feedback == 1
+        driver._take(msg, frames, window=True)
+        assert frames == [(fid, bytes(6))]
+        driver._take(msg, frames, window=True)
+        assert frames == [(fid, bytes(6))] and driver.driver_stats.unsolicited_feedback == 1
+        driver._take(msg, frames, window=False)  # before the period's SYNC: an old one
+        assert frames == [(fid, bytes(6))] and driver.driver_stats.stale_feedback == 2

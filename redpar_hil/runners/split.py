@@ -107,8 +107,8 @@ class Party:
         return [ln for ln in text if ln.strip()][-limit:]
 
 
-def _forward(args: argparse.Namespace, configured_faults: bool) -> list[str]:
-    """The options every party gets: the run's configuration and faults, not its outputs or bus
+def _forward(args: argparse.Namespace) -> list[str]:
+    """The options every party gets: the run's configuration, not its outputs, bus or faults
     (--duration is the controller's: it ends the run)."""
     out: list[str] = []
     for flag, value in (
@@ -122,10 +122,7 @@ def _forward(args: argparse.Namespace, configured_faults: bool) -> list[str]:
     ):
         if value is not None:
             out += [flag, str(value)]
-    for spec in args.fault or ():
-        out += ["--fault", spec]
-    if args.fault or configured_faults:
-        out.append("--split-faults")  # each party applies the faults that act in it
+
     for flag, on in (
         ("--no-projection", args.no_projection),
         ("--ideal", args.ideal),
@@ -238,7 +235,10 @@ def _start(
     stop: StopRequest,
     configured_faults: bool,
 ) -> dict[str, Party]:
-    base = [sys.executable, "-m", "redpar_hil.cli", "run", *_forward(args, configured_faults)]
+    base = [sys.executable, "-m", "redpar_hil.cli", "run", *_forward(args)]
+    faults = [a for spec in args.fault or () for a in ("--fault", spec)]
+    if faults or configured_faults:
+        faults.append("--split-faults")  # the controller and the rig each apply the faults that act in it
     base += ["--interface", str(shared.interface), "--channel", str(shared.channel)]
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parents[2])
@@ -266,14 +266,14 @@ def _start(
 
     dashboard = not args.no_dashboard
     spawn("monitor", [] if dashboard else ["--no-dashboard"], terminal=dashboard, nice=MONITOR_NICE)
-    rig = ["--no-dashboard"]
+    rig = ["--no-dashboard", *faults]
     if args.record:
         rig += ["--record", str(work / "rig.npz")]
     if args.can_log:
         rig += ["--frames-file", str(work / "rig-frames.npz")]
     spawn("rig", rig, terminal=False)
     _await_ready(parties, ("monitor", "rig"), server, stop)
-    ctrl = ["--no-dashboard"]
+    ctrl = ["--no-dashboard", *faults]
     if args.duration:
         ctrl += ["--duration", repr(args.duration)]
     if args.repeat:
