@@ -26,6 +26,7 @@ from . import exit_codes
 from .argtypes import at_least, bounded
 from .config import ConfigError
 from .faults import KINDS, parse_fault
+from .runners.pacer import ROLE_BUSY_WAIT, SPLIT_RT_PRIORITY, PriorityError, fifo_priority
 from .runners.recorder import RecorderError
 from .runners.roles import RoleError
 from .runners.signals import stop_on_signals
@@ -44,6 +45,7 @@ USER_ERRORS = (
     WorkspaceError,
     FrameError,
     RoleError,
+    PriorityError,
 )
 MAX_DURATION = 3600.0  # s of simulated time for --duration (longer: --repeat, which streams the path)
 
@@ -214,6 +216,16 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         help="real time: sleep until this long before each period boundary, then spin (default: spin "
         "the whole period - one CPU busy, but on time even where the kernel wakes sleepers late)",
     )
+    g.add_argument(
+        "--rt-priority",
+        type=bounded(int, "a whole number", lambda v: 0 <= v <= 99, "must be in 0 .. 99, got {text}"),
+        metavar="N",
+        help="run the loop under SCHED_FIFO priority N (Linux; root or CAP_SYS_NICE), so that other "
+        "processes of the machine cannot delay it (the pacer then sleeps before each boundary: default "
+        "--busy-wait 0.0005); 0: off. --role split gives it to the controller and the rig, by default "
+        f"{SPLIT_RT_PRIORITY} where this is permitted: the hand-offs between the processes then wait "
+        "for no one",
+    )
     g.add_argument("--fault", action="append", metavar="SPEC", default=[], help=FAULT_HELP)
     g = p.add_argument_group("CAN bus (python-can names)")
     g.add_argument(
@@ -291,7 +303,8 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
             return run_split(cfg, bus, args, console)
         from .runners.roles import run_role
 
-        return run_role(args.role, cfg, bus, args, console)
+        with fifo_priority(args.rt_priority or None if args.role in ("controller", "rig") else None):
+            return run_role(args.role, cfg, bus, args, console)
     if args.repeat and args.duration:
         raise UsageError("--repeat runs until interrupted; leave out --duration (or leave out --repeat)")
     faults = tuple(parse_fault(spec, cfg.robot.period) for spec in args.fault)
@@ -323,10 +336,11 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         dashboard=dashboard,
         force_bus_load=args.force,
         faults=faults,
-        busy_wait=args.busy_wait,
+        busy_wait=ROLE_BUSY_WAIT if args.busy_wait is None and args.rt_priority else args.busy_wait,
     )
     with stop_on_signals() as stop:  # SIGINT/SIGTERM/SIGHUP: the run ends cleanly, the rest is done
-        result = run(cfg, opts)
+        with fifo_priority(args.rt_priority or None):
+            result = run(cfg, opts)
         console.print(summary_table(result, title=f"{cfg.law_name} ({cfg.arithmetic}, {args.mode})"))
         if args.plot:
             from .reports.plots import write_run_plots

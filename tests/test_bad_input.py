@@ -164,8 +164,14 @@ def test_single_party_role_on_the_virtual_bus(capsys) -> None:
     refused(capsys, "--role", "rig", expect="needs a bus shared with another process")
 
 
-def test_faults_need_the_all_role(capsys) -> None:
-    refused(capsys, "--role", "controller", "--fault", "sync_stall@5", expect="use --role all")
+def test_a_fault_is_refused_where_its_party_is_not(capsys) -> None:
+    """Faults act in every role, but a drive fault needs the rig and the monitor takes none."""
+    from redpar_hil.wire.udp import interface_local_group
+
+    bus = ("--interface", "udp_multicast", "--channel", interface_local_group())
+    refused(capsys, "--role", "controller", *bus, "--fault", "emcy:drive3@5", expect="give it to --role rig")
+    refused(capsys, "--role", "rig", *bus, "--fault", "fault_reset@5", expect="give it to --role controller")
+    refused(capsys, "--role", "monitor", *bus, "--fault", "sync_stall@5", expect="the monitor only listens")
 
 
 # ---------------------------------------------------------------------------- outputs

@@ -48,6 +48,7 @@ from rich.console import Console
 from rich.table import Table
 
 from ..argtypes import at_least, bounded
+from ..runners.pacer import fifo_priority
 from ..settings import ARITHMETICS, LAWS
 
 SECTIONS = ("lockstep", "breakdown", "gpc", "realtime", "memory")
@@ -571,20 +572,6 @@ def pacer_alone(period: float, seconds: float, busy_wait: float | None) -> dict[
     return head | _lateness_figures(lateness) | {"note": ""}
 
 
-@contextlib.contextmanager
-def _fifo(priority: int | None) -> Iterator[None]:
-    """This process under SCHED_FIFO at ``priority`` inside the block (None: unchanged)."""
-    if priority is None:
-        yield
-        return
-    before = os.sched_getscheduler(0), os.sched_getparam(0)
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))  # PermissionError if not allowed
-    try:
-        yield
-    finally:
-        os.sched_setscheduler(0, before[0], before[1])
-
-
 def realtime_runs(settings: BenchSettings, progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
     """Every real-time case (period × pacer × dashboard, plus the pacer alone), optionally under
     SCHED_FIFO."""
@@ -597,7 +584,7 @@ def realtime_runs(settings: BenchSettings, progress: Callable[[str], None] = pri
     for period in settings.realtime_periods_s:
         for busy_wait in settings.busy_waits:
             pacer = _pacer_name(busy_wait)
-            with _fifo(settings.rt_priority):
+            with fifo_priority(settings.rt_priority):
                 progress(f"real time Ts={period * 1e3:g} ms, {pacer}, pacer alone")
                 cases = [pacer_alone(period, min(10.0, settings.realtime_seconds), busy_wait)]
                 for dash in (False, True) if settings.dashboard else (False,):

@@ -83,6 +83,9 @@ RIG_FLAG_BITS = {
 }
 """RIG_INTERNAL.rig_flags bits (DBC comment of the signal)."""
 
+POLL_LIMIT = 256
+"""Frames :meth:`Rig.poll` reads at most (a 1 Mbit/s CAN bus carries at most ~42 per 2 ms period)."""
+
 REJECTION_LOG_LENGTH = 100
 """How many rejected frames :attr:`RigStats.rejection_log` keeps (the most recent ones)."""
 
@@ -249,8 +252,9 @@ class Rig:
             st.rejected[reason] += 1
             st.rejection_log.append(Rejection(self._now, msg.arbitration_id, bytes(msg.data), reason))
 
-    def poll(self, timeout: float = 0.0) -> int:
-        """Wait up to ``timeout`` s for a frame, then drain the bus; the number of frames handled."""
+    def poll(self, timeout: float = 0.0, limit: int = POLL_LIMIT) -> int:
+        """Wait up to ``timeout`` s for a frame, then read what is there, at most ``limit`` frames
+        (a babbling node on the bus must not keep the rig from its period); the number handled."""
         if self._closed:
             return 0
         recv = self.bus.recv
@@ -259,6 +263,8 @@ class Rig:
         while msg is not None:
             self.process(msg)
             n += 1
+            if n >= limit:
+                break
             msg = recv(0.0)
         return n
 

@@ -296,15 +296,12 @@ class ControllerDriver:
             st = self.driver_stats
             owed = exp.owed[fid]
             exp.owed[fid] = max(0, owed - 1)
-            if not window:
-                st.stale_feedback += 1
+            if self.count_answers and owed == 0 and exp.tpdo1_node[fid] in exp.operational:
+                st.unsolicited_feedback += 1
+                self._foreign.append(f"TPDO1 0x{fid:03X}")
                 return
-            if self.count_answers and owed != 1:
-                if owed == 0:
-                    st.unsolicited_feedback += 1
-                    self._foreign.append(f"TPDO1 0x{fid:03X}")
-                else:
-                    st.stale_feedback += 1
+            if not window or (self.count_answers and owed != 1):
+                st.stale_feedback += 1
                 return
             into.append((fid, data))
             return

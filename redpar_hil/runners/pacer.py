@@ -8,9 +8,12 @@ pacer alone met every 2 ms boundary within 0.6 ms (docs/PERFORMANCE.md, `redpar-
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import time
 from array import array
+from collections.abc import Iterator
 
 
 class Pacer:
@@ -96,3 +99,46 @@ class LatenessHistogram:
             if not ranks:
                 break
         return out | {"max": self.max}
+
+
+ROLE_BUSY_WAIT = 0.0005  # s a pacer spins before a boundary where it must not hold a CPU (it sleeps before)
+SPLIT_RT_PRIORITY = 10  # SCHED_FIFO priority --role split gives its controller and rig where permitted
+
+
+def fifo_permitted(priority: int) -> bool:
+    """Whether this process may run under SCHED_FIFO ``priority`` (tried, then undone)."""
+    try:
+        with fifo_priority(priority):
+            return True
+    except PriorityError:
+        return False
+
+
+class PriorityError(RuntimeError):
+    """SCHED_FIFO could not be set (one line: why, and what it needs)."""
+
+
+@contextlib.contextmanager
+def fifo_priority(priority: int | None) -> Iterator[None]:
+    """This process under SCHED_FIFO at ``priority`` inside the block (None: unchanged): the
+    periods of a real-time party then preempt every ordinary process of the machine.  Linux, root
+    or CAP_SYS_NICE; the kernel keeps 5 % of each second for the others (sched_rt_runtime_us), so a
+    pacer that spins the whole period is stopped for tens of ms a second - sleep before the
+    boundary with it (--busy-wait)."""
+    if priority is None:
+        yield
+        return
+    if not hasattr(os, "sched_setscheduler"):
+        raise PriorityError("SCHED_FIFO needs Linux (os.sched_setscheduler)")
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, ValueError) as exc:
+        why = getattr(exc, "strerror", None) or str(exc)
+        raise PriorityError(
+            f"cannot run under SCHED_FIFO priority {priority}: {why} (needs root or CAP_SYS_NICE)"
+        ) from None
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, before[0], before[1])

@@ -55,7 +55,7 @@ from ..settings import RunConfig
 from ..wire.bus import BusSettings, data_frame, open_bus, resolve_bus_settings
 from ..wire.remote import BUS_ERRORS, describe_bus_error, no_delay, shutdown_quietly
 from .driver import LOCKSTEP_ANSWER_TIMEOUT, READ_BUDGET, REALTIME_ANSWER_WINDOW, ControllerDriver, EndRule
-from .pacer import Pacer
+from .pacer import ROLE_BUSY_WAIT, Pacer
 from .recorder import Recorder, check_outputs
 from .run import RunOptions, _CanLog, _recorder_observer, run_meta
 from .session import build_firmware, build_reference, build_rig
@@ -65,7 +65,6 @@ LOCKSTEP_SYNC_SILENCE = 5.0  # s of wall time without SYNC after which the locks
 # (with 1.5 s, a live controller's SYNCs came that far apart on a 2-CPU machine at load 9: the rig moved
 # its clock on by the watchdog time, and its telemetry's sim_time was 10 ms ahead of the in-process run)
 RIG_GONE_AFTER = LOCKSTEP_SYNC_SILENCE + 1.0  # s of wall time after the last SYNC the rig role ends
-ROLE_BUSY_WAIT = 0.0005  # s the real-time controller role spins before a boundary (it sleeps before)
 
 
 class RoleError(ValueError):
@@ -324,7 +323,7 @@ class ControllerRole(ControllerDriver):
                 f"{ds.feedback_timeouts} without the four TPDO1 by {REALTIME_ANSWER_WINDOW:g} Ts"
             )
         if self.n:
-            parts.append(_cpu_text(ds.cpu, self.n, self.period))
+            parts.append(_cpu_text(self.cpu_per_period(), self.period))
         for count, what in (
             (ds.stale_feedback, "stale TPDO1 dropped"),
             (ds.unsolicited_feedback, "TPDO1 answering no SYNC dropped"),
@@ -335,9 +334,8 @@ class ControllerRole(ControllerDriver):
         self.console.print(", ".join(parts) + saved, highlight=False, soft_wrap=True)
 
 
-def _cpu_text(cpu: float, periods: int, period: float) -> str:
-    """'CPU 0.41 ms per period (21 %)': a party's own CPU time over its periods."""
-    per = cpu / periods
+def _cpu_text(per: float, period: float) -> str:
+    """'CPU 0.41 ms per period (21%)': a party's own CPU time per period."""
     return f"CPU {per * 1e3:.2f} ms per period ({per / period:.0%})"
 
 
@@ -430,12 +428,17 @@ class RigRole:
         self.injector = _injector(args, cfg, messages, "rig")
         if self.injector is not None:
             self.injector.attach(rig=self.rig)
-        self.cpu = 0.0
+        self._cpu_at_sync: list[float] = []  # process time at each SYNC: the CPU the periods cost
+
+    @property
+    def cpu_per_period(self) -> float:
+        """s of CPU time per SYNC period, from the first SYNC to the last (idle time outside)."""
+        c = self._cpu_at_sync
+        return (c[-1] - c[0]) / (len(c) - 1) if len(c) > 1 else 0.0
 
     def run(self, bus: can.BusABC, stop: StopRequest) -> int:
         console, rig = self.console, self.rig
         ended_by, code, error = "interrupted", exit_codes.COMPLETED, None
-        cpu0 = time.process_time()
         try:
             self.bus.attach(bus)  # the drives power on: their boot-ups go out now
             console.print(
@@ -451,7 +454,6 @@ class RigRole:
                 stop.note(signal.SIGINT)
         except BUS_ERRORS as exc:
             ended_by, code, error = f"bus lost: {describe_bus_error(exc)}", exit_codes.BUS_LOST, exc
-        self.cpu = time.process_time() - cpu0
         if error is None:
             code = stop.exit_code or code
         with stop.shield():
@@ -459,7 +461,7 @@ class RigRole:
         if error is not None:
             return _bus_lost("rig", error, console, saved)
         syncs = rig.stats.syncs
-        cpu = f", {_cpu_text(self.cpu, syncs, self.period)}" if syncs else ""
+        cpu = f", {_cpu_text(self.cpu_per_period, self.period)}" if syncs > 1 else ""
         console.print(f"rig: {ended_by} after {syncs} SYNCs{cpu}{saved}", highlight=False, soft_wrap=True)
         return code
 
@@ -492,6 +494,7 @@ class RigRole:
                     rows["internal_torque"].append(plant.internal_torque_norm())
                     last_sync = time.monotonic()
                     moved_on = False
+                    self._cpu_at_sync.append(time.process_time())
                     self._deliver(msg)
                     if inj is not None and inj.remote is not None:
                         for fid, data in inj.release("rx"):  # the controller's frames held back
@@ -574,7 +577,7 @@ class RigRole:
         meta["rig_rejections"] = [str(r) for r in rig.stats.rejection_log]
         meta["sync_timeouts"] = [d.state.counters.sync_timeouts for d in rig.drives]
         meta["drive_faults"] = [d.state.counters.faults for d in rig.drives]
-        meta["cpu_per_period"] = self.cpu / rig.stats.syncs if rig.stats.syncs else 0.0
+        meta["cpu_per_period"] = self.cpu_per_period
         meta["faults"] = self.injector.summary() if self.injector is not None else {}
         n = len(self.rows["t"])
         path = self.outputs.record

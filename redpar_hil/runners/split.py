@@ -49,6 +49,7 @@ from ..settings import RunConfig
 from ..wire.bus import BusOpenError, BusSettings, open_bus, resolve_bus_settings, socketcan_available
 from ..wire.remote import BusServer, BusServerError, die_with_parent, shutdown_quietly
 from ..wire.udp import interface_local_group
+from .pacer import SPLIT_RT_PRIORITY, fifo_permitted
 from .recorder import Recorder, RecorderError, check_outputs, load_recording, running_rows
 from .roles import LOCKSTEP_SYNC_SILENCE, FrameList, RoleError
 from .run import _CanLog
@@ -168,6 +169,16 @@ def _shared_bus(bus: BusSettings, cfg: RunConfig, console: Console) -> BusSettin
     return settings
 
 
+def _rt_priority(args: argparse.Namespace) -> int | None:
+    """The SCHED_FIFO priority of the controller and the rig: --rt-priority (0: none), by default
+    SPLIT_RT_PRIORITY where this machine permits it.  Two hand-offs between processes a period: under
+    CFS each waits for the woken party's share of a busy machine (≈ 1.4 ms a period at load 10 on
+    this 2-CPU VM: lockstep 0.6× real time); under SCHED_FIFO none does (3.1-3.9× at the same load)."""
+    if args.rt_priority is not None:
+        return args.rt_priority or None
+    return SPLIT_RT_PRIORITY if fifo_permitted(SPLIT_RT_PRIORITY) else None
+
+
 def run_split(cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, console: Console) -> int:
     """Start the parties, supervise them, merge what they wrote; the exit code."""
     if args.plot:
@@ -187,8 +198,10 @@ def run_split(cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, consol
             if shared is None:
                 server = BusServer(log=work / "bus-server.log").start()
                 shared = BusSettings("remote", server.channel, bus.bitrate or cfg.bus.bitrate)
-            console.print(f"split: {', '.join(PARTIES)} on {shared}", highlight=False, soft_wrap=True)
-            parties = _start(args, shared, work, server, stop, bool(cfg.faults))
+            priority = _rt_priority(args)
+            under = f"; controller and rig under SCHED_FIFO {priority}" if priority else ""
+            console.print(f"split: {', '.join(PARTIES)} on {shared}{under}", highlight=False, soft_wrap=True)
+            parties = _start(args, shared, work, server, stop, bool(cfg.faults), priority)
             code = _supervise(parties, server, console, stop)
         except KeyboardInterrupt:  # a second signal while a step did not come round
             code = stop.exit_code or exit_codes.interrupted(signal.SIGINT)
@@ -234,6 +247,7 @@ def _start(
     server: BusServer | None,
     stop: StopRequest,
     configured_faults: bool,
+    rt_priority: int | None,
 ) -> dict[str, Party]:
     base = [sys.executable, "-m", "redpar_hil.cli", "run", *_forward(args)]
     faults = [a for spec in args.fault or () for a in ("--fault", spec)]
@@ -266,14 +280,15 @@ def _start(
 
     dashboard = not args.no_dashboard
     spawn("monitor", [] if dashboard else ["--no-dashboard"], terminal=dashboard, nice=MONITOR_NICE)
-    rig = ["--no-dashboard", *faults]
+    priority = ["--rt-priority", str(rt_priority)] if rt_priority else []
+    rig = ["--no-dashboard", *faults, *priority]
     if args.record:
         rig += ["--record", str(work / "rig.npz")]
     if args.can_log:
         rig += ["--frames-file", str(work / "rig-frames.npz")]
     spawn("rig", rig, terminal=False)
     _await_ready(parties, ("monitor", "rig"), server, stop)
-    ctrl = ["--no-dashboard", *faults]
+    ctrl = ["--no-dashboard", *faults, *priority]
     if args.duration:
         ctrl += ["--duration", repr(args.duration)]
     if args.repeat:
