@@ -581,6 +581,7 @@ class FaultInjector:
             - {None}
         )  # type: ignore[type-var]
         self._offline = [False] * 4
+        self._parties: set[str] = set()  # bus-off parties this period
         self.controller_off = False
         self.rig_off = False
 
@@ -600,33 +601,41 @@ class FaultInjector:
 
     # ------------------------------------------------------------------ period boundary
     def begin_period(self, n: int) -> None:
-        """Period ``n`` begins (before its SYNC): start and end faults, one-shot actions, hooks."""
+        """Period ``n`` begins (before the controller's SYNC): start and end faults, the operator's
+        fault reset, the frame faults and bus-off of the period.  The rig's part follows with the SYNC
+        (:meth:`begin_rig_period`), where the rig takes it: in-process and in the rig role alike."""
         self.n = n
-        rig, fw = self.rig, self.firmware
+        fw = self.firmware
         for i, f in enumerate(self.faults):
             if n == f.start:
                 self._log(i, f"start {f.spec()}")
-                if rig is not None and f.kind == "emcy":
-                    rig.drive_fault(f.drive_index or 0, f.code, i)
-                    self.per_fault[i]["emcy_sent"] += 1
-                elif fw is not None and f.kind == "fault_reset":
+                if fw is not None and f.kind == "fault_reset":
                     before = fw.status.mode.name
                     fw.fault_reset()
                     self._log(i, f"fault reset: firmware {before} -> {fw.status.mode.name}")
             elif n == f.end:
                 self._log(i, f"end {f.spec()}")
         self._active = [r for r in self._rules if r.fault.active(n)]
-        parties = {
+        self._parties = {
             f.target
             for i, f in enumerate(self.faults)
             if f.kind == "bus_off" and f.active(n) and not self.elsewhere[i]
         }
-        self.controller_off = "controller" in parties
-        self.rig_off = "rig" in parties
+        self.controller_off = "controller" in self._parties
+        self.rig_off = "rig" in self._parties
+
+    def begin_rig_period(self, n: int) -> None:
+        """The rig takes SYNC ``n``: the drive faults of the period (EMCY at the start, bus-off of a
+        drive, the encoder and torque hooks), before the rig handles what came with the SYNC."""
+        rig = self.rig
         if rig is None:
             return
+        for i, f in enumerate(self.faults):
+            if n == f.start and f.kind == "emcy" and not self.elsewhere[i]:
+                rig.drive_fault(f.drive_index or 0, f.code, i)
+                self.per_fault[i]["emcy_sent"] += 1
         for i in range(4):
-            off = _DRIVES[i] in parties
+            off = _DRIVES[i] in self._parties
             if off != self._offline[i]:
                 self._offline[i] = off
                 rig.set_drive_offline(i, off)

@@ -27,6 +27,7 @@ import pytest
 from firmware_model.codec import MessageSet
 from firmware_model.cycle import Mode
 from redpar_hil import exit_codes
+from redpar_hil.runners.pacer import SPLIT_RT_PRIORITY, fifo_permitted
 from redpar_hil.runners.recorder import load_recording
 from redpar_hil.runners.run import RunOptions, run
 from redpar_hil.settings import load_run_config
@@ -475,9 +476,9 @@ def test_single_party_roles_on_a_bus_server_record_and_log(tmp_path: Path) -> No
     sync_id = MessageSet.load().frame("SYNC").frame_id
     logged = list(can.LogReader(str(tmp_path / "ctrl.asc")))
     assert sum(m.arbitration_id == sync_id for m in logged) == n
-    with np.load(tmp_path / "rig.npz") as z:
-        assert len(z["t"]) == n and np.isfinite(z["x_true"]).all()
-        assert np.array_equal(z["t"], arrays["t"])
+    with np.load(tmp_path / "rig.npz") as z:  # the controller's SYNC 0 went before the rig was up:
+        assert len(z["t"]) == n - 1 and np.isfinite(z["x_true"]).all()  # it joined at SYNC 1 (its counter)
+        assert np.array_equal(z["t"], arrays["t"][1:])
 
 
 def _long_boot(tmp: Path, seconds: float = 60.0) -> Path:
@@ -504,6 +505,9 @@ def test_the_roles_start_in_either_order(tmp_path: Path, mode: str, first: str) 
         "controller": ["--duration", "0.3", "--record", str(tmp_path / "ctrl.npz")],
     }
     args["controller"] += ["--config", str(_long_boot(tmp_path))]
+    if mode == "realtime" and fifo_permitted(SPLIT_RT_PRIORITY):  # as the split runs them
+        for role in args:
+            args[role] += ["--rt-priority", str(SPLIT_RT_PRIORITY)]
     second = "controller" if first == "rig" else "rig"
     procs = {first: _role(tmp_path, first, bus, *args[first], "--ready-file", str(ready[first]), mode=mode)}
     _await_file(ready[first], procs[first])
@@ -517,10 +521,12 @@ def test_the_roles_start_in_either_order(tmp_path: Path, mode: str, first: str) 
     arrays, _meta = load_recording(tmp_path / "ctrl.npz")
     assert (arrays["mode"][-10:] == int(Mode.RUNNING)).all()
     with np.load(tmp_path / "rig.npz") as z:
-        if mode == "lockstep":
-            assert np.array_equal(z["t"], arrays["t"])
-        else:  # real time: the controller-first SYNCs before the rig was up went to no one
-            assert 0 < len(z["t"]) <= len(arrays["t"])
+        joined = round(z["t"][0] / 0.002)  # the first SYNC the rig saw
+        if first == "rig":
+            assert joined == 0
+        if mode == "lockstep":  # the controller waited in period 0 for the boot-ups of a rig after it
+            assert joined == (0 if first == "rig" else 1)
+            assert np.array_equal(z["t"], arrays["t"][joined:])  # and the rig saw every SYNC from there
 
 
 @pytest.mark.slow

@@ -229,6 +229,20 @@ class Rig:
     def plant_alive(self) -> bool:
         return self._plant_alive
 
+    @property
+    def periods(self) -> int:
+        """Plant periods so far (SYNCs received, periods coasted, and those before the rig came on the
+        bus): the next SYNC begins this period, at t = periods · Ts."""
+        return self._plant_periods
+
+    def join_at(self, periods: int) -> None:
+        """The rig comes on the bus after ``periods`` SYNCs of its controller went by (started after
+        it): its clock starts there; the mechanism was at rest, its drives off, meanwhile."""
+        if self.stats.syncs or periods <= self._plant_periods:
+            return
+        self._plant_periods = periods
+        self._now = max(self._now, periods * self.period)
+
     def process(self, msg: can.Message) -> None:
         """Handle one received frame (dispatch by COB-ID; count and drop anything malformed)."""
         if self._closed:

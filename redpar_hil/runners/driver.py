@@ -12,13 +12,13 @@ One period n:
 
 1. what arrived since the last period is read (bounded): kept for the firmware, except a TPDO1 -
    it answers an earlier SYNC than the one about to go out (dropped, counted as stale);
-2. ``start_period()``; its frames go on the wire.  In lockstep across processes a SYNC that follows
-   an NMT reset waits until the reset nodes have sent their boot-up, at most the configured boot
-   time of wall time, so a rig that starts after the controller still gets SYNC 0;
+2. ``start_period()``; its frames go on the wire;
 3. the answers are awaited (bounded in time and in frames): one TPDO1 from every drive the
    controller started (NMT start) for this SYNC, and the response to every SDO request sent; until
    a deadline (in-process: none - the rig answered already; lockstep: 2 s of wall time, 20 ms once
-   a wait has timed out; real time: 0.6 Ts after the boundary);
+   a wait has timed out; real time: 0.6 Ts after the boundary).  In lockstep across processes the
+   period of the NMT reset also waits for the reset nodes' boot-ups, at most the configured boot
+   time of wall time (CiA 302's boot time): a rig that starts after the controller still boots;
 4. ``finish_period(frames)``; its frames go on the wire; the observers see the period.
 
 What the driver expects comes from the wire alone (CANopen: NMT start/stop/reset, SYNC, SDO
@@ -180,7 +180,8 @@ class ControllerDriver:
     a number - s of wall time to wait for them after the SYNC in lockstep (the real-time deadline is
     the pacer's).  ``count_answers``: a TPDO1 is matched to its SYNC by counting (frames that cross
     processes can be a period late); in-process a TPDO1 always answers this period's SYNC.
-    ``boot_hold``: s a SYNC after an NMT reset waits for the boot-ups (lockstep across processes)."""
+    ``boot_wait``: s of wall time the period of an NMT reset waits for the boot-ups (lockstep across
+    processes; 0: not waited for, the firmware's own boot time runs in periods)."""
 
     def __init__(
         self,
@@ -190,7 +191,7 @@ class ControllerDriver:
         *,
         answer_timeout: float | None = None,
         count_answers: bool = False,
-        boot_hold: float = 0.0,
+        boot_wait: float = 0.0,
         injector: Any = None,
     ) -> None:
         self.firmware = firmware
@@ -199,7 +200,7 @@ class ControllerDriver:
         self.period = firmware.period
         self.answer_timeout = answer_timeout
         self.count_answers = count_answers
-        self.boot_hold = boot_hold
+        self.boot_wait = boot_wait
         self.injector = injector
         self.expected = Expected(messages)
         self.driver_stats = DriverStats()
@@ -218,7 +219,7 @@ class ControllerDriver:
         self._sync_id = self.expected.sync_id
         self._budget = 0
         self._foreign: list[str] = []  # this period's well-formed SYNC / unsolicited TPDO1 of others
-        self._reset_held = False
+        self._boot_waited = False
 
     @property
     def t(self) -> float:
@@ -346,23 +347,21 @@ class ControllerDriver:
             for fid, data in self.injector.release("rx"):  # received frames held back: late ones
                 self._take(data_frame(fid, data), before, window=False)
         self._collect(before, window=False)
-        first = fw.start_period()
-        sync_at = next((i for i, (fid, _) in enumerate(first) if fid == self._sync_id), len(first))
-        sent = self._send(first[:sync_at], "pre")
-        if self.boot_hold and self.expected.boot_owed and not self._reset_held:
-            self._reset_held = True  # once per start: the nodes that answer later boot later
-            hold_until = time.perf_counter() + self.boot_hold
-            self._await(before, hold_until, lambda: self.expected.boot_owed)
-        sent += self._send(first[sync_at:], "pre")
+        sent = self._send(fw.start_period(), "pre")
         self.answer()
         got: list[Frame] = []
-        if deadline is None and self._deadline_wait is None:
+        exp = self.expected
+        if self.boot_wait and exp.boot_owed and not self._boot_waited:
+            self._boot_waited = True  # once a run: a drive that boots later is booted when it comes
+            deadline = time.perf_counter() + self.boot_wait
+            complete = self._await(got, deadline, lambda: exp.awaited() | exp.boot_owed)
+        elif deadline is None and self._deadline_wait is None:
             self._collect(got, window=True)
-            complete = not self.expected.awaited()
+            complete = not exp.awaited()
         else:
             if deadline is None:
                 deadline = time.perf_counter() + (self._deadline_wait or 0.0)
-            complete = self._await(got, deadline, self.expected.awaited)
+            complete = self._await(got, deadline, exp.awaited)
         self.received = before + got
         inj = self.injector
         if inj is not None and not inj.controller_listens:  # bus-off: nothing reaches the firmware

@@ -92,11 +92,11 @@ class HilLoop(ControllerDriver):
         if injector is not None:
             injector.attach(rig, firmware)
 
-    def begin(self) -> None:
-        super().begin()
-        self.rig.on_time(self.t)
-
     def answer(self) -> None:
+        # the rig takes the period as the rig role does: with the SYNC (after the controller's group)
+        if self.injector is not None:
+            self.injector.begin_rig_period(self.n)
+        self.rig.on_time(self.t)
         plant = self.rig.plant
         # the true state at this SYNC, before the rig advances the plant past it
         self.x_true = (plant.state.x, plant.state.y)

@@ -65,6 +65,7 @@ LOCKSTEP_SYNC_SILENCE = 5.0  # s of wall time without SYNC after which the locks
 # (with 1.5 s, a live controller's SYNCs came that far apart on a 2-CPU machine at load 9: the rig moved
 # its clock on by the watchdog time, and its telemetry's sim_time was 10 ms ahead of the in-process run)
 RIG_GONE_AFTER = LOCKSTEP_SYNC_SILENCE + 1.0  # s of wall time after the last SYNC the rig role ends
+LOCKSTEP_HOLD = 1.0  # s of quiet after which a lockstep rig handles frames no SYNC followed
 
 
 class RoleError(ValueError):
@@ -209,7 +210,7 @@ class ControllerRole(ControllerDriver):
             messages,
             answer_timeout=LOCKSTEP_ANSWER_TIMEOUT if lockstep else None,
             count_answers=True,  # frames cross processes: a TPDO1 can come a period late
-            boot_hold=cfg.boot.boot_timeout if lockstep and cfg.boot.enabled else 0.0,
+            boot_wait=cfg.boot.boot_timeout if lockstep and cfg.boot.enabled else 0.0,
             injector=_injector(args, cfg, messages, "controller"),
         )
         if self.injector is not None:
@@ -467,67 +468,102 @@ class RigRole:
 
     def _serve(self, stop: StopRequest) -> str:
         """Frames until a stop request, ``--duration`` of the rig's clock, or the controller gone;
-        how it ended.  One frame at a time: a flood of frames delays the plant, never the stop."""
-        rig, recv, bus, inj = self.rig, self.bus.recv, self.bus, self.injector
-        period, sync_id, nmt_id = self.period, self.sync_id, self.nmt_id
-        rows = self.rows
-        plant = rig.plant
+        how it ended.  One frame at a time: a flood of frames delays the plant, never the stop.
+
+        Lockstep: what arrives between two SYNCs is held and handled with the next SYNC, as the
+        in-process rig reads it (rig.poll after the controller's SYNC group), so the wire carries
+        one order; frames no SYNC follows (the NMT stop at the end) are handled after LOCKSTEP_HOLD
+        s of quiet, or at the stop."""
+        rig, recv, bus = self.rig, self.bus.recv, self.bus
+        sync_id = self.sync_id
         faulted = [False] * 4
+        held: list[can.Message] = []
         t0 = time.perf_counter()
-        last_sync = time.monotonic()
+        last_sync = last_frame = time.monotonic()
         moved_on = False
         wait = 0.05 if self.lockstep else 0.001
-        while not stop():
-            msg = recv(wait)
-            if msg is not None:
-                bus.period = rig.stats.syncs
-                if msg.arbitration_id == sync_id and not msg.is_extended_id:
-                    n = rig.stats.syncs + rig.stats.coasted  # the period this SYNC begins
-                    if inj is not None:
-                        inj.begin_period(n)
-                        rig.transmit(inj.release("rig"))  # the rig's frames held back
-                    if self.lockstep:
-                        rig.on_time(n * period)
-                    # the plant's truth at this SYNC, before the rig advances it (as the `all` loop records)
-                    rows["t"].append(rig.stats.syncs * period)
-                    rows["x_true"].append((plant.state.x, plant.state.y))
-                    rows["internal_torque"].append(plant.internal_torque_norm())
-                    last_sync = time.monotonic()
-                    moved_on = False
-                    self._cpu_at_sync.append(time.process_time())
-                    self._deliver(msg)
-                    if inj is not None and inj.remote is not None:
-                        for fid, data in inj.release("rx"):  # the controller's frames held back
-                            rig.process(data_frame(fid, data))
-                else:
-                    self._deliver(msg)
-                    if msg.arbitration_id == nmt_id:
-                        self._report_nmt_stop()
-            if not self.lockstep:
-                bus.period = rig.stats.syncs
-                rig.on_time(time.perf_counter() - t0)
-            elif rig.stats.syncs and not moved_on and time.monotonic() - last_sync > LOCKSTEP_SYNC_SILENCE:
-                # the controller is gone: its missing SYNCs are the drives' watchdog time
-                bus.period = rig.stats.syncs
-                rig.on_time(rig.now + (self.cfg.rig.sync_timeout + 1) * period)
-                moved_on = True  # once per silence
-            self._report_sync_loss(faulted)
-            if self.duration is not None and rig.now >= self.duration:
-                return f"ended after --duration {self.duration:g} s"
-            if rig.stats.syncs and time.monotonic() - last_sync > RIG_GONE_AFTER:
-                return "ended: the controller is gone" + (
-                    " (its NMT stop came)" if self.ended_normally else ""
-                )
-        return "interrupted"
+        try:
+            while not stop():
+                msg = recv(wait)
+                if msg is not None:
+                    last_frame = time.monotonic()
+                    bus.period = rig.periods
+                    if msg.arbitration_id == sync_id and not msg.is_extended_id:
+                        self._on_sync(msg, held)
+                        held.clear()
+                        last_sync = time.monotonic()
+                        moved_on = False
+                    elif self.lockstep:
+                        held.append(msg)
+                    else:
+                        self._deliver(msg)
+                elif held and time.monotonic() - last_frame > LOCKSTEP_HOLD:
+                    self._release(held)
+                if not self.lockstep:
+                    bus.period = rig.periods
+                    rig.on_time(time.perf_counter() - t0)
+                elif (
+                    rig.stats.syncs and not moved_on and time.monotonic() - last_sync > LOCKSTEP_SYNC_SILENCE
+                ):
+                    # the controller is gone: its missing SYNCs are the drives' watchdog time
+                    bus.period = rig.periods
+                    rig.on_time(rig.now + (self.cfg.rig.sync_timeout + 1) * self.period)
+                    moved_on = True  # once per silence
+                self._report_sync_loss(faulted)
+                if self.duration is not None and rig.now >= self.duration:
+                    return f"ended after --duration {self.duration:g} s"
+                if rig.stats.syncs and time.monotonic() - last_sync > RIG_GONE_AFTER:
+                    return "ended: the controller is gone" + (
+                        " (its NMT stop came)" if self.ended_normally else ""
+                    )
+            return "interrupted"
+        finally:
+            self._release(held)
+
+    def _on_sync(self, sync: can.Message, held: list[can.Message]) -> None:
+        """SYNC n: the rig's part of the period's faults, the clock, the plant's truth at the SYNC
+        (as the `all` loop records it, before the rig advances the plant), what came with the SYNC,
+        the SYNC.  A lockstep rig that came on the bus late starts its clock at the SYNC's counter."""
+        rig, inj = self.rig, self.injector
+        if self.lockstep and not rig.stats.syncs and len(sync.data) == 1 and sync.data[0] > 1:
+            rig.join_at(sync.data[0] - 1)  # the controller's SYNCs before this one went to no one
+        n = rig.periods  # the period this SYNC begins
+        self.bus.period = n
+        if inj is not None:
+            inj.begin_period(n)
+            inj.begin_rig_period(n)
+        if self.lockstep:
+            rig.on_time(n * self.period)
+        plant = self.rig.plant
+        self.rows["t"].append(n * self.period)
+        self.rows["x_true"].append((plant.state.x, plant.state.y))
+        self.rows["internal_torque"].append(plant.internal_torque_norm())
+        self._cpu_at_sync.append(time.process_time())
+        if inj is not None:
+            rig.transmit(inj.release("rig"))  # the rig's frames held back
+        for msg in held:
+            self._deliver(msg)
+        self._deliver(sync)
+        if inj is not None and inj.remote is not None:
+            for fid, data in inj.release("rx"):  # the controller's frames held back
+                rig.process(data_frame(fid, data))
+
+    def _release(self, held: list[can.Message]) -> None:
+        """Frames held for a SYNC that did not come."""
+        for msg in held:
+            self._deliver(msg)
+        held.clear()
 
     def _deliver(self, msg: can.Message) -> None:
         """One frame to the rig, through the receive-side faults of a rig without its controller."""
         inj = self.injector
         if inj is None or inj.remote is None:
             self.rig.process(msg)
-            return
-        for fid, data in inj.received((msg.arbitration_id, bytes(msg.data))):
-            self.rig.process(data_frame(fid, data))
+        else:
+            for fid, data in inj.received((msg.arbitration_id, bytes(msg.data))):
+                self.rig.process(data_frame(fid, data))
+        if msg.arbitration_id == self.nmt_id:
+            self._report_nmt_stop()
 
     def _report_nmt_stop(self) -> None:
         """One line when the controller ends the run as a CANopen master does (NMT stop)."""

@@ -374,7 +374,7 @@ def _stop_all(parties: dict[str, Party], server: BusServer | None) -> None:
 def _merge(args: argparse.Namespace, work: Path, period: float) -> list[str]:
     written = []
     if args.record is not None and (work / "controller.npz").exists():
-        merge_recording(work / "controller.npz", work / "rig.npz", args.record)
+        merge_recording(work / "controller.npz", work / "rig.npz", args.record, period)
         written.append(str(args.record))
     if args.can_log is not None and (work / "controller-frames.npz").exists():
         rig_frames = work / "rig-frames.npz"
@@ -389,9 +389,10 @@ def _merge(args: argparse.Namespace, work: Path, period: float) -> list[str]:
     return written
 
 
-def merge_recording(controller: Path, rig: Path, out: Path) -> Path:
+def merge_recording(controller: Path, rig: Path, out: Path, period: float) -> Path:
     """The controller's rows with the rig's truth of the plant at each SYNC (x_true,
-    internal_torque: NaN where the rig had gone); metadata of both."""
+    internal_torque), matched by the SYNC's time; NaN in the periods the rig did not see (before it
+    came, after it went, a SYNC lost on the way); metadata of both."""
     arrays, meta = load_recording(controller)
     n = len(arrays["t"])
     x_true = np.full((n, 2), math.nan)
@@ -399,11 +400,13 @@ def merge_recording(controller: Path, rig: Path, out: Path) -> Path:
     if rig.exists():
         with np.load(rig, allow_pickle=False) as z:
             rig_meta = json.loads(str(z["meta"]))
-            m = min(n, len(z["t"]))
-            if not np.array_equal(z["t"][:m], arrays["t"][:m]):
+            rows = np.rint(z["t"] / period).astype(np.int64)  # the period each row's SYNC began
+            seen = (rows >= 0) & (rows < n)
+            rows, kept = rows[seen], np.flatnonzero(seen)
+            if not np.array_equal(arrays["t"][rows], z["t"][kept]):
                 raise RecorderError(f"cannot merge {rig} into {controller}: the SYNC times differ")
-            x_true[:m] = z["x_true"][:m]
-            internal[:m] = z["internal_torque"][:m]
+            x_true[rows] = z["x_true"][kept]
+            internal[rows] = z["internal_torque"][kept]
         for key in (
             "rig_rejected",
             "rig_rejections",
