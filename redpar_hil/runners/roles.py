@@ -421,7 +421,7 @@ class RigRole:
         self.messages = messages
         self.sync_id = messages.frame("SYNC").frame_id
         self.nmt_id = messages.frame("NMT").frame_id
-        self.rows: dict[str, list[Any]] = {"t": [], "x_true": [], "internal_torque": []}
+        self.rows: dict[str, list[Any]] = {"t": [], "x_true": [], "internal_torque": [], "counter": []}
         self.meta: dict[str, Any] = {"role": "rig", "mode": args.mode, "period": self.period}
         self.ended_normally = False  # the controller's NMT stop came
         self.rig = build_rig(cfg, self.bus, messages)  # type: ignore[arg-type]  # boot-ups: pending
@@ -538,6 +538,7 @@ class RigRole:
         self.rows["t"].append(n * self.period)
         self.rows["x_true"].append((plant.state.x, plant.state.y))
         self.rows["internal_torque"].append(plant.internal_torque_norm())
+        self.rows["counter"].append(sync.data[0] if len(sync.data) == 1 else 0)
         self._cpu_at_sync.append(time.process_time())
         if inj is not None:
             rig.transmit(inj.release("rig"))  # the rig's frames held back
@@ -624,6 +625,7 @@ class RigRole:
             t=np.asarray(self.rows["t"], dtype=np.float64),
             x_true=np.asarray(self.rows["x_true"], dtype=np.float64).reshape(n, 2),
             internal_torque=np.asarray(self.rows["internal_torque"], dtype=np.float64),
+            counter=np.asarray(self.rows["counter"], dtype=np.int16),
         )
 
 

@@ -50,7 +50,7 @@ from ..wire.bus import BusOpenError, BusSettings, open_bus, resolve_bus_settings
 from ..wire.remote import BusServer, BusServerError, die_with_parent, shutdown_quietly
 from ..wire.udp import interface_local_group
 from .pacer import SPLIT_RT_PRIORITY, fifo_permitted
-from .recorder import Recorder, RecorderError, check_outputs, load_recording, running_rows
+from .recorder import Recorder, check_outputs, load_recording, running_rows
 from .roles import LOCKSTEP_SYNC_SILENCE, FrameList, RoleError
 from .run import _CanLog
 from .signals import StopRequest, stop_on_signals
@@ -391,8 +391,9 @@ def _merge(args: argparse.Namespace, work: Path, period: float) -> list[str]:
 
 def merge_recording(controller: Path, rig: Path, out: Path, period: float) -> Path:
     """The controller's rows with the rig's truth of the plant at each SYNC (x_true,
-    internal_torque), matched by the SYNC's time; NaN in the periods the rig did not see (before it
-    came, after it went, a SYNC lost on the way); metadata of both."""
+    internal_torque), matched by the SYNC's counter (period n sends counter n mod 240 + 1); NaN in
+    the periods the rig did not see (before it came, after it went, a SYNC lost or so late that the
+    rig had coasted that period); metadata of both."""
     arrays, meta = load_recording(controller)
     n = len(arrays["t"])
     x_true = np.full((n, 2), math.nan)
@@ -400,13 +401,10 @@ def merge_recording(controller: Path, rig: Path, out: Path, period: float) -> Pa
     if rig.exists():
         with np.load(rig, allow_pickle=False) as z:
             rig_meta = json.loads(str(z["meta"]))
-            rows = np.rint(z["t"] / period).astype(np.int64)  # the period each row's SYNC began
-            seen = (rows >= 0) & (rows < n)
-            rows, kept = rows[seen], np.flatnonzero(seen)
-            if not np.array_equal(arrays["t"][rows], z["t"][kept]):
-                raise RecorderError(f"cannot merge {rig} into {controller}: the SYNC times differ")
-            x_true[rows] = z["x_true"][kept]
-            internal[rows] = z["internal_torque"][kept]
+            rows = _sync_rows(z["counter"], np.rint(z["t"] / period).astype(np.int64), n)
+            kept = np.flatnonzero(rows >= 0)
+            x_true[rows[kept]] = z["x_true"][kept]
+            internal[rows[kept]] = z["internal_torque"][kept]
         for key in (
             "rig_rejected",
             "rig_rejections",
@@ -424,6 +422,21 @@ def merge_recording(controller: Path, rig: Path, out: Path, period: float) -> Pa
     for name in rec.rows:
         rec.rows[name] = list(arrays[name])
     return rec.save()
+
+
+def _sync_rows(counters: np.ndarray, periods: np.ndarray, n: int) -> np.ndarray:
+    """The controller's period of each of the rig's SYNCs (-1: none of the run's): from the rig's
+    period count for the first, then the next period whose counter is the SYNC's (a SYNC the rig
+    never got skips counters; one it got late and coasted over does not)."""
+    rows = np.full(len(counters), -1, dtype=np.int64)
+    j = -1
+    for i, (c, p) in enumerate(zip(counters.tolist(), periods.tolist(), strict=True)):
+        start = p if j < 0 else j + 1
+        k = next((k for k in range(start, start + 240) if k % 240 + 1 == c), None)
+        if k is None or k >= n:
+            break
+        rows[i] = j = k
+    return rows
 
 
 class _Period:
