@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -653,3 +654,28 @@ def test_the_rigs_rows_are_matched_to_the_controllers_periods_by_the_sync_counte
     assert coasted.tolist() == [0, 1, 2, 3]
     assert late_rig.tolist() == [1, 2]
     assert lap.tolist() == [239, 240, 241]
+
+
+@pytest.mark.slow
+@needs_server
+@pytest.mark.skipif(not shutil.which("unshare") or not shutil.which("ip"), reason="needs unshare and ip")
+def test_a_host_with_loopback_only_falls_back_to_the_bus_server_in_one_line(tmp_path: Path) -> None:
+    """In a network namespace of its own (loopback only, no interface that carries multicast) the
+    split cannot join an interface-local group: it says so in one line and runs on the loopback
+    bus server."""
+    probe = subprocess.run(["unshare", "-n", "true"], capture_output=True, timeout=30)
+    if probe.returncode != 0:
+        pytest.skip(f"cannot make a network namespace here: {probe.stderr.decode().strip()}")
+    cmd = " ".join(_cmd("--mode", "lockstep", "--duration", "0.1"))
+    res = subprocess.run(
+        ["unshare", "-n", "sh", "-c", f"ip link set lo up && {cmd}"],
+        capture_output=True,
+        text=True,
+        timeout=RUN_TIMEOUT,
+        env=_env(tmp_path),
+        cwd=tmp_path,
+    )
+    assert res.returncode == exit_codes.COMPLETED, res.stdout + res.stderr
+    fallback = [ln for ln in res.stdout.splitlines() if "using a loopback bus server instead" in ln]
+    assert len(fallback) == 1 and "no network interface is up with multicast" in fallback[0], res.stdout
+    assert "on remote:ws://127.0.0.1:" in res.stdout

@@ -15,7 +15,7 @@ One period n:
 2. ``start_period()``; its frames go on the wire;
 3. the answers are awaited (bounded in time and in frames): one TPDO1 from every drive the
    controller started (NMT start) for this SYNC, and the response to every SDO request sent; until
-   a deadline (in-process: none - the rig answered already; lockstep: 2 s of wall time, 20 ms once
+   a deadline (in-process: none - the rig answered already; lockstep: 5 s of wall time, 20 ms once
    a wait has timed out; real time: 0.6 Ts after the boundary).  In lockstep across processes the
    period of the NMT reset also waits for the reset nodes' boot-ups, at most the configured boot
    time of wall time (CiA 302's boot time): a rig that starts after the controller still boots;
@@ -64,7 +64,8 @@ Observer = Callable[[Any, int], None]
 
 READ_BUDGET = 256  # frames per period the controller reads at most (what a babbling node can cost)
 STOP_SLICE = 0.05  # s: the longest a wait goes without looking at the stop request
-LOCKSTEP_ANSWER_TIMEOUT = 2.0  # s of wall time a lockstep period waits for its answers
+LOCKSTEP_ANSWER_TIMEOUT = 5.0  # s of wall time a lockstep period waits for its answers (a hang guard: the
+# rig answers in well under 1 ms; shorter, a rig descheduled that long on a busy machine stops the run)
 LOCKSTEP_QUIET_WAIT = 0.02  # s: after a timeout, until answers come again (a dead rig costs little)
 REALTIME_ANSWER_WINDOW = 0.6  # of Ts after the boundary: the real-time deadline of the answers
 SDO_REQUEST, SDO_RESPONSE = 0x600, 0x580  # CiA 301 default SDO channel: COB-ID base + node
@@ -186,7 +187,7 @@ class ControllerDriver:
     def __init__(
         self,
         firmware: FirmwareLike,
-        bus: can.BusABC,
+        bus: can.BusABC | None,
         messages: MessageSet,
         *,
         answer_timeout: float | None = None,
@@ -195,7 +196,7 @@ class ControllerDriver:
         injector: Any = None,
     ) -> None:
         self.firmware = firmware
-        self.bus = bus
+        self.bus: can.BusABC = bus  # type: ignore[assignment]  # None: the role opens it later
         self.messages = messages
         self.period = firmware.period
         self.answer_timeout = answer_timeout
@@ -407,7 +408,7 @@ class ControllerDriver:
         """After a period, before the observers (HilLoop: the running statistics)."""
 
     # ------------------------------------------------------------------ a whole run
-    def run(self, finished: Callable[[ControllerDriver], bool], pacer: Pacer | None = None) -> None:
+    def run_until(self, finished: Callable[[ControllerDriver], bool], pacer: Pacer | None = None) -> None:
         """Periods until ``finished``; paced by the wall clock with a pacer (real time)."""
         cpu0 = time.process_time()
         try:

@@ -5,7 +5,7 @@ udp_multicast bus or the loopback bus server of `--role split`, or any real inte
   (runners/driver.py): the NMT master and SYNC producer.  Real time: periods paced by the wall
   clock (it sleeps until ``ROLE_BUSY_WAIT`` before each boundary and waits for frames in the
   kernel, so it leaves the other CPU to the rig), the answers awaited until 0.6 Ts after the
-  boundary.  Lockstep: each period waits for its answers (2 s of wall time; a timeout is a missing
+  boundary.  Lockstep: each period waits for its answers (5 s of wall time; a timeout is a missing
   answer, never a hang), and the SYNC after the NMT reset waits for the drives' boot-ups for the
   configured boot time (``[boot] boot_timeout``), so the rig may start before or after it.
   Feedback from an earlier period is never used (the driver counts SYNCs and TPDO1 per drive).
@@ -206,7 +206,7 @@ class ControllerRole(ControllerDriver):
         firmware = build_firmware(cfg, messages, reference)
         super().__init__(
             firmware,
-            _NO_BUS,
+            None,  # opened once the firmware is built (run_role)
             messages,
             answer_timeout=LOCKSTEP_ANSWER_TIMEOUT if lockstep else None,
             count_answers=True,  # frames cross processes: a TPDO1 can come a period late
@@ -243,7 +243,7 @@ class ControllerRole(ControllerDriver):
         if not self.lockstep:
             self.frames.stamps[n] = time.time()
 
-    def run(self, bus: can.BusABC, stop: StopRequest) -> int:  # type: ignore[override]
+    def run(self, bus: can.BusABC, stop: StopRequest) -> int:
         """The periods on ``bus`` until the end rule or a stop request; the exit code."""
         self.bus = bus
         console, fw = self.console, self.firmware
@@ -253,7 +253,7 @@ class ControllerRole(ControllerDriver):
         wall0 = time.perf_counter()
         try:
             pacer = None if self.lockstep else Pacer(self.period, self.busy_wait, start_delay=0.05)
-            super().run(finished, pacer)
+            self.run_until(finished, pacer)
             if stop():
                 ended_by, code = "interrupted", stop.exit_code or code
             elif self.stopped:
@@ -345,21 +345,6 @@ class _Reason(Exception):
 
     def __str__(self) -> str:
         return str(self.args[0])
-
-
-class _NoBus(can.BusABC):
-    """The bus before the party opened its own (nothing is sent or read until then)."""
-
-    channel_info = "not yet open"
-
-    def __init__(self) -> None:
-        pass
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        raise can.CanOperationError("the bus is not open yet")
-
-
-_NO_BUS: Any = _NoBus()
 
 
 # ---------------------------------------------------------------------------------- rig

@@ -296,7 +296,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         loop.should_stop = finished.should_stop
         wall0 = time.perf_counter()
         try:
-            loop.run(finished, None if lockstep else Pacer(loop.period, opts.busy_wait))
+            loop.run_until(finished, None if lockstep else Pacer(loop.period, opts.busy_wait))
             if stop():
                 ended_by = "interrupted"
             elif loop.stopped:

@@ -160,7 +160,7 @@ def _shared_bus(bus: BusSettings, cfg: RunConfig, console: Console) -> BusSettin
         if bus.interface == "udp_multicast":
             raise SplitError(str(exc)) from None
         console.print(
-            f"split: no interface-local multicast here ({str(exc).split(': ', 1)[-1]}): "
+            f"split: no interface-local multicast here ({exc.__cause__ or exc}): "
             "using a loopback bus server instead",
             highlight=False,
             soft_wrap=True,

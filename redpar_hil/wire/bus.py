@@ -226,6 +226,8 @@ def _hint(settings: BusSettings) -> str:
         return _VCAN_HINT.format(channel=settings.channel)
     if settings.interface == "virtual":
         return "the virtual interface needs no setup; this is unexpected"
+    if settings.interface == "udp_multicast":
+        return "the group needs a network interface that is up with multicast (`ip link`)"
     return f"is the {settings.interface} driver installed and the adapter connected?"
 
 
