@@ -73,7 +73,7 @@ class HilLoop(ControllerDriver):
         self,
         firmware: Firmware,
         rig: Rig,
-        controller_bus: can.BusABC,
+        controller_bus: can.BusABC | None,
         feedback_timeout: float = 0.0,
         injector: FaultInjector | None = None,
     ):

@@ -58,7 +58,7 @@ from .driver import LOCKSTEP_ANSWER_TIMEOUT, READ_BUDGET, REALTIME_ANSWER_WINDOW
 from .pacer import ROLE_BUSY_WAIT, Pacer
 from .recorder import Recorder, check_outputs
 from .run import RunOptions, _CanLog, _recorder_observer, run_meta
-from .session import build_firmware, build_reference, build_rig
+from .session import LateBus, build_firmware, build_reference, build_rig
 from .signals import StopRequest, stop_on_signals
 
 LOCKSTEP_SYNC_SILENCE = 5.0  # s of wall time without SYNC after which the lockstep rig's drives fault
@@ -348,36 +348,19 @@ class _Reason(Exception):
 
 
 # ---------------------------------------------------------------------------------- rig
-class _LoggingBus:
-    """The rig's bus handle with a note of every frame it sends and the period it belongs to; what
-    the rig sends before the bus is open (its power-on boot-ups) goes out once it is."""
+class _LoggingBus(LateBus):
+    """The rig's late bus handle (session.LateBus) with a note of every frame it sends and the
+    period it belongs to (the rig's part of the split's CAN log)."""
 
     def __init__(self, frames: FrameList | None) -> None:
-        self.bus: can.BusABC | None = None
+        super().__init__()
         self.frames = frames
         self.period = 0
-        self._pending: list[can.Message] = []
-
-    @property
-    def channel_info(self) -> str:
-        return self.bus.channel_info if self.bus is not None else "not yet open"
-
-    def attach(self, bus: can.BusABC) -> None:
-        self.bus = bus
-        pending, self._pending = self._pending, []
-        for msg in pending:
-            self.send(msg)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if self.bus is None:
-            self._pending.append(msg)
-            return
-        self.bus.send(msg, timeout)
-        if self.frames is not None:
+        super().send(msg, timeout)
+        if self.bus is not None and self.frames is not None:
             self.frames.add(self.period, 1, [(msg.arbitration_id, bytes(msg.data))])
-
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        return self.bus.recv(timeout) if self.bus is not None else None
 
     def shutdown(self) -> None:
         if self.bus is not None:

@@ -39,7 +39,7 @@ from .driver import EndRule
 from .loop import HilLoop, LoopStats
 from .pacer import LatenessHistogram, Pacer
 from .recorder import Recorder, RecorderError, check_outputs
-from .session import build_firmware, build_reference, build_rig, configured_bus_load
+from .session import LateBus, build_firmware, build_reference, build_rig, configured_bus_load
 from .signals import stop_on_signals
 
 MODES = ("lockstep", "realtime")
@@ -256,16 +256,15 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
 
     with ExitStack() as stack:
         stop = stack.enter_context(stop_on_signals())  # from here on a signal is a clean stop
-        rig_bus = stack.enter_context(open_bus(bus_settings))
-        ctrl_bus = stack.enter_context(open_bus(bus_settings))
-        rig = stack.enter_context(build_rig(cfg, rig_bus, messages))
+        rig_handle = LateBus()  # the buses are opened last: everything slow is built by then
+        rig = stack.enter_context(build_rig(cfg, rig_handle, messages))
         rig.realtime = not lockstep
         firmware = build_firmware(cfg, messages, reference)
         real_bus = bus_settings.interface != "virtual"
         loop = HilLoop(
             firmware,
             rig,
-            ctrl_bus,
+            None,
             feedback_timeout=0.5 * cfg.robot.period if real_bus else 0.0,
             injector=injector,
         )
@@ -278,6 +277,13 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         dashboard = opts.dashboard(loop) if opts.dashboard else None
         if dashboard is not None:
             loop.observers.append(dashboard)
+        try:  # read from the moment they are open: the rig's power-on boot-ups go out with its own
+            loop.bus = stack.enter_context(open_bus(bus_settings))
+            rig_handle.attach(stack.enter_context(open_bus(bus_settings)))
+        except BaseException:
+            if dashboard is not None:
+                dashboard.close()
+            raise
 
         lateness = loop.lateness
         ended_by = "completed"

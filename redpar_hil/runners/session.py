@@ -141,7 +141,41 @@ def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -
     )
 
 
-def build_rig(cfg: RunConfig, bus: can.BusABC, messages: MessageSet) -> Rig:
+class LateBus:
+    """A party's bus handle before its bus is open: what the party sends until then (the rig's
+    power-on boot-ups) is kept and goes out in order once :meth:`attach` gives it the bus; reading
+    returns nothing until then.  So the slow parts of a party are built first and its bus is read
+    from the moment it is open: traffic of other nodes cannot fill the receive queue meanwhile."""
+
+    def __init__(self) -> None:
+        self.bus: can.BusABC | None = None
+        self._pending: list[can.Message] = []
+
+    @property
+    def channel_info(self) -> str:
+        return self.bus.channel_info if self.bus is not None else "not yet open"
+
+    def attach(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        pending, self._pending = self._pending, []
+        for msg in pending:
+            self.send(msg)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.bus is None:
+            self._pending.append(msg)
+        else:
+            self.bus.send(msg, timeout)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        return self.bus.recv(timeout) if self.bus is not None else None
+
+    def shutdown(self) -> None:
+        if self.bus is not None:
+            self.bus.shutdown()
+
+
+def build_rig(cfg: RunConfig, bus: can.BusABC | LateBus, messages: MessageSet) -> Rig:
     """The four drives and the plant on `bus`, with the configuration's [rig] settings."""
     drive_config = DriveConfig(
         tpdo2_every=cfg.rig.tpdo2_divider,
@@ -154,7 +188,7 @@ def build_rig(cfg: RunConfig, bus: can.BusABC, messages: MessageSet) -> Rig:
         robot = replace(robot, friction=replace(fr, viscous=s * fr.viscous, coulomb=s * fr.coulomb))
     return Rig(
         robot,
-        bus,
+        bus,  # type: ignore[arg-type]  # a LateBus sends and receives as a bus does
         messages,
         drive_config=drive_config,
         telemetry_every=cfg.rig.telemetry_divider,
