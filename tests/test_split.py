@@ -636,7 +636,8 @@ def test_a_tpdo1_answering_an_earlier_sync_is_never_used(message_set: MessageSet
         assert frames == [(fid, bytes(6))]
         driver._take(msg, frames, window=True)
         assert frames == [(fid, bytes(6))] and driver.driver_stats.unsolicited_feedback == 1
-        driver._take(msg, frames, window=False)  # before the period's SYNC: an old one
+        driver.expected.owed[fid] = 1  # the last SYNC's answer still owed, and this period's SYNC not
+        driver._take(msg, frames, window=False)  # out yet: the TPDO1 is that late answer
         assert frames == [(fid, bytes(6))] and driver.driver_stats.stale_feedback == 2
 
 

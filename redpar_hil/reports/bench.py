@@ -354,9 +354,8 @@ def _instrument(loop: Any, timers: PieceTimers) -> None:
     """Install the timers on the loop's own objects (instance attributes shadow the methods)."""
     w = timers.wrap
     fw, rig = loop.firmware, loop.rig
-    for bus in (loop.bus, rig.bus):
-        bus.send = w("bus", bus.send)
-        bus.recv = w("bus", bus.recv)
+    rig.bus.send = w("bus", rig.bus.send)
+    rig.bus.recv = w("bus", rig.bus.recv)
     rig.plant.step = w("plant", rig.plant.step)
     rig.plant.internal_torque_norm = w("monitor", rig.plant.internal_torque_norm)
     for d in rig.drives:
@@ -366,7 +365,17 @@ def _instrument(loop: Any, timers: PieceTimers) -> None:
     fw.mechanism.forward = w("kinematics", fw.mechanism.forward)
     fw.mechanism.inverse = w("kinematics", fw.mechanism.inverse)
     loop.observers[:] = [w("recording", obs) for obs in loop.observers]
-    loop.step = w("other", loop.step)
+    step = loop.step
+
+    def first_step() -> None:  # the controller's bus is opened after the hook: wrap it now
+        bus = loop.bus
+        bus.send = w("bus", bus.send)
+        bus.recv = w("bus", bus.recv)
+        loop.step = timed_step
+        timed_step()
+
+    timed_step = w("other", step)
+    loop.step = first_step
 
 
 def breakdown_once(cfg: Any, periods: int | None) -> dict[str, Any]:

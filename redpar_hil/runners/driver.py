@@ -44,6 +44,7 @@ periods later.  Then ``end()`` sends NMT stop to all nodes, as a CANopen master 
 
 from __future__ import annotations
 
+import errno
 import math
 import time
 from collections.abc import Callable
@@ -55,6 +56,8 @@ import can
 from firmware_model.cia402 import NmtCommand, NmtState, PowerState, decode_statusword
 from firmware_model.codec import MessageSet
 from firmware_model.cycle import Mode
+from firmware_model.sdo import SDO_REQUEST_BASE as SDO_REQUEST
+from firmware_model.sdo import SDO_RESPONSE_BASE as SDO_RESPONSE
 
 from ..wire.bus import data_frame
 from .pacer import LatenessHistogram, Pacer
@@ -68,7 +71,6 @@ LOCKSTEP_ANSWER_TIMEOUT = 5.0  # s of wall time a lockstep period waits for its 
 # rig answers in well under 1 ms; shorter, a rig descheduled that long on a busy machine stops the run)
 LOCKSTEP_QUIET_WAIT = 0.02  # s: after a timeout, until answers come again (a dead rig costs little)
 REALTIME_ANSWER_WINDOW = 0.6  # of Ts after the boundary: the real-time deadline of the answers
-SDO_REQUEST, SDO_RESPONSE = 0x600, 0x580  # CiA 301 default SDO channel: COB-ID base + node
 _ZERO_TORQUE = frozenset(
     {
         PowerState.NOT_READY_TO_SWITCH_ON,
@@ -99,7 +101,7 @@ class DriverStats:
 
     sent: int = 0
     received: int = 0  # standard data frames read (before any was dropped)
-    send_errors: int = 0  # frames the bus refused (full transmit queue, ...)
+    send_errors: int = 0  # frames the bus refused with a full transmit queue (ENOBUFS): lost
     filtered: int = 0  # extended-ID, remote, error or FD frames (the acceptance filter)
     stale_feedback: int = 0  # TPDO1 answering an earlier SYNC: dropped
     unsolicited_feedback: int = 0  # well-formed TPDO1 answering no SYNC (another node): dropped
@@ -249,8 +251,10 @@ class ControllerDriver:
         for fid, data in frames:
             try:
                 send(data_frame(fid, data))
-            except can.CanOperationError:
-                st.send_errors += 1  # e.g. a full transmit queue: the frame is lost, the period goes on
+            except can.CanOperationError as exc:
+                if exc.error_code != errno.ENOBUFS:
+                    raise  # the bus went away (interface down, ...): the caller's bus loss
+                st.send_errors += 1  # a full transmit queue: the frame is lost, the period goes on
                 continue
             expected.sent(fid, data)
         st.sent += len(frames)
