@@ -85,7 +85,7 @@ REPORT_COMMANDS = (
     ("calibrate", "calibrate"),
     ("plot", "recordings"),
     ("replay", "recordings"),
-    ("sweep", "sweep"),
+    ("sweep", "sweep_command"),
 )
 
 

@@ -12,7 +12,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -199,6 +198,64 @@ def test_a_sweep_run_is_the_hil_sim_run_bit_for_bit(tmp_path: Path) -> None:
     assert row["max_error"] == pytest.approx(np.hypot(*ends.T).max(), rel=1e-12)  # the row is that run
 
 
+# ---------------------------------------------------------------------------- a user's own law
+PD_FILE = ROOT / "examples" / "laws" / "pd_feedforward.py"
+
+
+def test_a_users_law_is_a_sweep_law_by_the_names_run_takes(tmp_path: Path, monkeypatch, capsys) -> None:
+    """`sweep --law examples/laws/pd_feedforward.py:PDFeedforward` (relative to the working directory,
+    as `run` takes it in a file relative to that file): one row per seed, labelled with the law's
+    `name`, each the `run` of that configuration (its max error, bit for bit)."""
+    monkeypatch.chdir(ROOT)
+    out = tmp_path / "F.parquet"
+    args = ["sweep", "--law", "examples/laws/pd_feedforward.py:PDFeedforward", "--tolerance", "0.0005"]
+    assert main([*args, "--seeds", "2", "--duration", "0.2", "--workers", "1", "--out", str(out)]) == 0
+    assert "pd_feedforward" in capsys.readouterr().out
+    import pyarrow.parquet as pq
+
+    rows = sorted(pq.read_table(out).to_pylist(), key=lambda r: r["seed"])
+    assert [(r["law"], r["tolerance"], r["seed"], r["ended_by"]) for r in rows] == [
+        ("pd_feedforward", 0.0005, seed, "completed") for seed in (0, 1)
+    ]
+    from redpar_hil.runners.run import RunOptions, run
+    from redpar_hil.settings import load_run_config
+
+    config = tmp_path / "run.toml"
+    config.write_text(
+        f'[controller]\nlaw = "{PD_FILE}:PDFeedforward"\n'
+        '[robot.inaccuracy]\nmode = "random"\ntolerance = 0.0005\nseed = 1\n'
+    )
+    cfg = load_run_config(config)
+    alone = run(cfg, RunOptions(mode="lockstep", periods=round(0.2 / cfg.robot.period)))
+    assert alone.stats.max_error == rows[1]["max_error"] and alone.stats.running_periods == rows[1]["periods"]
+
+
+def test_a_users_law_by_module_or_in_a_sweep_file_and_its_own_factors(tmp_path: Path, monkeypatch) -> None:
+    """module:Class works as in `run`; a sweep file's law file is relative to the sweep file; a
+    factor of the law's own table varies only its runs; an unknown name is one line with the valid ones."""
+    monkeypatch.syspath_prepend(str(PD_FILE.parent))
+    (tmp_path / "laws").mkdir()
+    (tmp_path / "laws" / "pd.py").write_text(PD_FILE.read_text())
+    f = tmp_path / "sweep.toml"
+    f.write_text(
+        '[sweep]\nlaws = ["gpc", "laws/pd.py:PDFeedforward", "pd_feedforward:PDFeedforward"]\n'
+        'tolerances = [0.0]\n[factors]\n"controller.pd_feedforward.kp" = [2000.0, 3000.0]\n'
+    )
+    defn = load_definition(f)
+    assert defn.laws[1] == f"{tmp_path / 'laws' / 'pd.py'}:PDFeedforward"
+    specs = expand(defn)
+    assert [(s.law, dict(s.factors).get("controller.pd_feedforward.kp")) for s in specs] == [
+        ("gpc", None),
+        *[("pd_feedforward", kp) for kp in (2000.0, 3000.0)] * 2,
+    ]
+    assert len({s.run_id for s in specs}) == 5  # the two specs of one law are two sets of runs
+    assert specs[1].config().custom_law.settings.kp == 2000.0
+    with pytest.raises(
+        ConfigError, match=r"law 'gcp' is not known; did you mean 'gpc'\? valid: decentralized"
+    ):
+        expand(replace(SMALL, laws=("gcp",)))
+
+
 # ---------------------------------------------------------------------------- results that survive
 def test_an_interrupted_sweep_resumes_without_rerunning_finished_runs(tmp_path: Path, serial) -> None:
     out = tmp_path / "runs.parquet"
@@ -225,24 +282,38 @@ def test_an_interrupted_sweep_resumes_without_rerunning_finished_runs(tmp_path: 
 
 def test_a_killed_sweep_keeps_its_rows_and_resumes(tmp_path: Path, serial) -> None:
     """SIGKILL (no clean-up at all) in the middle of `redpar-hil sweep`: the parts written so far
-    survive, and the next sweep runs only the rest."""
+    survive, and the next sweep runs only the rest.  The command kills itself once its journal holds
+    three parts (each row its own part here): a point in the sweep the test chooses.  Waiting for the
+    journal's first 2-s part from outside instead made the outcome the machine's - a fast one
+    finished all 8 runs before it."""
     out = tmp_path / "runs.parquet"
     parts = out.with_name(out.name + ".parts")
-    args = [sys.executable, "-m", "redpar_hil.cli", "sweep", "--law", "decentralized", "--law", "gpc"]
-    args += ["--tolerance", "0", "--tolerance", "0.001", "--seeds", "3", "--duration", "0.1"]
-    args += ["--workers", "1", "--out", str(out)]
-    proc = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + 120
-        while not list(parts.glob("*.parquet")) and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        proc.wait(timeout=30)
+    args = ["sweep", "--law", "decentralized", "--law", "gpc", "--tolerance", "0", "--tolerance", "0.001"]
+    args += ["--seeds", "3", "--duration", "0.1", "--workers", "1", "--out", str(out)]
+    command = f"""
+import os, signal, sys
+from redpar_hil.cli import main
+from redpar_hil.reports import sweep_store
+
+sweep_store.FLUSH_SECONDS = 0.0  # every row its own part
+add = sweep_store.ResultStore.add
+
+def add_then_die_at_three(self, row):
+    add(self, row)
+    if len(list(self.parts.glob("*.parquet"))) == 3:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+sweep_store.ResultStore.add = add_then_die_at_three
+sys.exit(main({args!r}))
+"""
+    proc = subprocess.run(
+        [sys.executable, "-c", command], cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
     import pyarrow.parquet as pq
 
     survived = [r for f in sorted(parts.glob("*.parquet")) for r in pq.read_table(f).to_pylist()]
-    assert survived and proc.returncode == -signal.SIGKILL and not out.exists()
+    assert proc.returncode == -signal.SIGKILL, proc.stdout + proc.stderr
+    assert len(survived) == 3 and not out.exists()
     resumed = run_sweep(replace(SMALL, out=out), Engine(workers=1))
     assert resumed.skipped == len(survived) and resumed.ran == N_SMALL - len(survived)
     kept = {r["run_id"]: r for r in resumed.rows}

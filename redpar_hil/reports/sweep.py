@@ -13,16 +13,16 @@ a TOML overlay, `RunSpec.overlay()`, that `--config` takes as it is).  Runs go t
 (redpar_hil.engine: a local process pool, or a Dask cluster); each finished run is one row of the
 Parquet file (sweep_store: appended as runs finish, an interrupted sweep resumes with what is
 missing).  The answers - the distribution of the max error per law and tolerance, the tolerance a
-target error needs for a fraction of the robots, the figure - are in sweep_answers.
+target error needs for a fraction of the robots, the figure - are in sweep_answers; the command
+that ties the two together is sweep_command.
 """
 
 from __future__ import annotations
 
-import argparse
+import difflib
 import hashlib
 import itertools
 import json
-import math
 import os
 import socket
 import tempfile
@@ -35,13 +35,10 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
-from rich.markup import escape
 
 from .. import __version__
-from ..argtypes import at_least, bounded
 from ..config import ConfigError, Table, deep_merge, packaged_toml, read_toml
-from ..engine import Engine, EngineStats, add_engine_options, engine_from_args, imap_unordered, run_progress
-from ..exit_codes import COMPLETED, INTERNAL_ERROR, interrupted
+from ..engine import Engine, EngineStats, imap_unordered, run_progress
 from .compare import CONTROLLERS, growth_rate, unproductive_figures
 
 DEFAULT_LAWS = ("decentralized", "centralized", "gpc")
@@ -97,7 +94,7 @@ class SweepError(ConfigError):
 class RunSpec:
     """One run of a sweep: everything that decides its result and nothing else."""
 
-    law: str  # a compare.CONTROLLERS name
+    law: str  # a compare.CONTROLLERS name, or a user law's `name` (its table and label)
     tolerance: float  # m; 0 = the ideal (nominal) geometry
     seed: int | None  # the geometry draw; None for tolerance 0
     arithmetic: str
@@ -106,19 +103,22 @@ class RunSpec:
     faults: tuple[str, ...] = ()  # fault specs (redpar_hil.faults grammar)
     base: str = "{}"  # the base configuration file's contents, as canonical JSON
     source: str = field(default="sweep", compare=False)  # where relative paths in it are from
+    law_spec: str = ""  # a user's law as `run` names it (file.py:Class, module:Class, entry point)
 
     @property
     def run_id(self) -> str:
         """A hash of everything that decides the run (its row's key in the results file)."""
         ident = [self.law, self.tolerance, self.seed, self.arithmetic, self.periods]
         ident += [[list(kv) for kv in self.factors], list(self.faults), self.base]
+        if self.law_spec:  # (the shipped laws' ids are those of the sweeps before user laws)
+            ident.append(self.law_spec)
         text = json.dumps(ident, sort_keys=True, separators=(",", ":"), default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
     def overlay(self) -> dict[str, Any]:
         """The run's configuration as a `--config` file would hold it (over the shipped defaults)."""
         law = "decentralized" if self.law.startswith("decentralized") else self.law
-        controller: dict[str, Any] = {"law": law, "arithmetic": self.arithmetic}
+        controller: dict[str, Any] = {"law": self.law_spec or law, "arithmetic": self.arithmetic}
         if law == "decentralized":
             controller["decentralized"] = {"projection": self.law == "decentralized"}
         inaccuracy: dict[str, Any] = (
@@ -263,7 +263,10 @@ def load_definition(path: Path) -> SweepDefinition:
     defn = SweepDefinition(source=src)
     kw: dict[str, Any] = {}
     if s.has("laws"):
-        kw["laws"] = _str_list(s, "laws", CONTROLLERS)
+        value = s.value("laws")
+        if not isinstance(value, list) or not value or not all(isinstance(v, str) and v for v in value):
+            raise s.error("laws", f"expected a non-empty list of law names, got {value!r}")
+        kw["laws"] = tuple(dict.fromkeys(law_spec(v, here) for v in value))
     if s.has("tolerances"):
         kw["tolerances"] = _number_list(s, "tolerances", 0.0, MAX_TOLERANCE)
     kw["seeds"] = s.number("seeds", defn.seeds, integer=True, low=1, high=1_000_000)
@@ -385,6 +388,34 @@ def applies(key: str, law: str) -> bool:
     return True
 
 
+def law_spec(text: str, base: Path) -> str:
+    """A law of the sweep as given: a shipped name as it is, a user's ``FILE.py:Class`` with its file
+    made absolute against ``base`` (the sweep file's folder, or the working directory for --law), so
+    that a worker in another directory finds it."""
+    module, sep, attr = text.partition(":")
+    if sep and module.endswith(".py") and not Path(module).is_absolute():
+        return f"{(base / module).resolve()}:{attr}"
+    return text
+
+
+def law_name(spec: str, where: str) -> str:
+    """The name a law's rows carry: a shipped one's, or a user law's ``name`` (its own table, as in
+    `run`); SweepError (one line, the valid names) if there is no such law."""
+    from ..laws import entry_point_laws, law_class
+
+    if spec in CONTROLLERS:
+        return spec
+    if ":" not in spec and spec not in entry_point_laws():
+        choices = [*CONTROLLERS, *sorted(entry_point_laws())]
+        close = difflib.get_close_matches(spec, choices, n=1)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        raise SweepError(
+            f"{where} {spec!r} is not known; {hint}valid: {', '.join(choices)}, or your own as "
+            "FILE.py:Class or module:Class (docs/LAWS.md)"
+        )
+    return law_class(spec, where).name
+
+
 def expand(defn: SweepDefinition) -> list[RunSpec]:
     """Every run of the sweep, in table order (law, factors, arithmetic, faults, tolerance, seed),
     each distinct configuration checked first (bad keys and values end here, not on a worker)."""
@@ -394,7 +425,9 @@ def expand(defn: SweepDefinition) -> list[RunSpec]:
     base_json = json.dumps(base, sort_keys=True, separators=(",", ":"), default=str)
     source = str(defn.config) if defn.config else defn.source
     specs: dict[str, RunSpec] = {}
-    for law in defn.laws:
+    for spec_text in defn.laws:
+        law = law_name(spec_text, f"{defn.source}: law")
+        user_spec = "" if spec_text in CONTROLLERS else spec_text
         keys = [k for k, _ in defn.factors if applies(k, law)]
         grids = [v for k, v in defn.factors if applies(k, law)]
         for combo in itertools.product(*grids):
@@ -403,7 +436,9 @@ def expand(defn: SweepDefinition) -> list[RunSpec]:
                 seeds: Sequence[int | None] = (
                     [None] if tol == 0 else range(defn.first_seed, defn.first_seed + defn.seeds)
                 )
-                probe = RunSpec(law, tol, seeds[0], arith, None, factors, faults, base_json, source)
+                probe = RunSpec(
+                    law, tol, seeds[0], arith, None, factors, faults, base_json, source, user_spec
+                )
                 cfg = _checked(probe)
                 build_trajectory(cfg)  # TrajectoryError here, once, not on every worker
                 periods = max(1, round(defn.duration / cfg.robot.period)) if defn.duration else None
@@ -517,192 +552,6 @@ def run_sweep(
     return SweepOutcome(
         specs, rows, ran, len(specs) - len(todo), errors, stopped, stats, time.perf_counter() - t0
     )
-
-
-# ---------------------------------------------------------------------------- CLI
-def definition_from_args(args: argparse.Namespace) -> SweepDefinition:
-    """The sweep file (if any) with the flags laid over it."""
-    defn = load_definition(args.definition) if args.definition else SweepDefinition()
-    kw: dict[str, Any] = {}
-    if args.law:
-        kw["laws"] = tuple(dict.fromkeys(args.law))
-    if args.tolerance:
-        kw["tolerances"] = tuple(dict.fromkeys(args.tolerance))
-    for name in ("seeds", "first_seed", "duration", "config", "out", "recordings", "fraction"):
-        value = getattr(args, name)
-        if value is not None:
-            kw[name] = value
-    if args.arith:
-        kw["arithmetics"] = (args.arith,)
-    if args.fault:
-        kw["fault_sets"] = (tuple(args.fault),)
-    if args.target:
-        kw["targets"] = tuple(dict.fromkeys(args.target))
-    return replace(defn, **kw)
-
-
-def cmd_sweep(args: argparse.Namespace, console: Console) -> int:
-    from .sweep_answers import print_answers, write_figure, write_markdown
-
-    defn = definition_from_args(args)
-    engine = engine_from_args(args)
-    outcome = run_sweep(defn, engine, console)
-    for note in outcome.engine.notes:
-        console.print(f"[yellow]{escape(note)}[/]")
-    rate = outcome.ran / outcome.wall if outcome.wall > 0 else math.nan
-    console.print(
-        f"ran {outcome.ran} runs in {outcome.wall:.1f} s ({rate:.2f} runs/s), {outcome.skipped} were "
-        f"already in {defn.out}; {len(outcome.rows)} of {len(outcome.specs)} rows there now",
-        highlight=False,
-    )
-    if outcome.interrupted:
-        console.print(
-            f"interrupted: run the same command again for the other "
-            f"{len(outcome.specs) - len(outcome.rows)} runs"
-        )
-        return interrupted()
-    if outcome.rows:
-        print_answers(outcome.rows, defn, console)
-        figure = write_figure(outcome.rows, defn, args.plot) if args.plot else None
-        if figure:
-            console.print(f"figure: {figure}")
-        if args.markdown:
-            write_markdown(outcome.rows, defn, args.markdown, figure, _command(args), outcome)
-            console.print(f"wrote {args.markdown}")
-    if outcome.errors:
-        spec, exc = outcome.errors[0]
-        console.print(
-            f"[red]{len(outcome.errors)} runs raised (not stored; rerunning the command retries them); "
-            f"first: {escape(spec.law)} tolerance {spec.tolerance:g} seed {spec.seed}: "
-            f"{escape(type(exc).__name__)}: {escape(str(exc))}[/]"
-        )
-        return INTERNAL_ERROR
-    return COMPLETED
-
-
-def _command(args: argparse.Namespace) -> str:
-    """The command that regenerates the Markdown (from the flags given; the file, if one was)."""
-    words = ["redpar-hil", "sweep"]
-    if args.definition:
-        words.append(str(args.definition))
-    for law in args.law or ():
-        words += ["--law", law]
-    for tol in args.tolerance or ():
-        words += ["--tolerance", f"{tol:g}"]
-    for flag, value in (
-        ("--seeds", args.seeds),
-        ("--first-seed", args.first_seed),
-        ("--duration", args.duration),
-        ("--arith", args.arith),
-        ("--config", args.config),
-    ):
-        if value is not None:
-            words += [flag, str(value)]
-    for spec in args.fault or ():
-        words += ["--fault", repr(spec)]
-    for target in args.target or ():
-        words += ["--target", f"{target:g}"]
-    if args.fraction is not None:
-        words += ["--fraction", f"{args.fraction:g}"]
-    if args.out is not None:
-        words += ["--out", str(args.out)]
-    words += ["--markdown", str(args.markdown)]
-    if args.plot:
-        words += ["--plot", str(args.plot)]
-    return " ".join(words)
-
-
-_tolerance_m = bounded(
-    float,
-    "metres",
-    lambda v: 0 <= v <= MAX_TOLERANCE,
-    f"{{text}} m is outside 0 .. {MAX_TOLERANCE:g} m (e.g. 0.0005 for ±0.5 mm)",
-)
-
-
-_target_m = bounded(
-    float, "metres", lambda v: 0 < v <= 1, "{text} m is outside (0, 1] m (e.g. 100e-6 for 100 µm)"
-)
-
-
-_fraction = bounded(
-    float, "a fraction", lambda v: 0 < v <= 1, "must be in (0, 1], got {text} (0.95 for 95 %)"
-)
-
-
-_count = at_least
-
-
-_seconds = bounded(float, "seconds", lambda v: 0 < v <= 3600, "must be in (0, 3600] s, got {text}")
-
-
-def register(sub: argparse._SubParsersAction, name: str) -> None:
-    from ..settings import ARITHMETICS
-
-    p = sub.add_parser(
-        name,
-        help="Monte Carlo over tolerance, seeds and any factor: many full runs, rows in Parquet, answers",
-        description="Many full lockstep runs (each one `tools/hil_sim.py --mode lockstep`), one Parquet row "
-        "each, appended as runs finish; an interrupted sweep resumes. Flags override the sweep file. "
-        "See docs/SWEEP.md.",
-    )
-    p.add_argument("definition", nargs="?", type=Path, metavar="SWEEP.toml", help="the sweep as data")
-    g = p.add_argument_group("what to run")
-    g.add_argument(
-        "--law", action="append", choices=CONTROLLERS, help="control law (repeatable; default: the three)"
-    )
-    g.add_argument(
-        "--tolerance",
-        action="append",
-        type=_tolerance_m,
-        metavar="M",
-        help="manufacturing tolerance in m, uniform ± on every base coordinate and link length "
-        "(repeatable; default 0 0.00025 0.0005 0.001 0.002; 0 is the ideal robot, run once)",
-    )
-    g.add_argument("--seeds", type=_count(1), metavar="N", help="random robots per tolerance (default 100)")
-    g.add_argument("--first-seed", type=_count(0), metavar="S", help="seeds S .. S+N-1 (default 0)")
-    g.add_argument(
-        "--duration",
-        type=_seconds,
-        metavar="SECONDS",
-        help="simulated s per run (default: the reference trajectory and its hold)",
-    )
-    g.add_argument("--arith", choices=ARITHMETICS, help="arithmetic of the firmware (default fixed)")
-    g.add_argument("--config", type=Path, metavar="FILE.toml", help="run configuration the runs start from")
-    g.add_argument(
-        "--fault",
-        action="append",
-        metavar="SPEC",
-        help="inject this fault in every run (repeatable; see run --help)",
-    )
-    g = p.add_argument_group("where")
-    add_engine_options(g)
-    g.add_argument(
-        "--out", type=Path, metavar="FILE.parquet", help=f"results, one row per run (default {DEFAULT_OUT})"
-    )
-    g.add_argument(
-        "--keep-recordings",
-        dest="recordings",
-        type=Path,
-        metavar="DIR",
-        help="keep every run's .npz recording in DIR (RUN_ID.npz)",
-    )
-    g = p.add_argument_group("answers")
-    g.add_argument(
-        "--target",
-        action="append",
-        type=_target_m,
-        metavar="M",
-        help="target max error in m (repeatable; default 100e-6 500e-6)",
-    )
-    g.add_argument(
-        "--fraction", type=_fraction, help="fraction of the robots that must meet it (default 0.95)"
-    )
-    g.add_argument(
-        "--markdown", type=Path, metavar="FILE.md", help="write the answers as Markdown (docs/TOLERANCE.md)"
-    )
-    g.add_argument("--plot", type=Path, metavar="DIR", help="write the figure (tolerance_mc.png) into DIR")
-    p.set_defaults(func=cmd_sweep)
 
 
 __all__ = [
