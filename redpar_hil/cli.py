@@ -213,8 +213,9 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         "--busy-wait",
         type=_busy_wait_seconds,
         metavar="SECONDS",
-        help="real time: sleep until this long before each period boundary, then spin (default: spin "
-        "the whole period - one CPU busy, but on time even where the kernel wakes sleepers late)",
+        help="real time: sleep until this long before each period boundary, then spin (default in the "
+        "all role: spin the whole period - one CPU busy, but on time even where the kernel wakes sleepers "
+        "late; the controller role, --rt-priority: 0.0005, leaving the CPU to the other parties)",
     )
     g.add_argument(
         "--rt-priority",

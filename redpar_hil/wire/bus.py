@@ -227,6 +227,8 @@ def _hint(settings: BusSettings) -> str:
     if settings.interface == "virtual":
         return "the virtual interface needs no setup; this is unexpected"
     if settings.interface == "udp_multicast":
+        if ":" not in str(settings.channel):
+            return "the channel is an IPv6 multicast group: --channel ff11:7265:6470:6172::1"
         return "the group needs a network interface that is up with multicast (`ip link`)"
     return f"is the {settings.interface} driver installed and the adapter connected?"
 
