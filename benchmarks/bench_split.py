@@ -11,7 +11,7 @@ alike; medians and ratios.
   split's figure is the controller's own (its periods only, from its last line); the start-up of the
   processes is shown apart (wall time of the whole command minus the controller's periods).
 - real time, Ts = 2 ms: lateness p50 / p99 / max of the period starts, periods later than Ts/2, and
-  periods whose four TPDO1 had not come 0.6 Ts after the boundary (the controller's deadline; the
+  periods whose four TPDO1 had not come 0.6 Ts after their SYNC (the controller's deadline; the
   `all` run's rig answers within the period by construction); the CPU time per period of the
   controller and of the rig.  The split runs with max_missing = 1000 and the drives' watchdogs at 50
   periods, so that a late bus costs held periods rather than ending the run at the first misses.

@@ -16,7 +16,7 @@ One period n:
 3. the answers are awaited (bounded in time and in frames): one TPDO1 from every drive the
    controller started (NMT start) for this SYNC, and the response to every SDO request sent; until
    a deadline (in-process: none - the rig answered already; lockstep: 5 s of wall time, 20 ms once
-   a wait has timed out; real time: 0.6 Ts after the boundary).  In lockstep across processes the
+   a wait has timed out; real time: 0.6 Ts after the SYNC went out).  In lockstep across processes the
    period of the NMT reset also waits for the reset nodes' boot-ups, at most the configured boot
    time of wall time (CiA 302's boot time): a rig that starts after the controller still boots;
 4. ``finish_period(frames)``; its frames go on the wire; the observers see the period.
@@ -70,7 +70,7 @@ STOP_SLICE = 0.05  # s: the longest a wait goes without looking at the stop requ
 LOCKSTEP_ANSWER_TIMEOUT = 5.0  # s of wall time a lockstep period waits for its answers (a hang guard: the
 # rig answers in well under 1 ms; shorter, a rig descheduled that long on a busy machine stops the run)
 LOCKSTEP_QUIET_WAIT = 0.02  # s: after a timeout, until answers come again (a dead rig costs little)
-REALTIME_ANSWER_WINDOW = 0.6  # of Ts after the boundary: the real-time deadline of the answers
+REALTIME_ANSWER_WINDOW = 0.6  # of Ts after the SYNC: the real-time deadline of the answers
 _ZERO_TORQUE = frozenset(
     {
         PowerState.NOT_READY_TO_SWITCH_ON,
@@ -340,9 +340,11 @@ class ControllerDriver:
         return not wanted()
 
     # ------------------------------------------------------------------ one period
-    def step(self, deadline: float | None = None) -> bool:
-        """One control period; whether its answers all came.  ``deadline`` (perf_counter s): the
-        real-time answer deadline (else the driver's own: in-process none, lockstep a timeout)."""
+    def step(self, window: float | None = None) -> bool:
+        """One control period; whether its answers all came.  ``window`` (s): real time, how long
+        after its SYNC went out the answers may come (else the driver's own: in-process none,
+        lockstep a timeout).  Counted from the SYNC, not the boundary: a period run late, to catch
+        up, still gives the drives their time to answer."""
         fw = self.firmware
         self._budget = READ_BUDGET
         self._foreign = []
@@ -353,6 +355,7 @@ class ControllerDriver:
                 self._take(data_frame(fid, data), before, window=False)
         self._collect(before, window=False)
         sent = self._send(fw.start_period(), "pre")
+        deadline = None if window is None else time.perf_counter() + window
         self.answer()
         got: list[Frame] = []
         exp = self.expected
@@ -429,7 +432,7 @@ class ControllerDriver:
                 if self.late:
                     self.firmware.note_overrun()
                     self.on_late()
-                self.step(pacer.boundary(self.n) + window)
+                self.step(window)
                 self.late = False
         finally:
             self.driver_stats.cpu = time.process_time() - cpu0
