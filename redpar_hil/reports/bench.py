@@ -49,6 +49,8 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from ..argtypes import at_least, bounded
+from ..runners.pacer import fifo_priority
 from ..settings import ARITHMETICS, LAWS
 
 SECTIONS = ("lockstep", "breakdown", "gpc", "realtime", "memory")
@@ -371,11 +373,6 @@ def _instrument(loop: Any, timers: PieceTimers) -> None:
     """Install the timers on the loop's own objects (instance attributes shadow the methods)."""
     w = timers.wrap
     fw, rig = loop.firmware, loop.rig
-    for bus in (loop.bus, rig.bus):
-        bus.send = w("bus", bus.send)
-        bus.recv = w("bus", bus.recv)
-        if hasattr(bus, "send_data"):  # the loop's and the rig's path on the virtual bus (frame_sender)
-            bus.send_data = w("bus", bus.send_data)
     rig.plant.step = w("plant", rig.plant.step)
     rig.plant.internal_torque_norm = w("monitor", rig.plant.internal_torque_norm)
     for d in rig.drives:
@@ -385,7 +382,19 @@ def _instrument(loop: Any, timers: PieceTimers) -> None:
     fw.mechanism.forward = w("kinematics", fw.mechanism.forward)
     fw.mechanism.inverse = w("kinematics", fw.mechanism.inverse)
     loop.observers[:] = [w("recording", obs) for obs in loop.observers]
-    loop.step = w("other", loop.step)
+    step = loop.step
+
+    def first_step() -> None:  # the buses are opened after the hook: wrap them now
+        for bus in (loop.bus, rig.bus):
+            bus.send = w("bus", bus.send)
+            bus.recv = w("bus", bus.recv)
+            if hasattr(bus, "send_data"):  # the path of frame_sender on the virtual bus
+                bus.send_data = w("bus", bus.send_data)
+        loop.step = timed_step
+        timed_step()
+
+    timed_step = w("other", step)
+    loop.step = first_step
 
 
 def breakdown_once(cfg: Any, periods: int | None) -> dict[str, Any]:
@@ -591,20 +600,6 @@ def pacer_alone(period: float, seconds: float, busy_wait: float | None) -> dict[
     return head | _lateness_figures(lateness) | {"note": ""}
 
 
-@contextlib.contextmanager
-def _fifo(priority: int | None) -> Iterator[None]:
-    """This process under SCHED_FIFO at ``priority`` inside the block (None: unchanged)."""
-    if priority is None:
-        yield
-        return
-    before = os.sched_getscheduler(0), os.sched_getparam(0)
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))  # PermissionError if not allowed
-    try:
-        yield
-    finally:
-        os.sched_setscheduler(0, before[0], before[1])
-
-
 def realtime_runs(settings: BenchSettings, progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
     """Every real-time case (period × pacer × dashboard, plus the pacer alone), optionally under
     SCHED_FIFO."""
@@ -617,7 +612,7 @@ def realtime_runs(settings: BenchSettings, progress: Callable[[str], None] = pri
     for period in settings.realtime_periods_s:
         for busy_wait in settings.busy_waits:
             pacer = _pacer_name(busy_wait)
-            with _fifo(settings.rt_priority):
+            with fifo_priority(settings.rt_priority):
                 progress(f"real time Ts={period * 1e3:g} ms, {pacer}, pacer alone")
                 cases = [pacer_alone(period, min(10.0, settings.realtime_seconds), busy_wait)]
                 for dash in (False, True) if settings.dashboard else (False,):
@@ -930,6 +925,16 @@ def cmd_bench(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+_seconds = bounded(
+    float, "a number of seconds", lambda v: 0 < v <= 86400, "must be in (0, 86400] s, got {text}"
+)
+_horizon = at_least(1)
+
+
+def _horizons(text: str) -> tuple[int, ...]:
+    return tuple(_horizon(v) for v in text.split(","))
+
+
 def register(sub: argparse._SubParsersAction, name: str) -> None:
     """Add the `bench` subcommand."""
     p = sub.add_parser(name, help="benchmarks: lockstep speed, per-period breakdown, GPC, real time, memory")
@@ -937,8 +942,12 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
     p.add_argument(
         "--only", type=_sections, metavar="SECTIONS", help=f"comma-separated of {', '.join(SECTIONS)}"
     )
-    p.add_argument("--repeats", type=int, help="runs per figure, medians reported (default 5)")
-    p.add_argument("--periods", type=int, help="periods per lockstep run (default: the reference trajectory)")
+    p.add_argument("--repeats", type=at_least(1), help="runs per figure, medians reported (default 5)")
+    p.add_argument(
+        "--periods",
+        type=at_least(1),
+        help="cyclic periods per lockstep run, after the boot-up (default: the reference trajectory)",
+    )
     p.add_argument("--controllers", type=_names(CONTROLLERS), help="comma-separated (default: all three)")
     p.add_argument(
         "--firmware",
@@ -948,11 +957,22 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
     )
     p.add_argument(
         "--horizons",
-        type=lambda s: tuple(int(v) for v in s.split(",")),
-        help="GPC horizons (default 10,20,40)",
+        type=_horizons,
+        metavar="N,N,...",
+        help="GPC horizons N to time, comma-separated (default 10,20,40)",
     )
-    p.add_argument("--realtime-seconds", type=float, help="length of each real-time run (default 60 s)")
-    p.add_argument("--long-seconds", type=float, help="simulated length of the memory run (default 600 s)")
+    p.add_argument(
+        "--realtime-seconds",
+        type=_seconds,
+        metavar="S",
+        help="length of each real-time run (default 60 s)",
+    )
+    p.add_argument(
+        "--long-seconds",
+        type=_seconds,
+        metavar="S",
+        help="simulated length of the memory run (default 600 s)",
+    )
     p.add_argument("--no-dashboard", action="store_true", help="real-time runs without the dashboard only")
     p.add_argument(
         "--rt-priority",

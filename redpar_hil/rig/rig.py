@@ -83,6 +83,9 @@ RIG_FLAG_BITS = {
 }
 """RIG_INTERNAL.rig_flags bits (DBC comment of the signal)."""
 
+POLL_LIMIT = 256
+"""Frames :meth:`Rig.poll` reads at most (a 1 Mbit/s CAN bus carries at most ~42 per 2 ms period)."""
+
 REJECTION_LOG_LENGTH = 100
 """How many rejected frames :attr:`RigStats.rejection_log` keeps (the most recent ones)."""
 
@@ -226,6 +229,20 @@ class Rig:
     def plant_alive(self) -> bool:
         return self._plant_alive
 
+    @property
+    def periods(self) -> int:
+        """Plant periods so far (SYNCs received, periods coasted, and those before the rig came on the
+        bus): the next SYNC begins this period, at t = periods · Ts."""
+        return self._plant_periods
+
+    def join_at(self, periods: int) -> None:
+        """The rig comes on the bus after ``periods`` SYNCs of its controller went by (started after
+        it): its clock starts there; the mechanism was at rest, its drives off, meanwhile."""
+        if self.stats.syncs or periods <= self._plant_periods:
+            return
+        self._plant_periods = periods
+        self._now = max(self._now, periods * self.period)
+
     def process(self, msg: can.Message) -> None:
         """Handle one received frame (dispatch by COB-ID; count and drop anything malformed)."""
         if self._closed:
@@ -249,8 +266,9 @@ class Rig:
             st.rejected[reason] += 1
             st.rejection_log.append(Rejection(self._now, msg.arbitration_id, bytes(msg.data), reason))
 
-    def poll(self, timeout: float = 0.0) -> int:
-        """Wait up to ``timeout`` s for a frame, then drain the bus; the number of frames handled."""
+    def poll(self, timeout: float = 0.0, limit: int = POLL_LIMIT) -> int:
+        """Wait up to ``timeout`` s for a frame, then read what is there, at most ``limit`` frames
+        (a babbling node on the bus must not keep the rig from its period); the number handled."""
         if self._closed:
             return 0
         recv = self.bus.recv
@@ -259,6 +277,8 @@ class Rig:
         while msg is not None:
             self.process(msg)
             n += 1
+            if n >= limit:
+                break
             msg = recv(0.0)
         return n
 
