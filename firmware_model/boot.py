@@ -318,6 +318,10 @@ class BootMaster:
         return self._by_heartbeat
 
     def awaited(self) -> frozenset[int]:
-        """The COB-IDs of the SDO responses the transfers under way wait for (a driver that waits for
-        feedback each period waits for these during the boot-up: no TPDO1 comes before NMT start)."""
-        return frozenset(nd.client.response_id for nd in self.nodes if nd.client.busy)
+        """The COB-IDs the boot-up waits for now: the boot-up of each drive not seen since the NMT
+        reset, and the SDO responses of the transfers under way (a driver that waits for feedback
+        each period waits for these during the boot-up: no TPDO1 comes before NMT start)."""
+        awaited = {nd.client.response_id for nd in self.nodes if nd.client.busy}
+        if self.reset_sent:
+            awaited.update(0x700 + nd.node for nd in self.nodes if not nd.booted)
+        return frozenset(awaited)

@@ -232,9 +232,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         "loopback bus server it starts); controller / rig: one party on a shared bus; monitor: "
         "listen, decode, show",
     )
-    # internal, for --role split: the parties' start-up handshake and their parts of the outputs
+    # internal, for --role split: the parties' start-up handshake
     g.add_argument("--ready-file", type=Path, help=argparse.SUPPRESS)
-    g.add_argument("--frames-file", type=Path, help=argparse.SUPPRESS)
     g.add_argument("--wait-boot", action="store_true", help=argparse.SUPPRESS)
     g.add_argument("--split-dir", type=Path, help=argparse.SUPPRESS)
     g.add_argument("--force", action="store_true", help="run even if the bus load exceeds 100 %%")

@@ -287,7 +287,8 @@ def test_nmt_addresses_single_nodes(make) -> None:
         NmtState.OPERATIONAL,
         NmtState.PRE_OPERATIONAL,
     ]
-    assert [m.arbitration_id for m in ctl.sync()] == [0x183, 0x283, 0x1A0, 0x2A0]
+    # the frames of one batch go out together, the TPDO1 a controller waits for last (Rig.process_batch)
+    assert [m.arbitration_id for m in ctl.sync()] == [0x283, 0x1A0, 0x2A0, 0x183]
     ctl.nmt(NmtCommand.RESET_NODE, 3)
     assert [(m.arbitration_id, bytes(m.data)) for m in ctl.drain()] == [(0x703, b"\x00")]
     ctl.nmt(NmtCommand.START, 0x20)  # the rig's own telemetry node: always operational

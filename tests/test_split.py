@@ -29,7 +29,10 @@ from redpar_hil.runners.run import RunOptions, run
 from redpar_hil.settings import load_run_config
 from redpar_hil.wire.remote import BusServer, remote_available
 
-pytestmark = pytest.mark.skipif(not remote_available(), reason="python-can-remote is not installed")
+pytestmark = [
+    pytest.mark.skipif(not remote_available(), reason="python-can-remote is not installed"),
+    pytest.mark.uml,  # and the whole file again inside User-Mode Linux, where vcan0 is up (tests/test_uml.py)
+]
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN_TIMEOUT = 120.0  # s: a split run (start-up of four interpreters included) on a busy 2-CPU machine
@@ -413,7 +416,7 @@ def test_a_tpdo1_answering_an_earlier_sync_is_never_used(tmp_path: Path, message
     args = argparse.Namespace(mode="lockstep", duration=0.1, repeat=False, busy_wait=None, wait_boot=False)
     settings = BusSettings("virtual", "stale-test", 1_000_000)
     with open_bus(settings) as bus:
-        role = ControllerRole(cfg, message_set, bus, settings, args, _Outputs(None, None, None), Console())
+        role = ControllerRole(cfg, message_set, bus, settings, args, _Outputs(None, None), Console())
         fid = message_set.frame("TPDO1_DRIVE2").frame_id
         msg = can.Message(arbitration_id=fid, data=bytes(6), is_extended_id=False)
         role._owed[fid] = 2  # two SYNCs sent, no answer yet: the first TPDO1 is the older one's

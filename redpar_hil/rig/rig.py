@@ -148,6 +148,7 @@ class Rig:
         self.realtime = False  # set by a real-time runner (rig_flags bit 4)
         self.deadline_missed = False  # set by a real-time runner (rig_flags bit 5)
         self._closed = False
+        self._batch: list[Frame] | None = None  # while process_batch runs: its frames, sent at its end
         self._plant_alive = True
         self._now = 0.0
         self._plant_periods = 0  # SYNCs received + periods coasted: t_k = this · Ts
@@ -169,6 +170,12 @@ class Rig:
             for n in DRIVE_NODES
         )
         self._node_ids = {d.node_id: d for d in self.drives}
+        # what a controller waits for in a period: TPDO1 (running), SDO responses and boot-ups (boot)
+        self._awaited = frozenset(
+            {message_set.frame(f"TPDO1_{n}").frame_id for n in DRIVE_NODES}
+            | {message_set.frame(f"HEARTBEAT_{n}").frame_id for n in DRIVE_NODES}
+            | {d.sdo_response_id for d in self.drives}
+        )
         self._nm_per_permille = scaling.nm_per_permille
         self._dbc_tx_ids = tuple(
             frozenset(c.frame_id for c in tx_codecs(message_set, node)) for node in DRIVE_NODES
@@ -250,17 +257,36 @@ class Rig:
             st.rejection_log.append(Rejection(self._now, msg.arbitration_id, bytes(msg.data), reason))
 
     def poll(self, timeout: float = 0.0) -> int:
-        """Wait up to ``timeout`` s for a frame, then drain the bus; the number of frames handled."""
+        """Wait up to ``timeout`` s for a frame, then drain the bus and handle what came as one batch
+        (:meth:`process_batch`); the number of frames handled."""
         if self._closed:
             return 0
         recv = self.bus.recv
         msg = recv(timeout)
-        n = 0
+        batch = []
         while msg is not None:
-            self.process(msg)
-            n += 1
+            batch.append(msg)
             msg = recv(0.0)
-        return n
+        if batch:
+            self.process_batch(batch)
+        return len(batch)
+
+    def process_batch(self, msgs: list[can.Message]) -> None:
+        """Handle frames received together (a SYNC and what came since the last one), then send what
+        they produced at once, in order but for the frames a controller waits for - TPDO1, SDO
+        responses, boot-ups - which go last: once a controller has those it has everything this batch
+        sent, so across processes no frame of the rig's races the controller's next ones on the wire
+        (lockstep's one wire order, the same as in one process)."""
+        self._batch = []
+        try:
+            for msg in msgs:
+                self.process(msg)
+        finally:
+            out, self._batch = self._batch, None
+            awaited = self._awaited
+            if any(f[0] in awaited for f in out):
+                out = [f for f in out if f[0] not in awaited] + [f for f in out if f[0] in awaited]
+            self._transmit(out)
 
     def on_time(self, t: float) -> None:
         """The simulated time is now ``t`` (s): the plant coasts over missing SYNC periods, then
@@ -500,6 +526,9 @@ class Rig:
             frames = kept
         if self.tx_filter is not None:
             frames = self.tx_filter(frames)  # the injector counts what it drops or holds back
+        if self._batch is not None:
+            self._batch += frames
+            return
         self._transmit(frames)
 
     def _transmit(self, frames: list[Frame]) -> None:

@@ -151,8 +151,8 @@ class HilLoop:
         fw, rig, inj = self.firmware, self.rig, self.injector
         if inj is not None:
             inj.begin_period(self.n)
-        rig.on_time(self.t)
         first = self._send(fw.start_period(), "pre")
+        rig.on_time(self.t)  # after the SYNC group, as a rig in another process sees it (one wire order)
         plant = rig.plant
         # the true state at this SYNC, before the rig advances the plant past it
         self.x_true = (plant.state.x, plant.state.y)

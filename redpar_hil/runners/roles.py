@@ -11,7 +11,7 @@
   before the period's SYNC went out, or that answers an earlier SYNC (a drive answers every SYNC
   with one TPDO1, in order: the controller counts both per drive), is dropped and counted as
   stale; the firmware holds, then stops.  Honours --record (x_true and internal_torque are NaN:
-  no plant here) and --can-log (what it sent and received, as the `all` role logs it);
+  no plant here) and --can-log (the wire, from a handle of its own: runners.canlog);
 - `rig`: the plant and the four simulated drives alone, driven by the SYNCs of another controller
   (the firmware model in another process, or a real controller board: HIL).  Real time: its clock
   is the wall clock (SYNC and RPDO watchdogs run on it).  Lockstep: time advances only with SYNC;
@@ -35,7 +35,7 @@ import argparse
 import math
 import signal
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -51,9 +51,10 @@ from .. import exit_codes
 from ..settings import RunConfig
 from ..wire.bus import BusSettings, data_frame, open_bus, resolve_bus_settings
 from ..wire.remote import BUS_ERRORS, describe_bus_error, no_delay, shutdown_quietly
+from .canlog import CAN_LOG_SUFFIXES, CanLog
 from .pacer import LatenessHistogram, Pacer
 from .recorder import Recorder, RecorderError
-from .run import CAN_LOG_SUFFIXES, RunOptions, _CanLog, _check_output, _recorder_observer, run_meta
+from .run import RunOptions, _check_output, _recorder_observer, run_meta
 from .session import build_firmware, build_reference, build_rig
 from .signals import StopRequest, stop_on_signals
 
@@ -63,6 +64,7 @@ BOOT_TIMEOUT = 30.0  # s of wall time the lockstep controller waits for the driv
 LOCKSTEP_SYNC_SILENCE = 5.0  # s of wall time without SYNC after which the lockstep rig's drives fault
 # (with 1.5 s, a live controller's SYNCs came that far apart on a 2-CPU machine at load 9: the rig moved
 # its clock on by the watchdog time, and its telemetry's sim_time was 10 ms ahead of the in-process run)
+LOCKSTEP_HOLD = 1.0  # s of wall time the lockstep rig holds frames that no SYNC follows, then handles them
 REALTIME_FEEDBACK_WINDOW = 0.6  # of Ts after the boundary: the real-time controller's TPDO1 deadline
 _ZERO_TORQUE_STATES = frozenset(
     {
@@ -104,31 +106,34 @@ def run_role(role: str, cfg: RunConfig, bus: BusSettings, args: argparse.Namespa
             no_delay(handle)
         except KeyboardInterrupt:
             return stop.exit_code or exit_codes.interrupted(signal.SIGINT)
+        party: ControllerRole | RigRole | None = None
         try:
+            if role == "controller":  # its CAN log's handle is on the bus before the rig starts
+                party = ControllerRole(cfg, messages, handle, settings, args, outputs, console)
+            elif role == "rig":
+                party = RigRole(cfg, messages, handle, args, outputs, console)
             if ready:
                 Path(ready).touch()  # for `--role split`: this party is on the bus
-            if role == "controller":
-                return ControllerRole(cfg, messages, handle, settings, args, outputs, console).run(stop)
-            if role == "rig":
-                return RigRole(cfg, messages, handle, args, outputs, console).run(stop)
+            if party is not None:
+                return party.run(stop)
             return _monitor(messages, handle, args, console, stop)
         finally:
+            if isinstance(party, ControllerRole) and party.canlog is not None:
+                party.canlog.close()  # (run() closed it already: idempotent)
             shutdown_quietly(handle)
 
 
 @dataclass
 class _Outputs:
-    """The files a party writes: recording, CAN log, and (for `--role split`) its frame list."""
+    """The files a party writes: recording and CAN log."""
 
     record: Path | None
     can_log: Path | None
-    frames: Path | None
 
     @classmethod
     def check(cls, args: argparse.Namespace, role: str) -> _Outputs:
         record = getattr(args, "record", None)
         can_log = getattr(args, "can_log", None)
-        frames = getattr(args, "frames_file", None)
         if role == "monitor" and (record or can_log):
             raise RoleError(
                 "the monitor role records nothing: --record / --can-log go to the controller or rig"
@@ -142,54 +147,7 @@ class _Outputs:
                     f"cannot log CAN frames to {can_log}: unknown format {can_log.suffix!r}; "
                     f"use one of {', '.join(CAN_LOG_SUFFIXES)}"
                 )
-        return cls(record, can_log, Path(frames) if frames else None)
-
-
-# ---------------------------------------------------------------------------------- frame lists
-@dataclass
-class FrameList:
-    """The frames one party put on (or took from) the bus, each with the period it belongs to and
-    its phase (0 before the rig, 1 the rig's, 2 the controller's after the rig) - what
-    `--role split` merges into one CAN log in the order the `all` role writes it."""
-
-    period: list[int] = field(default_factory=list)
-    phase: list[int] = field(default_factory=list)
-    frame_id: list[int] = field(default_factory=list)
-    data: list[bytes] = field(default_factory=list)
-    stamps: dict[int, float] = field(default_factory=dict)  # period -> wall time (real time)
-
-    def add(self, period: int, phase: int, frames: list[tuple[int, bytes]]) -> None:
-        for fid, data in frames:
-            self.period.append(period)
-            self.phase.append(phase)
-            self.frame_id.append(fid)
-            self.data.append(bytes(data))
-
-    def save(self, path: Path) -> None:
-        raw = np.zeros((len(self.data), 8), dtype=np.uint8)
-        for i, d in enumerate(self.data):
-            raw[i, : len(d)] = np.frombuffer(d, dtype=np.uint8)
-        np.savez(
-            path,
-            period=np.asarray(self.period, dtype=np.int64),
-            phase=np.asarray(self.phase, dtype=np.int8),
-            frame_id=np.asarray(self.frame_id, dtype=np.int64),
-            dlc=np.asarray([len(d) for d in self.data], dtype=np.int8),
-            data=raw,
-            stamp_period=np.asarray(list(self.stamps), dtype=np.int64),
-            stamp=np.asarray(list(self.stamps.values()), dtype=np.float64),
-        )
-
-    @classmethod
-    def load(cls, path: Path) -> FrameList:
-        out = cls()
-        with np.load(path) as z:
-            out.period = z["period"].tolist()
-            out.phase = z["phase"].tolist()
-            out.frame_id = z["frame_id"].tolist()
-            out.data = [bytes(row[:n]) for row, n in zip(z["data"], z["dlc"], strict=True)]
-            out.stamps = dict(zip(z["stamp_period"].tolist(), z["stamp"].tolist(), strict=True))
-        return out
+        return cls(record, can_log)
 
 
 def _bus_lost(who: str, exc: BaseException, console: Console, saved: str) -> int:
@@ -241,7 +199,6 @@ class ControllerRole:
         self.feedback_timeouts = 0
         self.feedback_lost_at: int | None = None  # the first period without all four TPDO1
         self.lateness = LatenessHistogram(late_threshold=0.5 * self.period)
-        self.frames = FrameList()
         self._pending: list[tuple[int, bytes]] = []
         opts = RunOptions(
             mode=args.mode, periods=periods, repeat=args.repeat, record=outputs.record, bus=settings
@@ -249,7 +206,11 @@ class ControllerRole:
         self.meta = run_meta(cfg, opts, settings)
         self.meta["role"] = "controller"
         self.recorder = Recorder(outputs.record, self.meta) if outputs.record else None
-        self.canlog = _CanLog(outputs.can_log, self.lockstep, self.period) if outputs.can_log else None
+        self.canlog = None
+        if outputs.can_log:
+            self.canlog = CanLog(
+                outputs.can_log, settings, lockstep=self.lockstep, period=self.period, messages=messages
+            )
         self.observers: list[Any] = []
         if self.recorder is not None:
             self.observers.append(_recorder_observer(self.recorder, self.firmware.scaling))
@@ -384,12 +345,6 @@ class ControllerRole:
         out = fw.finish_period(self.received)
         self._send(out)
         self.sent_before_rig, self.sent_after_rig = first, out
-        if self.outputs.frames is not None:
-            n = self.n
-            self.frames.add(n, 0, first)
-            self.frames.add(n, 2, out)
-            if not self.lockstep:
-                self.frames.stamps[n] = time.time()
         for obs in self.observers:
             obs(self, self.n)
         self.n += 1
@@ -462,8 +417,6 @@ class ControllerRole:
                 signal=stop.name if ended_by == "interrupted" else None,
             )
             written.append(str(self.outputs.record))
-        if self.outputs.frames is not None:
-            self.frames.save(self.outputs.frames)
         return f"; written: {', '.join(written)}" if written else ""
 
     def _summary(self, ended_by: str, wall: float, saved: str) -> None:
@@ -527,27 +480,6 @@ class _ControllerFinished:
 
 
 # ---------------------------------------------------------------------------------- rig
-class _LoggingBus:
-    """The rig's bus handle with a note of every frame it sends and the period it belongs to."""
-
-    def __init__(self, bus: can.BusABC, frames: FrameList | None) -> None:
-        self.bus = bus
-        self.frames = frames
-        self.period = 0
-        self.channel_info = bus.channel_info
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.bus.send(msg, timeout)
-        if self.frames is not None:
-            self.frames.add(self.period, 1, [(msg.arbitration_id, bytes(msg.data))])
-
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        return self.bus.recv(timeout)
-
-    def shutdown(self) -> None:
-        shutdown_quietly(self.bus)
-
-
 class RigRole:
     """The plant and four drives as their own party (SYNC-driven; see the module docstring)."""
 
@@ -565,8 +497,7 @@ class RigRole:
         self.outputs = outputs
         self.lockstep = args.mode == "lockstep"
         self.period = cfg.robot.period
-        self.frames = FrameList() if outputs.frames is not None else None
-        self.bus = _LoggingBus(bus, self.frames)
+        self.bus = bus
         self.sync_id = messages.frame("SYNC").frame_id
         self.rows: dict[str, list[Any]] = {"t": [], "x_true": [], "internal_torque": []}
         self.meta: dict[str, Any] = {"role": "rig", "mode": args.mode, "period": self.period}
@@ -602,17 +533,20 @@ class RigRole:
 
     def _serve(self, rig: Any, stop: StopRequest) -> None:
         recv = self.bus.recv
-        period, sync_id, bus = self.period, self.sync_id, self.bus
+        period, sync_id = self.period, self.sync_id
         rows = self.rows
         plant = rig.plant
         faulted = [False] * 4
         t0 = time.perf_counter()
-        last_sync = time.monotonic()
+        last_sync = last_frame = time.monotonic()
+        # lockstep: what came since the last SYNC, handled with the next one as the `all` role's
+        # rig.poll() does (the RPDO1s, SDO requests, NMT of a period answered after the next SYNC)
+        held: list[can.Message] = []
         while not stop():
             msg = recv(0.05 if self.lockstep else 0.001)
             if msg is not None:
-                bus.period = rig.stats.syncs
-                if msg.arbitration_id == sync_id and not msg.is_extended_id:
+                sync = msg.arbitration_id == sync_id and not msg.is_extended_id
+                if sync:
                     if self.lockstep:
                         rig.on_time((rig.stats.syncs + rig.stats.coasted) * period)
                     # the plant's truth at this SYNC, before the rig advances it (as the `all` loop records)
@@ -620,16 +554,26 @@ class RigRole:
                     rows["x_true"].append((plant.state.x, plant.state.y))
                     rows["internal_torque"].append(plant.internal_torque_norm())
                     last_sync = time.monotonic()
-                rig.process(msg)
+                if not self.lockstep:
+                    rig.process(msg)
+                else:
+                    held.append(msg)
+                    last_frame = time.monotonic()
+                    if sync:
+                        rig.process_batch(held)
+                        held = []
+            elif held and time.monotonic() - last_frame > LOCKSTEP_HOLD:
+                rig.process_batch(held)  # no SYNC follows them (the controller's NMT stop at its end)
+                held = []
             if not self.lockstep:
-                bus.period = rig.stats.syncs
                 rig.on_time(time.perf_counter() - t0)
             elif rig.stats.syncs and time.monotonic() - last_sync > LOCKSTEP_SYNC_SILENCE:
                 # the controller is gone: its missing SYNCs are the drives' watchdog time
-                bus.period = rig.stats.syncs
                 rig.on_time(rig.now + (self.cfg.rig.sync_timeout + 1) * period)
                 last_sync = math.inf  # once
             self._report_sync_loss(rig, faulted)
+        if held:
+            rig.process_batch(held)  # a stop: what came is handled (an NMT stop just before it)
 
     def _report_sync_loss(self, rig: Any, faulted: list[bool]) -> None:
         """One line when drives fault on their SYNC watchdog (the controller has gone)."""
@@ -651,8 +595,6 @@ class RigRole:
         if self.outputs.record is not None:
             self._save_record(rig, ended_by)
             written.append(str(self.outputs.record))
-        if self.frames is not None and self.outputs.frames is not None:
-            self.frames.save(self.outputs.frames)
         return f"; written: {', '.join(written)}" if written else ""
 
     def _save_record(self, rig: Any, ended_by: str) -> None:

@@ -26,8 +26,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import can
-
 from firmware_model.codec import MessageSet
 from firmware_model.cycle import Mode
 from firmware_model.units import DriveScaling
@@ -36,6 +34,7 @@ from .. import __version__, exit_codes
 from ..faults import Fault, FaultInjector
 from ..settings import RunConfig
 from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
+from .canlog import CAN_LOG_SUFFIXES, CanLog
 from .loop import HilLoop, LoopStats
 from .pacer import LatenessHistogram, Pacer
 from .recorder import Recorder, RecorderError, check_writable
@@ -152,51 +151,6 @@ def _custom_law_meta(cfg: RunConfig) -> dict[str, Any]:
     return {"law_spec": custom.spec, "law_settings": asdict(custom.settings)}
 
 
-class _CanLog:
-    """Every frame of the run into a can.Logger, stamped with simulated time in lockstep.
-
-    The log is the controller's view: its own frames are Tx, the rig's Rx (where the format has a
-    direction: .asc, .blf).  An .asc stores times relative to its trigger block, whose date is the
-    first frame's stamp: in lockstep the frames are stamped from the run's wall-clock start plus
-    simulated time, so the file shows 0.000, 0.002, ... under the date the run was made (the other
-    formats keep simulated time from 0, which is what lockstep comparisons read back)."""
-
-    def __init__(self, path: Path, lockstep: bool, period: float):
-        try:
-            self.logger = can.Logger(str(path))
-        except (ValueError, ImportError, OSError) as exc:
-            raise RecorderError(f"cannot log CAN frames to {path}: {exc}") from None
-        self.lockstep = lockstep
-        self.period = period
-        self.frames = 0
-        self.origin = time.time() if lockstep and path.suffix.lower() == ".asc" else 0.0
-
-    def __call__(self, loop: HilLoop, n: int) -> None:
-        stamp = self.origin + n * self.period if self.lockstep else time.time()
-        log = self.logger
-        for frames, sender in (
-            (loop.sent_before_rig, "controller"),
-            (loop.received, "rig"),
-            (loop.sent_after_rig, "controller"),
-        ):
-            rx = sender != "controller"
-            for fid, data in frames:
-                log(
-                    can.Message(
-                        timestamp=stamp,
-                        arbitration_id=fid,
-                        data=data,
-                        is_extended_id=False,
-                        channel=sender,
-                        is_rx=rx,
-                    )
-                )
-        self.frames += len(loop.sent_before_rig) + len(loop.received) + len(loop.sent_after_rig)
-
-    def close(self) -> None:
-        self.logger.stop()
-
-
 def _recorder_observer(recorder: Recorder, scaling: DriveScaling) -> Callable[[HilLoop, int], None]:
     nm, rpi = scaling.nm_per_permille, scaling.rad_per_increment
 
@@ -256,6 +210,12 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
 
     with ExitStack() as stack:
         stop = stack.enter_context(stop_on_signals())  # from here on a signal is a clean stop
+        canlog = None
+        if opts.can_log:  # its own handle on the bus before anyone sends: the drives' boot-up is in it
+            canlog = CanLog(
+                opts.can_log, bus_settings, lockstep=lockstep, period=cfg.robot.period, messages=messages
+            )
+            stack.callback(canlog.close)
         rig_bus = stack.enter_context(open_bus(bus_settings))
         ctrl_bus = stack.enter_context(open_bus(bus_settings))
         rig = stack.enter_context(build_rig(cfg, rig_bus, messages))
@@ -270,7 +230,6 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             injector=injector,
         )
         recorder = Recorder(opts.record, run_meta(cfg, opts, bus_settings)) if opts.record else None
-        canlog = _CanLog(opts.can_log, lockstep, cfg.robot.period) if opts.can_log else None
         if recorder is not None:
             loop.observers.append(_recorder_observer(recorder, firmware.scaling))
         if canlog is not None:
@@ -373,10 +332,6 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             final_tool_speed=math.hypot(rig.plant.state.vx, rig.plant.state.vy),
         )
     raise AssertionError("unreachable")  # pragma: no cover
-
-
-CAN_LOG_SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".trc")
-"""CAN log formats python-can writes and reads back (can.Logger / can.LogReader)."""
 
 
 def _check_output(path: Path, what: str) -> None:

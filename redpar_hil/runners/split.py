@@ -15,9 +15,9 @@ here stop the controller first (its recording is written), then the others.
 A party that dies is reported by the others through the wire: the rig gone - the firmware's
 missing-TPDO1 quick stop (exit code FIRMWARE_STOP); the controller gone - the drives fault on
 their SYNC watchdog; the bus server gone - every party ends with one "CAN bus lost" line (exit
-code BUS_LOST).  --record and --can-log are merged from the parties' parts: the controller's rows
-with the plant's truth of the rig (x_true, internal_torque per SYNC), and the frames of both in
-the order the `all` role logs them; in lockstep both are bit-identical to the `all` run's.
+code BUS_LOST).  --record is merged from the parties' parts: the controller's rows with the plant's
+truth of the rig (x_true, internal_torque per SYNC); --can-log is the controller's (it logs the wire
+from a handle of its own: runners.canlog).  In lockstep both are bit-identical to the `all` run's.
 """
 
 from __future__ import annotations
@@ -43,9 +43,9 @@ from .. import exit_codes
 from ..settings import RunConfig
 from ..wire.bus import BusSettings, resolve_bus_settings, socketcan_available
 from ..wire.remote import BusServer, BusServerError, die_with_parent
+from .canlog import CAN_LOG_SUFFIXES
 from .recorder import Recorder, RecorderError, load_recording, running_rows
-from .roles import CAN_LOG_SUFFIXES, LOCKSTEP_SYNC_SILENCE, FrameList, RoleError, _check_output
-from .run import _CanLog
+from .roles import LOCKSTEP_SYNC_SILENCE, RoleError, _check_output
 from .signals import StopRequest, stop_on_signals
 
 READY_TIMEOUT = 60.0  # s for a party to start and open the bus (imports on a busy machine)
@@ -188,7 +188,7 @@ def run_split(cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, consol
             )
         if party.code is not None and party.code < 0:
             console.print(f"{role}: ended by {signal.Signals(-party.code).name}", highlight=False)
-    merged = _merge(args, work, cfg.robot.period)
+    merged = _merge(args, work)
     if merged:
         console.print("split: written " + ", ".join(merged), highlight=False, soft_wrap=True)
     if args.record is not None and args.record.exists() and str(args.record) in merged:
@@ -241,14 +241,12 @@ def _start(
     if args.record:
         ctrl += ["--record", str(work / "controller.npz")]
     if args.can_log:
-        ctrl += ["--frames-file", str(work / "controller-frames.npz")]
+        ctrl += ["--can-log", str(args.can_log.resolve())]
     spawn("controller", ctrl, terminal=False)
     _await_ready(parties, ("monitor", "controller"), server, stop)
     rig = ["--no-dashboard"]
     if args.record:
         rig += ["--record", str(work / "rig.npz")]
-    if args.can_log:
-        rig += ["--frames-file", str(work / "rig-frames.npz")]
     spawn("rig", rig, terminal=False)
     _await_ready(parties, ("rig",), server, stop)
     (work / "parties.json").write_text(
@@ -323,21 +321,13 @@ def _stop_all(parties: dict[str, Party], server: BusServer | None) -> None:
 
 
 # ---------------------------------------------------------------------------------- merging
-def _merge(args: argparse.Namespace, work: Path, period: float) -> list[str]:
+def _merge(args: argparse.Namespace, work: Path) -> list[str]:
     written = []
     if args.record is not None and (work / "controller.npz").exists():
         merge_recording(work / "controller.npz", work / "rig.npz", args.record)
         written.append(str(args.record))
-    if args.can_log is not None and (work / "controller-frames.npz").exists():
-        rig_frames = work / "rig-frames.npz"
-        merge_can_log(
-            work / "controller-frames.npz",
-            rig_frames if rig_frames.exists() else None,
-            args.can_log,
-            lockstep=args.mode == "lockstep",
-            period=period,
-        )
-        written.append(str(args.can_log))
+    if args.can_log is not None and args.can_log.exists():
+        written.append(str(args.can_log))  # the controller's
     return written
 
 
@@ -365,37 +355,6 @@ def merge_recording(controller: Path, rig: Path, out: Path) -> Path:
     for name in rec.rows:
         rec.rows[name] = list(arrays[name])
     return rec.save()
-
-
-class _Period:
-    """One period's frames as the CAN log observer of the `all` role reads them from its loop."""
-
-    def __init__(self, phases: list[list[tuple[int, bytes]]]) -> None:
-        self.sent_before_rig, self.received, self.sent_after_rig = phases
-
-
-def merge_can_log(controller: Path, rig: Path | None, out: Path, *, lockstep: bool, period: float) -> Path:
-    """One CAN log from the parties' frame lists, period by period in the order the `all` role
-    writes it (the controller's SYNC group, the rig's frames, the controller's RPDO1 group) and
-    through the same writer (runners.run._CanLog): stamped with simulated time in lockstep, with
-    the controller's wall time of the period in real time."""
-    ctrl = FrameList.load(controller)
-    rig_frames = FrameList.load(rig) if rig is not None else FrameList()
-    last = max(ctrl.period, default=-1)
-    groups: list[list[list[tuple[int, bytes]]]] = [[[], [], []] for _ in range(last + 1)]
-    for fl in (ctrl, rig_frames):
-        for p, ph, fid, data in zip(fl.period, fl.phase, fl.frame_id, fl.data, strict=True):
-            if p <= last:
-                groups[p][ph].append((fid, data))
-    log = _CanLog(out, True, period)
-    try:
-        for n, phases in enumerate(groups):
-            if not lockstep:  # the writer stamps origin + n * period: the period's own wall time
-                log.origin, log.period = ctrl.stamps.get(n, 0.0), 0.0
-            log(_Period(phases), n)  # type: ignore[arg-type]
-    finally:
-        log.close()
-    return out
 
 
 def split_summary(record: Path) -> dict[str, Any]:

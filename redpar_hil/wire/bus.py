@@ -8,10 +8,12 @@ Default: SocketCAN on ``vcan0`` when that network interface exists, else python-
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import queue
 import socket
+import struct
 import sys
 import time
 from dataclasses import dataclass
@@ -21,15 +23,20 @@ from typing import Any
 import can
 import can.util
 from can.interfaces import VALID_INTERFACES
+from can.interfaces.socketcan import SocketcanBus
+from can.interfaces.socketcan.socketcan import build_can_frame
 from can.interfaces.virtual import VirtualBus, channels_lock
 
 __all__ = [
     "DEFAULT_BITRATE",
     "DEFAULT_SOCKETCAN_CHANNEL",
     "DEFAULT_VIRTUAL_CHANNEL",
+    "BusCounters",
     "BusOpenError",
     "BusSettings",
+    "bus_counters",
     "data_frame",
+    "enlarge_receive_buffer",
     "open_bus",
     "python_can_settings",
     "resolve_bus_settings",
@@ -129,6 +136,96 @@ class _VirtualBus(VirtualBus):
                 all_sent = False
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
+
+
+# Linux's asm-generic socket option numbers (x86, ARM, RISC-V, ...), not in Python's socket module
+SO_MEMINFO = 55  # the socket's memory figures, u32 each; index 8 (SK_MEMINFO_DROPS) its drop count
+SO_RCVBUFFORCE = 33  # SO_RCVBUF beyond net.core.rmem_max (CAP_NET_ADMIN)
+_MEMINFO = struct.Struct("=9I")
+_SK_MEMINFO_DROPS = 8
+
+
+@dataclass(frozen=True)
+class BusCounters:
+    """What the operating system did with one bus handle's frames that its user never saw."""
+
+    rx_dropped: int = 0  # frames the kernel dropped: this handle's receive queue was full
+    tx_dropped: int = 0  # frames not sent: the transmit queue (ENOBUFS) or socket buffer was full
+
+    def describe(self) -> str:
+        """One phrase naming the losses ("" if none)."""
+        parts = []
+        if self.rx_dropped:
+            parts.append(f"{self.rx_dropped} received frames dropped by the kernel (receive queue full)")
+        if self.tx_dropped:
+            parts.append(f"{self.tx_dropped} frames not sent (transmit queue full: ENOBUFS)")
+        return ", ".join(parts)
+
+
+def bus_counters(bus: can.BusABC) -> BusCounters:
+    """The handle's kernel-side losses; zeros on interfaces that have no kernel queue (virtual, ...)."""
+    return BusCounters(getattr(bus, "rx_dropped", 0), getattr(bus, "tx_dropped", 0))
+
+
+class _SocketcanBus(SocketcanBus):
+    """python-can's SocketCAN bus with the kernel's losses counted instead of lost from sight
+    (python-can 4.6 exposes neither).
+
+    - Receive: a raw CAN socket's queue holds a few hundred frames (net.core.rmem_default); what
+      comes while it is full the kernel drops and counts per socket.  ``rx_dropped`` reads that
+      count (SO_MEMINFO's drops: the counter SO_RXQ_OVFL would attach to a later frame, readable
+      at any time - also after a flood that ended, when no later frame carries it).
+    - Send: a full transmit queue (ENOBUFS: the device's queue, e.g. a saturated or bus-off
+      controller) or socket buffer (EAGAIN) loses that one frame, as a CAN controller's full
+      mailbox does; it is counted in ``tx_dropped`` and the bus goes on (python-can raises
+      CanOperationError, which the runners take for a lost bus).  One non-blocking send call
+      instead of python-can's select + send.
+    """
+
+    def __init__(self, channel: str = "", **kwargs: Any) -> None:
+        super().__init__(channel, **kwargs)
+        self.tx_dropped = 0
+
+    @property
+    def rx_dropped(self) -> int:
+        try:
+            info = self.socket.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, _MEMINFO.size)
+        except OSError:  # closed, or a kernel without SO_MEMINFO (before 3.17)
+            return 0
+        return _MEMINFO.unpack_from(info.ljust(_MEMINFO.size, b"\0"))[_SK_MEMINFO_DROPS]
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if timeout or self.channel == "":
+            return self._send_waiting(msg, timeout)
+        try:
+            self.socket.send(build_can_frame(msg), socket.MSG_DONTWAIT)
+        except OSError as error:
+            if error.errno not in (errno.ENOBUFS, errno.EAGAIN):
+                raise can.CanOperationError(f"Failed to transmit: {error.strerror}", error.errno) from error
+            self.tx_dropped += 1
+        return None
+
+    def _send_waiting(self, msg: can.Message, timeout: float | None) -> None:
+        """python-can's send (it waits up to ``timeout`` for room), a full queue counted."""
+        try:
+            super().send(msg, timeout)
+        except can.CanOperationError as error:
+            if error.error_code not in (None, errno.ENOBUFS, errno.EAGAIN):  # None: "Transmit buffer full"
+                raise
+            self.tx_dropped += 1
+
+
+def enlarge_receive_buffer(bus: can.BusABC, nbytes: int) -> int:
+    """Ask for a receive queue of ``nbytes`` on a SocketCAN handle (beyond net.core.rmem_max where
+    this process may: root); the size the kernel granted, 0 on other interfaces."""
+    sock = getattr(bus, "socket", None)
+    if not isinstance(bus, _SocketcanBus) or not isinstance(sock, socket.socket):
+        return 0
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, nbytes)
+    except OSError:  # not permitted: as much as rmem_max allows
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, nbytes)
+    return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
 
 
 _new_message = object.__new__
@@ -233,7 +330,8 @@ def open_bus(settings: BusSettings, *, receive_own_messages: bool = False) -> ca
     """Open the bus (resolving missing settings first); BusOpenError with one clear line on failure.
 
     The result is a python-can bus: a context manager whose ``shutdown()`` is idempotent.  On
-    ``virtual`` it is python-can's VirtualBus with a cheaper copy of each delivered frame.
+    ``virtual`` it is python-can's VirtualBus with a cheaper copy of each delivered frame; on
+    ``socketcan`` python-can's SocketcanBus with the kernel's losses counted (:func:`bus_counters`).
     """
     if settings.interface is None or settings.channel is None:
         settings = resolve_bus_settings(settings, None)
@@ -247,6 +345,8 @@ def open_bus(settings: BusSettings, *, receive_own_messages: bool = False) -> ca
     try:
         if settings.interface == "virtual":
             return _VirtualBus(settings.channel, **kwargs)
+        if settings.interface == "socketcan":
+            return _SocketcanBus(settings.channel, **kwargs)
         return can.Bus(interface=settings.interface, channel=settings.channel, ignore_config=True, **kwargs)
     except Exception as exc:  # drivers raise OSError, CanError, NameError, ... when hardware is absent
         reason = " ".join(f"{type(exc).__name__}: {exc}".split())
