@@ -35,7 +35,10 @@ pytestmark = [
 ]
 
 ROOT = Path(__file__).resolve().parents[1]
-RUN_TIMEOUT = 120.0  # s: a split run (start-up of four interpreters included) on a busy 2-CPU machine
+# wall-clock bounds are multiplied by REDPAR_TIMEOUT_SCALE: tests/test_uml.py sets it for the run inside
+# User-Mode Linux (one CPU, slow system calls: an interpreter starts there in seconds)
+TIME_SCALE = float(os.environ.get("REDPAR_TIMEOUT_SCALE", "1"))
+RUN_TIMEOUT = 120.0 * TIME_SCALE  # s: a split run (four interpreters started) on a busy 2-CPU machine
 
 
 def _cmd(*args: str) -> list[str]:
@@ -66,7 +69,7 @@ def _start(tmp: Path, parts: Path, *args: str) -> subprocess.Popen[str]:
     )
 
 
-def _pids(parts: Path, timeout: float = 60.0) -> dict[str, int]:
+def _pids(parts: Path, timeout: float = 60.0 * TIME_SCALE) -> dict[str, int]:
     """The parties' process IDs, once all of them are on the bus."""
     deadline = time.monotonic() + timeout
     f = parts / "parties.json"
@@ -112,11 +115,11 @@ def _wait_for_periods(parts: Path, proc: subprocess.Popen[str], syncs: int = 100
     """Let the run get going: a fifth client on the bus counts the controller's SYNCs."""
     info = _pids(parts)
     sync_id = MessageSet.load().frame("SYNC").frame_id
-    deadline = time.monotonic() + 60.0
+    deadline = time.monotonic() + 60.0 * TIME_SCALE
     seen = 0
     with can.Bus(interface=info["interface"], channel=info["channel"]) as bus:
         while seen < syncs:
-            assert time.monotonic() < deadline, f"only {seen} SYNCs in 60 s"
+            assert time.monotonic() < deadline, f"only {seen} SYNCs in {60 * TIME_SCALE:g} s"
             assert proc.poll() is None, "the split ended before the party could be killed"
             msg = bus.recv(0.5)
             seen += msg is not None and msg.arbitration_id == sync_id
@@ -237,7 +240,7 @@ def test_killing_the_rig_quick_stops_the_controller(tmp_path: Path) -> None:
     assert f"TPDO1 missing for {max_missing + 1} periods" in out
     assert "Traceback" not in out
     # one feedback timeout, then short waits: it stopped within seconds, not at the end of 120 s
-    assert time.monotonic() - killed < LOCKSTEP_FEEDBACK_TIMEOUT + 15
+    assert time.monotonic() - killed < LOCKSTEP_FEEDBACK_TIMEOUT + 15 * TIME_SCALE
     arrays, meta = load_recording(record)
     assert meta["ended_by"].startswith("firmware stop: drive")
     assert len(arrays["t"]) == meta["periods"]  # every period the controller ran is in it
@@ -315,7 +318,7 @@ def test_killing_the_split_command_leaves_no_party_behind(tmp_path: Path) -> Non
     pids = _pids(parts)
     proc.kill()
     proc.communicate(timeout=RUN_TIMEOUT)
-    deadline = time.monotonic() + 30.0
+    deadline = time.monotonic() + 30.0 * TIME_SCALE
     while (alive := _left_behind(parts, pids)) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not alive
@@ -339,7 +342,7 @@ def test_single_party_roles_need_a_shared_bus(tmp_path: Path) -> None:
         [sys.executable, "-m", "redpar_hil.cli", "run", "--role", "split", "--interface", "virtual"],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=60 * TIME_SCALE,
         env=_env(tmp_path),
     )
     assert res.returncode == exit_codes.USAGE
@@ -380,7 +383,7 @@ def test_single_party_roles_on_a_bus_server_record_and_log(tmp_path: Path) -> No
             "--ready-file",
             str(ready),
         )
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 60 * TIME_SCALE
         while not ready.exists():  # the controller first: lockstep starts at the drives' boot-up
             assert time.monotonic() < deadline and ctrl.poll() is None
             time.sleep(0.05)

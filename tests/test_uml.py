@@ -29,6 +29,10 @@ TESTS = ROOT / "tests"
 SELECT = "socketcan or uml"  # the markers of the tests that run inside
 UML_TIMEOUT = 1200.0  # s, boot to halt: the whole inner run (about 5 min on a loaded 2-CPU VM)
 COLLECT_TIMEOUT = 120.0  # s for collecting the inner tests' IDs here
+# inside, the tests' wall-clock bounds (subprocess timeouts, deadlines) are this many times longer: one
+# CPU and system calls of 0.1-0.2 ms make a Python start there 3-4x slower than here (0.85 s for
+# `python -c pass`, 6 s to import the command line, on the loaded 2-CPU VM)
+TIMEOUT_SCALE = 4
 _MARKED = re.compile(r"pytest\.mark\.(socketcan|uml)\b")
 
 
@@ -134,7 +138,7 @@ def inner_run(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathF
     ]
     work = tmp_path_factory.mktemp("uml")
     report = work / "report.jsonl"
-    env = dict(os.environ, REDPAR_UML_REPORT=str(report))
+    env = dict(os.environ, REDPAR_UML_REPORT=str(report), REDPAR_TIMEOUT_SCALE=str(TIMEOUT_SCALE))
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(TESTS), env.get("PYTHONPATH")]))
     command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "uml_inner"]
     command += ["--basetemp", str(work / "basetemp"), *wanted]

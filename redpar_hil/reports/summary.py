@@ -41,6 +41,7 @@ def summary_table(result: RunResult, title: str = "run summary") -> Table:
         ),
         ("bus", result.bus, ""),
         ("bus load (worst case)", f"{result.bus_load * 100:.1f}", "%"),
+        *((f"kernel losses: {who}", c.describe(), "") for who, c in result.bus_losses.items()),
     ]
     if result.lateness:
         p = result.lateness_percentiles()

@@ -35,7 +35,7 @@ import argparse
 import math
 import signal
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +49,7 @@ from firmware_model.cycle import Firmware, Mode
 
 from .. import exit_codes
 from ..settings import RunConfig
-from ..wire.bus import BusSettings, data_frame, open_bus, resolve_bus_settings
+from ..wire.bus import BusSettings, bus_counters, data_frame, open_bus, resolve_bus_settings
 from ..wire.remote import BUS_ERRORS, describe_bus_error, no_delay, shutdown_quietly
 from .canlog import CAN_LOG_SUFFIXES, CanLog
 from .pacer import LatenessHistogram, Pacer
@@ -412,6 +412,7 @@ class ControllerRole:
                 controller_stale_feedback=self.stale_feedback,
                 controller_feedback_timeouts=self.feedback_timeouts,
                 controller_feedback_lost_at=self.feedback_lost_at,
+                controller_bus_losses=asdict(bus_counters(self.bus)),
                 lateness=self.lateness.percentiles() if len(self.lateness) else {},
                 late_periods=self.lateness.late,
                 signal=stop.name if ended_by == "interrupted" else None,
@@ -436,7 +437,17 @@ class ControllerRole:
             )
         if self.stale_feedback:
             parts.append(f"{self.stale_feedback} stale TPDO1 dropped")
+        parts += _losses(self.bus, self.canlog.dropped if self.canlog is not None else 0)
         self.console.print(", ".join(parts) + saved, highlight=False, soft_wrap=True)
+
+
+def _losses(bus: can.BusABC, can_log_dropped: int = 0) -> list[str]:
+    """The kernel's losses of a party's handle (and of its CAN log's), for its last line."""
+    lost = bus_counters(bus).describe()
+    parts = [f"kernel: {lost}"] if lost else []
+    if can_log_dropped:
+        parts.append(f"CAN log: {can_log_dropped} frames dropped by the kernel (receive queue full)")
+    return parts
 
 
 class _Reason(Exception):
@@ -528,7 +539,8 @@ class RigRole:
         if error is not None:
             return _bus_lost("rig", error, console, saved)
         syncs = rig.stats.syncs if rig is not None else 0
-        console.print(f"rig: stopped after {syncs} SYNCs{saved}", highlight=False, soft_wrap=True)
+        lost = "".join(f", {part}" for part in _losses(self.bus))
+        console.print(f"rig: stopped after {syncs} SYNCs{lost}{saved}", highlight=False, soft_wrap=True)
         return code
 
     def _serve(self, rig: Any, stop: StopRequest) -> None:
@@ -600,7 +612,7 @@ class RigRole:
     def _save_record(self, rig: Any, ended_by: str) -> None:
         import json
 
-        meta = dict(self.meta, ended_by=ended_by)
+        meta = dict(self.meta, ended_by=ended_by, bus_losses=asdict(bus_counters(self.bus)))
         if rig is not None:
             meta["syncs"] = rig.stats.syncs
             meta["coasted"] = rig.stats.coasted

@@ -33,7 +33,7 @@ from firmware_model.units import DriveScaling
 from .. import __version__, exit_codes
 from ..faults import Fault, FaultInjector
 from ..settings import RunConfig
-from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
+from ..wire.bus import BusCounters, BusSettings, bus_counters, open_bus, resolve_bus_settings
 from .canlog import CAN_LOG_SUFFIXES, CanLog
 from .loop import HilLoop, LoopStats
 from .pacer import LatenessHistogram, Pacer
@@ -89,6 +89,9 @@ class RunResult:
     boot_periods: int = 0  # periods the boot-up of the drives took (SDO configuration, before enabling)
     signal: int | None = None  # the signal that interrupted the run (SIGINT for a KeyboardInterrupt)
     final_tool_speed: float = 0.0  # m/s, the true tool's speed when the run ended (still moving?)
+    # per bus handle ("controller", "rig", "CAN log") with any: the frames the kernel dropped from its
+    # receive queue or could not send (SocketCAN; wire.bus.bus_counters)
+    bus_losses: dict[str, BusCounters] = field(default_factory=dict)
 
     @property
     def exit_code(self) -> int:
@@ -238,6 +241,12 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         if dashboard is not None:
             loop.observers.append(dashboard)
 
+        def losses() -> dict[str, BusCounters]:
+            found = {"controller": bus_counters(ctrl_bus), "rig": bus_counters(rig_bus)}
+            if canlog is not None:
+                found["CAN log"] = BusCounters(rx_dropped=canlog.dropped)
+            return {k: c for k, c in found.items() if c.rx_dropped or c.tx_dropped}
+
         lateness = LatenessHistogram(late_threshold=0.5 * cfg.robot.period)
         ended_by = "completed"
         failed = False
@@ -291,6 +300,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
                         controller_rejected=firmware.status.rejected_frames,
                         controller_foreign=firmware.status.foreign_frames,
                         controller_filtered=loop.stats.filtered_frames,
+                        bus_losses={k: asdict(c) for k, c in losses().items()},
                     )
                 )
             if dashboard is not None:  # its final frame says how the run ended
@@ -330,6 +340,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             boot_periods=firmware.status.boot_periods,
             signal=stop.signum if ended_by == "interrupted" else None,
             final_tool_speed=math.hypot(rig.plant.state.vx, rig.plant.state.vy),
+            bus_losses=losses(),
         )
     raise AssertionError("unreachable")  # pragma: no cover
 
