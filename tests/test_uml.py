@@ -27,7 +27,7 @@ from redpar_hil.wire.bus import socketcan_available
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = ROOT / "tests"
 SELECT = "socketcan or uml"  # the markers of the tests that run inside
-UML_TIMEOUT = 1200.0  # s, boot to halt: the whole inner run (about 5 min on a loaded 2-CPU VM)
+UML_TIMEOUT = 2400.0  # s, boot to halt: the whole inner run (measured: see docs/HARDWARE.md)
 COLLECT_TIMEOUT = 120.0  # s for collecting the inner tests' IDs here
 # inside, the tests' wall-clock bounds (subprocess timeouts, deadlines) are this many times longer: one
 # CPU and system calls of 0.1-0.2 ms make a Python start there 3-4x slower than here (0.85 s for

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import os
 import shlex
 import shutil
@@ -38,6 +39,7 @@ CAN_MODULES = ("net/can/can", "net/can/can-raw", "drivers/net/can/dev/can-dev", 
 MEMORY = "2G"  # backed by a sparse host file: only what the command touches is used
 INSTALL_HINT = "apt-get install user-mode-linux kmod can-utils (as root)"
 EXIT_TIMEOUT = 124  # as timeout(1)
+REAP_TIMEOUT = 10.0  # s for the host to reap the machine's processes once they are killed
 _SBIN = ("/usr/sbin", "/sbin")
 
 _INIT = """\
@@ -104,9 +106,9 @@ def run(
     """Boot UML, run ``command`` in ``cwd`` with ``env`` (default: this process's) inside, halt.
 
     ``work`` (a new or empty host directory) holds the init script, the command's output, its
-    exit code and the kernel's console; the caller removes it.  The machine - the UML kernel and
-    the host processes it forks for its own processes - is one process group, killed on the
-    timeout and on any exception here; nothing of it outlives this call.
+    exit code and the kernel's console; the caller removes it.  The machine - a guard, the UML
+    kernel and the host processes it forks - is one process group, killed on the timeout, on any
+    exception here and when this process dies; nothing of it outlives this call.
     """
     reason = missing()
     if reason is not None:
@@ -150,14 +152,14 @@ def run(
     t0 = time.monotonic()
     with console.open("wb") as log:
         proc = subprocess.Popen(
-            kernel_args,
+            [sys.executable, __file__, "--guard", *kernel_args],
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
             cwd=work,
             env={"PATH": os.environ.get("PATH", "")},  # no TMPDIR: its RAM file goes to /dev/shm (tmpfs)
-            start_new_session=True,  # the machine is one process group: killed as one
-            preexec_fn=_die_with_parent,
+            start_new_session=True,  # Ctrl-C here reaches this process only; it ends the machine
+            preexec_fn=functools.partial(_guard_dies_with_parent, os.getpid()),
         )
         timed_out = False
         try:
@@ -165,7 +167,7 @@ def run(
         except subprocess.TimeoutExpired:
             timed_out = True
         finally:
-            _kill_group(proc)
+            _end_guard(proc)
     seconds = time.monotonic() - t0
     if timed_out:
         return UmlRun(EXIT_TIMEOUT, True, seconds, out, console)
@@ -176,22 +178,61 @@ def run(
     return UmlRun(code, False, seconds, out, console)
 
 
-def _die_with_parent() -> None:
-    """In the UML kernel process: SIGKILL when the process that started it dies (Linux prctl)."""
+def _guard_dies_with_parent(parent: int) -> None:
+    """In the guard, before it starts: SIGTERM when the process that started it dies (Linux prctl),
+    or at once if that already happened."""
     with contextlib.suppress(Exception):
         import ctypes
 
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
-def _kill_group(proc: subprocess.Popen[bytes], grace: float = 10.0) -> None:
-    """SIGKILL every process of the machine (still there after a halt only if it hung), and wait
-    (at most ``grace`` s) until the host has reaped them all."""
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(proc.pid, signal.SIGKILL)
+def _end_guard(proc: subprocess.Popen[bytes]) -> None:
+    """End the machine through its guard (it kills and reaps the kernel's group); the guard itself
+    is killed if it does not end in time."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(REAP_TIMEOUT + 5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
     proc.wait()
-    deadline = time.monotonic() + grace
-    while _group_alive(proc.pid) and time.monotonic() < deadline:
+
+
+def _guard(kernel_args: list[str]) -> int:
+    """The guard between run() and the UML kernel (``uml_vcan.py --guard KERNEL ARGS``): the kernel
+    makes itself a session leader (its own process group), and a killed kernel leaves the host
+    processes it forked behind (its I/O helpers, the machine's processes).  So the guard starts the
+    kernel and, once it ends or on SIGTERM (from run() on a timeout or an error, or from Linux when
+    the process that started the guard dies: PR_SET_PDEATHSIG), kills its whole group and waits until
+    the host has reaped it; its exit code is the kernel's."""
+    kernel: subprocess.Popen[bytes] | None = None
+
+    def end(*_: object) -> None:
+        if kernel is not None:
+            _reap(kernel)
+        sys.exit(128 + signal.SIGTERM)
+
+    signal.signal(signal.SIGTERM, end)
+    kernel = subprocess.Popen(kernel_args)
+    kernel.wait()
+    _reap(kernel)
+    return kernel.returncode
+
+
+def _reap(kernel: subprocess.Popen[bytes]) -> None:
+    """SIGKILL every process of the kernel's group; wait (at most REAP_TIMEOUT) until none is left."""
+    deadline = time.monotonic() + REAP_TIMEOUT
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(kernel.pid, signal.SIGKILL)
+        except ProcessLookupError:  # no such group: not yet set up by the kernel, or all gone
+            if kernel.poll() is None:
+                kernel.kill()
+        if kernel.poll() is not None and not _group_alive(kernel.pid):
+            return
         time.sleep(0.05)
 
 
@@ -205,6 +246,9 @@ def _group_alive(pgid: int) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--guard"]:
+        return _guard(argv[1:])
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds before the machine is killed")
     parser.add_argument(
