@@ -49,7 +49,7 @@ from firmware_model.cycle import Firmware, Mode
 
 from .. import exit_codes
 from ..settings import RunConfig
-from ..wire.bus import BusSettings, bus_counters, data_frame, open_bus, resolve_bus_settings
+from ..wire.bus import BusCounters, BusSettings, bus_counters, data_frame, open_bus, resolve_bus_settings
 from ..wire.remote import BUS_ERRORS, describe_bus_error, no_delay, shutdown_quietly
 from .canlog import CAN_LOG_SUFFIXES, CanLog
 from .pacer import LatenessHistogram, Pacer
@@ -394,6 +394,14 @@ class ControllerRole:
     def stopped(self) -> bool:
         return self.firmware.status.mode in (Mode.QUICK_STOP, Mode.FAULT)
 
+    def _losses(self) -> dict[str, BusCounters]:
+        """The kernel's losses of this party's handle and of its CAN log's (those with any), as the
+        `all` role reports them."""
+        found = {"controller": bus_counters(self.bus)}
+        if self.canlog is not None:
+            found["CAN log"] = BusCounters(rx_dropped=self.canlog.dropped)
+        return {k: c for k, c in found.items() if c}
+
     def _save(self, ended_by: str, stop: StopRequest) -> str:
         """Write what was recorded; a note for the last line."""
         fw = self.firmware
@@ -412,7 +420,7 @@ class ControllerRole:
                 controller_stale_feedback=self.stale_feedback,
                 controller_feedback_timeouts=self.feedback_timeouts,
                 controller_feedback_lost_at=self.feedback_lost_at,
-                controller_bus_losses=asdict(bus_counters(self.bus)),
+                bus_losses={k: asdict(c) for k, c in self._losses().items()},
                 lateness=self.lateness.percentiles() if len(self.lateness) else {},
                 late_periods=self.lateness.late,
                 signal=stop.name if ended_by == "interrupted" else None,
@@ -437,17 +445,8 @@ class ControllerRole:
             )
         if self.stale_feedback:
             parts.append(f"{self.stale_feedback} stale TPDO1 dropped")
-        parts += _losses(self.bus, self.canlog.dropped if self.canlog is not None else 0)
+        parts += [f"kernel losses: {who}: {c.describe()}" for who, c in self._losses().items()]
         self.console.print(", ".join(parts) + saved, highlight=False, soft_wrap=True)
-
-
-def _losses(bus: can.BusABC, can_log_dropped: int = 0) -> list[str]:
-    """The kernel's losses of a party's handle (and of its CAN log's), for its last line."""
-    lost = bus_counters(bus).describe()
-    parts = [f"kernel: {lost}"] if lost else []
-    if can_log_dropped:
-        parts.append(f"CAN log: {can_log_dropped} frames dropped by the kernel (receive queue full)")
-    return parts
 
 
 class _Reason(Exception):
@@ -539,7 +538,8 @@ class RigRole:
         if error is not None:
             return _bus_lost("rig", error, console, saved)
         syncs = rig.stats.syncs if rig is not None else 0
-        lost = "".join(f", {part}" for part in _losses(self.bus))
+        counters = bus_counters(self.bus)
+        lost = f", kernel losses: rig: {counters.describe()}" if counters else ""
         console.print(f"rig: stopped after {syncs} SYNCs{lost}{saved}", highlight=False, soft_wrap=True)
         return code
 
@@ -612,7 +612,8 @@ class RigRole:
     def _save_record(self, rig: Any, ended_by: str) -> None:
         import json
 
-        meta = dict(self.meta, ended_by=ended_by, bus_losses=asdict(bus_counters(self.bus)))
+        counters = bus_counters(self.bus)
+        meta = dict(self.meta, ended_by=ended_by, bus_losses={"rig": asdict(counters)} if counters else {})
         if rig is not None:
             meta["syncs"] = rig.stats.syncs
             meta["coasted"] = rig.stats.coasted

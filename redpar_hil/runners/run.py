@@ -245,7 +245,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             found = {"controller": bus_counters(ctrl_bus), "rig": bus_counters(rig_bus)}
             if canlog is not None:
                 found["CAN log"] = BusCounters(rx_dropped=canlog.dropped)
-            return {k: c for k, c in found.items() if c.rx_dropped or c.tx_dropped}
+            return {k: c for k, c in found.items() if c}
 
         lateness = LatenessHistogram(late_threshold=0.5 * cfg.robot.period)
         ended_by = "completed"

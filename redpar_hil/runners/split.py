@@ -349,6 +349,7 @@ def merge_recording(controller: Path, rig: Path, out: Path) -> Path:
         for key in ("rig_rejected", "rig_rejections", "sync_timeouts", "drive_faults", "syncs"):
             if key in rig_meta:
                 meta[f"rig_{key}" if not key.startswith("rig_") else key] = rig_meta[key]
+        meta["bus_losses"] = {**meta.get("bus_losses", {}), **rig_meta.get("bus_losses", {})}
     arrays["x_true"] = x_true
     arrays["internal_torque"] = internal
     rec = Recorder(out, {**meta, "role": "split"})

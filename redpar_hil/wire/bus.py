@@ -152,6 +152,10 @@ class BusCounters:
     rx_dropped: int = 0  # frames the kernel dropped: this handle's receive queue was full
     tx_dropped: int = 0  # frames not sent: the transmit queue (ENOBUFS) or socket buffer was full
 
+    def __bool__(self) -> bool:
+        """Whether anything was lost."""
+        return bool(self.rx_dropped or self.tx_dropped)
+
     def describe(self) -> str:
         """One phrase naming the losses ("" if none)."""
         parts = []
