@@ -34,6 +34,11 @@ period of jitter allowed), ``on_time`` integrates the plant over that period wit
 drives hold (the drives latch nothing and send nothing without SYNC) - one period per missing SYNC,
 counted in :attr:`RigStats.coasted` - until the SYNCs return or the drives' watchdogs cut the torque.
 
+:meth:`poll` handles what it drains as one batch (:meth:`process_batch`): the frames the batch
+produces go out together at its end, those a controller waits for (TPDO1, SDO responses, boot-ups)
+last, so a controller that has them has everything the rig sent for that SYNC - across processes
+in lockstep no frame of the rig's races the controller's next ones (one wire order).
+
 Fault-injection hooks (used by ``redpar_hil.faults`` through the HIL loop; all off by default):
 ``tx_filter`` sees every list of frames before it goes on the bus and returns what is sent;
 ``rx_filter`` decides per received frame whether the rig gets it (False: counted in

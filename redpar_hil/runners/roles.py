@@ -17,8 +17,11 @@
   is the wall clock (SYNC and RPDO watchdogs run on it).  Lockstep: time advances only with SYNC;
   once SYNCs have come and then none for ``LOCKSTEP_SYNC_SILENCE`` s of wall time the controller
   is gone, and the rig's clock moves on by the SYNC watchdog time, so the drives fault on it (as
-  they would in real time).  --record writes the plant's truth per SYNC (t, x_true,
-  internal_torque) - what `--role split` merges into the controller's recording;
+  they would in real time).  In lockstep it handles what came since the last SYNC together with the
+  next SYNC, as one batch (Rig.process_batch), as the `all` role's rig does: the wire then has one
+  order, the in-process run's (frames no SYNC follows are handled after ``LOCKSTEP_HOLD``).
+  --record writes the plant's truth per SYNC (t, x_true, internal_torque) - what `--role split`
+  merges into the controller's recording;
 - `monitor`: listen, decode, show (the dashboard).
 
 Each ends on SIGINT/SIGTERM/SIGHUP cleanly (exit code 128 + signal, files written), and on a bus
@@ -106,20 +109,25 @@ def run_role(role: str, cfg: RunConfig, bus: BusSettings, args: argparse.Namespa
             no_delay(handle)
         except KeyboardInterrupt:
             return stop.exit_code or exit_codes.interrupted(signal.SIGINT)
-        party: ControllerRole | RigRole | None = None
+        canlog = None
         try:
-            if role == "controller":  # its CAN log's handle is on the bus before the rig starts
-                party = ControllerRole(cfg, messages, handle, settings, args, outputs, console)
-            elif role == "rig":
-                party = RigRole(cfg, messages, handle, args, outputs, console)
+            if role == "controller" and outputs.can_log is not None:  # on the bus before the rig starts
+                lockstep = args.mode == "lockstep"
+                canlog = CanLog(
+                    outputs.can_log, settings, lockstep=lockstep, period=cfg.robot.period, messages=messages
+                )
             if ready:
                 Path(ready).touch()  # for `--role split`: this party is on the bus
-            if party is not None:
-                return party.run(stop)
+            if role == "controller":
+                return ControllerRole(cfg, messages, handle, settings, args, outputs, console, canlog).run(
+                    stop
+                )
+            if role == "rig":
+                return RigRole(cfg, messages, handle, args, outputs, console).run(stop)
             return _monitor(messages, handle, args, console, stop)
         finally:
-            if isinstance(party, ControllerRole) and party.canlog is not None:
-                party.canlog.close()  # (run() closed it already: idempotent)
+            if canlog is not None:
+                canlog.close()  # (the controller closed it already: idempotent)
             shutdown_quietly(handle)
 
 
@@ -158,7 +166,7 @@ def _bus_lost(who: str, exc: BaseException, console: Console, saved: str) -> int
 # ---------------------------------------------------------------------------------- controller
 class ControllerRole:
     """The firmware as its own party; the loop attributes the recorder and CAN log read (the
-    same observers the `all` role uses)."""
+    same observers the `all` role uses).  ``canlog``: the CAN log of ``outputs.can_log``, if any."""
 
     def __init__(
         self,
@@ -169,6 +177,7 @@ class ControllerRole:
         args: argparse.Namespace,
         outputs: _Outputs,
         console: Console,
+        canlog: CanLog | None = None,
     ) -> None:
         self.cfg = cfg
         self.bus = bus
@@ -206,11 +215,7 @@ class ControllerRole:
         self.meta = run_meta(cfg, opts, settings)
         self.meta["role"] = "controller"
         self.recorder = Recorder(outputs.record, self.meta) if outputs.record else None
-        self.canlog = None
-        if outputs.can_log:
-            self.canlog = CanLog(
-                outputs.can_log, settings, lockstep=self.lockstep, period=self.period, messages=messages
-            )
+        self.canlog = canlog  # outputs.can_log's, opened by run_role before the rig starts
         self.observers: list[Any] = []
         if self.recorder is not None:
             self.observers.append(_recorder_observer(self.recorder, self.firmware.scaling))
