@@ -162,6 +162,7 @@ def inner_run(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathF
             )
 
 
+@pytest.mark.slow  # minutes: `pytest -m "not slow"` leaves it out
 def test_in_uml(inner: str, inner_run: InnerRun) -> None:
     """The inner test's outcome inside UML (with vcan0) as this test's."""
     result = inner_run.results.get(inner)
