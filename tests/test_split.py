@@ -37,9 +37,15 @@ from redpar_hil.wire.remote import BusServer, remote_available, shutdown_quietly
 from redpar_hil.wire.udp import interface_local_group
 
 needs_server = pytest.mark.skipif(not remote_available(), reason="python-can-remote is not installed")
+pytestmark = (
+    pytest.mark.uml
+)  # and the whole file again inside User-Mode Linux, where vcan0 is up (tests/test_uml.py)
 
 ROOT = Path(__file__).resolve().parents[1]
-RUN_TIMEOUT = 120.0  # s: a split run (start-up of four interpreters included) on a busy 2-CPU machine
+# wall-clock bounds are multiplied by REDPAR_TIMEOUT_SCALE: tests/test_uml.py sets it for the run inside
+# User-Mode Linux (one CPU, slow system calls: an interpreter starts there in seconds)
+TIME_SCALE = float(os.environ.get("REDPAR_TIMEOUT_SCALE", "1"))
+RUN_TIMEOUT = 120.0 * TIME_SCALE  # s: a split run (four interpreters started) on a busy 2-CPU machine
 
 
 def _cmd(*args: str) -> list[str]:
@@ -70,7 +76,7 @@ def _start(tmp: Path, parts: Path, *args: str) -> subprocess.Popen[str]:
     )
 
 
-def _pids(parts: Path, timeout: float = 60.0) -> dict[str, int]:
+def _pids(parts: Path, timeout: float = 60.0 * TIME_SCALE) -> dict[str, int]:
     """The parties' process IDs, once all of them are on the bus."""
     deadline = time.monotonic() + timeout
     f = parts / "parties.json"
@@ -128,11 +134,11 @@ def _wait_for_periods(parts: Path, proc: subprocess.Popen[str], syncs: int = 100
     """Let the run get going: a fifth client on the bus counts the controller's SYNCs."""
     info = _pids(parts)
     sync_id = MessageSet.load().frame("SYNC").frame_id
-    deadline = time.monotonic() + 60.0
+    deadline = time.monotonic() + 60.0 * TIME_SCALE
     seen = 0
     with can.Bus(interface=info["interface"], channel=info["channel"]) as bus:
         while seen < syncs:
-            assert time.monotonic() < deadline, f"only {seen} SYNCs in 60 s"
+            assert time.monotonic() < deadline, f"only {seen} SYNCs in {60 * TIME_SCALE:g} s"
             assert proc.poll() is None, "the split ended before the party could be killed"
             msg = bus.recv(0.5)
             seen += msg is not None and msg.arbitration_id == sync_id
@@ -190,7 +196,14 @@ def test_split_lockstep_reference_trajectory_is_bit_identical_to_the_in_process_
         assert a[name].dtype == s[name].dtype and a[name].tobytes() == s[name].tobytes(), name
     assert len(a["t"]) > 1800  # the whole trajectory and its hold
     assert (a["mode"][-100:] == int(Mode.RUNNING)).all()
-    assert (tmp_path / "all.log").read_bytes() == (tmp_path / "split.log").read_bytes()
+    # the CAN log, from the controller's first frame: the split's rig was on the bus before the
+    # controller, and only its drives' power-on boot-ups went by before the controller's log opened
+    all_log = (tmp_path / "all.log").read_bytes().splitlines(keepends=True)
+    first = next(i for i, line in enumerate(all_log) if b") controller " in line)
+    assert first > 0 and all(
+        re.fullmatch(rb"\(0\.000000\) rig 7[0-2][0-9A-F]#00 R\n", ln) for ln in all_log[:first]
+    )
+    assert b"".join(all_log[first:]) == (tmp_path / "split.log").read_bytes()
     # every key of the `all` run's metadata agrees (true geometry, counters) but the bus, another one
     # by design; the split adds its own (the controller's lateness, stale and missing feedback, the rig's)
     differ = {k for k in a_meta if a_meta[k] != s_meta.get(k)}
@@ -386,7 +399,7 @@ def test_killing_the_split_command_leaves_no_party_behind(tmp_path: Path) -> Non
     pids = _pids(parts)
     proc.kill()
     proc.communicate(timeout=RUN_TIMEOUT)
-    deadline = time.monotonic() + 30.0
+    deadline = time.monotonic() + 30.0 * TIME_SCALE
     while (alive := _left_behind(parts, pids)) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not alive
@@ -411,7 +424,7 @@ def test_single_party_roles_need_a_shared_bus(tmp_path: Path) -> None:
         [sys.executable, "-m", "redpar_hil.cli", "run", "--role", "split", "--interface", "virtual"],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=60 * TIME_SCALE,
         env=_env(tmp_path),
     )
     assert res.returncode == exit_codes.USAGE

@@ -38,7 +38,7 @@ import argparse
 import math
 import signal
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -52,12 +52,13 @@ from firmware_model.codec import MessageSet
 from .. import exit_codes
 from ..faults import FaultInjector, parse_fault
 from ..settings import RunConfig
-from ..wire.bus import BusSettings, data_frame, open_bus, resolve_bus_settings
+from ..wire.bus import BusCounters, BusSettings, bus_counters, data_frame, open_bus, resolve_bus_settings
 from ..wire.remote import BUS_ERRORS, describe_bus_error, no_delay, shutdown_quietly
+from .canlog import CanLog
 from .driver import LOCKSTEP_ANSWER_TIMEOUT, READ_BUDGET, REALTIME_ANSWER_WINDOW, ControllerDriver, EndRule
 from .pacer import ROLE_BUSY_WAIT, Pacer
 from .recorder import Recorder, check_outputs
-from .run import RunOptions, _CanLog, _recorder_observer, run_meta
+from .run import RunOptions, _recorder_observer, run_meta
 from .session import LateBus, build_firmware, build_reference, build_rig
 from .signals import StopRequest, stop_on_signals
 
@@ -114,70 +115,21 @@ def run_role(role: str, cfg: RunConfig, bus: BusSettings, args: argparse.Namespa
 
 @dataclass
 class _Outputs:
-    """The files a party writes: recording, CAN log, and (for `--role split`) its frame list."""
+    """The files a party writes: recording and CAN log."""
 
     record: Path | None
     can_log: Path | None
-    frames: Path | None
 
     @classmethod
     def check(cls, args: argparse.Namespace, role: str) -> _Outputs:
         record = getattr(args, "record", None)
         can_log = getattr(args, "can_log", None)
-        frames = getattr(args, "frames_file", None)
         if role == "monitor" and (record or can_log):
             raise RoleError(
                 "the monitor role records nothing: --record / --can-log go to the controller or rig"
             )
         check_outputs(record, can_log)
-        return cls(record, can_log, Path(frames) if frames else None)
-
-
-# ---------------------------------------------------------------------------------- frame lists
-@dataclass
-class FrameList:
-    """The frames one party put on (or took from) the bus, each with the period it belongs to and
-    its phase (0 before the rig, 1 the rig's, 2 the controller's after the rig) - what
-    `--role split` merges into one CAN log in the order the `all` role writes it."""
-
-    period: list[int] = field(default_factory=list)
-    phase: list[int] = field(default_factory=list)
-    frame_id: list[int] = field(default_factory=list)
-    data: list[bytes] = field(default_factory=list)
-    stamps: dict[int, float] = field(default_factory=dict)  # period -> wall time (real time)
-
-    def add(self, period: int, phase: int, frames: list[tuple[int, bytes]]) -> None:
-        for fid, data in frames:
-            self.period.append(period)
-            self.phase.append(phase)
-            self.frame_id.append(fid)
-            self.data.append(bytes(data))
-
-    def save(self, path: Path) -> None:
-        raw = np.zeros((len(self.data), 8), dtype=np.uint8)
-        for i, d in enumerate(self.data):
-            raw[i, : len(d)] = np.frombuffer(d, dtype=np.uint8)
-        np.savez(
-            path,
-            period=np.asarray(self.period, dtype=np.int64),
-            phase=np.asarray(self.phase, dtype=np.int8),
-            frame_id=np.asarray(self.frame_id, dtype=np.int64),
-            dlc=np.asarray([len(d) for d in self.data], dtype=np.int8),
-            data=raw,
-            stamp_period=np.asarray(list(self.stamps), dtype=np.int64),
-            stamp=np.asarray(list(self.stamps.values()), dtype=np.float64),
-        )
-
-    @classmethod
-    def load(cls, path: Path) -> FrameList:
-        out = cls()
-        with np.load(path) as z:
-            out.period = z["period"].tolist()
-            out.phase = z["phase"].tolist()
-            out.frame_id = z["frame_id"].tolist()
-            out.data = [bytes(row[:n]) for row, n in zip(z["data"], z["dlc"], strict=True)]
-            out.stamps = dict(zip(z["stamp_period"].tolist(), z["stamp"].tolist(), strict=True))
-        return out
+        return cls(record, can_log)
 
 
 def _bus_lost(who: str, exc: BaseException, console: Console, saved: str) -> int:
@@ -222,26 +174,29 @@ class ControllerRole(ControllerDriver):
         self.periods = periods if periods is not None else (None if args.repeat else traj.n_samples)
         busy_wait = getattr(args, "busy_wait", None)
         self.busy_wait = ROLE_BUSY_WAIT if busy_wait is None else busy_wait
-        self.frames = FrameList()
         opts = RunOptions(
             mode=args.mode, periods=periods, repeat=args.repeat, record=outputs.record, bus=settings
         )
         self.meta = run_meta(cfg, opts, settings)
         self.meta["role"] = "controller"
         self.recorder = Recorder(outputs.record, self.meta) if outputs.record else None
-        self.canlog = _CanLog(outputs.can_log, lockstep, period) if outputs.can_log else None
+        # the wire from a handle of its own, opened now: before this party or the rig sends
+        self.canlog = (
+            CanLog(outputs.can_log, settings, lockstep=lockstep, period=period, messages=messages)
+            if outputs.can_log
+            else None
+        )
         if self.recorder is not None:
             self.observers.append(_recorder_observer(self.recorder, firmware.scaling))
         if self.canlog is not None:
             self.observers.append(self.canlog)
-        if outputs.frames is not None:
-            self.observers.append(self._note_frames)
 
-    def _note_frames(self, _driver: ControllerDriver, n: int) -> None:
-        self.frames.add(n, 0, self.sent_before_rig)
-        self.frames.add(n, 2, self.sent_after_rig)
-        if not self.lockstep:
-            self.frames.stamps[n] = time.time()
+    def _losses(self) -> dict[str, BusCounters]:
+        """The kernel's losses of this party's handle and of its CAN log's (those with any)."""
+        found = {"controller": bus_counters(self.bus)}
+        if self.canlog is not None:
+            found["CAN log"] = BusCounters(rx_dropped=self.canlog.dropped)
+        return {k: c for k, c in found.items() if c}
 
     def run(self, bus: can.BusABC, stop: StopRequest) -> int:
         """The periods on ``bus`` until the end rule or a stop request; the exit code."""
@@ -259,11 +214,7 @@ class ControllerRole(ControllerDriver):
             elif self.stopped:
                 ended_by = f"firmware stop: {fw.status.stop_reason}"
                 code = exit_codes.FIRMWARE_STOP
-            ended = self.end()  # NMT stop: the drives are told the run is over
-            if self.outputs.frames is not None and ended:
-                self.frames.add(self.n - 1, 2, ended)
-            if self.canlog is not None:
-                self.canlog.log_end(ended)
+            self.end()  # NMT stop: the drives are told the run is over (the CAN log reads it at close)
         except KeyboardInterrupt:  # a second signal: the loop did not come round in time
             if not stop():
                 stop.note(signal.SIGINT)
@@ -299,13 +250,12 @@ class ControllerRole(ControllerDriver):
                 controller_feedback_timeouts=ds.feedback_timeouts,
                 controller_feedback_lost_at=ds.feedback_lost_at,
                 controller_cpu_per_period=self.cpu_per_period(),
+                bus_losses={k: asdict(c) for k, c in self._losses().items()},
                 lateness=self.lateness.percentiles() if len(self.lateness) else {},
                 late_periods=self.lateness.late,
                 signal=stop.name if ended_by == "interrupted" else None,
             )
             written.append(str(self.outputs.record))
-        if self.outputs.frames is not None:
-            self.frames.save(self.outputs.frames)
         return f"; written: {', '.join(written)}" if written else ""
 
     def _summary(self, ended_by: str, wall: float, saved: str) -> None:
@@ -332,6 +282,7 @@ class ControllerRole(ControllerDriver):
         ):
             if count:
                 parts.append(f"{count} {what}")
+        parts += [f"kernel losses: {who}: {c.describe()}" for who, c in self._losses().items()]
         self.console.print(", ".join(parts) + saved, highlight=False, soft_wrap=True)
 
 
@@ -348,25 +299,6 @@ class _Reason(Exception):
 
 
 # ---------------------------------------------------------------------------------- rig
-class _LoggingBus(LateBus):
-    """The rig's late bus handle (session.LateBus) with a note of every frame it sends and the
-    period it belongs to (the rig's part of the split's CAN log)."""
-
-    def __init__(self, frames: FrameList | None) -> None:
-        super().__init__()
-        self.frames = frames
-        self.period = 0
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        super().send(msg, timeout)
-        if self.bus is not None and self.frames is not None:
-            self.frames.add(self.period, 1, [(msg.arbitration_id, bytes(msg.data))])
-
-    def shutdown(self) -> None:
-        if self.bus is not None:
-            shutdown_quietly(self.bus)
-
-
 class RigRole:
     """The plant and four drives as their own party (SYNC-driven; see the module docstring)."""
 
@@ -384,8 +316,7 @@ class RigRole:
         self.lockstep = args.mode == "lockstep"
         self.period = cfg.robot.period
         self.duration: float | None = args.duration
-        self.frames = FrameList() if outputs.frames is not None else None
-        self.bus = _LoggingBus(self.frames)
+        self.bus = LateBus()  # opened in run(): the rig is built first, its boot-ups pending
         self.messages = messages
         self.sync_id = messages.frame("SYNC").frame_id
         self.nmt_id = messages.frame("NMT").frame_id
@@ -431,18 +362,27 @@ class RigRole:
             return _bus_lost("rig", error, console, saved)
         syncs = rig.stats.syncs
         cpu = f", {_cpu_text(self.cpu_per_period, self.period)}" if syncs > 1 else ""
-        console.print(f"rig: {ended_by} after {syncs} SYNCs{cpu}{saved}", highlight=False, soft_wrap=True)
+        counters = self._counters()
+        lost = f", kernel losses: rig: {counters.describe()}" if counters else ""
+        console.print(
+            f"rig: {ended_by} after {syncs} SYNCs{cpu}{lost}{saved}", highlight=False, soft_wrap=True
+        )
         return code
+
+    def _counters(self) -> BusCounters:
+        """The kernel's losses of the rig's handle (zeros before it is open)."""
+        return bus_counters(self.bus.bus) if self.bus.bus is not None else BusCounters()
 
     def _serve(self, stop: StopRequest) -> str:
         """Frames until a stop request, ``--duration`` of the rig's clock, or the controller gone;
-        how it ended.  One frame at a time: a flood of frames delays the plant, never the stop.
+        how it ended.  One frame at a time (lockstep: one SYNC's batch): a flood of frames delays
+        the plant, never the stop.
 
         Lockstep: what arrives between two SYNCs is held and handled with the next SYNC, as the
         in-process rig reads it (rig.poll after the controller's SYNC group), so the wire carries
         one order; frames no SYNC follows (the NMT stop at the end) are handled after LOCKSTEP_HOLD
         s of quiet, or at the stop."""
-        rig, recv, bus = self.rig, self.bus.recv, self.bus
+        rig, recv = self.rig, self.bus.recv
         sync_id = self.sync_id
         faulted = [False] * 4
         held: list[can.Message] = []
@@ -455,7 +395,6 @@ class RigRole:
                 msg = recv(wait)
                 if msg is not None:
                     last_frame = time.monotonic()
-                    bus.period = rig.periods
                     if msg.arbitration_id == sync_id and not msg.is_extended_id:
                         self._on_sync(msg, held)
                         held.clear()
@@ -468,13 +407,11 @@ class RigRole:
                 elif held and time.monotonic() - last_frame > LOCKSTEP_HOLD:
                     self._release(held)
                 if not self.lockstep:
-                    bus.period = rig.periods
                     rig.on_time(time.perf_counter() - t0)
                 elif (
                     rig.stats.syncs and not moved_on and time.monotonic() - last_sync > LOCKSTEP_SYNC_SILENCE
                 ):
                     # the controller is gone: its missing SYNCs are the drives' watchdog time
-                    bus.period = rig.periods
                     rig.on_time(rig.now + (self.cfg.rig.sync_timeout + 1) * self.period)
                     moved_on = True  # once per silence
                 self._report_sync_loss(faulted)
@@ -496,7 +433,6 @@ class RigRole:
         if self.lockstep and not rig.stats.syncs and len(sync.data) == 1 and sync.data[0] > 1:
             rig.join_at(sync.data[0] - 1)  # the controller's SYNCs before this one went to no one
         n = rig.periods  # the period this SYNC begins
-        self.bus.period = n
         if inj is not None:
             inj.begin_period(n)
             inj.begin_rig_period(n)
@@ -510,12 +446,14 @@ class RigRole:
         self._cpu_at_sync.append(time.process_time())
         if inj is not None:
             rig.transmit(inj.release("rig"))  # the rig's frames held back
-        for msg in held:
-            self._deliver(msg)
-        self._deliver(sync)
-        if inj is not None and inj.remote is not None:
-            for fid, data in inj.release("rx"):  # the controller's frames held back
-                rig.process(data_frame(fid, data))
+        batch = [*held, sync]
+        if inj is not None and inj.remote is not None:  # received as a rig without its controller
+            received = [inj.received((m.arbitration_id, bytes(m.data))) for m in batch]
+            batch = [data_frame(f, d) for frames in received for f, d in frames]
+            batch += [data_frame(f, d) for f, d in inj.release("rx")]  # the controller's frames held back
+        rig.process_batch(batch)  # as rig.poll in one process: the same wire order
+        if any(m.arbitration_id == self.nmt_id for m in held):
+            self._report_nmt_stop()
 
     def _release(self, held: list[can.Message]) -> None:
         """Frames held for a SYNC that did not come."""
@@ -567,8 +505,6 @@ class RigRole:
         if self.outputs.record is not None:
             self._save_record(ended_by)
             written.append(str(self.outputs.record))
-        if self.frames is not None and self.outputs.frames is not None:
-            self.frames.save(self.outputs.frames)
         return f"; written: {', '.join(written)}" if written else ""
 
     def _save_record(self, ended_by: str) -> None:
@@ -584,6 +520,8 @@ class RigRole:
         meta["drive_faults"] = [d.state.counters.faults for d in rig.drives]
         meta["cpu_per_period"] = self.cpu_per_period
         meta["faults"] = self.injector.summary() if self.injector is not None else {}
+        counters = self._counters()
+        meta["bus_losses"] = {"rig": asdict(counters)} if counters else {}
         n = len(self.rows["t"])
         path = self.outputs.record
         assert path is not None

@@ -26,19 +26,18 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import can
-
 from firmware_model.codec import MessageSet
 from firmware_model.units import DriveScaling
 
 from .. import __version__, exit_codes
 from ..faults import Fault, FaultInjector
 from ..settings import RunConfig
-from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
+from ..wire.bus import BusCounters, BusSettings, bus_counters, open_bus, resolve_bus_settings
+from .canlog import CanLog
 from .driver import EndRule
 from .loop import HilLoop, LoopStats
 from .pacer import LatenessHistogram, Pacer
-from .recorder import Recorder, RecorderError, check_outputs
+from .recorder import Recorder, check_outputs
 from .session import LateBus, build_firmware, build_reference, build_rig, configured_bus_load
 from .signals import stop_on_signals
 
@@ -90,6 +89,9 @@ class RunResult:
     boot_periods: int = 0  # periods the boot-up of the drives took (SDO configuration, before enabling)
     signal: int | None = None  # the signal that interrupted the run (SIGINT for a KeyboardInterrupt)
     final_tool_speed: float = 0.0  # m/s, the true tool's speed when the run ended (still moving?)
+    # per bus handle ("controller", "rig", "CAN log") with any: the frames the kernel dropped from its
+    # receive queue or could not send (SocketCAN; wire.bus.bus_counters)
+    bus_losses: dict[str, BusCounters] = field(default_factory=dict)
 
     @property
     def exit_code(self) -> int:
@@ -150,59 +152,6 @@ def _custom_law_meta(cfg: RunConfig) -> dict[str, Any]:
     if custom is None:
         return {}
     return {"law_spec": custom.spec, "law_settings": asdict(custom.settings)}
-
-
-class _CanLog:
-    """Every frame of the run into a can.Logger, stamped with simulated time in lockstep.
-
-    The log is the controller's view: its own frames are Tx, the rig's Rx (where the format has a
-    direction: .asc, .blf).  An .asc stores times relative to its trigger block, whose date is the
-    first frame's stamp: in lockstep the frames are stamped from the run's wall-clock start plus
-    simulated time, so the file shows 0.000, 0.002, ... under the date the run was made (the other
-    formats keep simulated time from 0, which is what lockstep comparisons read back)."""
-
-    def __init__(self, path: Path, lockstep: bool, period: float):
-        try:
-            self.logger = can.Logger(str(path))
-        except (ValueError, ImportError, OSError) as exc:
-            raise RecorderError(f"cannot log CAN frames to {path}: {exc}") from None
-        self.lockstep = lockstep
-        self.period = period
-        self.frames = 0
-        self._last: int | None = None  # the last period logged
-        self.origin = time.time() if lockstep and path.suffix.lower() == ".asc" else 0.0
-
-    def __call__(self, loop: HilLoop, n: int) -> None:
-        self._last = n
-        stamp = self.origin + n * self.period if self.lockstep else time.time()
-        self._write(stamp, loop.sent_before_rig, "controller")
-        self._write(stamp, loop.received, "rig")
-        self._write(stamp, loop.sent_after_rig, "controller")
-
-    def log_end(self, frames: list[tuple[int, bytes]]) -> None:
-        """The controller's frames after its last period (the NMT stop that ends the run), stamped
-        as the last period's last frames."""
-        if frames and self._last is not None:
-            stamp = self.origin + self._last * self.period if self.lockstep else time.time()
-            self._write(stamp, frames, "controller")
-
-    def _write(self, stamp: float, frames: list[tuple[int, bytes]], sender: str) -> None:
-        log, rx = self.logger, sender != "controller"
-        for fid, data in frames:
-            log(
-                can.Message(
-                    timestamp=stamp,
-                    arbitration_id=fid,
-                    data=data,
-                    is_extended_id=False,
-                    channel=sender,
-                    is_rx=rx,
-                )
-            )
-        self.frames += len(frames)
-
-    def close(self) -> None:
-        self.logger.stop()
 
 
 def _recorder_observer(recorder: Recorder, scaling: DriveScaling) -> Callable[[HilLoop, int], None]:
@@ -269,7 +218,12 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             injector=injector,
         )
         recorder = Recorder(opts.record, run_meta(cfg, opts, bus_settings)) if opts.record else None
-        canlog = _CanLog(opts.can_log, lockstep, cfg.robot.period) if opts.can_log else None
+        canlog = None
+        if opts.can_log:  # its own handle on the bus, opened before anyone sends: the boot-ups are in it
+            canlog = CanLog(
+                opts.can_log, bus_settings, lockstep=lockstep, period=cfg.robot.period, messages=messages
+            )
+            stack.callback(canlog.close)  # (idempotent: closed in order below on the normal path)
         if recorder is not None:
             loop.observers.append(_recorder_observer(recorder, firmware.scaling))
         if canlog is not None:
@@ -284,6 +238,12 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             if dashboard is not None:
                 dashboard.close()
             raise
+
+        def losses() -> dict[str, BusCounters]:
+            found = {"controller": bus_counters(loop.bus), "rig": bus_counters(rig_handle.bus)}
+            if canlog is not None:
+                found["CAN log"] = BusCounters(rx_dropped=canlog.dropped)
+            return {k: c for k, c in found.items() if c}
 
         lateness = loop.lateness
         ended_by = "completed"
@@ -309,9 +269,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
                 ended_by = f"firmware stop: {firmware.status.stop_reason}"
             elif getattr(dashboard, "quit_requested", False):
                 ended_by = "quit"  # q on the live dashboard: a normal end, at a period boundary
-            ended = loop.end()  # NMT stop: the drives are told the run is over
-            if canlog is not None:
-                canlog.log_end(ended)
+            loop.end()  # NMT stop: the drives are told the run is over (the CAN log reads it at close)
         except KeyboardInterrupt:
             if not stop():
                 stop.note(signal.SIGINT)
@@ -339,6 +297,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
                         controller_rejected=firmware.status.rejected_frames,
                         controller_foreign=firmware.status.foreign_frames,
                         controller_filtered=loop.stats.filtered_frames,
+                        bus_losses={k: asdict(c) for k, c in losses().items()},
                     )
                 )
             if dashboard is not None:  # its final frame says how the run ended
@@ -378,5 +337,6 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             boot_periods=firmware.status.boot_periods,
             signal=stop.signum if ended_by == "interrupted" else None,
             final_tool_speed=math.hypot(rig.plant.state.vx, rig.plant.state.vy),
+            bus_losses=losses(),
         )
     raise AssertionError("unreachable")  # pragma: no cover

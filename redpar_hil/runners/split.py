@@ -51,8 +51,7 @@ from ..wire.remote import BusServer, BusServerError, die_with_parent, shutdown_q
 from ..wire.udp import interface_local_group
 from .pacer import SPLIT_RT_PRIORITY, fifo_permitted
 from .recorder import Recorder, check_outputs, load_recording, running_rows
-from .roles import LOCKSTEP_SYNC_SILENCE, FrameList, RoleError
-from .run import _CanLog
+from .roles import LOCKSTEP_SYNC_SILENCE, RoleError
 from .signals import StopRequest, stop_on_signals
 
 READY_TIMEOUT = 60.0  # s for a party to start and open the bus (imports on a busy machine)
@@ -285,8 +284,6 @@ def _start(
     rig = ["--no-dashboard", *faults, *priority]
     if args.record:
         rig += ["--record", str(work / "rig.npz")]
-    if args.can_log:
-        rig += ["--frames-file", str(work / "rig-frames.npz")]
     spawn("rig", rig, terminal=False)
     _await_ready(parties, ("monitor", "rig"), server, stop)
     ctrl = ["--no-dashboard", *faults, *priority]
@@ -296,8 +293,8 @@ def _start(
         ctrl.append("--repeat")
     if args.record:
         ctrl += ["--record", str(work / "controller.npz")]
-    if args.can_log:
-        ctrl += ["--frames-file", str(work / "controller-frames.npz")]
+    if args.can_log:  # the wire from the controller's own handle on it (runners.canlog)
+        ctrl += ["--can-log", str(args.can_log.resolve())]
     spawn("controller", ctrl, terminal=False)
     _await_ready(parties, ("controller",), server, stop)
     (work / "parties.json").write_text(
@@ -377,16 +374,8 @@ def _merge(args: argparse.Namespace, work: Path, period: float) -> list[str]:
     if args.record is not None and (work / "controller.npz").exists():
         merge_recording(work / "controller.npz", work / "rig.npz", args.record, period)
         written.append(str(args.record))
-    if args.can_log is not None and (work / "controller-frames.npz").exists():
-        rig_frames = work / "rig-frames.npz"
-        merge_can_log(
-            work / "controller-frames.npz",
-            rig_frames if rig_frames.exists() else None,
-            args.can_log,
-            lockstep=args.mode == "lockstep",
-            period=period,
-        )
-        written.append(str(args.can_log))
+    if args.can_log is not None and args.can_log.exists():
+        written.append(str(args.can_log))  # the controller's: the wire as its own handle saw it
     return written
 
 
@@ -417,6 +406,7 @@ def merge_recording(controller: Path, rig: Path, out: Path, period: float) -> Pa
         ):
             if key in rig_meta:
                 meta[f"rig_{key}" if not key.startswith("rig_") else key] = rig_meta[key]
+        meta["bus_losses"] = {**meta.get("bus_losses", {}), **rig_meta.get("bus_losses", {})}
     arrays["x_true"] = x_true
     arrays["internal_torque"] = internal
     rec = Recorder(out, {**meta, "role": "split"})
@@ -438,37 +428,6 @@ def _sync_rows(counters: np.ndarray, periods: np.ndarray, n: int) -> np.ndarray:
             break
         rows[i] = j = k
     return rows
-
-
-class _Period:
-    """One period's frames as the CAN log observer of the `all` role reads them from its loop."""
-
-    def __init__(self, phases: list[list[tuple[int, bytes]]]) -> None:
-        self.sent_before_rig, self.received, self.sent_after_rig = phases
-
-
-def merge_can_log(controller: Path, rig: Path | None, out: Path, *, lockstep: bool, period: float) -> Path:
-    """One CAN log from the parties' frame lists, period by period in the order the `all` role
-    writes it (the controller's SYNC group, the rig's frames, the controller's RPDO1 group) and
-    through the same writer (runners.run._CanLog): stamped with simulated time in lockstep, with
-    the controller's wall time of the period in real time."""
-    ctrl = FrameList.load(controller)
-    rig_frames = FrameList.load(rig) if rig is not None else FrameList()
-    last = max(ctrl.period, default=-1)
-    groups: list[list[list[tuple[int, bytes]]]] = [[[], [], []] for _ in range(last + 1)]
-    for fl in (ctrl, rig_frames):
-        for p, ph, fid, data in zip(fl.period, fl.phase, fl.frame_id, fl.data, strict=True):
-            if p <= last:
-                groups[p][ph].append((fid, data))
-    log = _CanLog(out, True, period)
-    try:
-        for n, phases in enumerate(groups):
-            if not lockstep:  # the writer stamps origin + n * period: the period's own wall time
-                log.origin, log.period = ctrl.stamps.get(n, 0.0), 0.0
-            log(_Period(phases), n)  # type: ignore[arg-type]
-    finally:
-        log.close()
-    return out
 
 
 def split_summary(record: Path) -> dict[str, Any]:
