@@ -14,7 +14,9 @@ Per drive (all drives in parallel, one SDO transfer per drive and period):
    the other PDOs (``unused_pdos``) invalid - a drive without them answers "object does not exist",
    which is accepted;
 5. 0x1006 communication cycle period, 0x1017 producer heartbeat time, 0x1016:1 consumer heartbeat
-   time for the controller's heartbeat, then the ``extra`` writes;
+   time for the controller's heartbeat, the quick stop (0x605A option code, 0x6085 deceleration),
+   the drive's home offset 0x607C (``home_offsets``: a calibration's encoder zero correction, and
+   the backlash flank the anti-backlash preload holds), then the ``extra`` writes;
 6. NMT start to each drive, once every drive is configured. The CiA 402 enable sequence follows in
    ``cycle.Firmware``.
 
@@ -74,6 +76,9 @@ class BootConfig:
     controller_heartbeat_timeout_ms: int = 1500  # 0x1016:1 in each drive (the controller's heartbeat)
     objects: dict[str, tuple[int, int]] = field(default_factory=lambda: dict(DEFAULT_OBJECTS))
     unused_pdos: tuple[str, ...] = ("RPDO2", "RPDO3", "RPDO4", "TPDO3", "TPDO4")
+    quick_stop_option: int | None = 2  # 0x605A (None: not written)
+    quick_stop_deceleration: int | None = None  # 0x6085, increments/s² (None: not written)
+    home_offsets: tuple[int, ...] | None = None  # 0x607C per node (in `nodes` order), increments
     extra: tuple[tuple[int, int, int, int], ...] = ()  # (index, subindex, value, size in bytes)
 
     def __post_init__(self) -> None:
@@ -82,6 +87,10 @@ class BootConfig:
         for name in ("boot_timeout", "sdo_timeout"):
             if getattr(self, name) < 1:
                 raise ValueError(f"boot {name} must be >= 1 period, got {getattr(self, name)}")
+        if self.home_offsets is not None and len(self.home_offsets) != len(self.nodes):
+            raise ValueError(
+                f"boot home_offsets: {len(self.home_offsets)} values for {len(self.nodes)} nodes"
+            )
 
 
 @dataclass(frozen=True)
@@ -171,6 +180,15 @@ def drive_steps(node: int, messages: MessageSet, cfg: BootConfig) -> list[SdoSte
     steps.append(SdoStep(0x1017, 0, "producer heartbeat time (ms)", _u(cfg.heartbeat_ms, 2)))
     consumer = cfg.controller_node << 16 | cfg.controller_heartbeat_timeout_ms
     steps.append(SdoStep(0x1016, 1, "consumer heartbeat time", _u(consumer, 4)))
+    if cfg.quick_stop_option is not None:
+        steps.append(SdoStep(0x605A, 0, "quick stop option code", _u(cfg.quick_stop_option, 2, signed=True)))
+    if cfg.quick_stop_deceleration is not None:
+        steps.append(
+            SdoStep(0x6085, 0, "quick stop deceleration (inc/s²)", _u(cfg.quick_stop_deceleration, 4))
+        )
+    if cfg.home_offsets is not None:
+        offset = cfg.home_offsets[cfg.nodes.index(node)]
+        steps.append(SdoStep(0x607C, 0, "home offset (increments)", _u(offset, 4, signed=True)))
     for index, sub, value, size in cfg.extra:
         steps.append(SdoStep(index, sub, "configured write", _u(value, size, signed=value < 0)))
     return steps

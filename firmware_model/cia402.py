@@ -59,6 +59,27 @@ STATE_PATTERNS: tuple[tuple[PowerState, int, int], ...] = (
 )
 
 
+ZERO_TORQUE_STATES = frozenset(
+    {
+        PowerState.NOT_READY_TO_SWITCH_ON,
+        PowerState.SWITCH_ON_DISABLED,
+        PowerState.READY_TO_SWITCH_ON,
+        PowerState.SWITCHED_ON,
+        PowerState.FAULT,
+    }
+)
+"""Power states in which a drive makes no torque."""
+
+
+def done_stopping(statusword: int) -> bool:
+    """Whether a drive that was quick-stopped reports it is done: a zero-torque state, or quick stop
+    active with bit 10 (standstill reached: it holds zero velocity)."""
+    state = decode_statusword(statusword)
+    if state is PowerState.QUICK_STOP_ACTIVE:
+        return bool(statusword & SW_TARGET_REACHED)
+    return state in ZERO_TORQUE_STATES
+
+
 def decode_statusword(statusword: int) -> PowerState | None:
     """The power state a statusword reports, or None for a pattern CiA 402 does not define."""
     for state, mask, value in STATE_PATTERNS:

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from firmware_model.boot import DEFAULT_OBJECTS, RESETS, BootConfig
+from firmware_model.units import DriveScaling
 
 from .config import Table
 
@@ -44,6 +45,11 @@ class BootOptions:
     controller_heartbeat_timeout: float = 1.5  # s, the drives' consumer time of the controller
     objects: dict[str, tuple[int, int]] = field(default_factory=lambda: dict(DEFAULT_OBJECTS))
     writes: tuple[tuple[int, int, int, int], ...] | None = None  # None: the SYNC watchdog (0x2000)
+    quick_stop_option: int = 2  # 0x605A (docs/FAULTS.md)
+    quick_stop_deceleration: float = 20.0  # rad/s² at the arm -> 0x6085 in increments/s²
+    # with an anti-backlash preload: each drive's home offset (0x607C) takes out the half play its
+    # motor sits away from its arm, on the preload's side (docs/BACKLASH.md)
+    flank_compensation: bool = True
 
 
 def _object(t: Table, key: str, value: Any) -> tuple[int, int]:
@@ -96,6 +102,11 @@ def boot_options(t: Table) -> BootOptions:
         ),
         objects=objects,
         writes=writes,
+        quick_stop_option=t.number("quick_stop_option", d.quick_stop_option, integer=True, low=0, high=8),
+        quick_stop_deceleration=t.number(
+            "quick_stop_deceleration", d.quick_stop_deceleration, low=0.0, low_open=True, high=1e4
+        ),
+        flank_compensation=t.boolean("flank_compensation", d.flank_compensation),
     )
     t.finish()
     for key, producer in (("heartbeat_timeout", opts.heartbeat), ("controller_heartbeat_timeout", 1.0)):
@@ -107,10 +118,19 @@ def boot_options(t: Table) -> BootOptions:
     return opts
 
 
-def boot_config(opts: BootOptions, period: float, rig: Any) -> BootConfig | None:
-    """The firmware's boot configuration for a robot period and the [rig] settings (None: disabled)."""
+def boot_config(
+    opts: BootOptions,
+    period: float,
+    rig: Any,
+    scaling: DriveScaling | None = None,
+    home_offsets: tuple[int, ...] | None = None,
+) -> BootConfig | None:
+    """The firmware's boot configuration for a robot period, the [rig] settings, the drives' units
+    (`scaling`, for the quick stop deceleration; None: 0x6085 not written) and the home offsets the
+    drives get (increments; None: not written) - None if the boot-up is disabled."""
     if not opts.enabled:
         return None
+    decel = None if scaling is None else round(opts.quick_stop_deceleration / scaling.rad_per_increment)
     ms = period * 1000.0
     deadline = rig.rpdo_timeout * ms
     writes = opts.writes if opts.writes is not None else ((0x2000, 0, rig.sync_timeout, 2),)
@@ -129,5 +149,8 @@ def boot_config(opts: BootOptions, period: float, rig: Any) -> BootConfig | None
         heartbeat_timeout_ms=round(opts.heartbeat_timeout * 1000),
         controller_heartbeat_timeout_ms=round(opts.controller_heartbeat_timeout * 1000),
         objects=dict(opts.objects),
+        quick_stop_option=opts.quick_stop_option,
+        quick_stop_deceleration=decel,
+        home_offsets=home_offsets,
         extra=writes,
     )

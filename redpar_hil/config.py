@@ -188,7 +188,9 @@ class Friction:
 
 @dataclass(frozen=True)
 class Inaccuracy:
-    """How the true mechanism differs from the nominal one (m)."""
+    """How the true robot differs from the nominal one: the geometry (m), the drives' encoder zero
+    offsets (rad at the arm: what an encoder reads minus the arm's true angle) and their gear
+    backlash (relative: the true play of drive i is the nominal ``[drive] backlash`` × (1 + d_i))."""
 
     mode: str  # "random", "explicit" or "ideal"
     tolerance: float = 0.0
@@ -196,23 +198,39 @@ class Inaccuracy:
     base_point_deviation: tuple[tuple[float, float], ...] = ((0.0, 0.0),) * 4
     proximal_length_deviation: tuple[float, ...] = (0.0,) * 4
     distal_length_deviation: tuple[float, ...] = (0.0,) * 4
+    encoder_offset_tolerance: float = 0.0  # rad, random mode: each drive's offset uniform within ±
+    encoder_offset: tuple[float, ...] = (0.0,) * 4  # rad at the arm, per drive
+    backlash_tolerance: float = 0.0  # random mode: each drive's play uniform within nominal × (1 ± this)
+    backlash_deviation: tuple[float, ...] = (0.0,) * 4  # relative, per drive
 
     def deviations(self) -> Inaccuracy:
-        """The explicit deviations this inaccuracy stands for (random ones drawn from the seed)."""
+        """The explicit deviations this inaccuracy stands for (random ones drawn from the seed: the
+        16 geometric ones first, then the 4 encoder offsets, then the 4 backlash factors, so that a
+        seed draws the same geometry whatever the other two tolerances are)."""
         if self.mode == "ideal":
             return Inaccuracy("explicit")
         if self.mode == "explicit":
             return self
         rng = random.Random(self.seed)
-        tol = self.tolerance
 
-        def draw() -> float:
+        def draw(tol: float) -> float:
             return rng.uniform(-tol, tol)
 
-        base = tuple((draw(), draw()) for _ in range(4))
-        prox = tuple(draw() for _ in range(4))
-        dist = tuple(draw() for _ in range(4))
-        return Inaccuracy("explicit", tol, self.seed, base, prox, dist)
+        tol = self.tolerance
+        base = tuple((draw(tol), draw(tol)) for _ in range(4))
+        prox = tuple(draw(tol) for _ in range(4))
+        dist = tuple(draw(tol) for _ in range(4))
+        enc = tuple(draw(self.encoder_offset_tolerance) for _ in range(4))
+        bl = tuple(draw(self.backlash_tolerance) for _ in range(4))
+        return replace(
+            self,
+            mode="explicit",
+            base_point_deviation=base,
+            proximal_length_deviation=prox,
+            distal_length_deviation=dist,
+            encoder_offset=enc,
+            backlash_deviation=bl,
+        )
 
     def apply(self, nominal: Geometry) -> Geometry:
         d = self.deviations()
@@ -248,10 +266,27 @@ class RobotConfig:
     # redpar_hil.calibration; the [calibrated] table); the plant keeps the true geometry
     calibrated: Geometry | None = None
     source: str = field(default="", compare=False)
+    backlash: float = 0.0  # rad at the arm: the nominal total play of every drive's gear ([drive])
+    backlash_restitution: float = 0.0  # coefficient of restitution of a flank impact (0: plastic)
+    holding_brake: bool = False  # every drive has a holding brake (engaged while disabled at rest)
+    # the encoder zero offsets the calibration identified (rad at the arm): the boot-up writes their
+    # negatives as home offsets (0x607C) into the drives ([calibrated] encoder_offsets)
+    calibrated_encoder_offsets: tuple[float, ...] | None = None
 
     @property
     def true_geometry(self) -> Geometry:
         return self.inaccuracy.apply(self.nominal)
+
+    @property
+    def true_encoder_offsets(self) -> tuple[float, ...]:
+        """What each drive's encoder reads minus its motor's true angle, rad at the arm."""
+        return self.inaccuracy.deviations().encoder_offset
+
+    @property
+    def true_backlash(self) -> tuple[float, ...]:
+        """The total play of each drive's gear, rad at the arm (0: no backlash, today's rigid gear)."""
+        d = self.inaccuracy.deviations().backlash_deviation
+        return tuple(self.backlash * (1.0 + v) for v in d)
 
     @property
     def controller_geometry(self) -> Geometry:
@@ -273,8 +308,18 @@ class RobotConfig:
         return replace(self, inaccuracy=Inaccuracy("ideal"))
 
     def with_inaccuracy(self, tolerance: float, seed: int | None = None) -> RobotConfig:
-        seed = self.inaccuracy.seed if seed is None else seed
-        return replace(self, inaccuracy=Inaccuracy("random", tolerance, seed))
+        """A random robot of this geometric tolerance (and this robot's encoder offset and backlash
+        tolerances, if it has random ones)."""
+        cur = self.inaccuracy
+        seed = cur.seed if seed is None else seed
+        inac = Inaccuracy(
+            "random",
+            tolerance,
+            seed,
+            encoder_offset_tolerance=cur.encoder_offset_tolerance,
+            backlash_tolerance=cur.backlash_tolerance,
+        )
+        return replace(self, inaccuracy=inac)
 
     def workspace_corners(self) -> Iterator[tuple[float, float]]:
         h = self.workspace_half_width
@@ -325,6 +370,9 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot config") -> Robot
             "target torque carries ±32.767 × rated)",
         )
     enc = d.number("encoder_increments", integer=True, low=4, high=1 << 24)
+    backlash = d.number("backlash", 0.0, low=0.0, high=0.05)
+    restitution = d.number("backlash_restitution", 0.0, low=0.0, high=1.0)
+    brake = d.boolean("holding_brake", False)
     d.finish()
 
     t = top.table("timing")
@@ -338,7 +386,9 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot config") -> Robot
     w.finish()
 
     inac = _inaccuracy(top.table("inaccuracy", required=False))
-    calibrated = _calibrated(top.table("calibrated"), elbow) if top.has("calibrated") else None
+    calibrated, cal_offsets = (
+        _calibrated(top.table("calibrated"), elbow) if top.has("calibrated") else (None, None)
+    )
     top.finish()
 
     robot = RobotConfig(
@@ -353,43 +403,77 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot config") -> Robot
         inaccuracy=inac,
         calibrated=calibrated,
         source=source,
+        backlash=backlash,
+        backlash_restitution=restitution,
+        holding_brake=brake,
+        calibrated_encoder_offsets=cal_offsets,
     )
     _check_reach(robot, source)
     return robot
 
 
+MAX_ENCODER_OFFSET = 0.05  # rad at the arm (≈ 2.9°): a larger zero error is a homing fault, not an offset
+
+
 def _inaccuracy(t: Table) -> Inaccuracy:
+    """[inaccuracy]: random (tolerances + seed), explicit (the deviations) or ideal (none).
+    `encoder_offset` is a tolerance (±rad) in random mode and four offsets (rad) in explicit mode;
+    `backlash_tolerance` / `backlash_deviation` likewise, relative to the nominal backlash."""
     mode = t.choice("mode", ("random", "explicit", "ideal"), "ideal")
     tol = t.number("tolerance", 0.0, low=0.0, high=0.01)
     seed = t.number("seed", 0, integer=True, low=0)
+    bl_tol = t.number("backlash_tolerance", 0.0, low=0.0, high=1.0)
     zero4 = (0.0,) * 4
     if mode == "explicit":
         base = t.points("base_point_deviation", 4, ((0.0, 0.0),) * 4)
         prox = t.vector("proximal_length_deviation", 4, zero4)
         dist = t.vector("distal_length_deviation", 4, zero4)
-        for key, values in (
-            ("base_point_deviation", [v for p in base for v in p]),
-            ("proximal_length_deviation", prox),
-            ("distal_length_deviation", dist),
+        enc = t.vector("encoder_offset", 4, zero4)
+        bl = t.vector("backlash_deviation", 4, zero4)
+        for key, values, limit, unit in (
+            ("base_point_deviation", [v for p in base for v in p], 0.01, "m: that is a different robot"),
+            ("proximal_length_deviation", prox, 0.01, "m: that is a different robot"),
+            ("distal_length_deviation", dist, 0.01, "m: that is a different robot"),
+            ("encoder_offset", enc, MAX_ENCODER_OFFSET, "rad: that is a homing fault, not an offset"),
+            ("backlash_deviation", bl, 1.0, "(relative to the nominal backlash)"),
         ):
-            if any(abs(v) > 0.01 for v in values):
-                raise t.error(key, f"{values} has a deviation beyond ±0.01 m: that is a different robot")
+            if any(abs(v) > limit for v in values):
+                raise t.error(key, f"{list(values)} has a deviation beyond ±{limit:g} {unit}")
         t.finish()
-        return Inaccuracy(mode, tol, seed, base, prox, dist)
+        return Inaccuracy(
+            mode,
+            tol,
+            seed,
+            base,
+            prox,
+            dist,
+            encoder_offset=enc,
+            backlash_deviation=bl,
+        )
+    if t.has("encoder_offset") and isinstance(t.value("encoder_offset"), list):
+        raise t.error(
+            "encoder_offset",
+            f'four offsets are for mode = "explicit"; mode = "{mode}" takes one tolerance (±rad) or none',
+        )
+    enc_tol = t.number("encoder_offset", 0.0, low=0.0, high=MAX_ENCODER_OFFSET)
     t.finish()
-    return Inaccuracy(mode, tol, seed)
+    return Inaccuracy(mode, tol, seed, encoder_offset_tolerance=enc_tol, backlash_tolerance=bl_tol)
 
 
-def _calibrated(t: Table, elbow: int) -> Geometry:
-    """The [calibrated] table: a full geometry per arm (what `redpar-hil calibrate` writes)."""
+def _calibrated(t: Table, elbow: int) -> tuple[Geometry, tuple[float, ...] | None]:
+    """The [calibrated] table: a full geometry per arm and, optionally, the four encoder zero
+    offsets (rad at the arm) - what `redpar-hil calibrate` writes."""
     base = t.points("base_points", 4)
     prox = t.vector("proximal_lengths", 4)
     dist = t.vector("distal_lengths", 4)
     for key, values in (("proximal_lengths", prox), ("distal_lengths", dist)):
         if not all(0.0 < v <= 10.0 for v in values):
             raise t.error(key, f"{list(values)}: every length must be in (0, 10] m")
+    offsets = t.vector("encoder_offsets", 4) if t.has("encoder_offsets") else None
+    if offsets is not None and any(abs(v) > MAX_ENCODER_OFFSET for v in offsets):
+        raise t.error("encoder_offsets", f"{list(offsets)}: beyond ±{MAX_ENCODER_OFFSET} rad")
     t.finish()
-    return Geometry(base, prox, dist, elbow)
+    return Geometry(base, prox, dist, elbow), offsets
 
 
 def _check_reach(robot: RobotConfig, source: str) -> None:

@@ -95,6 +95,14 @@ class RunConfig:
     source: str = field(default="defaults", compare=False)
     custom_law: CustomLaw | None = None  # a user's own law (law = its name; docs/LAWS.md)
     boot: BootOptions = BootOptions()  # [boot]: how the controller boots its drives (boot_config.py)
+    # [controller] anti_backlash_preload, N·m: internal torque holds every drive on one flank of its
+    # gear (firmware_model.antibacklash; the GPC's is its QP's, [controller.gpc] anti_backlash_preload)
+    anti_backlash_preload: float = 0.0
+
+    @property
+    def preload(self) -> float:
+        """The anti-backlash preload of the configured law (N·m; 0: none)."""
+        return self.gpc.anti_backlash_preload if self.law == "gpc" else self.anti_backlash_preload
 
     @property
     def law_name(self) -> str:
@@ -115,13 +123,21 @@ class RunConfig:
 
 
 def auto_forward_residual(robot: RobotConfig) -> float:
-    """Encoder-consistency limit for a robot: 0.5 mm + 4 × its tolerance (largest deviation), m."""
+    """Encoder-consistency limit for a robot: 0.5 mm + 4 × its tolerance (largest deviation), m.
+
+    An encoder zero offset e or half a gear's play b/2 moves an elbow by l1·e (l1·b/2): they count
+    as deviations of that size (an uncalibrated ±2 mrad offset is 0.6 mm at l1 = 0.3 m)."""
     inac = robot.inaccuracy
     d = inac.deviations()
+    l1 = max(robot.nominal.proximal_lengths)
+    random_mode = inac.mode == "random"
+    angles = [inac.encoder_offset_tolerance if random_mode else 0.0, *map(abs, d.encoder_offset)]
+    angles.append(0.5 * max(robot.true_backlash))
     tolerance = max(
-        [inac.tolerance if inac.mode == "random" else 0.0]
+        [inac.tolerance if random_mode else 0.0]
         + [abs(v) for p in d.base_point_deviation for v in p]
         + [abs(v) for v in (*d.proximal_length_deviation, *d.distal_length_deviation)]
+        + [l1 * a for a in angles]
     )
     return 0.0005 + 4.0 * tolerance
 
@@ -148,6 +164,7 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
         custom = custom_law(law_spec, c, None if source == "defaults" else Path(source).parent)
         law = custom.name
     arith = c.choice("arithmetic", ARITHMETICS)
+    preload = c.number("anti_backlash_preload", 0.0, low=0.0, high=robot.drive.arm_torque_limit)
     d = c.table("decentralized")
     dec = DecentralizedSettings(
         kp=d.number("kp", low=0.0, low_open=True),
@@ -181,6 +198,14 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
     )
     g.finish()
     c.finish()
+    if law == "gpc" and preload:  # one preload per law: the GPC's is part of its QP
+        if gpc.anti_backlash_preload and gpc.anti_backlash_preload != preload:
+            raise c.error(
+                "anti_backlash_preload",
+                f"{preload} N·m and [controller.gpc] anti_backlash_preload = {gpc.anti_backlash_preload} "
+                "N·m disagree; the GPC's preload is its QP's: give one of them",
+            )
+        gpc = replace(gpc, anti_backlash_preload=preload)
 
     f = top.table("firmware")
     residual_value = f.value("max_forward_residual", "auto")
@@ -247,7 +272,22 @@ def run_config_from_dict(data: dict[str, Any], source: str) -> RunConfig:
     boot = boot_options(top.table("boot", required=False))
     top.finish()
     return RunConfig(
-        robot, law, arith, dec, cen, gpc, fw, rig, bus, traj, faults, residual_auto, source, custom, boot
+        robot,
+        law,
+        arith,
+        dec,
+        cen,
+        gpc,
+        fw,
+        rig,
+        bus,
+        traj,
+        faults,
+        residual_auto,
+        source,
+        custom,
+        boot,
+        preload,
     )
 
 

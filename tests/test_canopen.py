@@ -180,7 +180,7 @@ def test_sdo_aborts_and_the_mapping_procedure_take_effect() -> None:
             (lambda: nd.sdo[0x6072].__setattr__("raw", 5000), AbortCode.VALUE_TOO_HIGH),
             (lambda: nd.sdo.download(0x6072, 0, b"\x01"), AbortCode.LENGTH_TOO_LOW),
             (lambda: nd.sdo.download(0x1A00, 0, b"\0"), AbortCode.DEVICE_STATE),  # mapping of a valid PDO
-            (lambda: nd.sdo.download(0x605A, 0, b"\x03\x00"), AbortCode.INVALID_VALUE),  # current limit
+            (lambda: nd.sdo.download(0x605A, 0, b"\x04\x00"), AbortCode.INVALID_VALUE),  # voltage limit
             (lambda: nd.sdo.download(0x1800, 2, b"\xff"), AbortCode.INVALID_VALUE),  # event TPDO
         ]
         for action, code in cases:
@@ -317,9 +317,9 @@ def test_a_drive_that_refuses_a_write_stops_the_run_before_it_starts() -> None:
 
 
 def cfg_boot(cfg):
-    from redpar_hil.boot_config import boot_config
+    from redpar_hil.runners.session import build_boot
 
-    return boot_config(cfg.boot, cfg.robot.period, cfg.rig)
+    return build_boot(cfg)
 
 
 def _virtual():
@@ -402,13 +402,14 @@ def test_the_command_line_ends_with_firmware_stop_when_the_boot_up_fails(tmp_pat
 
 
 def test_without_a_boot_up_the_controller_enables_drives_configured_elsewhere() -> None:
-    """[boot] enabled = false: NMT start broadcast, no SDO; the cyclic phase begins 37 periods earlier."""
+    """[boot] enabled = false: NMT start broadcast, no SDO; the cyclic phase begins 39 periods earlier
+    (38 SDO transfers per drive, the quick stop's 0x605A and 0x6085 among them, and the boot-up wait)."""
     starts = {}
     for enabled in (True, False):
         with controller_and_rig(_cfg({"enabled": enabled})) as loop:
             while loop.firmware.status.mode is not Mode.RUNNING:
                 loop.step()
             starts[enabled] = loop.n - 1
-            assert loop.firmware.status.boot_periods == (37 if enabled else 0)
-            assert sum(d.state.counters.sdo_requests for d in loop.rig.drives) == (4 * 36 if enabled else 0)
-    assert starts == {True: 40, False: 3}
+            assert loop.firmware.status.boot_periods == (39 if enabled else 0)
+            assert sum(d.state.counters.sdo_requests for d in loop.rig.drives) == (4 * 38 if enabled else 0)
+    assert starts == {True: 42, False: 3}

@@ -252,7 +252,7 @@ TRANSITIONS = [
 def test_power_state_transition(
     message_set: MessageSet, number: str, start: PowerState, controlword: int, end: PowerState
 ) -> None:
-    b = Bench(message_set, DriveConfig(quick_stop_ramp_periods=3))  # keeps QSA alive for a few periods
+    b = Bench(message_set)  # at rest: quick stop active lasts the 0x6070 standstill time (5 periods)
     b.reach(start)
     word_before = b.drive.statusword
     assert decode_statusword(word_before) is start
@@ -282,31 +282,111 @@ def test_statusword_values_and_dynamic_bits(bench: Bench) -> None:
     }
 
 
-def test_quick_stop_cuts_torque_then_switch_on_disabled(bench: Bench) -> None:
-    bench.reach(P.OPERATION_ENABLED)
-    bench.period(ENABLE_OP, 800)
-    assert bench.state.active_torque == 800
-    statusword, _ = bench.tpdo1(bench.period(QUICK_STOP, 800))
-    assert bench.state.power is P.QUICK_STOP_ACTIVE
-    assert decode_statusword(statusword) is P.QUICK_STOP_ACTIVE
-    assert not statusword & SW_QUICK_STOP  # active low
-    assert bench.state.active_torque == 0  # cut at once (default)
-    bench.period(QUICK_STOP, 800)  # transition 12 once the torque is zero
-    assert bench.state.power is P.SWITCH_ON_DISABLED
-    assert bench.state.active_torque == 0
+class Axis:
+    """One rigid axis under the drive's torque: inertia J (arm side), its rate integrated exactly
+    over each period (the torque is held): what the drive's quick stop velocity loop acts on."""
+
+    def __init__(self, bench: Bench, rate: float, inertia: float = 0.05) -> None:
+        self.bench, self.rate, self.inertia = bench, rate, inertia
+
+    def period(self, controlword: int | None, torque: int = 0) -> tuple[PowerState, float, int]:
+        """RPDO1, the SYNC with this rate, then the period under the torque it applies."""
+        b = self.bench
+        if controlword is not None:
+            assert b.drive.rpdo1(controlword, torque) is None
+        b.sync(rate=self.rate)
+        self.rate += b.drive.arm_torque / self.inertia * TS
+        return b.state.power, self.rate, b.state.active_torque
 
 
-def test_quick_stop_ramp(message_set: MessageSet) -> None:
-    b = Bench(message_set, DriveConfig(quick_stop_ramp_periods=4))
+def _quick_stop_run(message_set: MessageSet, option: int, rate: float = 0.5, periods: int = 150):
+    """A drive in operation enabled with its axis at `rate`, then quick stop: (power state, rate,
+    torque ‰) per period."""
+    b = Bench(message_set)
+    assert _sdo_write(b.drive, 0x605A, 0, option, 2) == 0
     b.reach(P.OPERATION_ENABLED)
-    b.period(ENABLE_OP, 1000)
-    torques = []
-    for _ in range(6):
-        b.period(QUICK_STOP, 1000)
-        torques.append((b.state.power, b.state.active_torque))
-    qsa = P.QUICK_STOP_ACTIVE
-    sod = P.SWITCH_ON_DISABLED
-    assert torques == [(qsa, 750), (qsa, 500), (qsa, 250), (qsa, 0), (sod, 0), (sod, 0)]
+    axis = Axis(b, rate)
+    axis.period(ENABLE_OP, 0)
+    axis.rate = rate
+    return b, [axis.period(QUICK_STOP) for _ in range(periods)]
+
+
+def _od(b: Bench, key: tuple[int, int]) -> int:
+    return int(b.drive.od[key])
+
+
+def test_quick_stop_brakes_to_standstill_then_disables(message_set: MessageSet) -> None:
+    """Option 2 (the default): the velocity follows the 0x6085 ramp down, under torque that opposes
+    the motion; the drive is disabled only once |v| <= 0x606F has lasted 0x6070 ms."""
+    b, rows = _quick_stop_run(message_set, 2)
+    lsb = ROBOT.drive.rad_per_increment
+    decel = _od(b, (0x6085, 0)) * lsb  # rad/s² at the arm
+    window = _od(b, (0x606F, 0)) * lsb
+    still = round(_od(b, (0x6070, 0)) * 1e-3 / TS)
+    states = [r[0] for r in rows]
+    assert states[0] is P.QUICK_STOP_ACTIVE
+    first_off = states.index(P.SWITCH_ON_DISABLED)
+    assert all(s is P.SWITCH_ON_DISABLED for s in states[first_off:])
+    # braking torque against the motion while the axis still moves
+    assert all(tq <= 0 for _, v, tq in rows[: first_off - still] if v > window)
+    # the ramp: the rate lags the reference 0.5 - decel·t by the loop's lag J·a/Kv (+ one period)
+    kv = _od(b, (0x2002, 0)) * 1e-6 * ROBOT.drive.nm_per_permille / lsb  # N·m·s/rad
+    lag = 0.05 * decel / kv + decel * TS
+    for k, (_, v, _) in enumerate(rows[:10]):
+        assert abs(v - max(0.0, 0.5 - decel * (k + 1) * TS)) <= lag + 1e-9
+    # disabled only at standstill: the standstill time at |v| <= window just before, never earlier
+    assert all(abs(v) <= window for _, v, _ in rows[first_off - still : first_off])
+    assert abs(rows[first_off - still - 1][1]) > window or first_off == still
+    assert rows[first_off][2] == 0 and abs(rows[-1][1]) <= window
+    t_stop = first_off * TS
+    assert 0.5 / decel < t_stop < 0.5 / decel + 0.05  # the ramp's time, a few periods of lag and the wait
+
+
+@pytest.mark.parametrize("option", [0, 1, 2, 3, 5, 6, 7])
+def test_quick_stop_follows_0x605a(message_set: MessageSet, option: int) -> None:
+    """Each simulated option code as docs/FAULTS.md says: 0 coasts (disabled at once); 1/5 brake on
+    the profile deceleration 0x6084, 2/6 on the quick stop deceleration 0x6085, 3/7 on the torque
+    limit alone (velocity reference zero at once); 1, 2, 3 then disable, 5, 6, 7 stay in quick stop
+    active holding zero velocity, from which enable operation returns (transition 16)."""
+    b, rows = _quick_stop_run(message_set, option, periods=300)
+    lsb = ROBOT.drive.rad_per_increment
+    window = _od(b, (0x606F, 0)) * lsb
+    states = [r[0] for r in rows]
+    if option == 0:
+        assert states[0] is P.SWITCH_ON_DISABLED and all(tq == 0 for *_, tq in rows)
+        assert rows[-1][1] == pytest.approx(0.5)  # nothing brakes it
+        return
+    moving = [k for k, (_, v, _) in enumerate(rows) if abs(v) > window]
+    t_brake = (moving[-1] + 1) * TS
+    if option in (1, 5):
+        decel = _od(b, (0x6084, 0)) * lsb
+    elif option in (2, 6):
+        decel = _od(b, (0x6085, 0)) * lsb
+    else:
+        decel = math.inf
+    if math.isfinite(decel):
+        assert (0.5 - window) / decel <= t_brake <= 0.5 / decel + 10 * TS
+    else:  # the loop alone: faster than the quick stop ramp
+        assert t_brake < 0.5 / (_od(b, (0x6085, 0)) * lsb)
+    assert abs(rows[-1][1]) <= window
+    if option < 5:
+        assert states[-1] is P.SWITCH_ON_DISABLED
+    else:
+        assert all(s is P.QUICK_STOP_ACTIVE for s in states)
+        assert b.drive.statusword & SW_TARGET_REACHED  # standstill reached
+        b.period(ENABLE_OP, 100)
+        assert (b.state.power, b.state.active_torque) == (P.OPERATION_ENABLED, 100)
+
+
+def test_quick_stop_torque_is_clamped_to_the_max_torque(message_set: MessageSet) -> None:
+    b, rows = _quick_stop_run(message_set, 3, rate=50.0, periods=5)
+    assert [tq for *_, tq in rows[:2]] == [-b.drive.max_torque] * 2
+    assert b.drive.statusword & SW_INTERNAL_LIMIT  # bit 11 shows the clamp in quick stop active too
+
+
+def test_quick_stop_options_4_and_8_are_refused(bench: Bench) -> None:
+    for option in (4, 8):  # slow down on the voltage limit: not simulated
+        assert _sdo_write(bench.drive, 0x605A, 0, option, 2) == 0x06090030
 
 
 def test_fault_reaction_then_fault_then_reset(bench: Bench) -> None:
@@ -637,31 +717,6 @@ def _sdo_write(drive, index: int, sub: int, value: int, size: int) -> int:
     client.on_frame(response)
     assert client.result is not None
     return client.result.abort
-
-
-@pytest.mark.parametrize(
-    ("option", "expected"),
-    [
-        (0, [P.SWITCH_ON_DISABLED, P.SWITCH_ON_DISABLED]),  # disable drive function: at once
-        (2, [P.QUICK_STOP_ACTIVE, P.SWITCH_ON_DISABLED]),  # torque cut, then switch on disabled
-        (6, [P.QUICK_STOP_ACTIVE, P.QUICK_STOP_ACTIVE]),  # stay in quick stop active
-    ],
-)
-def test_quick_stop_follows_0x605a(message_set: MessageSet, option: int, expected: list) -> None:
-    b = Bench(message_set)
-    assert _sdo_write(b.drive, 0x605A, 0, option, 2) == 0
-    b.reach(P.OPERATION_ENABLED)
-    b.period(ENABLE_OP, 800)
-    states = []
-    for _ in range(2):
-        b.period(QUICK_STOP, 800)
-        states.append(b.state.power)
-        assert b.state.active_torque == 0
-    assert states == expected
-    if option == 6:  # transition 16: enable operation leaves quick stop active
-        b.period(ENABLE_OP, 100)
-        assert (b.state.power, b.state.active_torque) == (P.OPERATION_ENABLED, 100)
-    assert _sdo_write(b.drive, 0x605A, 0, 3, 2) == 0x06090030  # slow down on current limit: not simulated
 
 
 def test_watchdog_and_heartbeat_times_are_objects_that_take_effect(message_set: MessageSet) -> None:

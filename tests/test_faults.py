@@ -85,10 +85,13 @@ class Trace:
         return next((r.n for r in self.rows if r.mode in (Mode.FAULT, Mode.QUICK_STOP)), None)
 
     def safe_from(self, drive: int | None = None) -> int | None:
-        """First period from which the drive (all four) hold zero torque to the end of the trace."""
+        """First period from which the drive (all four) no longer follow the controller's command to
+        the end of the trace: zero torque, or braking on their own in quick stop active (0x605A)."""
         first = None
+        qsa = PowerState.QUICK_STOP_ACTIVE
         for r in self.rows:
-            zero = all(t == 0 for t in r.torque) if drive is None else r.torque[drive] == 0
+            safe = [t == 0 or p is qsa for t, p in zip(r.torque, r.power, strict=True)]
+            zero = all(safe) if drive is None else safe[drive]
             if zero and first is None:
                 first = r.n
             elif not zero:
@@ -129,7 +132,8 @@ def with_firmware(**kw: object) -> RunConfig:
 
 
 def assert_safe_after_stop(trace: Trace, within: int = 1) -> None:
-    """The firmware stopped, and all four drives hold zero torque from at most `within` periods on."""
+    """The firmware stopped, and all four drives are safe (`Trace.safe_from`) from at most `within`
+    periods on."""
     assert trace.stop is not None
     safe = trace.safe_from()
     assert safe is not None and safe <= trace.stop + within, (trace.stop, safe)
@@ -377,7 +381,7 @@ def test_emcy_stops_all_drives_names_drive_and_code_and_reset_waits_for_the_caus
         run_to(loop, T + 99)
         assert loop.rig.drives[1].state.power is PowerState.FAULT  # the reset cannot clear it yet
         assert loop.firmware.status.mode is Mode.ENABLING
-        assert all(t == 0 for r in trace.rows[T + 1 :] for t in r.torque)
+        assert trace.safe_from() == T + 1  # the others brake to standstill on their own, then hold none
         run_to(loop, T + 110)  # cause gone: the next reset edge clears it, the drives enable
         assert loop.firmware.status.mode is Mode.RUNNING
         assert all(d.state.power is PowerState.OPERATION_ENABLED for d in loop.rig.drives)
@@ -395,7 +399,7 @@ def test_no_recovery_without_a_reset_and_a_lasting_cause_times_the_reset_out() -
         assert loop.firmware.status.mode is Mode.FAULT
         assert "enable timeout" in loop.firmware.status.stop_reason
         assert "drive 1: FAULT" in loop.firmware.status.stop_reason
-        assert all(t == 0 for r in trace.rows[T + 1 :] for t in r.torque)
+        assert trace.safe_from() == T + 1
 
 
 def test_encoder_glitch_beyond_the_physical_limit_is_an_encoder_fault() -> None:
@@ -607,10 +611,12 @@ def test_nothing_lost_after_an_exception_in_the_loop(tmp_path: Path) -> None:
 
 def test_nothing_lost_after_a_fault_stop_and_the_run_ends_with_the_drives_safe(tmp_path: Path) -> None:
     torques: list[list[float]] = []
+    at_rest: list[bool] = []
 
     class Watch:
         def __call__(self, loop: HilLoop, n: int) -> None:
             torques.append(loop.rig.arm_torques())
+            at_rest.append(loop.rig.axes_at_rest())
 
         def close(self) -> None:
             pass
@@ -622,12 +628,13 @@ def test_nothing_lost_after_a_fault_stop_and_the_run_ends_with_the_drives_safe(t
         dashboard=lambda loop: Watch(),
     )
     assert result.ended_by == "firmware stop: drive 3 reported EMCY 0x2310"
-    assert result.stats.periods == T + 2  # the stop period, then one more: the drives are at zero
-    assert torques[-1] == [0.0] * 4 and torques[-2] != [0.0] * 4
+    # the run goes on while the drives brake the axes to rest (0x605A), and ends once they are
+    assert at_rest[-1] and not any(at_rest[T:-1]) and result.stats.periods > T + 2
+    assert torques[-1] == [0.0] * 4 and torques[T + 2] != [0.0] * 4
     assert_complete(result, tmp_path, "fault")
     _, meta = load_recording(tmp_path / "fault.npz")
     assert meta["faults"]["faults"] == ["emcy:drive3@300,code=0x2310"]
     assert meta["faults"]["per_fault"] == [{"emcy_sent": 1}]
     modes = load_recording(tmp_path / "fault.npz")[0]["mode"]
     assert modes[-1] == int(Mode.FAULT) and modes[T - 1] == int(Mode.RUNNING)
-    assert np.all(load_recording(tmp_path / "fault.npz")[0]["torque_cmd"][T:] == 0.0)
+    assert np.all(load_recording(tmp_path / "fault.npz")[0]["torque_cmd"][T:] == 0.0)  # the controller's

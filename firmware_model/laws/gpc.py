@@ -117,6 +117,7 @@ from typing import Any
 
 import numpy as np
 
+from ..antibacklash import choose_sides, internal_preload
 from ..estimator import PRECISIONS, scalar_type
 from ..friction import FrictionModel
 from ..mechanism import Mechanism
@@ -124,8 +125,6 @@ from ..qp import QPResult, QPSolver
 from .base import LawInput, LawOutput, Reference
 
 __all__ = ["GPC", "GPCSettings"]
-
-_TWO_PI = 2.0 * math.pi
 
 
 @dataclass(frozen=True)
@@ -227,8 +226,6 @@ class GPC:
             self._sqrt, self._atan2, self._cos, self._sin = np.sqrt, np.arctan2, np.cos, np.sin
         else:
             self._sqrt, self._atan2, self._cos, self._sin = math.sqrt, math.atan2, math.cos, math.sin
-        th = np.linspace(0.0, _TWO_PI, 720, endpoint=False)
-        self._circle = np.vstack((np.cos(th), np.sin(th)))
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -539,41 +536,14 @@ class GPC:
         return np.array([n1, [c * inv2 for c in best]], dtype=self._dtype).T
 
     def _preload_torque(self, zperp: np.ndarray) -> np.ndarray:
-        """u_pre: the smallest pure internal torque Z⊥·c with σ_i·u_pre_i ≥ preload.
-
-        A 2-variable QP, min |c|² s.t. g_iᵀc ≥ p with g_i = σ_i·(row i of Z⊥), solved by enumeration:
-        its optimum has one or two active constraints, so it is the shortest feasible point among
-        p·g_i/|g_i|² (one active) and the intersections g_iᵀc = g_jᵀc = p (two active)."""
+        """u_pre: the smallest pure internal torque Z⊥·c with σ_i·u_pre_i ≥ preload
+        (`antibacklash.internal_preload`)."""
         p = float(self.settings.anti_backlash_preload)
-        rows = zperp.tolist()
-        g = [(sg * r[0], sg * r[1]) for sg, r in zip(self.sigma, rows, strict=True)]
-        cands = [(p * gx / (gx * gx + gy * gy), p * gy / (gx * gx + gy * gy)) for gx, gy in g]
-        for i in range(4):
-            for j in range(i + 1, 4):
-                det = g[i][0] * g[j][1] - g[i][1] * g[j][0]
-                if abs(det) > 1e-12:
-                    cands.append((p * (g[j][1] - g[i][1]) / det, p * (g[i][0] - g[j][0]) / det))
-        tol = p * (1.0 - 1e-9)
-        best, best_norm = (0.0, 0.0), math.inf
-        for cx, cy in cands:
-            nn = cx * cx + cy * cy
-            if nn < best_norm and all(gx * cx + gy * cy >= tol for gx, gy in g):
-                best, best_norm = (cx, cy), nn
-        self.last_preload_torque = np.array([r[0] * best[0] + r[1] * best[1] for r in rows])
+        self.last_preload_torque = np.array(internal_preload(zperp.tolist(), self.sigma, (p, p, p, p)))
         return self.last_preload_torque.astype(self._dtype)
 
     def _choose_sigma(self, zperp: np.ndarray) -> tuple[int, ...]:
-        c = zperp.astype(float, copy=False) @ self._circle  # 4 × 720 unit null-space vectors
-        if self.sigma is not None:
-            sig = np.array(self.sigma, dtype=float)[:, None]
-            if float((sig * c).min(axis=0).max()) > 1e-3:
-                return self.sigma
-        margin = np.abs(c).min(axis=0)
-        best = float(margin.max())
-        candidates = np.flatnonzero(margin >= best - 1e-3)
-        signs = np.sign(c[:, candidates])
-        pick = int(np.lexsort((-margin[candidates], -signs.sum(axis=0)))[0])
-        return tuple(int(v) for v in signs[:, pick])
+        return choose_sides(zperp, self.sigma)
 
     def _bounds(self, zperp: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Bounds on U (N×4): |u| ≤ limit, and the backlash side σ_i·u_i ≥ preload when enabled."""

@@ -69,9 +69,12 @@ def _stop_rows(result: RunResult) -> list[tuple[str, str, str]]:
     st = result.stats
     if not st.stop_periods:
         return []
+    period = result.sim_time / st.periods if st.periods else 0.0
     return [
         ("stop phase: periods", f"{st.stop_periods}", ""),
+        ("stop phase: time", f"{st.stop_periods * period:.3f}", "s"),
         ("stop phase: tool moved (max)", f"{st.stop_max_drift * 1e6:.1f}", "µm"),
         ("stop phase: to last x_des (max)", f"{st.stop_max_error * 1e6:.1f}", "µm"),
+        ("stop phase: internal torque peak", f"{st.stop_peak_internal:.3g}", "N·m"),
         ("tool speed at the end", f"{result.final_tool_speed * 1e3:.1f}", "mm/s"),
     ]

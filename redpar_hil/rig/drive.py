@@ -31,11 +31,17 @@ Behaviour (choices where CiA 301 / CiA 402 leave options open):
 - **Torque**: applied only in operation enabled while NMT operational, else zero; any INTEGER16
   target is accepted and clamped to the max torque (0x6072, ``max_torque_permille``, default the
   motor limit), clamps counted and shown in statusword bit 11 (internal limit active).
-- **Quick stop** (from operation enabled) follows 0x605A: 0 torque off and switch on disabled at
-  once; 1/2 (default 2) the torque cut at once (ramped linearly to zero over 0x2001 =
-  ``quick_stop_ramp_periods`` periods if > 0), at the first SYNC after it reached zero switch on
-  disabled; 5/6 the same ramp, then stay in quick stop active (enable operation returns, transition
-  16). 3, 4, 7, 8 (current / voltage limit) are not simulated: the write is refused.
+- **Quick stop** (from operation enabled) follows 0x605A (docs/FAULTS.md): 0 torque off and switch
+  on disabled at once (the axis coasts); otherwise the drive brakes its own axis to standstill under
+  its own velocity control, a P loop on its motor's velocity (gain 0x2002; torque clamped to 0x6072)
+  toward a reference that starts at the velocity when the quick stop began and ramps to zero at the
+  profile deceleration 0x6084 (1, 5) or the quick stop deceleration 0x6085 (2, 6), or is zero at once
+  (3, 7: "on the current limit", the torque limit alone bounds the braking). Standstill: |velocity|
+  <= 0x606F for 0x6070 ms with the reference at zero (statusword bit 10 in quick stop active). Then
+  1, 2, 3 disable (switch on disabled, transition 12: torque off, a holding brake closes); 5, 6, 7
+  stay in quick stop active holding zero velocity (enable operation returns, transition 16). 4, 8
+  (voltage limit) are not simulated: the write is refused. The loop runs once per SYNC on the velocity
+  the rig passes (the motor's, what 0x606C reports), the torque held over the period.
 - **Heartbeat consumer** (0x1016): once a consumed node's heartbeat has been seen, silence longer
   than its consumer time faults the drive (EMCY 0x8130, manufacturer_info 5, data = node id).
   Heartbeats received and a producer restarted by a write of 0x1017 are timed from the last SYNC
@@ -140,7 +146,10 @@ OBJ_CONTROLWORD = (0x6040, 0)
 OBJ_TARGET_TORQUE = (0x6071, 0)
 OBJ_VELOCITY = (0x606C, 0)
 MODE_CST = 10  # 0x6060: cyclic synchronous torque, the only mode simulated (0x6502 bit 9)
-_QUICK_STOP_OPTIONS = (0, 1, 2, 5, 6)  # 0x605A codes simulated (3, 4, 7, 8 act on current/voltage limits)
+_QUICK_STOP_OPTIONS = (0, 1, 2, 3, 5, 6, 7)  # 0x605A codes simulated (4, 8: voltage limit, not simulated)
+_QS_PROFILE = (1, 5)  # ramp at the profile deceleration 0x6084 (the others with a ramp: 0x6085)
+_QS_CURRENT_LIMIT = (3, 7)  # reference zero at once: braking bounded by the torque limit only
+_QS_GAIN_UNIT = 1e-6  # 0x2002: per-mille of rated torque per increment/s, in this unit
 EMCY_PDO_LENGTH = 0x8210  # PDO not processed due to length error
 EMCY_PDO_LENGTH_EXCEEDED = 0x8220
 
@@ -199,13 +208,12 @@ class DriveConfig:
     sync_timeout_periods: int = 5  # missing SYNC periods that trip; 0 = off
     heartbeat_time: float = 1.0  # s, heartbeat producer time (0x1017); 0 = off
     max_torque_permille: int | None = None  # 0x6072; None = the motor limit (DriveScaling)
-    quick_stop_ramp_periods: int = 0  # 0 = cut the torque at once
 
     def __post_init__(self) -> None:
         for name in ("tpdo2_every",):
             if getattr(self, name) < 1:
                 raise ValueError(f"DriveConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("rpdo_timeout_periods", "sync_timeout_periods", "quick_stop_ramp_periods"):
+        for name in ("rpdo_timeout_periods", "sync_timeout_periods"):
             if getattr(self, name) < 0:
                 raise ValueError(f"DriveConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.heartbeat_time < 0:
@@ -288,8 +296,8 @@ class DriveState:
     sync_armed: bool = False
     last_sync: float = 0.0
     next_heartbeat: float = math.inf
-    quick_stop_from: int = 0  # torque when quick stop started (ramp)
-    quick_stop_step: int = 0
+    quick_stop_ref: float | None = None  # increments/s, the quick stop's velocity reference (None: not begun)
+    quick_stop_still: int = 0  # consecutive SYNCs at standstill in quick stop
     fault_code: int = 0
     fault_info: int = 0
     fault_data: int = 0
@@ -373,7 +381,6 @@ class Drive:
             (0x1400, 5): rpdo_ms,
             (0x1801, 2): c.tpdo2_every,
             (0x2000, 0): c.sync_timeout_periods,
-            (0x2001, 0): c.quick_stop_ramp_periods,
             (0x6072, 0): lim,
             (0x1018, 4): self.node_id,  # serial number: one per simulated drive
         }
@@ -396,8 +403,15 @@ class Drive:
         self._rpdo_timeout = -(-deadline_ms * 1000 // base_us) if deadline_ms else 0
         self._sync_timeout = int(od[0x2000, 0]) if (0x2000, 0) in od else 0
         self._hb_time = int(od[0x1017, 0]) / 1000.0 if (0x1017, 0) in od else 0.0
-        self._qs_ramp = int(od[0x2001, 0]) if (0x2001, 0) in od else 0
         self._qs_option = int(od[0x605A, 0]) if (0x605A, 0) in od else 2
+        # quick stop: velocity loop gain (‰ per increment/s), reference deceleration (increments/s per
+        # SYNC; 0: reference zero at once), standstill window (increments/s) and time (SYNCs, >= 1)
+        self._qs_gain = int(od[0x2002, 0]) * _QS_GAIN_UNIT if (0x2002, 0) in od else 0.0
+        decel = (0x6084, 0) if self._qs_option in _QS_PROFILE else (0x6085, 0)
+        self._qs_decel = 0.0 if self._qs_option in _QS_CURRENT_LIMIT else _od_int(od, decel) * self.period
+        self._qs_window = _od_int(od, (0x606F, 0))
+        self._qs_still_syncs = max(1, math.ceil(_od_int(od, (0x6070, 0)) * 1e-3 / self.period - 1e-9))
+        self._home_offset = _od_int(od, (0x607C, 0))
         self.max_torque = int(od[0x6072, 0])
         consumers: dict[int, float] = {}
         for (index, sub), value in od.values.items():
@@ -447,8 +461,11 @@ class Drive:
                     word |= SW_TARGET_REACHED
             if s.limited:
                 word |= SW_INTERNAL_LIMIT
-        elif p is _P.QUICK_STOP_ACTIVE and s.active_torque == 0:
-            word |= SW_TARGET_REACHED
+        elif p is _P.QUICK_STOP_ACTIVE:
+            if s.quick_stop_still >= self._qs_still_syncs:
+                word |= SW_TARGET_REACHED  # standstill reached
+            if s.limited:
+                word |= SW_INTERNAL_LIMIT
         if s.rpdo_missed and p not in _FAULTED:
             word |= SW_WARNING
         return word
@@ -460,9 +477,25 @@ class Drive:
 
     @property
     def needs_velocity(self) -> bool:
-        """Whether the next SYNC sends a TPDO with the velocity (so the caller must pass the arm rate)."""
+        """Whether the next SYNC needs the motor velocity (so the caller must pass it): a TPDO with
+        the velocity is due, or the quick stop's velocity loop runs."""
         s = self.state
-        return s.nmt is NmtState.OPERATIONAL and self._velocity_due(s.pdo_syncs)
+        if s.power is _P.QUICK_STOP_ACTIVE:
+            return True
+        if s.nmt is not NmtState.OPERATIONAL:
+            return False
+        quick_stop_due = s.rpdo_fresh and s.pending_controlword & 0x86 == _CW_ENABLE_VOLTAGE
+        return quick_stop_due or self._velocity_due(s.pdo_syncs)
+
+    @property
+    def powered(self) -> bool:
+        """The power stage is on: operation enabled or quick stop active (a holding brake is open)."""
+        return self.state.power in _POWER_ON
+
+    @property
+    def standstill_rate(self) -> float:
+        """The standstill window 0x606F as a rate, rad/s at the arm."""
+        return self._qs_window * self._rad_per_inc
 
     @property
     def in_fault(self) -> bool:
@@ -684,12 +717,10 @@ class Drive:
         s.counters.syncs += 1
         h = self.hooks
         if not h.encoder_stuck:
-            s.position = math.floor(angle / self._rad_per_inc) + h.encoder_offset
+            s.position = math.floor(angle / self._rad_per_inc) + h.encoder_offset + self._home_offset
         p = s.power
         if p is _P.FAULT_REACTION_ACTIVE:
             p = s.power = _P.FAULT  # transition 14: the reaction (torque off) is complete
-        elif p is _P.QUICK_STOP_ACTIVE and s.active_torque == 0 and self._qs_option < 5:
-            p = s.power = _P.SWITCH_ON_DISABLED  # transition 12
         if s.nmt is NmtState.OPERATIONAL:
             s.sync_armed = True
             s.last_sync = now
@@ -724,7 +755,7 @@ class Drive:
                     s.counters.torque_clamped += 1
                 s.active_torque = tq
             elif p is _P.QUICK_STOP_ACTIVE:
-                self._quick_stop_ramp()
+                self._quick_stop_control(rate)
             else:
                 s.active_torque = 0
                 s.limited = False
@@ -740,7 +771,7 @@ class Drive:
             s.pdo_syncs += 1
         else:
             if p is _P.QUICK_STOP_ACTIVE:
-                self._quick_stop_ramp()
+                self._quick_stop_control(rate)
             else:
                 s.active_torque = 0
                 s.limited = False
@@ -749,15 +780,46 @@ class Drive:
         if now >= s.next_heartbeat:
             self._send_heartbeat(out)
 
-    def _quick_stop_ramp(self) -> None:
+    def _quick_stop_control(self, rate: float | None) -> None:
+        """One SYNC of the quick stop (module docstring): the velocity reference one ramp step nearer
+        zero, the P loop's torque for the period, and, once at standstill long enough, transition 12
+        (options 1, 2, 3) or holding zero velocity (5, 6, 7)."""
         s = self.state
-        n = self._qs_ramp
-        s.limited = False
-        if n <= 0 or s.quick_stop_step >= n:
+        if rate is None:
+            raise ValueError(
+                f"{self.name}: a quick stop needs the motor velocity at every SYNC (needs_velocity)"
+            )
+        v = rate / self._rad_per_inc  # increments/s
+        ref = s.quick_stop_ref
+        if ref is None:  # the first SYNC of the stop: from the velocity it began with (3, 7: zero)
+            ref = 0.0 if not self._qs_decel else v
+        if ref > 0.0:
+            ref = max(0.0, ref - self._qs_decel)
+        elif ref < 0.0:
+            ref = min(0.0, ref + self._qs_decel)
+        s.quick_stop_ref = ref
+        if ref == 0.0 and abs(v) <= self._qs_window:
+            s.quick_stop_still += 1
+        else:
+            s.quick_stop_still = 0
+        if s.quick_stop_still >= self._qs_still_syncs and self._qs_option < 5:
+            s.power = _P.SWITCH_ON_DISABLED  # (12) at standstill: torque off, the brake holds
             s.active_torque = 0
+            s.limited = False
             return
-        s.quick_stop_step += 1
-        s.active_torque = int(s.quick_stop_from * (n - s.quick_stop_step) / n)
+        tq = round(-self._qs_gain * (v - ref))
+        lim = self.max_torque
+        if self.hooks.torque_limit is not None and self.hooks.torque_limit < lim:
+            lim = self.hooks.torque_limit
+        s.limited = not -lim <= tq <= lim
+        s.active_torque = lim if tq > lim else -lim if tq < -lim else tq
+
+    @property
+    def at_standstill(self) -> bool:
+        """Quick stop active and the axis at standstill (bit 10 in that state); False in any other."""
+        return (
+            self.state.power is _P.QUICK_STOP_ACTIVE and self.state.quick_stop_still >= self._qs_still_syncs
+        )
 
     def _command(self, cw: int, out: list[Frame]) -> None:
         """The CiA 402 power state machine on one applied controlword (transition numbers in ())."""
@@ -788,8 +850,8 @@ class Drive:
                     s.active_torque = 0
                     return
                 s.power = _P.QUICK_STOP_ACTIVE
-                s.quick_stop_from = s.active_torque
-                s.quick_stop_step = 0
+                s.quick_stop_ref = None
+                s.quick_stop_still = 0
             elif p is _P.READY_TO_SWITCH_ON or p is _P.SWITCHED_ON:  # (7, 10)
                 s.power = _P.SWITCH_ON_DISABLED
         elif not cw & _CW_SWITCH_ON:  # shutdown (2, 6, 8)
@@ -886,6 +948,11 @@ _TX_SOURCE = {
     OBJ_CONTROLWORD: "s.controlword",
     OBJ_TARGET_TORQUE: "s.pending_torque",
 }
+
+
+def _od_int(od: ObjectDictionary, key: tuple[int, int]) -> int:
+    """An integer object's value, 0 where the dictionary (another EDS) does not have it."""
+    return int(od[key]) if key in od else 0
 
 
 def _tpdo_builder(lay: PdoLayout) -> Callable[..., bytes]:

@@ -67,7 +67,10 @@ from ..wire.bus import data_frame
 from .drive import Drive, DriveConfig, FaultDetail, Frame, missed_syncs, tx_codecs
 from .plant import Plant
 
-__all__ = ["REJECTION_LOG_LENGTH", "RIG_FLAG_BITS", "Rejection", "Rig", "RigStats"]
+__all__ = ["REJECTION_LOG_LENGTH", "REST_SPEED", "RIG_FLAG_BITS", "Rejection", "Rig", "RigStats"]
+
+REST_SPEED = 1e-3
+"""m/s: below this true tool speed, with every drive done stopping, the axes are at rest (`axes_at_rest`)."""
 
 DRIVE_NODES = ("DRIVE1", "DRIVE2", "DRIVE3", "DRIVE4")
 _NOT_MINE = "not addressed to the rig"  # a handler's answer for another node's frame: counted as ignored
@@ -210,6 +213,10 @@ class Rig:
         self._heartbeat = heartbeat
         self._next_heartbeat = 1.0
         self._ideal = _is_ideal(robot)
+        # each encoder's zero offset (rad at the arm), added to the motor angle it latches
+        offsets = robot.true_encoder_offsets
+        self._encoder_offsets = offsets if any(offsets) else None
+        self._brakes = robot.holding_brake
 
         boot: list[Frame] = [(heartbeat.frame_id, heartbeat.encode_raw(NmtState.BOOT_UP))]
         for d in self.drives:
@@ -331,6 +338,13 @@ class Rig:
         k = self._nm_per_permille
         return [d.state.active_torque * k for d in self.drives]
 
+    def axes_at_rest(self, speed: float = REST_SPEED) -> bool:
+        """After a stop: no drive brakes or drives any more (each disabled, faulted, or at standstill
+        in quick stop active, 0x605A) and the true tool point moves slower than `speed` (m/s)."""
+        s = self.plant.state
+        done = all(not d.powered or d.at_standstill for d in self.drives)
+        return done and math.hypot(s.vx, s.vy) <= speed
+
     def flags(self) -> int:
         """RIG_INTERNAL.rig_flags now."""
         b = RIG_FLAG_BITS
@@ -439,6 +453,8 @@ class Rig:
         self._coasted_since_sync = 0
         drives = self.drives
         angles = plant.drive_angles()
+        if self._encoder_offsets is not None:
+            angles = [a + e for a, e in zip(angles, self._encoder_offsets, strict=True)]
         out: list[Frame] = []
         # the arm rates only when a drive sends TPDO2 now (Drive.on_sync reads its rate only then)
         rates = plant.drive_rates() if any(d.needs_velocity for d in drives) else _NO_RATES
@@ -447,6 +463,8 @@ class Rig:
             if not (offline and d.hooks.offline):
                 d.on_sync(a, r, now, out)
         torques = self.arm_torques()
+        if self._brakes:
+            self._set_brakes(rates)
         if any(d.state.limited for d in drives):
             self._limited_since_telemetry = True
         if (self.stats.syncs - 1) % self.telemetry_every == 0:
@@ -456,6 +474,21 @@ class Rig:
         self._send(out)
         self._step_plant(torques, t_sync)
         return None
+
+    def _set_brakes(self, rates: tuple[float | None, ...] | list[float]) -> None:
+        """The holding brakes after this SYNC: open while a drive's power stage is on (operation
+        enabled, quick stop active), closed once it is off and its axis at rest (|rate| within the
+        drive's standstill window 0x606F); the plant holds the axes (Plant.brakes)."""
+        plant = self.plant
+        held = list(plant.brakes)
+        if None in rates:
+            rates = plant.drive_rates()
+        for i, (d, r) in enumerate(zip(self.drives, rates, strict=True)):
+            if d.powered:
+                held[i] = False
+            elif not held[i] and r is not None and abs(r) <= d.standstill_rate:
+                held[i] = True
+        plant.brakes = tuple(held)
 
     def _step_plant(self, torques: list[float], t: float) -> None:
         """One plant period from ``t`` holding ``torques``; a failure faults every drive."""

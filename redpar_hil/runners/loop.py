@@ -54,7 +54,9 @@ class LoopStats:
     stop_periods: int = 0  # periods with the firmware stopped (quick stop or fault)
     stop_max_drift: float = 0.0  # m, max |x_true - x_true at the stop|, over every stop
     stop_max_error: float = 0.0  # m, max |last x_des - x_true| while stopped
+    stop_peak_internal: float = 0.0  # N·m, internal torque while stopped (the drives braking on their own)
     stop_origin: tuple[float, float] | None = None  # the true point at the current stop, if stopped
+    stop_start: int = 0  # the period of the current (last) stop
     peak_torque: list[float] = field(default_factory=lambda: [0.0] * 4)
     sum_sq_torque: list[float] = field(default_factory=lambda: [0.0] * 4)
     peak_internal: float = 0.0
@@ -195,7 +197,10 @@ class HilLoop:
         st.stop_periods += 1
         if st.stop_origin is None:
             st.stop_origin = self.x_true
+            st.stop_start = self.n
         st.stop_max_drift = max(st.stop_max_drift, math.dist(self.x_true, st.stop_origin))
+        if self.n >= st.stop_start + 2:  # the drives' own torques (the quick stop acts at the next SYNC)
+            st.stop_peak_internal = max(st.stop_peak_internal, self.internal_torque)
         out = self.firmware.status.last_output
         if out is not None:
             st.stop_max_error = max(st.stop_max_error, math.dist(out.x_des, self.x_true))

@@ -43,7 +43,7 @@ import can
 import numpy as np
 from rich.console import Console
 
-from firmware_model.cia402 import NmtState, PowerState
+from firmware_model.cia402 import NmtState, done_stopping
 from firmware_model.codec import MessageSet
 from firmware_model.cycle import Firmware, Mode
 
@@ -53,7 +53,15 @@ from ..wire.bus import BusSettings, data_frame, open_bus, resolve_bus_settings
 from ..wire.remote import BUS_ERRORS, describe_bus_error, no_delay, shutdown_quietly
 from .pacer import LatenessHistogram, Pacer
 from .recorder import Recorder, RecorderError
-from .run import CAN_LOG_SUFFIXES, RunOptions, _CanLog, _check_output, _recorder_observer, run_meta
+from .run import (
+    CAN_LOG_SUFFIXES,
+    STOP_LIMIT,
+    RunOptions,
+    _CanLog,
+    _check_output,
+    _recorder_observer,
+    run_meta,
+)
 from .session import build_firmware, build_reference, build_rig
 from .signals import StopRequest, stop_on_signals
 
@@ -64,15 +72,6 @@ LOCKSTEP_SYNC_SILENCE = 5.0  # s of wall time without SYNC after which the locks
 # (with 1.5 s, a live controller's SYNCs came that far apart on a 2-CPU machine at load 9: the rig moved
 # its clock on by the watchdog time, and its telemetry's sim_time was 10 ms ahead of the in-process run)
 REALTIME_FEEDBACK_WINDOW = 0.6  # of Ts after the boundary: the real-time controller's TPDO1 deadline
-_ZERO_TORQUE_STATES = frozenset(
-    {
-        PowerState.NOT_READY_TO_SWITCH_ON,
-        PowerState.SWITCH_ON_DISABLED,
-        PowerState.READY_TO_SWITCH_ON,
-        PowerState.SWITCHED_ON,
-        PowerState.FAULT,
-    }
-)
 
 
 class RoleError(ValueError):
@@ -213,6 +212,7 @@ class ControllerRole:
         console: Console,
     ) -> None:
         self.cfg = cfg
+        self.messages = messages
         self.bus = bus
         self.console = console
         self.outputs = outputs
@@ -400,7 +400,10 @@ class ControllerRole:
         console, fw = self.console, self.firmware
         ended_by = "completed"
         code = exit_codes.COMPLETED
-        finished = _ControllerFinished(self.periods, self.cfg.rig.rpdo_timeout, self.cfg.rig.sync_timeout)
+        rig = self.cfg.rig
+        finished = _ControllerFinished(
+            self.periods, rig.rpdo_timeout, rig.sync_timeout, self.period, self.messages
+        )
         wall0 = time.perf_counter()
         try:
             if self.wait_boot:
@@ -503,14 +506,24 @@ class _BootTimeout(Exception):
 
 class _ControllerFinished:
     """The `all` role's end rule from what reaches the controller: its periods done (counted from
-    the start of the cyclic phase), or - after a firmware stop - every drive reporting a
-    zero-torque state, or the drives' watchdog time plus two periods."""
+    the start of the cyclic phase), or - after a firmware stop - every drive reporting it is done
+    stopping (`cia402.done_stopping`: disabled, faulted, or at standstill in quick stop active), or
+    STOP_LIMIT, or no drive heard for the drives' watchdog time plus two periods (they get safe on
+    their own).  The controller does not see the tool's speed: an axis a drive let coast (0x605A =
+    0) may still move when this ends."""
 
-    def __init__(self, periods: int | None, rpdo_timeout: int, sync_timeout: int) -> None:
+    def __init__(
+        self, periods: int | None, rpdo_timeout: int, sync_timeout: int, period: float, messages: MessageSet
+    ) -> None:
         self.periods = periods
         self.grace = max(rpdo_timeout, sync_timeout) + 2
+        self.limit = max(self.grace, round(STOP_LIMIT / period))
+        self._statusword = {
+            c.frame_id: c.decode_raw for c in (messages.frame(f"TPDO1_DRIVE{i}") for i in range(1, 5))
+        }
         self.started_at: int | None = None
         self.stopped_at: int | None = None
+        self.heard_at = 0  # the last period in which a drive's TPDO1 came
 
     def __call__(self, loop: ControllerRole) -> bool:
         st = loop.firmware.status
@@ -518,10 +531,13 @@ class _ControllerFinished:
             self.started_at = loop.n - st.k
         if loop.stopped:
             if self.stopped_at is None:
-                self.stopped_at = loop.n
-            reported = {fid for fid, _ in loop.received if fid in loop._tpdo1}
-            safe = len(reported) == 4 and all(s in _ZERO_TORQUE_STATES for s in st.drive_states)
-            return safe or loop.n - self.stopped_at >= self.grace
+                self.stopped_at = self.heard_at = loop.n
+            words = {fid: self._statusword[fid](d)[0] for fid, d in loop.received if fid in self._statusword}
+            if words:
+                self.heard_at = loop.n
+            safe = len(words) == 4 and all(done_stopping(w) for w in words.values())
+            silent = loop.n - self.heard_at >= self.grace
+            return safe or silent or loop.n - self.stopped_at >= self.limit
         self.stopped_at = None
         return self.periods is not None and loop.n - (self.started_at or 0) >= self.periods
 

@@ -9,9 +9,11 @@ lateness samples are one number; RunResult.signal says which signal it was.
 
 Faults (RunOptions.faults after the configuration's [[fault]] tables) are applied by one
 FaultInjector inside the loop; what it did is in RunResult.faults and the recording's metadata.
-After a firmware stop (stop_on_fault) the run goes on until every drive holds zero torque - the
-quick stop reaches the drives at the next SYNC, or their own watchdogs cut the torque - or at most
-the drives' watchdog time plus two periods, so that the recording ends with the drives safe.
+After a firmware stop (stop_on_fault) the run goes on, recording, until the axes are at rest - the
+quick stop reaches the drives at the next SYNC and each brakes its axis to standstill, then
+disables (0x605A), or their own watchdogs cut the torque; the true tool point slower than 1 mm/s
+(`Rig.axes_at_rest`) - or at most STOP_LIMIT after the stop (at least the drives' watchdog time plus
+two periods), so that the recording ends with the mechanism at rest and the drives safe.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from .session import build_firmware, build_reference, build_rig, configured_bus_
 from .signals import stop_on_signals
 
 MODES = ("lockstep", "realtime")
+STOP_LIMIT = 2.0  # s of simulated time after a firmware stop: the run ends then even if not at rest
 
 
 @dataclass(frozen=True)
@@ -292,6 +295,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             ),  # q on the dashboard
             opts.stop_on_fault,
             cfg.rig,
+            cfg.robot.period,
         )
         wall0 = time.perf_counter()
         try:
@@ -389,7 +393,8 @@ def _check_output(path: Path, what: str) -> None:
 class _Finished:
     """When a run ends: its periods done (counted from the start of the cyclic phase, in simulated
     time: a stop does not stretch the run), asked to stop, or - with stop_on_fault - the firmware
-    stopped and the drives are safe (zero torque) or had their watchdog time to get there."""
+    stopped and the axes are at rest (`Rig.axes_at_rest`), or STOP_LIMIT has passed since (at least
+    the drives' watchdog time plus two periods: the time they need to get safe on their own)."""
 
     def __init__(
         self,
@@ -397,11 +402,12 @@ class _Finished:
         should_stop: Callable[[], bool] | None,
         stop_on_fault: bool,
         rig: Any,
+        period: float,
     ) -> None:
         self.periods = periods
         self.should_stop = should_stop
         self.stop_on_fault = stop_on_fault
-        self.grace = max(rig.rpdo_timeout, rig.sync_timeout) + 2
+        self.grace = max(max(rig.rpdo_timeout, rig.sync_timeout) + 2, round(STOP_LIMIT / period))
         self.stopped_at: int | None = None
         self.started_at: int | None = None  # loop period in which the cyclic phase began
 
@@ -413,8 +419,7 @@ class _Finished:
             if self.stopped_at is None:
                 self.stopped_at = loop.n
             if self.stop_on_fault:
-                safe = all(d.state.active_torque == 0 for d in loop.rig.drives)
-                return safe or loop.n - self.stopped_at >= self.grace
+                return loop.rig.axes_at_rest() or loop.n - self.stopped_at >= self.grace
         else:
             self.stopped_at = None
         if self.periods is not None and loop.n - (self.started_at or 0) >= self.periods:

@@ -12,6 +12,8 @@ from dataclasses import replace
 import can
 import numpy as np
 
+from firmware_model.antibacklash import Preloaded, sides_at
+from firmware_model.boot import BootConfig
 from firmware_model.codec import MessageSet
 from firmware_model.cycle import Firmware
 from firmware_model.fixed_point import OverflowCounter
@@ -101,11 +103,17 @@ def build_law(cfg: RunConfig, counter: OverflowCounter, mechanism: Mechanism | N
             counter,
             FrictionModel(fr.viscous, fr.coulomb, fr.velocity_band),
         )
-        return custom.factory(context, custom.settings)
+        return _preloaded(cfg, mech, custom.factory(context, custom.settings))
     if cfg.law == "decentralized":
-        return DecentralizedPSD(mech, robot.drive, cfg.decentralized, robot.period, cfg.arithmetic, counter)
+        return _preloaded(
+            cfg,
+            mech,
+            DecentralizedPSD(mech, robot.drive, cfg.decentralized, robot.period, cfg.arithmetic, counter),
+        )
     if cfg.law == "centralized":
-        return CentralizedPSD(mech, cfg.centralized, robot.period, cfg.arithmetic, counter)
+        return _preloaded(
+            cfg, mech, CentralizedPSD(mech, cfg.centralized, robot.period, cfg.arithmetic, counter)
+        )
     from firmware_model.laws.gpc import GPC, GPCLaw, GPCSettings
 
     g = cfg.gpc
@@ -119,6 +127,32 @@ def build_law(cfg: RunConfig, counter: OverflowCounter, mechanism: Mechanism | N
     )
     gpc = GPC(mech, settings, robot.period, friction=controller_friction(cfg))
     return GPCLaw(gpc, soft_start_periods=round(g.soft_start / robot.period))
+
+
+def _preloaded(cfg: RunConfig, mechanism: Mechanism, law: ControlLaw) -> ControlLaw:
+    """The law with the configured anti-backlash preload on its command (none: the law as it is)."""
+    return Preloaded(law, mechanism, cfg.anti_backlash_preload) if cfg.anti_backlash_preload > 0 else law
+
+
+def home_offsets(cfg: RunConfig) -> tuple[int, ...] | None:
+    """The home offsets (0x607C, increments) the boot-up writes into the drives, None for none: minus
+    the calibrated encoder zero offsets ([robot.calibrated] encoder_offsets) and, with an
+    anti-backlash preload and [boot] flank_compensation, minus half the nominal backlash on each
+    drive's preload side at the tool's start (where its motor rests, ahead of its arm)."""
+    robot = cfg.robot
+    rad = [-e for e in robot.calibrated_encoder_offsets or (0.0,) * 4]
+    if cfg.boot.flank_compensation and cfg.preload > 0 and robot.backlash > 0:
+        sides = sides_at(robot.controller_mechanism(), *TOOL_START)
+        rad = [r - s * 0.5 * robot.backlash for r, s in zip(rad, sides, strict=True)]
+    if not any(rad):
+        return None
+    lsb = robot.drive.rad_per_increment
+    return tuple(round(r / lsb) for r in rad)
+
+
+def build_boot(cfg: RunConfig) -> BootConfig | None:
+    """What the firmware's boot-up writes into the drives ([boot], the robot's units, home offsets)."""
+    return boot_config(cfg.boot, cfg.robot.period, cfg.rig, cfg.robot.drive, home_offsets(cfg))
 
 
 def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -> Firmware:
@@ -137,7 +171,7 @@ def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -
         precision="float32" if cfg.arithmetic == "fixed" else "float64",
         counter=counter,
         friction=controller_friction(cfg),
-        boot=boot_config(cfg.boot, cfg.robot.period, cfg.rig),
+        boot=build_boot(cfg),
     )
 
 
