@@ -6,12 +6,16 @@ point of each pose is eliminated by the firmware's own forward kinematics (`Mech
 least-squares fit over the arms, variable projection), so the residuals are exactly the loop-closure
 misses the firmware sees; their derivatives come from `Mechanism.closure_jacobians`.
 
-Angles do not change when the whole mechanism is moved or scaled, so the encoders alone cannot see
-the placement (x, y) and the scale of the mechanism: three directions of the 16 parameters.  The
-identification reports them (singular values, the directions named) and keeps them at the nominal
-values (the gauge: the estimate is the member of the family the encoders cannot tell apart that
-differs from the nominal geometry only in seen directions); external measurements of the tool point
-(a simulated laser tracker, from the true plant) fix them: two points fix all three.
+The parameters: the 16 of the geometry and, by default, the four encoder zero offsets (what each
+encoder reads minus its arm's true angle; `identify(offsets=False)` takes them as zero).  Angles
+do not change when the whole mechanism is moved or scaled, and with offsets a rotation of the
+whole mechanism changes every angle by the same amount, which the offsets absorb: the encoders
+alone cannot see the placement (x, y), the scale and - with offsets - the rotation of the
+mechanism.  The identification reports them (singular values, the directions named) and keeps
+them at the nominal values (the gauge: the estimate is the member of the family the encoders
+cannot tell apart that differs from the nominal geometry only in seen directions); external
+measurements of the tool point (a simulated laser tracker, from the true plant) fix them: one
+point fixes the translation, two fix all four.
 
 Pipeline: `calibration_run` (a lockstep run over the wire through a grid of stops, the encoder
 counts as the controller decoded them from TPDO1) -> `measurements_from_recording` -> `identify`
@@ -221,6 +225,10 @@ class Measurements:
     x_true: np.ndarray | None = None  # (M, 2) m
     min_sin_elbow: float = 0.2
     meta: dict[str, Any] = field(default_factory=dict, compare=False)
+    # the encoders' true zero offsets as the counts carry them (the robot's, plus the home offsets
+    # the run's boot-up wrote), rad at the arm; None where unknown
+    true_offsets: np.ndarray | None = None
+    applied_offsets: np.ndarray = field(default_factory=lambda: np.zeros(4))  # home offsets, rad
 
     def with_external(self, k: int) -> Measurements:
         """The same data with only the first k tracker points (k = 0: encoders only)."""
@@ -274,6 +282,11 @@ def measurements_from_recording(
     counts = np.round(q_enc[rows] / lsb)
     if len(rows) < 4:
         raise CalibrationError(f"{path}: {len(rows)} poses; the identification needs at least 4")
+    applied = np.array(meta.get("home_offsets") or [0, 0, 0, 0], dtype=float) * lsb
+    dev = meta.get("inaccuracy_deviations", {})
+    true_offsets = (
+        np.array(dev.get("encoder_offset", (0.0,) * 4), dtype=float) + applied if true is not None else None
+    )
     return Measurements(
         q1=counts * lsb,
         nominal=nominal,
@@ -285,52 +298,67 @@ def measurements_from_recording(
         x_true=x_true[rows],
         min_sin_elbow=float(robot.get("min_sin_elbow", 0.2)),
         meta=meta,
+        true_offsets=true_offsets,
+        applied_offsets=applied,
     )
 
 
 # ---------------------------------------------------------------------------- identification
-def similarity_basis(p: np.ndarray) -> dict[str, np.ndarray]:
-    """Unit parameter directions that leave every drive angle unchanged (translation x, y and
-    scale about the origin at `p`), and the rotation about the origin, which changes all drive
-    angles by the same amount (the encoders see it; a drive zero offset would hide it)."""
-    tx, ty, rot = np.zeros(16), np.zeros(16), np.zeros(16)
-    tx[0:8:2] = 1.0
-    ty[1:8:2] = 1.0
-    rot[0:8:2], rot[1:8:2] = -p[1:8:2], p[0:8:2]
-    out = {"x translation": tx, "y translation": ty, "scale": p.copy(), "rotation": rot}
-    return {k: v / np.linalg.norm(v) for k, v in out.items()}
+OFFSET_PARAMETERS = tuple(f"e{i + 1}" for i in range(N_ARMS))
+"""Names of the encoder zero offsets, after the geometry's `GEOMETRY_PARAMETERS`."""
+
+
+def parameter_names(offsets: bool) -> tuple[str, ...]:
+    return (*GEOMETRY_PARAMETERS, *OFFSET_PARAMETERS) if offsets else GEOMETRY_PARAMETERS
+
+
+def similarity_basis(theta: np.ndarray) -> dict[str, np.ndarray]:
+    """Unit parameter directions at `theta` (16 geometric parameters, then 4 offsets if it has 20):
+    translation x, y and scale about the origin, which leave every measured drive angle unchanged,
+    and the rotation about the origin, which turns every arm's angle by the same amount - unchanged
+    only where the offsets absorb it (with 16 parameters the encoders see it)."""
+    t = _similarity_matrix(theta, rotation=True)
+    names = ("x translation", "y translation", "scale", "rotation")
+    return {k: t[:, j] / np.linalg.norm(t[:, j]) for j, k in enumerate(names)}
 
 
 class _Problem:
     """Weighted residuals and their Jacobian: loop closure of every pose (1/σ_r), tracker points (1/σ_t).
 
-    σ_r = l1·σ_q with σ_q = LSB/√12 (uniform quantisation) is the size of an arm's closure miss that
-    one encoder's rounding makes; σ_t is the tracker's (at least σ_r: a noise-free tracker is not
-    trusted beyond the encoders)."""
+    The drive angles are read at the middle of each encoder increment, as the firmware reads them
+    ((count + ½)·LSB: no mean bias), less the offsets being identified.  σ_r = l1·σ_q with
+    σ_q = LSB/√12 (uniform quantisation) is the size of an arm's closure miss that one encoder's
+    rounding makes; σ_t is the tracker's (at least σ_r: a noise-free tracker is not trusted beyond
+    the encoders)."""
 
-    def __init__(self, m: Measurements):
+    def __init__(self, m: Measurements, offsets: bool):
         self.m = m
+        self.offsets = offsets
+        self.n_par = 4 * N_ARMS + (N_ARMS if offsets else 0)
+        self.q_mid = m.q1 + 0.5 * m.lsb
         self.sigma_q = m.lsb / math.sqrt(12.0)
         self.sigma_r = float(np.mean(m.nominal.proximal_lengths)) * self.sigma_q
         self.sigma_t = max(m.tracker_sigma, self.sigma_r)
         self.guess = [(0.0, 0.0)] * len(m.q1)
         self.ext = dict(zip(m.ext_rows.tolist(), range(len(m.ext_rows)), strict=True))
 
-    def evaluate(self, p: np.ndarray, derivatives: bool = True) -> dict[str, np.ndarray]:
-        """Residuals r (weighted), Jacobian J = dr/dp, and the noise maps G = dr/dq (per angle),
+    def evaluate(self, theta: np.ndarray, derivatives: bool = True) -> dict[str, np.ndarray]:
+        """Residuals r (weighted), Jacobian J = dr/dθ, and the noise maps G = dr/dq (per angle),
         H = dr/dm (per tracker coordinate), all weighted.  The derivatives of the eliminated tool
-        point are Gauss-Newton's (Kaufman's variable projection): exact where the arms close."""
+        point are Gauss-Newton's (Kaufman's variable projection): exact where the arms close; an
+        offset enters as minus its angle (dr/de_i = −dr/dq_i)."""
         m = self.m
-        mech = Mechanism(geometry_from_vector(p, m.nominal.elbow), min_sin_elbow=m.min_sin_elbow)
+        mech = Mechanism(geometry_from_vector(theta[:16], m.nominal.elbow), min_sin_elbow=m.min_sin_elbow)
+        offsets = theta[16:] if self.offsets else np.zeros(N_ARMS)
         n_pose, n_ext = len(m.q1), len(m.ext_rows)
         rows = 4 * n_pose + 2 * n_ext
         r = np.zeros(rows)
-        jac = np.zeros((rows, 16))
+        jac = np.zeros((rows, self.n_par))
         g = np.zeros((rows, 4 * n_pose))
         h = np.zeros((rows, 2 * n_ext))
         tool = np.zeros((n_pose, 2))
         wr, wt = 1.0 / self.sigma_r, 1.0 / self.sigma_t
-        for k, q in enumerate(m.q1.tolist()):
+        for k, q in enumerate((self.q_mid - offsets).tolist()):
             try:
                 fr = mech.forward(q, self.guess[k])
             except (ZeroDivisionError, ValueError, OverflowError):
@@ -353,19 +381,23 @@ class _Problem:
             # the tool point is the least-squares fit: dP = -A⁻¹ jpᵀ dr (variable projection)
             solve = -np.linalg.solve(jp.T @ jp, jp.T)
             dp_dp, dp_dq = solve @ jg, solve * dq
-            jac[sl] = (jg + jp @ dp_dp) * wr
             g[sl, sl] = (np.diag(dq) + jp @ dp_dq) * wr
+            jac[sl, :16] = (jg + jp @ dp_dp) * wr
+            if self.offsets:
+                jac[sl, 16:] = -g[sl, sl]
             if e is not None:
                 er = slice(4 * n_pose + 2 * e, 4 * n_pose + 2 * e + 2)
-                jac[er] = dp_dp * wt
+                jac[er, :16] = dp_dp * wt
                 g[er, sl] = dp_dq * wt
+                if self.offsets:
+                    jac[er, 16:] = -g[er, sl]
                 h[er, 2 * e : 2 * e + 2] = -np.eye(2) * wt
         return {"r": r, "J": jac, "G": g, "H": h, "tool": tool}
 
 
 @dataclass(frozen=True)
 class Identification:
-    """The calibrated geometry and what the data could tell about it (SI units)."""
+    """The calibrated geometry and encoder offsets and what the data could tell about them (SI)."""
 
     nominal: Geometry
     estimate: Geometry
@@ -376,21 +408,37 @@ class Identification:
     lsb: float
     singular_values: np.ndarray  # of the weighted identification Jacobian at the estimate
     unseen: dict[str, float]  # named direction -> share of it the data cannot see (1 = unseen)
-    unseen_mix: np.ndarray  # 3 × n: the combinations of (x, y translation, scale) kept at nominal
+    unseen_mix: np.ndarray  # (3 or 4) × n: the combinations of the similarity family kept at nominal
     loop_rms_before: float  # m, RMS loop-closure miss on the nominal geometry
     loop_rms_after: float  # m, on the estimate
     tracker_rms_before: float  # m, tool point vs tracker
     tracker_rms_after: float
-    predicted_bias: np.ndarray  # (16,) m, the half-LSB floor of the encoder latch, propagated
-    predicted_std: np.ndarray  # (16,) m, quantisation and tracker noise, propagated
+    predicted_std: np.ndarray  # (n,) m and rad, quantisation and tracker noise, propagated
     nfev: int
+    offsets: np.ndarray | None = None  # (4,) rad, the encoder zero offsets identified (None: not)
+    true_offsets: np.ndarray | None = None  # (4,) rad, as the counts carry them (None: unknown)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return parameter_names(self.offsets is not None)
+
+    @property
+    def theta(self) -> np.ndarray:
+        """The estimate as one vector: the geometry (m), then the offsets (rad) if identified."""
+        return _theta(self.estimate, self.offsets)
+
+    @property
+    def true_theta(self) -> np.ndarray | None:
+        """The truth as `theta` has it; None where it is unknown."""
+        if self.true is None or (self.offsets is not None and self.true_offsets is None):
+            return None
+        return _theta(self.true, self.true_offsets if self.offsets is not None else None)
 
     @property
     def error(self) -> np.ndarray | None:
-        """Estimate - true geometry (16,), m; None where the truth is unknown."""
-        if self.true is None:
-            return None
-        return geometry_vector(self.estimate) - geometry_vector(self.true)
+        """Estimate - truth (m, rad), in `names` order; None where the truth is unknown."""
+        true = self.true_theta
+        return None if true is None else self.theta - true
 
     @property
     def seen_error(self) -> np.ndarray | None:
@@ -405,30 +453,37 @@ class Identification:
         return self.unseen_mix.shape[1]
 
     def remove_unseen(self, e: np.ndarray) -> np.ndarray:
-        """`e` without its least-squares fit by the unseen directions (at the true geometry)."""
+        """`e` without its least-squares fit by the unseen directions (at the true parameters)."""
         if self.null_rank == 0:
             return e
-        t = _similarity_matrix(geometry_vector(self.true or self.estimate)) @ self.unseen_mix
+        at = self.true_theta if self.true_theta is not None else self.theta
+        t = _similarity_matrix(at, rotation=self.offsets is not None) @ self.unseen_mix
         return e - t @ np.linalg.lstsq(t, e, rcond=None)[0]
 
     def within_bound(self, k: float = 4.0) -> np.ndarray:
-        """Per parameter: |seen error - predicted bias| <= k·predicted std (+ 1e-12 m)."""
+        """Per parameter: |seen error| <= k·predicted std (+ 1e-12 m or rad)."""
         e = self.seen_error
         if e is None:
-            raise CalibrationError("the recording does not hold the true geometry")
-        return np.abs(e - self.predicted_bias) <= k * self.predicted_std + 1e-12
+            raise CalibrationError("the recording does not hold the true geometry and offsets")
+        return np.abs(e) <= k * self.predicted_std + 1e-12
 
 
-def identify(m: Measurements, max_nfev: int = 50) -> Identification:
-    """Least squares of the 16 geometric parameters from the loop closure of every pose and the
-    tracker points; the directions the data cannot see stay at the nominal values, reported."""
-    prob = _Problem(m)
-    p0 = geometry_vector(m.nominal)
+def _theta(geometry: Geometry, offsets: np.ndarray | None) -> np.ndarray:
+    v = geometry_vector(geometry)
+    return v if offsets is None else np.concatenate([v, np.asarray(offsets, dtype=float)])
+
+
+def identify(m: Measurements, max_nfev: int = 50, offsets: bool = True) -> Identification:
+    """Least squares of the geometry (16 parameters) and, with `offsets`, the four encoder zero
+    offsets from the loop closure of every pose and the tracker points; the directions the data
+    cannot see stay at the nominal values (offsets 0), reported."""
+    prob = _Problem(m, offsets)
+    p0 = _theta(m.nominal, np.zeros(N_ARMS) if offsets else None)
     try:
         at_nominal = prob.evaluate(p0)
     except WorkspaceError as exc:  # pragma: no cover - forward does not raise
         raise CalibrationError(str(exc)) from None
-    v, mix = _gauge(at_nominal["J"], len(m.q1), p0)
+    v, mix = _gauge(at_nominal["J"], len(m.q1), p0, offsets)
 
     def fun(z: np.ndarray) -> np.ndarray:
         return prob.evaluate(p0 + v @ z, derivatives=False)["r"]
@@ -446,19 +501,19 @@ def identify(m: Measurements, max_nfev: int = 50) -> Identification:
     s = np.linalg.svd(jw, compute_uv=False)
     # what stays unseen, taken at the estimate: there the tracker points' tool points are the
     # measured ones, so e.g. "scale about the one tracker point" is exact, not the nominal's guess
-    _, mix = _gauge(jw, len(m.q1), p)
-    fixed = np.linalg.qr(_similarity_matrix(p) @ mix)[0] if mix.size else np.zeros((16, 0))
+    _, mix = _gauge(jw, len(m.q1), p, offsets)
+    n = prob.n_par
+    fixed = np.linalg.qr(_similarity_matrix(p, offsets) @ mix)[0] if mix.size else np.zeros((n, 0))
     unseen = {k: float(np.linalg.norm(fixed.T @ b)) for k, b in similarity_basis(p).items()}
-    # linear propagation into the estimate: δp = -V (J V)⁺ (G δq + H δm)
+    # linear propagation into the estimate: δθ = -V (J V)⁺ (G δq + H δm)
     pinv = -v @ np.linalg.pinv(jw @ v)
-    bias = pinv @ (at_est["G"] @ np.full(at_est["G"].shape[1], -0.5 * m.lsb))
     cov = prob.sigma_q**2 * (pinv @ at_est["G"]) @ (pinv @ at_est["G"]).T
     if len(m.ext_rows):
         ph = pinv @ at_est["H"]
         cov += m.tracker_sigma**2 * ph @ ph.T
     ident = Identification(
         nominal=m.nominal,
-        estimate=geometry_from_vector(p, m.nominal.elbow),
+        estimate=geometry_from_vector(p[:16], m.nominal.elbow),
         true=m.true,
         n_poses=len(m.q1),
         n_external=len(m.ext_rows),
@@ -471,49 +526,65 @@ def identify(m: Measurements, max_nfev: int = 50) -> Identification:
         loop_rms_after=_rms(at_est["r"][: 4 * len(m.q1)] * prob.sigma_r),
         tracker_rms_before=_rms(at_nominal["r"][4 * len(m.q1) :] * prob.sigma_t),
         tracker_rms_after=_rms(at_est["r"][4 * len(m.q1) :] * prob.sigma_t),
-        predicted_bias=np.zeros(16),
-        predicted_std=np.zeros(16),
+        predicted_std=np.zeros(n),
         nfev=sol.nfev,
+        offsets=p[16:].copy() if offsets else None,
+        true_offsets=m.true_offsets,
     )
     std_seen = np.sqrt(np.clip(np.diag(_project_cov(ident, cov)), 0.0, None))
-    return replace(ident, predicted_bias=ident.remove_unseen(bias), predicted_std=std_seen)
+    return replace(ident, predicted_std=std_seen)
 
 
-def _gauge(jw: np.ndarray, n_pose: int, p0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(V, mix): the directions the identification moves (16 × rank, orthonormal), and the
-    combinations of (x translation, y translation, scale) it keeps at p0 (3 × unseen).
+def _gauge(jw: np.ndarray, n_pose: int, p0: np.ndarray, offsets: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(V, mix): the directions the identification moves (n × rank, orthonormal), and the
+    combinations of the similarity family (x, y translation, scale and, with offsets, rotation) it
+    keeps at p0 (3 or 4 × unseen).
 
-    Translation and scale of the whole mechanism change no drive angle, so the loop-closure rows see
-    them only through the misfit of the starting geometry (r(s·p) = s·r(p)): not at all at the
-    solution.  What of them the data sees comes from the tracker rows alone: the part of that
-    3-dimensional family the tracker rows do not see is kept at p0 (reported as unseen)."""
-    t = _similarity_matrix(p0)
+    Translation and scale of the whole mechanism change no drive angle (nor, absorbed by the
+    offsets, does a rotation), so the loop-closure rows see them only through the misfit of the
+    starting geometry (r(s·p) = s·r(p)): not at all at the solution.  What of them the data sees
+    comes from the tracker rows alone: the part of that family the tracker rows do not see is kept
+    at p0 (reported as unseen)."""
+    t = _similarity_matrix(p0, offsets)
     tracker = jw[4 * n_pose :] @ t
-    seen, vt = 0, np.eye(3)
+    k = t.shape[1]
+    seen, vt = 0, np.eye(k)
     if tracker.size:
         _, s, vt = np.linalg.svd(tracker)
         seen = int((s > NULL_TOLERANCE * s[0]).sum()) if s[0] > 0 else 0
-    mix = vt[seen:].T  # 3 × (3 - seen): unseen combinations of translation and scale
+    mix = vt[seen:].T  # k × (k - seen): unseen combinations of the family
+    n = len(p0)
     if not mix.size:
-        return np.eye(16), mix
+        return np.eye(n), mix
     fixed = t @ mix
-    q, _ = np.linalg.qr(np.column_stack([fixed, np.eye(16)]))
+    q, _ = np.linalg.qr(np.column_stack([fixed, np.eye(n)]))
     return q[:, fixed.shape[1] :], mix
 
 
-def _similarity_matrix(p: np.ndarray) -> np.ndarray:
-    """16 × 3: the x translation, y translation and scale directions at p, unnormalised (a unit move
-    of every base point; p itself), so that a combination means the same at any p: scaling about a
-    point c is p - c_x·t_x - c_y·t_y wherever p is."""
-    tx, ty = np.zeros(16), np.zeros(16)
+def _similarity_matrix(theta: np.ndarray, rotation: bool) -> np.ndarray:
+    """n × (3 or 4): the x translation, y translation, scale and (`rotation`) rotation directions at
+    θ, unnormalised (a unit move of every base point; the geometry itself; the base points turned
+    by a unit angle about the origin, every offset by minus it), so that a combination means the
+    same at any θ: scaling about a point c is the scale column - c_x·t_x - c_y·t_y wherever θ is."""
+    n = len(theta)
+    tx, ty, sc = np.zeros(n), np.zeros(n), np.zeros(n)
     tx[0:8:2] = 1.0
     ty[1:8:2] = 1.0
-    return np.column_stack([tx, ty, p])
+    sc[:16] = theta[:16]
+    cols = [tx, ty, sc]
+    if rotation:
+        rot = np.zeros(n)
+        rot[0:8:2], rot[1:8:2] = -theta[1:8:2], theta[0:8:2]
+        if n > 16:
+            rot[16:] = -1.0
+        cols.append(rot)
+    return np.column_stack(cols)
 
 
 def _project_cov(ident: Identification, cov: np.ndarray) -> np.ndarray:
     """The covariance of the seen error (`Identification.remove_unseen` applied to both sides)."""
-    q = np.column_stack([ident.remove_unseen(c) for c in np.eye(16)])
+    n = len(cov)
+    q = np.column_stack([ident.remove_unseen(c) for c in np.eye(n)])
     return q @ cov @ q.T
 
 
@@ -530,7 +601,7 @@ def identifiability_by_external(m: Measurements, counts: tuple[int, ...] = (0, 1
         if k > len(m.ext_rows):
             break
         ident = identify(m.with_external(k))
-        s = ident.singular_values[: 16 - ident.null_rank]
+        s = ident.singular_values[: len(ident.singular_values) - ident.null_rank]
         row: dict[str, Any] = {
             "external": k,
             "unseen": [n for n, share in ident.unseen.items() if share > 0.5],
@@ -543,25 +614,45 @@ def identifiability_by_external(m: Measurements, counts: tuple[int, ...] = (0, 1
     return out
 
 
-def tool_point_error(model: Geometry, true: Geometry, half_width: float, n: int = 17) -> tuple[float, float]:
+def tool_point_error(
+    model: Geometry,
+    true: Geometry,
+    half_width: float,
+    n: int = 17,
+    angle_error: np.ndarray | tuple[float, ...] = (0.0, 0.0, 0.0, 0.0),
+) -> tuple[float, float]:
     """Static accuracy of a model: the true robot at an n × n grid over the workspace, its exact drive
-    angles through the model's forward kinematics; (max, RMS) distance to the true tool point, m."""
+    angles (plus `angle_error`: what the model's offsets leave, true − identified) through the
+    model's forward kinematics; (max, RMS) distance to the true tool point, m."""
     true_mech, mech = Mechanism(true, min_sin_elbow=0.05), Mechanism(model, min_sin_elbow=0.05)
     errs = []
     for x in np.linspace(-half_width, half_width, n):
         for y in np.linspace(-half_width, half_width, n):
-            fr = mech.forward(true_mech.inverse(float(x), float(y)).q1, (float(x), float(y)))
+            q = [a + d for a, d in zip(true_mech.inverse(float(x), float(y)).q1, angle_error, strict=True)]
+            fr = mech.forward(q, (float(x), float(y)))
             errs.append(math.hypot(fr.x - x, fr.y - y))
     a = np.array(errs)
     return float(a.max()), float(np.sqrt(np.mean(a * a)))
+
+
+def model_error(ident: Identification, half_width: float) -> tuple[float, float] | None:
+    """`tool_point_error` of an identification's model (geometry and offsets) against the truth."""
+    if ident.true is None:
+        return None
+    left = (0.0,) * N_ARMS
+    if ident.offsets is not None and ident.true_offsets is not None:
+        left = tuple(ident.true_offsets - ident.offsets)
+    return tool_point_error(ident.estimate, ident.true, half_width, angle_error=left)
 
 
 # ---------------------------------------------------------------------------- the configuration file
 def _toml_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(v)
+    if isinstance(v, int):
+        return repr(int(v))
+    if isinstance(v, float):
+        return repr(float(v))  # (a numpy float too: its repr is not TOML)
     if isinstance(v, str):
         return json.dumps(v)
     if isinstance(v, list | tuple):
@@ -596,7 +687,8 @@ def _is_table_list(v: Any) -> bool:
 def calibrated_config(ident: Identification, meta: dict[str, Any]) -> dict[str, Any]:
     """The run configuration of the calibrated robot: the recording's own configuration file (if it
     still exists), the robot it ran (nominal geometry, inaccuracy: the plant's truth in this
-    simulation) and `[robot.calibrated]`, the geometry the firmware is given."""
+    simulation) and `[robot.calibrated]`, the geometry and encoder zero offsets the firmware is given
+    (the offsets: the identified ones plus those the run's counts were already corrected by)."""
     base: dict[str, Any] = {}
     source = meta.get("config_source", "defaults")
     if source not in ("defaults", "") and Path(source).is_file():
@@ -607,12 +699,18 @@ def calibrated_config(ident: Identification, meta: dict[str, Any]) -> dict[str, 
     inaccuracy: dict[str, Any] = {"mode": inac["mode"]}
     if inac["mode"] == "random":
         inaccuracy.update(tolerance=inac["tolerance"], seed=inac["seed"])
+        for key, name in (("encoder_offset_tolerance", "encoder_offset"), ("backlash_tolerance",) * 2):
+            if inac.get(key):
+                inaccuracy[name] = inac[key]
     elif inac["mode"] == "explicit":
         inaccuracy.update(
             base_point_deviation=inac["base_point_deviation"],
             proximal_length_deviation=inac["proximal_length_deviation"],
             distal_length_deviation=inac["distal_length_deviation"],
         )
+        for key in ("encoder_offset", "backlash_deviation"):
+            if any(inac.get(key, ())):
+                inaccuracy[key] = inac[key]
     est = ident.estimate
     robot_tables = dict(base.get("robot", {}))
     robot_tables["geometry"] = {
@@ -628,6 +726,9 @@ def calibrated_config(ident: Identification, meta: dict[str, Any]) -> dict[str, 
         "proximal_lengths": list(est.proximal_lengths),
         "distal_lengths": list(est.distal_lengths),
     }
+    if ident.offsets is not None:
+        prior = robot.get("calibrated_encoder_offsets")
+        robot_tables["calibrated"]["encoder_offsets"] = list(calibrated_offsets(ident, prior, ident.lsb))
     out = dict(base)
     out["robot"] = robot_tables
     return out
@@ -645,6 +746,33 @@ def _absolute_paths(data: dict[str, Any], base_dir: Path) -> dict[str, Any]:
     if isinstance(law, str) and ".py:" in law and not Path(law.split(".py:")[0] + ".py").is_absolute():
         out["controller"] = {**ctrl, "law": str(base_dir / law)}
     return out
+
+
+def calibrated_offsets(
+    ident: Identification, prior: tuple[float, ...] | None, lsb: float
+) -> tuple[float, ...]:
+    """The encoder offsets a configuration gets: the identified ones plus the `prior` ones the
+    counts were already corrected by (as the boot-up applied them: whole increments)."""
+    assert ident.offsets is not None
+    return tuple(
+        float(e + round(p / lsb) * lsb) for e, p in zip(ident.offsets, prior or (0.0,) * 4, strict=True)
+    )
+
+
+def calibrate(
+    cfg: RunConfig, plan: CalibrationPlan, law: str = "decentralized"
+) -> tuple[RunConfig, Identification]:
+    """`cfg` with the firmware's model calibrated on its own robot: the calibration run (moved by
+    `law` on the current model), the identification of the geometry and the encoder offsets, and
+    `cfg` with them as `[robot.calibrated]` (the plant keeps its truth)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        run_file = calibration_run(cfg.with_law(law), plan, Path(tmp) / "calibration.npz")
+        m = measurements_from_recording(run_file)
+    ident = identify(m)
+    robot = cfg.robot
+    offsets = calibrated_offsets(ident, robot.calibrated_encoder_offsets, m.lsb)
+    robot = replace(robot, calibrated=ident.estimate, calibrated_encoder_offsets=offsets)
+    return replace(cfg, robot=robot), ident
 
 
 def calibrated_config_text(ident: Identification, meta: dict[str, Any]) -> str:

@@ -1,6 +1,7 @@
 """Kinematic calibration (redpar_hil.calibration, `redpar-hil calibrate`): the derivatives against
 finite differences, exact recovery from exact angles, the quantisation bound, the unseen directions,
-the configuration round trip and the closed loop on the calibrated model."""
+the encoder zero offsets recovered, the configuration round trip and the closed loop on the
+calibrated model."""
 
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from redpar_hil.calibration import (
     grid_points,
     identify,
     measurements_from_recording,
+    model_error,
     tool_point_error,
 )
 from redpar_hil.cli import main
@@ -36,13 +38,17 @@ TRUE = ROBOT.true_mechanism()
 LSB = ROBOT.drive.rad_per_increment
 POINTS = np.array(grid_points(ROBOT.workspace_half_width, 7, 0.9))
 X_TRUE = POINTS  # the true tool points of the synthetic poses
+OFFSETS = np.array([1.3e-3, -0.4e-3, 1.9e-3, -1.1e-3])  # rad at the arm: encoder zero offsets
 
 
-def synthetic(quantise: bool, external: int = 0, sigma: float = 0.0) -> Measurements:
-    """Drive angles of the true robot at the grid, exact or latched as the drive does (floor)."""
-    q = np.array([TRUE.inverse(x, y).q1 for x, y in POINTS])
-    if quantise:
-        q = np.floor(q / LSB) * LSB
+def synthetic(
+    quantise: bool, external: int = 0, sigma: float = 0.0, offsets: np.ndarray = OFFSETS
+) -> Measurements:
+    """The encoder readings of the true robot at the grid (its drive angles plus the encoders' zero
+    offsets): latched as the drive does (floor), or exact (as the count a perfect latch would give:
+    the firmware reads a count at the middle of its increment)."""
+    q = np.array([TRUE.inverse(x, y).q1 for x, y in POINTS]) + offsets
+    q = np.floor(q / LSB) * LSB if quantise else q - 0.5 * LSB
     ext = np.array([0, 6, 42, 48][:external], dtype=np.int64)  # the four corners of the grid
     return Measurements(
         q1=q,
@@ -53,76 +59,150 @@ def synthetic(quantise: bool, external: int = 0, sigma: float = 0.0) -> Measurem
         tracker_sigma=sigma,
         true=ROBOT.true_geometry,
         x_true=X_TRUE,
+        true_offsets=np.asarray(offsets, dtype=float),
     )
 
 
 def test_identification_jacobian_matches_finite_differences() -> None:
     m = synthetic(quantise=True, external=2, sigma=5e-6)
-    prob = _Problem(m)
-    # at the geometry that fits (loop closure down to the quantisation): the variable-projection
+    prob = _Problem(m, offsets=True)
+    # at the parameters that fit (loop closure down to the quantisation): the variable-projection
     # Jacobian drops the residual × curvature term, exact at zero residual
-    p = geometry_vector(ROBOT.true_geometry)
+    p = np.concatenate([geometry_vector(ROBOT.true_geometry), OFFSETS])
     jac = prob.evaluate(p)["J"]
+    assert jac.shape[1] == 20
     h = 1e-7
     fd = np.empty_like(jac)
-    for j in range(16):
-        dp = np.zeros(16)
+    for j in range(20):
+        dp = np.zeros(20)
         dp[j] = h
         fd[:, j] = (prob.evaluate(p + dp, False)["r"] - prob.evaluate(p - dp, False)["r"]) / (2 * h)
     assert np.abs(jac - fd).max() <= 1e-5 * np.abs(jac).max()
 
 
-def test_exact_angles_and_points_recover_the_true_geometry() -> None:
+def test_exact_angles_and_points_recover_the_true_geometry_and_offsets() -> None:
     ident = identify(synthetic(quantise=False, external=4))
     assert ident.null_rank == 0
-    assert np.abs(ident.error).max() < 1e-9  # m
+    assert np.abs(ident.error).max() < 1e-9  # m and rad
+    assert np.abs(ident.offsets - OFFSETS).max() < 1e-9
     assert ident.loop_rms_after < 1e-12 < 1e-6 < ident.loop_rms_before
 
 
-def test_encoders_alone_cannot_see_placement_and_scale_and_say_so() -> None:
+def test_encoders_alone_cannot_see_placement_scale_and_rotation_and_say_so() -> None:
+    """With the offsets identified a rotation of the whole mechanism is unseen too (it turns every
+    angle by the same amount, which the offsets absorb); without them the encoders see it."""
     ident = identify(synthetic(quantise=False))
-    assert ident.null_rank == 3
-    assert ident.unseen["x translation"] == pytest.approx(1.0, abs=1e-9)
-    assert ident.unseen["y translation"] == pytest.approx(1.0, abs=1e-9)
-    assert ident.unseen["scale"] == pytest.approx(1.0, abs=1e-9)
-    assert ident.unseen["rotation"] < 1e-9  # absolute drive angles see a rotation
-    # the estimate is the true geometry moved and scaled (the seen part exact) ...
-    assert np.abs(ident.seen_error).max() < 1e-9
+    assert ident.null_rank == 4
+    for name in ("x translation", "y translation", "scale", "rotation"):
+        assert ident.unseen[name] == pytest.approx(1.0, abs=1e-9), name
+    # the estimate is the truth moved, scaled and turned (the seen part exact to second order in
+    # the turn, which is curved: δ²·|B|/2 ≈ 2e-8 m for the 0.3 mrad it takes here) ...
+    assert np.abs(ident.seen_error).max() < 1e-7
     assert np.abs(ident.error).max() > 1e-5
-    # ... to where its placement and scale are the nominal geometry's (kept, not identified)
-    p0 = geometry_vector(ROBOT.nominal)
-    assert np.abs(_similarity_matrix(p0).T @ (geometry_vector(ident.estimate) - p0)).max() < 1e-12
+    # ... to where its placement, scale and turn are the nominal's (kept, not identified)
+    p0 = np.concatenate([geometry_vector(ROBOT.nominal), np.zeros(4)])
+    kept = _similarity_matrix(p0, rotation=True).T @ (ident.theta - p0)
+    assert np.abs(kept).max() < 1e-12
+    plain = identify(synthetic(quantise=False, offsets=np.zeros(4)), offsets=False)
+    assert plain.null_rank == 3 and plain.unseen["rotation"] < 1e-9
+    assert np.abs(plain.seen_error).max() < 1e-9
 
 
-@pytest.mark.parametrize(("external", "unseen"), [(1, {"scale"}), (2, set()), (3, set())])
+@pytest.mark.parametrize(("external", "unseen"), [(1, {"scale", "rotation"}), (2, set()), (3, set())])
 def test_external_points_fix_the_unseen_directions(external: int, unseen: set[str]) -> None:
     ident = identify(synthetic(quantise=False, external=external))
     assert {n for n, share in ident.unseen.items() if share > 0.5} == unseen
-    assert np.abs(ident.seen_error).max() < 1e-9
+    curved = "rotation" in unseen  # the unseen turn is second-order curved (see above)
+    assert np.abs(ident.seen_error).max() < (1e-7 if curved else 1e-9)
 
 
 @pytest.mark.parametrize("external", [0, 4])
 def test_quantised_encoders_recover_every_seen_parameter_within_the_stated_bound(external: int) -> None:
-    """Noise-free otherwise: the error is the floor latch's half-LSB bias, propagated, plus at most
-    4 σ of the uniform quantisation (σ = LSB/√12 per angle), propagated."""
+    """Noise-free otherwise: read at the middle of each increment (no mean bias), the error is at
+    most 4 σ of the uniform quantisation (σ = LSB/√12 per angle), propagated - for the 16 geometric
+    parameters and the 4 encoder offsets alike."""
     ident = identify(synthetic(quantise=True, external=external))
     assert ident.within_bound(4.0).all()
-    # the bound is not vacuous: the nominal geometry's own error is outside it for many parameters
+    # the bound is not vacuous: the nominal model's own error is outside it for many parameters
     # (encoders alone leave a weak direction - base points along the distal links with l2 - whose
     # σ is ~190 µm over this ±72 mm grid: docs/CALIBRATION.md)
-    nominal_error = ident.remove_unseen(geometry_vector(ROBOT.nominal) - geometry_vector(ROBOT.true_geometry))
-    outside = (np.abs(nominal_error - ident.predicted_bias) > 4.0 * ident.predicted_std).sum()
+    true = np.concatenate([geometry_vector(ROBOT.true_geometry), OFFSETS])
+    nominal_error = ident.remove_unseen(np.concatenate([geometry_vector(ROBOT.nominal), np.zeros(4)]) - true)
+    outside = (np.abs(nominal_error) > 4.0 * ident.predicted_std).sum()
     assert outside >= (8 if external else 3)
     # and the quantisation leaves a calibrated model far better than the nominal one
     half = ROBOT.workspace_half_width
     if external:
-        assert tool_point_error(ident.estimate, ROBOT.true_geometry, half)[0] < 3e-6
+        assert model_error(ident, half)[0] < 3e-6
     assert ident.loop_rms_after < 1e-6 < 1e-4 < ident.loop_rms_before
+
+
+OFFSET_BOUND = 250e-6  # rad: |identified - true| encoder offset, 7 × 7 grid, 4 tracker points of σ 5 µm
+# (4 σ of the propagated tracker and quantisation noise, σ ≈ 58 µrad: an offset trades against its
+# base point moving across its proximal link, which the tool point barely sees; docs/CALIBRATION.md)
+
+
+def test_calibration_recovers_seeded_encoder_offsets_within_the_stated_bound() -> None:
+    """Encoders (quantised) and 4 noisy tracker points (σ = 5 µm): every offset within OFFSET_BOUND,
+    a bound the propagated noise explains (4 σ below it), for robots whose offsets were drawn by
+    their seed ([robot.inaccuracy] encoder_offset = 2 mrad)."""
+    from redpar_hil.calibration import tracker_measurements
+
+    for seed in (1, 2, 3):
+        robot = replace(
+            ROBOT.with_inaccuracy(0.0005, seed),
+            inaccuracy=replace(
+                ROBOT.with_inaccuracy(0.0005, seed).inaccuracy, encoder_offset_tolerance=0.002
+            ),
+        )
+        offsets = np.array(robot.true_encoder_offsets)
+        assert np.abs(offsets).max() > 5e-4  # drawn, not zero
+        true = robot.true_mechanism()
+        q = np.floor((np.array([true.inverse(x, y).q1 for x, y in POINTS]) + offsets) / LSB) * LSB
+        ext, xy = tracker_measurements(POINTS, 4, 5e-6, seed)
+        m = Measurements(
+            q, ROBOT.nominal, LSB, ext, xy, 5e-6, robot.true_geometry, POINTS, true_offsets=offsets
+        )
+        ident = identify(m)
+        assert ident.null_rank == 0
+        assert np.abs(ident.offsets - offsets).max() < OFFSET_BOUND < 0.25 * np.abs(offsets).max()
+        assert 4.0 * ident.predicted_std[16:].max() < OFFSET_BOUND
+        assert ident.within_bound(4.0).all()
+        half = ROBOT.workspace_half_width
+        nominal = tool_point_error(ROBOT.nominal, robot.true_geometry, half, angle_error=tuple(offsets))[0]
+        assert model_error(ident, half)[0] < 0.03 * nominal  # the model: ~700 µm -> within 21 µm
 
 
 def test_identification_is_deterministic() -> None:
     m = synthetic(quantise=True, external=4, sigma=5e-6)
     assert identify(m).estimate == identify(m).estimate
+
+
+def test_calibrated_offsets_become_the_drives_home_offsets(tmp_path: Path) -> None:
+    """[robot.calibrated] encoder_offsets: the boot-up writes minus them, in whole increments, as
+    each drive's home offset (0x607C), and the drives report the corrected counts."""
+    from redpar_hil.runners.session import home_offsets
+
+    f = tmp_path / "cal.toml"
+    est = ROBOT.nominal
+    f.write_text(
+        dump_toml(
+            {
+                "robot": {
+                    "calibrated": {
+                        "base_points": [list(b) for b in est.base_points],
+                        "proximal_lengths": list(est.proximal_lengths),
+                        "distal_lengths": list(est.distal_lengths),
+                        "encoder_offsets": list(OFFSETS),
+                    }
+                }
+            }
+        )
+    )
+    cfg = load_run_config(f)
+    assert cfg.robot.calibrated_encoder_offsets == tuple(OFFSETS)
+    assert home_offsets(cfg) == tuple(-round(e / LSB) for e in OFFSETS)
+    assert home_offsets(load_run_config()) is None
 
 
 def test_calibrated_table_is_the_firmware_geometry_and_validated(tmp_path: Path, message_set) -> None:
@@ -237,7 +317,7 @@ def test_calibration_run_along_the_path(tmp_path: Path) -> None:
     m = measurements_from_recording(run_file)
     assert len(m.q1) == 30 and len(m.ext_rows) == 0
     ident = identify(m)
-    assert ident.null_rank == 3
+    assert ident.null_rank == 4  # translation, scale and (with the offsets) rotation
     assert ident.loop_rms_after < 0.01 * ident.loop_rms_before
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from rich.console import Console
 from rich.markup import escape
 
-from firmware_model.mechanism import GEOMETRY_PARAMETERS, geometry_vector
+from firmware_model.mechanism import geometry_vector
 
 from ..argtypes import bounded
 from ..calibration import (
@@ -30,17 +30,19 @@ from ..calibration import (
     Identification,
     Measurements,
     calibrated_config_text,
+    calibrated_offsets,
     calibration_run,
     identifiability_by_external,
     identify,
     measurements_from_recording,
+    model_error,
     tool_point_error,
 )
 from ..settings import RunConfig, load_run_config
 from .compare import CONTROLLERS, Case, CaseResult, _markdown, _rich, _wide, map_on_pool, run_cases
 from .plots import save_figure
 
-BOUND_SIGMAS = 4.0  # the stated bound: |seen error - predicted bias| <= 4 σ of the propagated quantisation
+BOUND_SIGMAS = 4.0  # the stated bound: |seen error| <= 4 σ of the propagated quantisation and tracker noise
 
 
 # ---------------------------------------------------------------------------- report of one identification
@@ -67,9 +69,13 @@ def summary_rows(ident: Identification, half_width: float) -> list[tuple[str, st
         rows.append(("kept at", "the nominal values (not identified: add external points)"))
     sv = ident.singular_values / ident.singular_values[0]
     rows.append(("singular values / largest", " ".join(f"{v:.2g}" for v in sv)))
+    if ident.offsets is not None:
+        rows.append(("encoder zero offsets identified", "yes (4, with the geometry)"))
     if ident.true is not None:
-        before = tool_point_error(ident.nominal, ident.true, half_width)
-        after = tool_point_error(ident.estimate, ident.true, half_width)
+        true_offsets = ident.true_offsets if ident.true_offsets is not None else np.zeros(4)
+        before = tool_point_error(ident.nominal, ident.true, half_width, angle_error=tuple(true_offsets))
+        after = model_error(ident, half_width)
+        assert after is not None
         rows.append(
             (
                 "static tool-point error max / RMS, nominal → calibrated",
@@ -77,34 +83,35 @@ def summary_rows(ident: Identification, half_width: float) -> list[tuple[str, st
                 f"{after[0] * 1e6:.2f} / {after[1] * 1e6:.2f} µm",
             )
         )
-        ok = ident.within_bound(BOUND_SIGMAS)
-        rows.append(
-            (
-                f"seen parameters within bias ± {BOUND_SIGMAS:g}σ of the quantisation",
-                f"{int(ok.sum())} of {len(ok)}",
+        if ident.error is not None:
+            ok = ident.within_bound(BOUND_SIGMAS)
+            rows.append(
+                (
+                    f"seen parameters within {BOUND_SIGMAS:g}σ of the quantisation and tracker noise",
+                    f"{int(ok.sum())} of {len(ok)}",
+                )
             )
-        )
     return rows
 
 
 PARAMETER_HEADERS = (
     "parameter",
-    "nominal [mm]",
-    "calibrated [mm]",
-    "true − nominal [µm]",
-    "error [µm]",
-    "seen error [µm]",
-    "predicted bias [µm]",
-    "predicted σ [µm]",
+    "nominal [mm, mrad]",
+    "calibrated [mm, mrad]",
+    "true − nominal [µm, µrad]",
+    "error [µm, µrad]",
+    "seen error [µm, µrad]",
+    "predicted σ [µm, µrad]",
 )
 
 
 def parameter_rows(ident: Identification) -> list[tuple[str, ...]]:
-    nom, est = geometry_vector(ident.nominal), geometry_vector(ident.estimate)
-    true = geometry_vector(ident.true) if ident.true is not None else None
-    err, seen = ident.error, ident.seen_error
+    """One row per identified parameter: lengths in mm / µm, the encoder offsets in mrad / µrad."""
+    nom = np.concatenate([geometry_vector(ident.nominal), np.zeros(len(ident.names) - 16)])
+    est = ident.theta
+    true, err, seen = ident.true_theta, ident.error, ident.seen_error
     rows = []
-    for i, name in enumerate(GEOMETRY_PARAMETERS):
+    for i, name in enumerate(ident.names):
         rows.append(
             (
                 name,
@@ -113,7 +120,6 @@ def parameter_rows(ident: Identification) -> list[tuple[str, ...]]:
                 "" if true is None else f"{(true[i] - nom[i]) * 1e6:.1f}",
                 "" if err is None else f"{err[i] * 1e6:.2f}",
                 "" if seen is None else f"{seen[i] * 1e6:.2f}",
-                f"{ident.predicted_bias[i] * 1e6:.2f}",
                 f"{ident.predicted_std[i] * 1e6:.2f}",
             )
         )
@@ -133,11 +139,8 @@ def identifiability_rows(m: Measurements, half_width: float, counts: Sequence[in
     rows = []
     for row in identifiability_by_external(m, tuple(counts)):
         ident: Identification = row["identification"]
-        tool = (
-            f"{tool_point_error(ident.estimate, ident.true, half_width)[0] * 1e6:.1f}"
-            if ident.true is not None
-            else ""
-        )
+        err = model_error(ident, half_width)
+        tool = "" if err is None else f"{err[0] * 1e6:.1f}"
         rows.append(
             (
                 str(row["external"]),
@@ -258,16 +261,19 @@ def run_study(
     tol = cfg.robot.inaccuracy.tolerance or 0.0005
     labelled: list[tuple[int, str, Case]] = [(0, "ideal robot", Case(c, 0.0)) for c in CONTROLLERS]
     k = plan.external
+    lsb = cfg.robot.drive.rad_per_increment
+    prior = cfg.robot.calibrated_encoder_offsets
+
+    def model(ident: Identification) -> dict:
+        offsets = calibrated_offsets(ident, prior, lsb) if ident.offsets is not None else None
+        return {"calibrated": ident.estimate, "calibrated_offsets": offsets}
+
     for cal in cals:
         for c in CONTROLLERS:
             labelled += [
                 (cal.seed, "nominal", Case(c, tol, seed=cal.seed)),
-                (cal.seed, "encoders only", Case(c, tol, seed=cal.seed, calibrated=cal.encoders.estimate)),
-                (
-                    cal.seed,
-                    f"encoders + {k} points",
-                    Case(c, tol, seed=cal.seed, calibrated=cal.external.estimate),
-                ),
+                (cal.seed, "encoders only", Case(c, tol, seed=cal.seed, **model(cal.encoders))),
+                (cal.seed, f"encoders + {k} points", Case(c, tol, seed=cal.seed, **model(cal.external))),
             ]
     results = run_cases([case for _, _, case in labelled], jobs, keep_series=True, console=console)
     return cals, [(s, model, r) for (s, model, _), r in zip(labelled, results, strict=True)]
@@ -303,7 +309,7 @@ def write_singular_value_figure(cal: SeedCalibration, out_dir: Path) -> Path:
         (cal.external, f"+ {cal.external.n_external} points"),
     ):
         s = ident.singular_values / ident.singular_values[0]
-        ax.semilogy(range(1, 17), np.maximum(s, 1e-18), "o-", label=label)
+        ax.semilogy(range(1, len(s) + 1), np.maximum(s, 1e-18), "o-", label=label)
     ax.set(xlabel="index", ylabel="singular value / largest", title="identification Jacobian")
     ax.legend()
     return save_figure(fig, out_dir / "calibration_singular_values.png")

@@ -57,6 +57,7 @@ class Case:
     seed: int | None = None  # None: the shipped seed
     periods: int | None = None  # None: the reference trajectory with its hold
     calibrated: Geometry | None = None  # the firmware's geometry instead of the nominal (calibrate)
+    calibrated_offsets: tuple[float, ...] | None = None  # and the encoder zero offsets it identified (rad)
     config: str | None = None  # a run file laid over the defaults (a user's own law: docs/LAWS.md)
 
     @property
@@ -108,7 +109,13 @@ def run_case(case: Case, keep_series: bool = False) -> CaseResult:
         raise ValueError(f"case {case.controller!r} is neither a shipped law nor the law of {case.config}")
     cfg = replace(cfg, arithmetic=case.arithmetic)
     robot = cfg.robot.ideal() if case.tolerance == 0 else cfg.robot.with_inaccuracy(case.tolerance, case.seed)
-    cfg = replace(cfg, robot=replace(robot, calibrated=case.calibrated or robot.calibrated))
+    offsets = case.calibrated_offsets or robot.calibrated_encoder_offsets
+    cfg = replace(
+        cfg,
+        robot=replace(
+            robot, calibrated=case.calibrated or robot.calibrated, calibrated_encoder_offsets=offsets
+        ),
+    )
     with tempfile.TemporaryDirectory() as tmp:
         rec = Path(tmp) / "case.npz"
         opts = RunOptions(

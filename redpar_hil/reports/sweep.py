@@ -68,6 +68,10 @@ METRICS: dict[str, str] = {
     "rms_torque_3": "float64",
     "rms_torque_4": "float64",
 }
+CALIBRATION_METRICS = {  # the rows of a sweep with [calibration]: how well each robot was calibrated
+    "cal_model_error": "float64",  # m, static tool-point error of the calibrated model over the workspace
+    "cal_offset_error": "float64",  # rad, largest |identified − true| encoder zero offset
+}
 ALWAYS = {  # every row has these, whatever [record] metrics says
     "ended_by": "string",  # completed, or firmware stop: ...
     "stop_reason": "string",  # the firmware's (empty: it did not stop)
@@ -86,6 +90,7 @@ RESERVED = {
     "bus": "nothing: sweeps run on the virtual bus",
 }
 LAW_TABLES = {"decentralized": "decentralized", "decentralized_no_projection": "decentralized"}
+CALIBRATION_LAWS = ("decentralized", "centralized", "gpc")  # what may move the robot through the stops
 
 
 class SweepError(ConfigError):
@@ -106,12 +111,17 @@ class RunSpec:
     faults: tuple[str, ...] = ()  # fault specs (redpar_hil.faults grammar)
     base: str = "{}"  # the base configuration file's contents, as canonical JSON
     source: str = field(default="sweep", compare=False)  # where relative paths in it are from
+    # a kinematic calibration of the robot before the run (CalibrationPlan fields and the law of the
+    # calibration run, canonical JSON; "" = none): the run is on the calibrated model
+    calibration: str = ""
 
     @property
     def run_id(self) -> str:
         """A hash of everything that decides the run (its row's key in the results file)."""
         ident = [self.law, self.tolerance, self.seed, self.arithmetic, self.periods]
         ident += [[list(kv) for kv in self.factors], list(self.faults), self.base]
+        if self.calibration:  # (not in the ident of the runs without: their ids stay as they were)
+            ident.append(self.calibration)
         text = json.dumps(ident, sort_keys=True, separators=(",", ":"), default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
@@ -186,6 +196,9 @@ def run_one(spec: RunSpec, recordings: str | None = None, metrics: Sequence[str]
 
     t0 = time.perf_counter()
     cfg = spec.config()
+    calibration: dict[str, float] = {}
+    if spec.calibration:
+        cfg, calibration = _calibrated(cfg, spec.calibration)
     faults = tuple(parse_fault(s, cfg.robot.period) for s in spec.faults)
     with tempfile.TemporaryDirectory() as tmp:
         record = Path(recordings) / f"{spec.run_id}.npz" if recordings else Path(tmp) / "run.npz"
@@ -215,6 +228,7 @@ def run_one(spec: RunSpec, recordings: str | None = None, metrics: Sequence[str]
     }
     row = spec.cells()
     row.update({m: float(values[m]) for m in metrics})
+    row.update(calibration)
     row.update(
         ended_by=result.ended_by,
         stop_reason=result.stop_reason,
@@ -224,6 +238,29 @@ def run_one(spec: RunSpec, recordings: str | None = None, metrics: Sequence[str]
         version=__version__,
     )
     return row
+
+
+def _calibrated(cfg: Any, calibration: str) -> tuple[Any, dict[str, float]]:
+    """The run configuration on its robot's calibrated model (redpar_hil.calibration.calibrate) and
+    the calibration's figures for the row."""
+    from ..calibration import CalibrationPlan, calibrate, model_error
+
+    plan = dict(json.loads(calibration))
+    law = plan.pop("law")
+    cfg, ident = calibrate(cfg, CalibrationPlan(**plan), law)
+    static = model_error(ident, cfg.robot.workspace_half_width)
+    offsets = ident.offsets is not None and ident.true_offsets is not None
+    return cfg, {
+        "cal_model_error": static[0] if static else math.nan,
+        "cal_offset_error": float(abs(ident.offsets - ident.true_offsets).max()) if offsets else math.nan,
+    }
+
+
+def calibration_spec(plan: Any, law: str = "decentralized") -> str:
+    """A CalibrationPlan (and the law of its calibration run) as a RunSpec's `calibration`."""
+    from dataclasses import asdict
+
+    return json.dumps({**asdict(plan), "law": law}, sort_keys=True, separators=(",", ":"))
 
 
 # ---------------------------------------------------------------------------- the sweep as data
@@ -246,6 +283,7 @@ class SweepDefinition:
     fraction: float = 0.95
     out: Path = DEFAULT_OUT
     source: str = "command line"
+    calibration: str = ""  # `calibration_spec` of the plan every run calibrates its robot with ("": none)
 
     def factor_columns(self) -> list[str]:
         return [key for key, _ in self.factors]
@@ -293,6 +331,21 @@ def load_definition(path: Path) -> SweepDefinition:
     if r.has("recordings"):
         kw["recordings"] = here / _string(r, "recordings")
     r.finish()
+    if top.has("calibration"):  # every robot calibrated first, each run on its calibrated model
+        from ..calibration import CalibrationError, CalibrationPlan
+
+        c = top.table("calibration")
+        try:
+            plan = CalibrationPlan(
+                grid=c.number("grid", CalibrationPlan.grid, integer=True, low=2, high=30),
+                extent=c.number("extent", CalibrationPlan.extent, low=0.0, low_open=True, high=1.0),
+                external=c.number("external", CalibrationPlan.external, integer=True, low=0, high=1000),
+                tracker_sigma=c.number("tracker_sigma", CalibrationPlan.tracker_sigma, low=0.0, high=1e-3),
+            )
+        except CalibrationError as exc:
+            raise SweepError(f"{src}: [calibration]: {exc}") from None
+        kw["calibration"] = calibration_spec(plan, c.choice("law", CALIBRATION_LAWS, "decentralized"))
+        c.finish()
     a = top.table("answers", required=False)
     if a.has("targets"):
         kw["targets"] = _number_list(a, "targets", 0.0, 1.0, low_open=True)
@@ -403,7 +456,9 @@ def expand(defn: SweepDefinition) -> list[RunSpec]:
                 seeds: Sequence[int | None] = (
                     [None] if tol == 0 else range(defn.first_seed, defn.first_seed + defn.seeds)
                 )
-                probe = RunSpec(law, tol, seeds[0], arith, None, factors, faults, base_json, source)
+                probe = RunSpec(
+                    law, tol, seeds[0], arith, None, factors, faults, base_json, source, defn.calibration
+                )
                 cfg = _checked(probe)
                 build_trajectory(cfg)  # TrajectoryError here, once, not on every worker
                 periods = max(1, round(defn.duration / cfg.robot.period)) if defn.duration else None
@@ -447,6 +502,8 @@ def row_schema(defn: SweepDefinition) -> Any:
             t = pa.string()
         fields.append((key, t))
     fields += [(m, types[METRICS[m]]) for m in defn.metrics]
+    if defn.calibration:
+        fields += [(name, types[kind]) for name, kind in CALIBRATION_METRICS.items()]
     fields += [(name, types[kind]) for name, kind in ALWAYS.items()]
     return pa.schema(fields)
 
@@ -538,6 +595,10 @@ def definition_from_args(args: argparse.Namespace) -> SweepDefinition:
         kw["fault_sets"] = (tuple(args.fault),)
     if args.target:
         kw["targets"] = tuple(dict.fromkeys(args.target))
+    if args.calibrate is not None:
+        from ..calibration import CalibrationPlan
+
+        kw["calibration"] = calibration_spec(CalibrationPlan(external=args.calibrate))
     return replace(defn, **kw)
 
 
@@ -602,6 +663,8 @@ def _command(args: argparse.Namespace) -> str:
         words += ["--fault", repr(spec)]
     for target in args.target or ():
         words += ["--target", f"{target:g}"]
+    if args.calibrate is not None:
+        words += ["--calibrate", str(args.calibrate)]
     if args.fraction is not None:
         words += ["--fraction", f"{args.fraction:g}"]
     if args.out is not None:
@@ -674,6 +737,13 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
         action="append",
         metavar="SPEC",
         help="inject this fault in every run (repeatable; see run --help)",
+    )
+    g.add_argument(
+        "--calibrate",
+        type=_count(0),
+        metavar="K",
+        help="calibrate each robot first (calibrate --run-poses: the 7 × 7 grid, the decentralized PSD, "
+        "K laser-tracker points of σ 5 µm) and run on its calibrated model (docs/CALIBRATION.md)",
     )
     g = p.add_argument_group("where")
     add_engine_options(g)

@@ -41,7 +41,7 @@ from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
 from .loop import HilLoop, LoopStats
 from .pacer import LatenessHistogram, Pacer
 from .recorder import Recorder, RecorderError, check_writable
-from .session import build_firmware, build_reference, build_rig, configured_bus_load
+from .session import build_firmware, build_reference, build_rig, configured_bus_load, home_offsets
 from .signals import stop_on_signals
 
 MODES = ("lockstep", "realtime")
@@ -142,6 +142,7 @@ def run_meta(cfg: RunConfig, opts: RunOptions, bus: BusSettings) -> dict[str, An
         "rig": asdict(cfg.rig),
         "trajectory": asdict(cfg.trajectory),
         "faults": [f.spec() for f in (*cfg.faults, *opts.faults)],
+        "home_offsets": home_offsets(cfg),  # 0x607C the boot-up wrote (increments; None: none)
         "python": platform.python_version(),
         **_custom_law_meta(cfg),
     }

@@ -138,16 +138,15 @@ def home_offsets(cfg: RunConfig) -> tuple[int, ...] | None:
     """The home offsets (0x607C, increments) the boot-up writes into the drives, None for none: minus
     the calibrated encoder zero offsets ([robot.calibrated] encoder_offsets) and, with an
     anti-backlash preload and [boot] flank_compensation, minus half the nominal backlash on each
-    drive's preload side at the tool's start (where its motor rests, ahead of its arm)."""
+    drive's preload side at the tool's start (where its motor rests, ahead of its arm); each part
+    rounded to whole increments on its own (a calibration made on these counts adds to the first)."""
     robot = cfg.robot
-    rad = [-e for e in robot.calibrated_encoder_offsets or (0.0,) * 4]
+    lsb = robot.drive.rad_per_increment
+    inc = [-round(e / lsb) for e in robot.calibrated_encoder_offsets or (0.0,) * 4]
     if cfg.boot.flank_compensation and cfg.preload > 0 and robot.backlash > 0:
         sides = sides_at(robot.controller_mechanism(), *TOOL_START)
-        rad = [r - s * 0.5 * robot.backlash for r, s in zip(rad, sides, strict=True)]
-    if not any(rad):
-        return None
-    lsb = robot.drive.rad_per_increment
-    return tuple(round(r / lsb) for r in rad)
+        inc = [h - s * round(0.5 * robot.backlash / lsb) for h, s in zip(inc, sides, strict=True)]
+    return tuple(inc) if any(inc) else None
 
 
 def build_boot(cfg: RunConfig) -> BootConfig | None:
