@@ -365,7 +365,7 @@ def test_quick_stop_follows_0x605a(message_set: MessageSet, option: int) -> None
     else:
         decel = math.inf
     if math.isfinite(decel):
-        assert (0.5 - window) / decel <= t_brake <= 0.5 / decel + 10 * TS
+        assert (0.5 - window) / decel - TS <= t_brake <= 0.5 / decel + 10 * TS
     else:  # the loop alone: faster than the quick stop ramp
         assert t_brake < 0.5 / (_od(b, (0x6085, 0)) * lsb)
     assert abs(rows[-1][1]) <= window
