@@ -45,7 +45,9 @@ class BootOptions:
     controller_heartbeat_timeout: float = 1.5  # s, the drives' consumer time of the controller
     objects: dict[str, tuple[int, int]] = field(default_factory=lambda: dict(DEFAULT_OBJECTS))
     writes: tuple[tuple[int, int, int, int], ...] | None = None  # None: the SYNC watchdog (0x2000)
-    quick_stop_option: int = 2  # 0x605A (docs/FAULTS.md)
+    # 0x605A (docs/FAULTS.md): 3, each drive's velocity loop toward zero at once, within its torque
+    # limit - a damper on each axis, consistent on the closed mechanism (the ramps of 1, 2 fight)
+    quick_stop_option: int = 3
     quick_stop_deceleration: float = 20.0  # rad/s² at the arm -> 0x6085 in increments/s²
     # with an anti-backlash preload: each drive's home offset (0x607C) takes out the half play its
     # motor sits away from its arm, on the preload's side (docs/BACKLASH.md)

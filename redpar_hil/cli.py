@@ -84,6 +84,7 @@ REPORT_COMMANDS = (
     ("plot", "recordings"),
     ("replay", "recordings"),
     ("sweep", "sweep"),
+    ("backlash", "backlash"),
 )
 
 

@@ -315,6 +315,95 @@ def write_singular_value_figure(cal: SeedCalibration, out_dir: Path) -> Path:
     return save_figure(fig, out_dir / "calibration_singular_values.png")
 
 
+# ---------------------------------------------------------------------------- a calibration sweep
+SWEEP_HEADERS = (
+    "robots",
+    "GPC max err median [µm]",
+    "p95 [µm]",
+    "p95 90 % CI [µm]",
+    "worst [µm]",
+    "within the target",
+    "model error median / p95 [µm]",
+    "offset error median / p95 [µrad]",
+)
+
+
+def sweep_rows(rows: Sequence[dict], target: float, fraction: float) -> list[tuple[str, ...]]:
+    """One line per law of a calibration sweep's rows (`redpar-hil sweep` with [calibration]): the
+    calibrated robots' max tracking error (median, the `fraction` quantile with its confidence
+    interval, worst), how many meet `target`, and how well the calibration itself did."""
+    from .sweep_answers import quantile, quantile_interval
+
+    out = []
+    for law in dict.fromkeys(r["law"] for r in rows):
+        mine = [r for r in rows if r["law"] == law]
+        err = [r["max_error"] for r in mine]
+        model = [r["cal_model_error"] for r in mine]
+        offsets = [r["cal_offset_error"] for r in mine]
+        lo, hi = quantile_interval(err, fraction)
+        met = sum(e <= target for e in err)
+        out.append(
+            (
+                str(len(mine)),
+                f"{np.median(err) * 1e6:.1f}",
+                f"{quantile(err, fraction) * 1e6:.2f}",
+                f"{lo * 1e6:.2f} – {hi * 1e6:.2f}",
+                f"{max(err) * 1e6:.2f}",
+                f"{met} of {len(mine)} ({100 * met / len(mine):.0f} %) ≤ {target * 1e6:g} µm",
+                f"{np.median(model) * 1e6:.2f} / {quantile(model, fraction) * 1e6:.2f}",
+                f"{np.median(offsets) * 1e6:.0f} / {quantile(offsets, fraction) * 1e6:.0f}",
+            )
+        )
+    return out
+
+
+def write_sweep_figure(rows: Sequence[dict], target: float, fraction: float, out_dir: Path) -> Path:
+    """The calibrated robots' max tracking error, sorted (the empirical distribution), with the
+    target and the `fraction` quantile."""
+    import matplotlib.pyplot as plt
+
+    from .sweep_answers import quantile
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    err = np.sort([r["max_error"] for r in rows]) * 1e6
+    model = np.sort([r["cal_model_error"] for r in rows]) * 1e6
+    share = np.arange(1, len(err) + 1) / len(err)
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    ax.step(err, share, where="post", label="GPC max tracking error, calibrated model")
+    ax.step(model, share, where="post", label="static error of the calibrated model (workspace)")
+    q = quantile(list(err), fraction)
+    ax.axvline(target * 1e6, color="k", ls="--", lw=1, label=f"target {target * 1e6:g} µm")
+    ax.axhline(fraction, color="grey", ls=":", lw=1)
+    ax.plot([q], [fraction], "ro", label=f"{fraction:.0%} quantile: {q:.2f} µm")
+    ax.set(
+        xlabel="µm",
+        ylabel="share of the robots",
+        title=f"{len(err)} robots (±0.5 mm, ±2 mrad encoder offsets), each calibrated",
+    )
+    ax.legend(fontsize=8, loc="lower right")
+    return save_figure(fig, out_dir / "calibration_sweep.png")
+
+
+def _sweep_report(args: argparse.Namespace, console: Console) -> int:
+    from .sweep_store import _pyarrow
+
+    rows = _pyarrow().parquet.read_table(args.sweep_rows).to_pylist()
+    if not rows or "cal_model_error" not in rows[0]:
+        from ..cli import UsageError
+
+        raise UsageError(
+            f"{args.sweep_rows}: not the rows of a sweep with [calibration] (no cal_model_error)"
+        )
+    table = sweep_rows(rows, args.target * 1e-6, 0.95)
+    console.print(_rich("calibrated robots", SWEEP_HEADERS, table, ()))
+    if args.plot:
+        console.print(f"figure: {write_sweep_figure(rows, args.target * 1e-6, 0.95, args.plot)}")
+    if args.markdown:
+        args.markdown.write_text(_markdown(SWEEP_HEADERS, table))
+        console.print(f"wrote {escape(str(args.markdown))}")
+    return 0
+
+
 # ---------------------------------------------------------------------------- CLI
 def _plan(args: argparse.Namespace) -> CalibrationPlan:
     return CalibrationPlan(
@@ -343,6 +432,8 @@ def cmd_calibrate(args: argparse.Namespace, console: Console) -> int:
 
     console = _wide(console)
     try:
+        if args.sweep_rows:
+            return _sweep_report(args, console)
         if args.study:
             return _study(args, console)
         if (args.run is None) == (not args.run_poses):
@@ -459,6 +550,15 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
         "--tracker-seed", type=_count(0, 2**31), help="tracker noise seed (default: the robot's seed)"
     )
     p.add_argument("--study", action="store_true", help="every law on the nominal and the calibrated models")
+    p.add_argument(
+        "--sweep-rows",
+        type=Path,
+        metavar="RUNS.parquet",
+        help="report the rows of a calibration sweep (redpar-hil sweep with [calibration]; CALIBRATION.md)",
+    )
+    p.add_argument(
+        "--target", type=_um, default=5.0, metavar="UM", help="--sweep-rows: target max error (µm)"
+    )
     p.add_argument("--seeds", type=_count(0, 2**31), nargs="+", metavar="SEED", help="--study: the robots")
     p.add_argument("--markdown", type=Path, metavar="FILE.md", help="also write the tables as Markdown")
     p.add_argument("--plot", type=Path, metavar="DIR", help="--study: write the figures")

@@ -370,7 +370,8 @@ def write_results_markdown(results: Sequence[CaseResult], path: Path, command: s
         "geometry ±0.5 mm is the shipped inaccuracy draw (seed in the robot TOML).\n\n"
         + markdown_table(results)
     )
-    path.write_text(text)
+    kept = path.read_text().partition("\n## ")[2] if path.exists() else ""  # other commands' sections
+    path.write_text(text + ("\n## " + kept if kept else ""))
 
 
 # ---------------------------------------------------------------------------- figures

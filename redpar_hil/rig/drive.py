@@ -28,9 +28,12 @@ Behaviour (choices where CiA 301 / CiA 402 leave options open):
   mapped length is rejected as a whole (EMCY 0x8210 too short / 0x8220 too long), counted and never
   applied, and does not feed the RPDO watchdog. Without a new RPDO the previous target is held until
   the watchdog trips.
-- **Torque**: applied only in operation enabled while NMT operational, else zero; any INTEGER16
-  target is accepted and clamped to the max torque (0x6072, ``max_torque_permille``, default the
-  motor limit), clamps counted and shown in statusword bit 11 (internal limit active).
+- **Position**: the latched encoder count plus the home offset 0x607C (a calibration's zero
+  correction, written by the boot-up): position actual value 0x6064 = count + 0x607C.
+- **Torque**: the target, applied only in operation enabled while NMT operational; the drive's own
+  braking torque in quick stop active (below); else zero. Any INTEGER16 target is accepted and
+  clamped to the max torque (0x6072, ``max_torque_permille``, default the motor limit), clamps
+  counted and shown in statusword bit 11 (internal limit active).
 - **Quick stop** (from operation enabled) follows 0x605A (docs/FAULTS.md): 0 torque off and switch
   on disabled at once (the axis coasts); otherwise the drive brakes its own axis to standstill under
   its own velocity control, a P loop on its motor's velocity (gain 0x2002; torque clamped to 0x6072)
