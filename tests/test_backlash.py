@@ -230,3 +230,35 @@ def test_docs_table_is_what_the_command_prints(study) -> None:
         for a, b in zip(_NUMBER.findall(doc_row), _NUMBER.findall(new_row), strict=True):
             unit = 10.0 ** -len(a.partition(".")[2]) if "." in a else 1.0
             assert abs(float(a) - float(b)) <= unit * 1.000001, (a, b, doc_row)
+
+
+def test_the_flank_compensation_takes_the_side_the_gpc_holds() -> None:
+    """The boot-up's home offsets use the sides the anti-backlash rule gives at the tool's start; the
+    GPC's QP holds exactly those through the trajectory (so the compensation is on the right flank)."""
+    from firmware_model.antibacklash import sides_at
+    from redpar_hil.reports.backlash import case_config
+    from redpar_hil.runners.session import home_offsets
+    from redpar_hil.trajectory import TOOL_START
+
+    cfg = case_config(BacklashCase("gpc", 0.0005, PLAY, 1.0))
+    sides = sides_at(cfg.robot.controller_mechanism(), *TOOL_START)
+    lsb = cfg.robot.drive.rad_per_increment
+    assert home_offsets(cfg) == tuple(-s * round(0.5 * PLAY / lsb) for s in sides)
+    held: set[tuple[int, ...]] = set()
+
+    class Sides:
+        def __call__(self, loop, n: int) -> None:
+            sigma = loop.firmware.law.gpc.sigma
+            if sigma is not None:
+                held.add(sigma)
+
+        def close(self) -> None:
+            pass
+
+    run(
+        cfg,
+        RunOptions(
+            mode="lockstep", bus=BusSettings("virtual", f"bl-{next(_channel)}"), dashboard=lambda _: Sides()
+        ),
+    )
+    assert held == {sides}

@@ -36,6 +36,7 @@ NOT_RUN = {  # README command (after the program) -> why this test does not run 
     "tolerance --plot figs/": "minutes",
     "tune --law decentralized": "minutes",
     "bench": "minutes",
+    "backlash --markdown docs/RESULTS.md": "minutes: tests/test_backlash.py runs its cases and checks the page",
     "sweep --seeds 100 --out runs.parquet": "an hour (~1200 runs); tests/test_sweep.py runs small sweeps",
     "--role split --mode lockstep --record run.npz": "four processes: tests/test_split.py runs it",
 }

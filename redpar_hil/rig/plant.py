@@ -77,7 +77,8 @@ class Plant:
         self._internal: list[float] | None = None  # internal_torque() of the current pose and torques
         self._kernel: plant_kernel.PlantKernel | None = None
         self.compiled = plant_kernel.available()  # use the numba step (same bits) when there is one
-        self.brakes: tuple[bool, ...] = (False, False, False, False)  # closed holding brakes (the rig's)
+        self._brakes: tuple[bool, ...] = (False, False, False, False)
+        self._held = False  # two or more brakes closed: the mechanism stands still
         self.backlash = tuple(float(b) for b in backlash)
         self._bl: backlash_model.BacklashKernel | None = None
         self._bl_params: np.ndarray | None = None
@@ -137,7 +138,7 @@ class Plant:
         s = self.state
         h = self.period / self.substeps
         x, y, vx, vy = s.x, s.y, s.vx, s.vy
-        if sum(self.brakes) >= 2:  # held by the brakes
+        if self._held:  # by the brakes
             s.vx = s.vy = 0.0
             if self.has_backlash:
                 self._bl_state[2:4] = 0.0
@@ -169,6 +170,16 @@ class Plant:
             vx += h / 6.0 * (a1x + 2 * a2x + 2 * a3x + a4x)
             vy += h / 6.0 * (a1y + 2 * a2y + 2 * a3y + a4y)
         self._advance_to(x, y, vx, vy)
+
+    @property
+    def brakes(self) -> tuple[bool, ...]:
+        """The closed holding brakes, per drive (the rig sets them; module docstring)."""
+        return self._brakes
+
+    @brakes.setter
+    def brakes(self, closed: tuple[bool, ...]) -> None:
+        self._brakes = tuple(closed)
+        self._held = sum(self._brakes) >= 2
 
     @property
     def has_backlash(self) -> bool:
