@@ -417,6 +417,9 @@ class Identification:
     nfev: int
     offsets: np.ndarray | None = None  # (4,) rad, the encoder zero offsets identified (None: not)
     true_offsets: np.ndarray | None = None  # (4,) rad, as the counts carry them (None: unknown)
+    # the weakest directions the data sees: (singular value / largest, the largest components of the
+    # unit direction), the offsets scaled by l1 (metres at the elbow, comparable with the lengths)
+    weakest: tuple[tuple[float, tuple[tuple[str, float], ...]], ...] = ()
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -505,6 +508,7 @@ def identify(m: Measurements, max_nfev: int = 50, offsets: bool = True) -> Ident
     n = prob.n_par
     fixed = np.linalg.qr(_similarity_matrix(p, offsets) @ mix)[0] if mix.size else np.zeros((n, 0))
     unseen = {k: float(np.linalg.norm(fixed.T @ b)) for k, b in similarity_basis(p).items()}
+    weakest = _weakest(jw, len(fixed.T), m.nominal, offsets)
     # linear propagation into the estimate: δθ = -V (J V)⁺ (G δq + H δm)
     pinv = -v @ np.linalg.pinv(jw @ v)
     cov = prob.sigma_q**2 * (pinv @ at_est["G"]) @ (pinv @ at_est["G"]).T
@@ -530,9 +534,27 @@ def identify(m: Measurements, max_nfev: int = 50, offsets: bool = True) -> Ident
         nfev=sol.nfev,
         offsets=p[16:].copy() if offsets else None,
         true_offsets=m.true_offsets,
+        weakest=weakest,
     )
     std_seen = np.sqrt(np.clip(np.diag(_project_cov(ident, cov)), 0.0, None))
     return replace(ident, predicted_std=std_seen)
+
+
+def _weakest(
+    jw: np.ndarray, unseen: int, nominal: Geometry, offsets: bool, count: int = 3
+) -> tuple[tuple[float, tuple[tuple[str, float], ...]], ...]:
+    """The `count` weakest seen directions of the weighted Jacobian (the SVD's smallest singular values
+    after the `unseen` zero ones), each with its four largest components (offsets scaled by l1)."""
+    names = parameter_names(offsets)
+    scale = np.ones(len(names))
+    scale[16:] = float(np.mean(nominal.proximal_lengths))
+    _, s, vt = np.linalg.svd(jw / scale, full_matrices=False)
+    out = []
+    for k in range(len(s) - unseen - 1, max(-1, len(s) - unseen - 1 - count), -1):
+        v = vt[k] / np.linalg.norm(vt[k])
+        top = np.argsort(-np.abs(v))[:4]
+        out.append((float(s[k] / s[0]), tuple((names[i], float(v[i])) for i in top)))
+    return tuple(out)
 
 
 def _gauge(jw: np.ndarray, n_pose: int, p0: np.ndarray, offsets: bool) -> tuple[np.ndarray, np.ndarray]:

@@ -69,6 +69,9 @@ def summary_rows(ident: Identification, half_width: float) -> list[tuple[str, st
         rows.append(("kept at", "the nominal values (not identified: add external points)"))
     sv = ident.singular_values / ident.singular_values[0]
     rows.append(("singular values / largest", " ".join(f"{v:.2g}" for v in sv)))
+    for rel, parts in ident.weakest:
+        what = ", ".join(f"{name} {v:+.2f}" for name, v in parts)
+        rows.append((f"weak seen direction ({rel:.2g} of the largest)", what))
     if ident.offsets is not None:
         rows.append(("encoder zero offsets identified", "yes (4, with the geometry)"))
     if ident.true is not None:
