@@ -614,7 +614,9 @@ def _rms(v: np.ndarray) -> float:
     return float(np.sqrt(np.mean(v * v))) if len(v) else math.nan
 
 
-def identifiability_by_external(m: Measurements, counts: tuple[int, ...] = (0, 1, 2, 3, 4)) -> list[dict]:
+def identifiability_by_external(
+    m: Measurements, counts: tuple[int, ...] = (0, 1, 2, 3, 4), offsets: bool = True
+) -> list[dict]:
     """One identification per number k of tracker points (the first k of the recording's): the
     directions left unseen, the smallest singular value of the seen ones (relative to the largest),
     the residual and, where the truth is known, the tool-point error of the model over the workspace."""
@@ -622,7 +624,7 @@ def identifiability_by_external(m: Measurements, counts: tuple[int, ...] = (0, 1
     for k in counts:
         if k > len(m.ext_rows):
             break
-        ident = identify(m.with_external(k))
+        ident = identify(m.with_external(k), offsets=offsets)
         s = ident.singular_values[: len(ident.singular_values) - ident.null_rank]
         row: dict[str, Any] = {
             "external": k,

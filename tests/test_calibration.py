@@ -356,17 +356,18 @@ def test_closed_loop_on_the_calibrated_model_meets_the_figures(tmp_path: Path) -
 
     out = tmp_path / "calibrated.toml"
     assert main(["calibrate", "--run-poses", "--out", str(out)]) == 0
-    geom = load_run_config(out).robot.calibrated
+    robot = load_run_config(out).robot
+    model = {"calibrated": robot.calibrated, "calibrated_offsets": robot.calibrated_encoder_offsets}
     tol = ROBOT.inaccuracy.tolerance
-    gpc = run_case(Case("gpc", tol, calibrated=geom))
+    gpc = run_case(Case("gpc", tol, **model))
     assert gpc.max_error < 10e-6
     for law in ("decentralized", "centralized"):
         ideal = run_case(Case(law, 0.0))
-        calibrated = run_case(Case(law, tol, calibrated=geom))
+        calibrated = run_case(Case(law, tol, **model))
         assert calibrated.max_error < 1.5 * ideal.max_error
     hold = load_run_config().trajectory.hold
     nominal = run_case(Case("decentralized_no_projection", tol), keep_series=True)
-    calibrated = run_case(Case("decentralized_no_projection", tol, calibrated=geom), keep_series=True)
+    calibrated = run_case(Case("decentralized_no_projection", tol, **model), keep_series=True)
     ideal = run_case(Case("decentralized_no_projection", 0.0), keep_series=True)
     assert hold_growth(nominal, hold) > 1.0  # N·m/s: the S-channels fight on the nominal model
     assert abs(hold_growth(calibrated, hold)) < max(0.05, 2 * abs(hold_growth(ideal, hold)))

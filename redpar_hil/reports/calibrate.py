@@ -138,9 +138,11 @@ IDENTIFIABILITY_HEADERS = (
 )
 
 
-def identifiability_rows(m: Measurements, half_width: float, counts: Sequence[int]) -> list[tuple[str, ...]]:
+def identifiability_rows(
+    m: Measurements, half_width: float, counts: Sequence[int], offsets: bool = True
+) -> list[tuple[str, ...]]:
     rows = []
-    for row in identifiability_by_external(m, tuple(counts)):
+    for row in identifiability_by_external(m, tuple(counts), offsets):
         ident: Identification = row["identification"]
         err = model_error(ident, half_width)
         tool = "" if err is None else f"{err[0] * 1e6:.1f}"
@@ -163,6 +165,7 @@ def print_identification(
     half_width: float,
     counts: Sequence[int],
     markdown: Path | None = None,
+    offsets: bool = True,
 ) -> None:
     """The three tables (summary, parameters, identifiability by external points); Markdown too."""
     tables = (
@@ -171,7 +174,7 @@ def print_identification(
         (
             "identifiability by external points",
             IDENTIFIABILITY_HEADERS,
-            identifiability_rows(m, half_width, counts),
+            identifiability_rows(m, half_width, counts, offsets),
             ("unseen directions",),
         ),
     )
@@ -191,14 +194,15 @@ class SeedCalibration:
     external: Identification
 
 
-def calibrate_seed(cfg: RunConfig, plan: CalibrationPlan, seed: int) -> SeedCalibration:
-    """The calibration run and both identifications for the robot of `seed` (runs in a worker)."""
+def calibrate_seed(cfg: RunConfig, plan: CalibrationPlan, seed: int, offsets: bool = True) -> SeedCalibration:
+    """The calibration run and both identifications for the robot of `seed` (runs in a worker);
+    `offsets`: the encoder zero offsets identified too."""
     robot = cfg.robot.with_inaccuracy(cfg.robot.inaccuracy.tolerance or 0.0005, seed)
     cfg = replace(cfg, robot=robot)
     with tempfile.TemporaryDirectory() as tmp:
         run_file = calibration_run(cfg, plan, Path(tmp) / "cal.npz")
         m = measurements_from_recording(run_file)
-    return SeedCalibration(seed, identify(m.with_external(0)), identify(m))
+    return SeedCalibration(seed, identify(m.with_external(0), offsets=offsets), identify(m, offsets=offsets))
 
 
 STUDY_HEADERS = (
@@ -256,11 +260,18 @@ def distribution_rows(results: Sequence[tuple[int, str, CaseResult]]) -> list[tu
 
 
 def run_study(
-    cfg: RunConfig, plan: CalibrationPlan, seeds: Sequence[int], jobs: int | None, console: Console
+    cfg: RunConfig,
+    plan: CalibrationPlan,
+    seeds: Sequence[int],
+    jobs: int | None,
+    console: Console,
+    offsets: bool = True,
 ) -> tuple[list[SeedCalibration], list[tuple[int, str, CaseResult]]]:
     """Calibrate each robot, then every law on the ideal robot, and on each robot with the nominal,
     the encoders-only and the encoders + K points model."""
-    cals = map_on_pool(calibrate_seed, [(cfg, plan, s) for s in seeds], jobs, "calibration runs", console)
+    cals = map_on_pool(
+        calibrate_seed, [(cfg, plan, s, offsets) for s in seeds], jobs, "calibration runs", console
+    )
     tol = cfg.robot.inaccuracy.tolerance or 0.0005
     labelled: list[tuple[int, str, Case]] = [(0, "ideal robot", Case(c, 0.0)) for c in CONTROLLERS]
     k = plan.external
@@ -458,9 +469,10 @@ def cmd_calibrate(args: argparse.Namespace, console: Console) -> int:
                 tracker_sigma=args.tracker_sigma * 1e-6,
                 tracker_seed=args.tracker_seed,
             )
-        ident = identify(m)
+        offsets = not args.no_offsets
+        ident = identify(m, offsets=offsets)
         half = float(m.meta.get("robot", {}).get("workspace_half_width", cfg.robot.workspace_half_width))
-        print_identification(console, m, ident, half, range(len(m.ext_rows) + 1), args.markdown)
+        print_identification(console, m, ident, half, range(len(m.ext_rows) + 1), args.markdown, offsets)
         if args.out:
             args.out.write_text(calibrated_config_text(ident, m.meta))
             console.print(
@@ -477,7 +489,7 @@ def _study(args: argparse.Namespace, console: Console) -> int:
     cfg = _config(args)
     plan = _plan(args)
     seeds = args.seeds or [cfg.robot.inaccuracy.seed]
-    cals, results = run_study(cfg, plan, seeds, args.jobs, console)
+    cals, results = run_study(cfg, plan, seeds, args.jobs, console, offsets=not args.no_offsets)
     hold = cfg.trajectory.hold
     rows = study_rows(results, hold)
     console.print(
@@ -553,6 +565,11 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
         "--tracker-seed", type=_count(0, 2**31), help="tracker noise seed (default: the robot's seed)"
     )
     p.add_argument("--study", action="store_true", help="every law on the nominal and the calibrated models")
+    p.add_argument(
+        "--no-offsets",
+        action="store_true",
+        help="identify the 16 geometric parameters only (encoders with a known zero; default: + 4 offsets)",
+    )
     p.add_argument(
         "--sweep-rows",
         type=Path,
