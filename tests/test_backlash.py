@@ -207,8 +207,11 @@ def test_the_study_meets_the_target_and_shows_the_degradation(study) -> None:
     for tol in (0.0, 0.0005):
         rigid = _get(study, "gpc", tol, 0.0, 0.0)
         pre = _get(study, "gpc", tol, PLAY, 1.0)
+        free = _get(study, "gpc", tol, PLAY, 0.0)
         assert pre.max_error <= 2 * rigid.max_error
-        assert _get(study, "gpc", tol, PLAY, 0.0).max_error > 2 * pre.max_error
+        assert free.max_error > 1.05 * pre.max_error and min(free.flank_changes) > 100
+    # on the ideal robot the play is what is left (on ±0.5 mm the nominal model's 0.8 mm dominates)
+    assert _get(study, "gpc", 0.0, PLAY, 0.0).max_error > 10 * _get(study, "gpc", 0.0, PLAY, 1.0).max_error
     uncompensated = _get(study, "gpc", 0.0, PLAY, 1.0, comp=False)
     assert uncompensated.max_error > 3 * _get(study, "gpc", 0.0, PLAY, 1.0).max_error
 

@@ -78,8 +78,13 @@ def test_a_drive_that_stops_answering_quick_stops_all_after_max_missing_periods(
     assert "drive 3" in hil.firmware.status.stop_reason and "TPDO1 missing" in hil.firmware.status.stop_reason
     hil.step()  # the quick stop reaches the drives at the next SYNC
     hil.step()
-    assert all(d.arm_torque == 0.0 for d in hil.rig.drives)
+    # drive 3 (NMT stopped) is off; the others brake their axes on their own (0x605A), then disable
+    assert hil.rig.drives[2].arm_torque == 0.0
+    assert all(d.state.power is PowerState.QUICK_STOP_ACTIVE for i, d in enumerate(hil.rig.drives) if i != 2)
+    for _ in range(200):
+        hil.step()
     assert hil.rig.arm_torques() == [0.0, 0.0, 0.0, 0.0]
+    assert hil.rig.axes_at_rest()
 
 
 def test_no_command_is_computed_from_missing_feedback(loop, message_set) -> None:

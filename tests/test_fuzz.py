@@ -27,7 +27,7 @@ from contextlib import contextmanager
 import can
 import pytest
 
-from firmware_model.cia402 import NmtCommand
+from firmware_model.cia402 import NmtCommand, PowerState
 from firmware_model.codec import MessageSet
 from firmware_model.cycle import Mode
 from redpar_hil.rig.drive import DriveConfig
@@ -153,7 +153,7 @@ def loop_with_a_third_party() -> Iterator[tuple[HilLoop, can.BusABC]]:
         yield HilLoop(build_firmware(CFG, MESSAGES, reference), rig, ctrl_bus), other
 
 
-Record = tuple[tuple[int, ...], tuple[int, ...], tuple[float, float]]
+Record = tuple[tuple[int, ...], tuple[int, ...], tuple[float, float], tuple[PowerState, ...]]
 
 
 def run(
@@ -185,6 +185,7 @@ def run(
                     loop.firmware.status.command,
                     tuple(d.state.active_torque for d in loop.rig.drives),
                     loop.x_true,
+                    tuple(d.state.power for d in loop.rig.drives),
                 )
             )
         return records, loop, sent
@@ -273,4 +274,6 @@ def test_garbage_with_a_valid_id_and_length_stops_the_firmware_safely(name: str)
     assert "drive 2" in st.stop_reason
     stop = next(i for i, r in enumerate(records) if r[0] == (0, 0, 0, 0) and i >= at)
     assert stop == at  # in the period of the first such frame
-    assert all(r[1] == (0, 0, 0, 0) for r in records[at + 1 :])  # every drive at zero torque after
+    # after it every drive is safe: at zero torque, or braking its axis on its own (quick stop active)
+    qsa = PowerState.QUICK_STOP_ACTIVE
+    assert all(t == 0 or p is qsa for r in records[at + 1 :] for t, p in zip(r[1], r[3], strict=True))
