@@ -21,15 +21,17 @@ from rich.markup import escape
 
 from firmware_model.codec import FrameError
 from firmware_model.mechanism import WorkspaceError
+from firmware_model.native import IMPLEMENTATIONS
 
 from . import exit_codes
 from .argtypes import at_least, bounded
 from .config import ConfigError
 from .faults import KINDS, parse_fault
+from .runners.pacer import ROLE_BUSY_WAIT, SPLIT_RT_PRIORITY, PriorityError, fifo_priority
 from .runners.recorder import RecorderError
 from .runners.roles import RoleError
 from .runners.signals import stop_on_signals
-from .settings import ARITHMETICS, LAWS, RunConfig, load_run_config
+from .settings import ARITHMETICS, LAWS, RunConfig, implementation_problem, load_run_config
 from .trajectory import TrajectoryError
 from .wire.bus import BusOpenError, BusSettings
 from .wire.busload import BusLoadError
@@ -44,6 +46,7 @@ USER_ERRORS = (
     WorkspaceError,
     FrameError,
     RoleError,
+    PriorityError,
 )
 MAX_DURATION = 3600.0  # s of simulated time for --duration (longer: --repeat, which streams the path)
 
@@ -85,6 +88,7 @@ REPORT_COMMANDS = (
     ("replay", "recordings"),
     ("sweep", "sweep_command"),
     ("backlash", "backlash"),
+    ("pil", "pil"),
 )
 
 
@@ -184,6 +188,12 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         choices=ARITHMETICS,
         help="fixed: integer PSD, float32 matrix work (the MCU); float: float64 reference",
     )
+    g.add_argument(
+        "--firmware",
+        choices=IMPLEMENTATIONS,
+        help="model: the Python firmware model; c: the C firmware (firmware/, bit-identical; "
+        "docs/FIRMWARE.md). Default: [firmware] implementation, model",
+    )
     g = p.add_argument_group("robot and run")
     g.add_argument(
         "--config",
@@ -212,8 +222,19 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         "--busy-wait",
         type=_busy_wait_seconds,
         metavar="SECONDS",
-        help="real time: sleep until this long before each period boundary, then spin (default: spin "
-        "the whole period - one CPU busy, but on time even where the kernel wakes sleepers late)",
+        help="real time: sleep until this long before each period boundary, then spin (default in the "
+        "all role: spin the whole period - one CPU busy, but on time even where the kernel wakes sleepers "
+        "late; the controller role, --rt-priority: 0.0005, leaving the CPU to the other parties)",
+    )
+    g.add_argument(
+        "--rt-priority",
+        type=bounded(int, "a whole number", lambda v: 0 <= v <= 99, "must be in 0 .. 99, got {text}"),
+        metavar="N",
+        help="run the loop under SCHED_FIFO priority N (Linux; root or CAP_SYS_NICE), so that other "
+        "processes of the machine cannot delay it (the pacer then sleeps before each boundary: default "
+        "--busy-wait 0.0005); 0: off. --role split gives it to the controller and the rig, by default "
+        f"{SPLIT_RT_PRIORITY} where this is permitted: the hand-offs between the processes then wait "
+        "for no one",
     )
     g.add_argument("--fault", action="append", metavar="SPEC", default=[], help=FAULT_HELP)
     g = p.add_argument_group("CAN bus (python-can names)")
@@ -236,7 +257,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     # internal, for --role split: the parties' start-up handshake and their parts of the outputs
     g.add_argument("--ready-file", type=Path, help=argparse.SUPPRESS)
     g.add_argument("--frames-file", type=Path, help=argparse.SUPPRESS)
-    g.add_argument("--wait-boot", action="store_true", help=argparse.SUPPRESS)
+    g.add_argument("--split-faults", action="store_true", help=argparse.SUPPRESS)
     g.add_argument("--split-dir", type=Path, help=argparse.SUPPRESS)
     g.add_argument("--force", action="store_true", help="run even if the bus load exceeds 100 %%")
     g = p.add_argument_group("output")
@@ -266,6 +287,13 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         cfg = cfg.with_law("decentralized", projection=False)
     if args.arith:
         cfg = replace(cfg, arithmetic=args.arith)
+    if args.firmware:
+        cfg = replace(cfg, firmware=replace(cfg.firmware, implementation=args.firmware))
+    why = implementation_problem(cfg)  # also after --controller / --arith
+    if why:
+        raise UsageError(
+            f"--firmware c: {why}" if args.firmware == "c" else f"[firmware] implementation: {why}"
+        )
     robot = cfg.robot
     if args.seed is not None:
         robot = robot.with_inaccuracy(robot.inaccuracy.tolerance or 0.0005, args.seed)
@@ -282,13 +310,18 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     cfg = config_from_args(args)
     bus = BusSettings(args.interface, args.channel, args.bitrate)
     if args.role != "all":
-        if args.fault or cfg.faults:
+        if args.role == "monitor" and args.fault:
             raise UsageError(
-                f"faults are injected between the parties of one process: use --role all, not {args.role}"
+                "the monitor only listens: give --fault to the controller, the rig or --role split"
             )
+        if args.role == "split":
+            from .runners.split import run_split
+
+            return run_split(cfg, bus, args, console)
         from .runners.roles import run_role
 
-        return run_role(args.role, cfg, bus, args, console)
+        with fifo_priority(args.rt_priority or None if args.role in ("controller", "rig") else None):
+            return run_role(args.role, cfg, bus, args, console)
     if args.repeat and args.duration:
         raise UsageError("--repeat runs until interrupted; leave out --duration (or leave out --repeat)")
     faults = tuple(parse_fault(spec, cfg.robot.period) for spec in args.fault)
@@ -320,10 +353,11 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         dashboard=dashboard,
         force_bus_load=args.force,
         faults=faults,
-        busy_wait=args.busy_wait,
+        busy_wait=ROLE_BUSY_WAIT if args.busy_wait is None and args.rt_priority else args.busy_wait,
     )
     with stop_on_signals() as stop:  # SIGINT/SIGTERM/SIGHUP: the run ends cleanly, the rest is done
-        result = run(cfg, opts)
+        with fifo_priority(args.rt_priority or None):
+            result = run(cfg, opts)
         console.print(summary_table(result, title=f"{cfg.law_name} ({cfg.arithmetic}, {args.mode})"))
         if args.plot:
             from .reports.plots import write_run_plots

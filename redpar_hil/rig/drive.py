@@ -79,7 +79,9 @@ Behaviour (choices where CiA 301 / CiA 402 leave options open):
 
 from __future__ import annotations
 
+import functools
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -128,7 +130,17 @@ _CW_QUICK_STOP = 0x04  # active low
 _CW_ENABLE_OPERATION = 0x08
 _CW_FAULT_RESET = 0x80
 
-_P = PowerState
+
+def _members(enum_type: type[IntEnum]) -> type:
+    """An enum's members as plain class attributes, for the cyclic path: in CPython 3.11 reading
+    ``PowerState.FAULT`` goes through EnumType's attribute hook, ≈ 900 machine instructions (callgrind)
+    against ≈ 200 for a plain class attribute - and a drive reads a dozen per SYNC."""
+    return type(f"_{enum_type.__name__}Members", (), dict(enum_type.__members__))
+
+
+_P = _members(PowerState)  # the same member objects: `p is _P.FAULT` is `p is PowerState.FAULT`
+_NMT = _members(NmtState)
+
 # statusword of each power state before the dynamic bits (see the module docstring)
 _STATE_WORD: dict[PowerState, int] = {
     _P.NOT_READY_TO_SWITCH_ON: 0x0000,
@@ -164,6 +176,17 @@ TX_FRAMES = ("TPDO1", "TPDO2", "EMCY", "HEARTBEAT")
 def tx_codecs(messages: MessageSet, node: str) -> tuple[FrameCodec, ...]:
     """The codecs of the frames the drive `node` (e.g. "DRIVE2") sends, in TX_FRAMES order."""
     return tuple(messages.frame(f"{kind}_{node}") for kind in TX_FRAMES)
+
+
+def _first_beyond(last: float, limit: float) -> float:
+    """The smallest time t with ``t - last > limit`` in floating point (t - last rounds monotonically
+    in t, so ``now >= _first_beyond(last, limit)`` is exactly ``now - last > limit``)."""
+    t = last + limit
+    while t - last > limit:
+        t = math.nextafter(t, -math.inf)
+    while not t - last > limit:
+        t = math.nextafter(t, math.inf)
+    return t
 
 
 def missed_syncs(now: float, last_sync: float, period: float) -> int:
@@ -346,6 +369,9 @@ class Drive:
         v_lo, v_hi = message_set.frame(f"TPDO2_{node}").signal("velocity_actual").raw_range
         self._velocity_range = (v_lo, v_hi)
         self.od = ObjectDictionary.load(node_id, eds)
+        # the heartbeat consumer entries (0x1016:1..), in the dictionary's order: its keys never change
+        self._consumer_keys = tuple(k for k in self.od.values if k[0] == 0x1016 and k[1])
+        self._rx_signature: tuple[object, ...] | None = None
         self._store_config(scaling)
         self.rpdos = PdoParameters(self.od, receive=True)
         self.tpdos = PdoParameters(self.od, receive=False)
@@ -405,6 +431,9 @@ class Drive:
         base_us = cycle_us or round(self.period * 1e6)
         self._rpdo_timeout = -(-deadline_ms * 1000 // base_us) if deadline_ms else 0
         self._sync_timeout = int(od[0x2000, 0]) if (0x2000, 0) in od else 0
+        # no trip is possible before this long after the last SYNC (missed_syncs needs
+        # sync_timeout + ½ periods): on_time skips the count until then
+        self._sync_trip_after = self._sync_timeout * self._cycle
         self._hb_time = int(od[0x1017, 0]) / 1000.0 if (0x1017, 0) in od else 0.0
         self._qs_option = int(od[0x605A, 0]) if (0x605A, 0) in od else 2
         # quick stop: velocity loop gain (‰ per increment/s), reference deceleration (increments/s per
@@ -417,28 +446,40 @@ class Drive:
         self._home_offset = _od_int(od, (0x607C, 0))
         self.max_torque = int(od[0x6072, 0])
         consumers: dict[int, float] = {}
-        for (index, sub), value in od.values.items():
-            if index == 0x1016 and sub and isinstance(value, int) and value >> 16 & 0x7F and value & 0xFFFF:
+        values = od.values
+        for key in self._consumer_keys:
+            value = values[key]
+            if isinstance(value, int) and value >> 16 & 0x7F and value & 0xFFFF:
                 consumers[value >> 16 & 0x7F] = (value & 0xFFFF) / 1000.0
         self.consumers = consumers
         seen = self.state.heartbeats_seen
         for n in [n for n in seen if n not in consumers]:
             del seen[n]
-        tx: list[tuple[int, int, Callable[..., bytes], Callable[..., bytes]]] = []
+        self._arm_consumers()
+        tx: list[tuple[int, int, tuple[tuple[int, int], ...], str]] = []
         velocity_every = []
         for lay in self.tpdos.layouts:
             if lay.valid and lay.objects:
-                tx.append((lay.cob_id, lay.transmission_type, _tpdo_builder(lay), lay.codec.pack))
+                tx.append((lay.cob_id, lay.transmission_type, lay.objects, lay.codec.format))
                 if OBJ_VELOCITY in lay.objects:
                     velocity_every.append(lay.transmission_type)
-        self._tx = tuple(tx)
+        self._send_tpdos = _tpdo_sender(tuple(tx))
         # the SYNC divider of the one TPDO with the velocity (the usual case), else 0 and the list
         self._velocity_every = tuple(velocity_every)
         self._velocity_n = velocity_every[0] if len(velocity_every) == 1 else 0
         self._rx = tuple(
             (_rpdo_reader(lay), lay.length, lay.transmission_type >= 254) for lay in self.rpdos.layouts
         )
-        self.rx_changed = True
+        # what rx_ids() and the rig's dispatch read: a write that changes none of it (most of the
+        # boot-up's SDO writes) does not make the rig rebuild its dispatch table
+        signature = (
+            self.sdo_request_id,
+            tuple((lay.cob_id, lay.valid) for lay in self.rpdos.layouts),
+            tuple(consumers),
+        )
+        if signature != self._rx_signature:
+            self._rx_signature = signature
+            self.rx_changed = True
 
     def _velocity_due(self, k: int) -> bool:
         n = self._velocity_n
@@ -458,7 +499,7 @@ class Drive:
         word = _STATE_WORD[s.power]
         p = s.power
         if p is _P.OPERATION_ENABLED:
-            if s.nmt is NmtState.OPERATIONAL:
+            if s.nmt is _NMT.OPERATIONAL:
                 word |= SW_FOLLOWS_TARGET
                 if not s.limited and s.active_torque == s.pending_torque:
                     word |= SW_TARGET_REACHED
@@ -483,12 +524,14 @@ class Drive:
         """Whether the next SYNC needs the motor velocity (so the caller must pass it): a TPDO with
         the velocity is due, or the quick stop's velocity loop runs."""
         s = self.state
-        if s.power is _P.QUICK_STOP_ACTIVE:
+        if s.nmt is not _NMT.OPERATIONAL:
+            return s.power is _P.QUICK_STOP_ACTIVE
+        if s.power is _P.QUICK_STOP_ACTIVE or (
+            s.rpdo_fresh and s.pending_controlword & 0x86 == _CW_ENABLE_VOLTAGE
+        ):  # the quick stop's velocity loop runs (or starts at this SYNC)
             return True
-        if s.nmt is not NmtState.OPERATIONAL:
-            return False
-        quick_stop_due = s.rpdo_fresh and s.pending_controlword & 0x86 == _CW_ENABLE_VOLTAGE
-        return quick_stop_due or self._velocity_due(s.pdo_syncs)
+        n = self._velocity_n  # the usual case (one TPDO carries the velocity) without a call
+        return s.pdo_syncs % n == 0 if n else self._velocity_due(s.pdo_syncs)
 
     @property
     def powered(self) -> bool:
@@ -574,9 +617,11 @@ class Drive:
             node = value >> 16 & 0xFF
             if not 1 <= node <= 127:
                 raise SdoAbort(AbortCode.INVALID_VALUE, f"consumer node {node}")
-            for (i, s), other in self.od.values.items():
+            values = self.od.values
+            for i, s in self._consumer_keys:
+                other = values[i, s]
                 same = isinstance(other, int) and other & 0xFFFF and other >> 16 & 0xFF == node
-                if i == 0x1016 and s and s != sub and same:
+                if s != sub and same:
                     raise SdoAbort(AbortCode.PARAMETER_INCOMPATIBILITY, f"node {node} consumed twice")
 
     # ------------------------------------------------------------------ NMT
@@ -595,7 +640,7 @@ class Drive:
         if s.nmt is NmtState.BOOT_UP:
             return "not_booted"
         if command == NmtCommand.START:
-            if s.nmt is not NmtState.OPERATIONAL:
+            if s.nmt is not _NMT.OPERATIONAL:
                 s.nmt = NmtState.OPERATIONAL
                 s.pdo_syncs = 0
                 s.rpdo_fresh = s.rpdo_armed = s.sync_armed = False
@@ -656,6 +701,16 @@ class Drive:
         """A heartbeat of ``node`` arrived now: (re-)arms its consumer if this drive consumes it."""
         if node in self.consumers and self.state.nmt is not NmtState.BOOT_UP:
             self.state.heartbeats_seen[node] = self.state.sync_seen  # stamped on the period grid
+            self._arm_consumers()
+
+    def _arm_consumers(self) -> None:
+        """The earliest time a consumed heartbeat is overdue (inf: none is watched), after every change
+        of what was seen: the SYNC and the time updates then compare one float (twice per period)."""
+        limits = self.consumers
+        self._consumer_trip = min(
+            (_first_beyond(last, limits[node] + 1e-9) for node, last in self.state.heartbeats_seen.items()),
+            default=math.inf,
+        )
 
     def _check_consumers(self, out: list[Frame]) -> None:
         s = self.state
@@ -664,6 +719,7 @@ class Drive:
                 del s.heartbeats_seen[node]  # re-armed by the next heartbeat
                 s.counters.heartbeat_losses += 1
                 self._fault(EmcyCode.HEARTBEAT, FaultDetail.HEARTBEAT, node, False, out)
+        self._arm_consumers()
 
     # ------------------------------------------------------------------ RPDO
     def rpdo1_frame(self, data: bytes | bytearray, out: list[Frame] | None = None) -> str | None:
@@ -673,7 +729,7 @@ class Drive:
     def rpdo_frame(self, i: int, data: bytes | bytearray, out: list[Frame]) -> str | None:
         """RPDO ``i`` (0 = RPDO1) as received, decoded by its mapping; the reject reason or None."""
         s = self.state
-        if s.nmt is not NmtState.OPERATIONAL:
+        if s.nmt is not _NMT.OPERATIONAL:
             s.counters.rpdo_ignored += 1
             return "not_operational"
         read, length, on_reception = self._rx[i]
@@ -695,7 +751,7 @@ class Drive:
         """Buffer controlword and target torque (‰) for the next SYNC; the reject reason or None."""
         s = self.state
         c = s.counters
-        if s.nmt is not NmtState.OPERATIONAL:
+        if s.nmt is not _NMT.OPERATIONAL:
             c.rpdo_ignored += 1
             return "not_operational"
         if s.rpdo_fresh:
@@ -719,7 +775,7 @@ class Drive:
         p = s.power
         if p is _P.FAULT_REACTION_ACTIVE:
             p = s.power = _P.FAULT  # transition 14: the reaction (torque off) is complete
-        if s.nmt is NmtState.OPERATIONAL:
+        if s.nmt is _NMT.OPERATIONAL:
             s.sync_armed = True
             s.last_sync = now
             if s.rpdo_fresh:
@@ -762,10 +818,7 @@ class Drive:
                 v = round(rate / self._rad_per_inc)
                 lo, hi = self._velocity_range
                 s.velocity = lo if v < lo else hi if v > hi else v
-            od = self.od
-            for cob_id, every, build, pack in self._tx:
-                if k % every == 0:
-                    out.append((cob_id, build(self, s, od, pack)))
+            self._send_tpdos(self, s, self.od, k, out)
             s.pdo_syncs += 1
         else:
             if p is _P.QUICK_STOP_ACTIVE:
@@ -773,7 +826,7 @@ class Drive:
             else:
                 s.active_torque = 0
                 s.limited = False
-        if s.heartbeats_seen:
+        if now >= self._consumer_trip:
             self._check_consumers(out)
         if now >= s.next_heartbeat:
             self._send_heartbeat(out)
@@ -874,13 +927,19 @@ class Drive:
             return
         s.now = now
         limit = self._sync_timeout
-        if limit and self._cycle and s.sync_armed and s.nmt is NmtState.OPERATIONAL:
+        if (
+            limit
+            and self._cycle
+            and s.sync_armed
+            and s.nmt is _NMT.OPERATIONAL
+            and now - s.last_sync >= self._sync_trip_after
+        ):
             missed = missed_syncs(now, s.last_sync, self._cycle)
             if missed >= limit:
                 s.sync_armed = False
                 s.counters.sync_timeouts += 1
                 self._fault(EmcyCode.COMMUNICATION, FaultDetail.SYNC_LOSS, missed, False, out)
-        if s.heartbeats_seen:
+        if now >= self._consumer_trip:
             self._check_consumers(out)
         if s.power is _P.FAULT_REACTION_ACTIVE and now >= s.fault_time + self.period - 1e-12:
             s.power = _P.FAULT
@@ -953,13 +1012,24 @@ def _od_int(od: ObjectDictionary, key: tuple[int, int]) -> int:
     return int(od[key]) if key in od else 0
 
 
-def _tpdo_builder(lay: PdoLayout) -> Callable[..., bytes]:
-    """``build(drive, state, od, pack) -> payload`` for a TPDO layout, compiled once per mapping
-    (one call per TPDO in the cyclic path instead of one per mapped object)."""
-    exprs = ", ".join(_TX_SOURCE.get(o, f"od[{o!r}]") for o in lay.objects)
+@functools.cache
+def _tpdo_sender(
+    tpdos: tuple[tuple[int, int, tuple[tuple[int, int], ...], str], ...],
+) -> Callable[[Drive, DriveState, ObjectDictionary, int, list[Frame]], None]:
+    """``send(drive, state, od, k, out)``: the TPDOs due at the drive's k-th SYNC in operational,
+    appended to ``out`` in PDO order - one compiled function for the whole mapping (``tpdos``: COB-ID,
+    transmission type = every n-th SYNC, mapped objects, struct format of each valid TPDO), so the
+    cyclic path makes one call per drive.  Compiled once per process and mapping: the drives re-derive
+    it on every SDO write of the boot-up, and ``exec`` costs ≈ 0.2 ms."""
     namespace: dict[str, object] = {"error_register": error_register}
-    exec(f"def build(self, s, od, pack):\n    return pack({exprs})\n", namespace)
-    return namespace["build"]  # type: ignore[return-value]
+    lines = ["def send(self, s, od, k, out):"]
+    for j, (cob_id, every, objects, fmt) in enumerate(tpdos):
+        namespace[f"pack{j}"] = struct.Struct(fmt).pack
+        exprs = ", ".join(_TX_SOURCE.get(o, f"od[{o!r}]") for o in objects)
+        send = f"out.append(({cob_id}, pack{j}({exprs})))"
+        lines += [f"    {send}"] if every == 1 else [f"    if k % {every} == 0:", f"        {send}"]
+    exec("\n".join(lines if len(lines) > 1 else [*lines, "    pass"]) + "\n", namespace)
+    return namespace["send"]  # type: ignore[return-value]
 
 
 def _rpdo_reader(lay: PdoLayout) -> Callable[..., tuple[int, int]]:

@@ -63,7 +63,7 @@ from firmware_model.cia402 import EmcyCode, NmtState
 from firmware_model.codec import FrameError, MessageSet
 
 from ..config import ConfigError, RobotConfig
-from ..wire.bus import data_frame
+from ..wire.bus import frame_sender
 from .drive import Drive, DriveConfig, FaultDetail, Frame, missed_syncs, tx_codecs
 from .plant import Plant
 
@@ -85,6 +85,9 @@ RIG_FLAG_BITS = {
     "deadline_missed": 1 << 5,
 }
 """RIG_INTERNAL.rig_flags bits (DBC comment of the signal)."""
+
+POLL_LIMIT = 256
+"""Frames :meth:`Rig.poll` reads at most (a 1 Mbit/s CAN bus carries at most ~42 per 2 ms period)."""
 
 REJECTION_LOG_LENGTH = 100
 """How many rejected frames :attr:`RigStats.rejection_log` keeps (the most recent ones)."""
@@ -233,6 +236,20 @@ class Rig:
     def plant_alive(self) -> bool:
         return self._plant_alive
 
+    @property
+    def periods(self) -> int:
+        """Plant periods so far (SYNCs received, periods coasted, and those before the rig came on the
+        bus): the next SYNC begins this period, at t = periods · Ts."""
+        return self._plant_periods
+
+    def join_at(self, periods: int) -> None:
+        """The rig comes on the bus after ``periods`` SYNCs of its controller went by (started after
+        it): its clock starts there; the mechanism was at rest, its drives off, meanwhile."""
+        if self.stats.syncs or periods <= self._plant_periods:
+            return
+        self._plant_periods = periods
+        self._now = max(self._now, periods * self.period)
+
     def process(self, msg: can.Message) -> None:
         """Handle one received frame (dispatch by COB-ID; count and drop anything malformed)."""
         if self._closed:
@@ -256,8 +273,9 @@ class Rig:
             st.rejected[reason] += 1
             st.rejection_log.append(Rejection(self._now, msg.arbitration_id, bytes(msg.data), reason))
 
-    def poll(self, timeout: float = 0.0) -> int:
-        """Wait up to ``timeout`` s for a frame, then drain the bus; the number of frames handled."""
+    def poll(self, timeout: float = 0.0, limit: int = POLL_LIMIT) -> int:
+        """Wait up to ``timeout`` s for a frame, then read what is there, at most ``limit`` frames
+        (a babbling node on the bus must not keep the rig from its period); the number handled."""
         if self._closed:
             return 0
         recv = self.bus.recv
@@ -266,6 +284,8 @@ class Rig:
         while msg is not None:
             self.process(msg)
             n += 1
+            if n >= limit:
+                break
             msg = recv(0.0)
         return n
 
@@ -275,7 +295,7 @@ class Rig:
         if self._closed or t <= self._now:
             return
         self._now = t
-        if self.stats.syncs:
+        if self.stats.syncs and t - self._coast_from > self.period:  # else none is missing yet
             missing = missed_syncs(t, self._coast_from, self.period)
             while self._coasted_since_sync < missing:
                 self._coasted_since_sync += 1
@@ -456,8 +476,13 @@ class Rig:
         if self._encoder_offsets is not None:
             angles = [a + e for a, e in zip(angles, self._encoder_offsets, strict=True)]
         out: list[Frame] = []
-        # the arm rates only when a drive sends TPDO2 now (Drive.on_sync reads its rate only then)
-        rates = plant.drive_rates() if any(d.needs_velocity for d in drives) else _NO_RATES
+        # the arm rates only when a drive sends TPDO2 now (Drive.on_sync reads its rate only then);
+        # loops, not any() of a generator: this and the torque-limit flag below run every period
+        rates = _NO_RATES
+        for d in drives:
+            if d.needs_velocity:
+                rates = plant.drive_rates()
+                break
         offline = bool(self._offline_rx)  # a drive in bus-off latches nothing and answers nothing
         for d, a, r in zip(drives, angles, rates, strict=True):
             if not (offline and d.hooks.offline):
@@ -465,8 +490,10 @@ class Rig:
         torques = self.arm_torques()
         if self._brakes:
             self._set_brakes(rates)
-        if any(d.state.limited for d in drives):
-            self._limited_since_telemetry = True
+        for d in drives:
+            if d.state.limited:
+                self._limited_since_telemetry = True
+                break
         if (self.stats.syncs - 1) % self.telemetry_every == 0:
             self._telemetry(t_sync, out)
         if now >= self._next_heartbeat:
@@ -536,10 +563,10 @@ class Rig:
         self._transmit(frames)
 
     def _transmit(self, frames: list[Frame]) -> None:
-        bus, st = self.bus, self.stats
+        send, st = frame_sender(self.bus), self.stats
         for frame_id, data in frames:
             try:
-                bus.send(data_frame(frame_id, data))
+                send(frame_id, data)
             except can.CanError:
                 st.send_errors += 1
             else:

@@ -31,21 +31,21 @@ from typing import Any
 import can
 
 from firmware_model.codec import MessageSet
-from firmware_model.cycle import Mode
 from firmware_model.units import DriveScaling
 
 from .. import __version__, exit_codes
 from ..faults import Fault, FaultInjector
 from ..settings import RunConfig
 from ..wire.bus import BusSettings, open_bus, resolve_bus_settings
+from .driver import STOP_LIMIT, EndRule
 from .loop import HilLoop, LoopStats
 from .pacer import LatenessHistogram, Pacer
-from .recorder import Recorder, RecorderError, check_writable
-from .session import build_firmware, build_reference, build_rig, configured_bus_load, home_offsets
+from .recorder import Recorder, RecorderError, check_outputs
+from .session import LateBus, build_firmware, build_reference, build_rig, configured_bus_load, home_offsets
 from .signals import stop_on_signals
 
 MODES = ("lockstep", "realtime")
-STOP_LIMIT = 2.0  # s of simulated time after a firmware stop: the run ends then even if not at rest
+__all__ = ["MODES", "STOP_LIMIT", "RunOptions", "RunResult", "run", "run_meta"]
 
 
 @dataclass(frozen=True)
@@ -173,29 +173,37 @@ class _CanLog:
         self.lockstep = lockstep
         self.period = period
         self.frames = 0
+        self._last: int | None = None  # the last period logged
         self.origin = time.time() if lockstep and path.suffix.lower() == ".asc" else 0.0
 
     def __call__(self, loop: HilLoop, n: int) -> None:
+        self._last = n
         stamp = self.origin + n * self.period if self.lockstep else time.time()
-        log = self.logger
-        for frames, sender in (
-            (loop.sent_before_rig, "controller"),
-            (loop.received, "rig"),
-            (loop.sent_after_rig, "controller"),
-        ):
-            rx = sender != "controller"
-            for fid, data in frames:
-                log(
-                    can.Message(
-                        timestamp=stamp,
-                        arbitration_id=fid,
-                        data=data,
-                        is_extended_id=False,
-                        channel=sender,
-                        is_rx=rx,
-                    )
+        self._write(stamp, loop.sent_before_rig, "controller")
+        self._write(stamp, loop.received, "rig")
+        self._write(stamp, loop.sent_after_rig, "controller")
+
+    def log_end(self, frames: list[tuple[int, bytes]]) -> None:
+        """The controller's frames after its last period (the NMT stop that ends the run), stamped
+        as the last period's last frames."""
+        if frames and self._last is not None:
+            stamp = self.origin + self._last * self.period if self.lockstep else time.time()
+            self._write(stamp, frames, "controller")
+
+    def _write(self, stamp: float, frames: list[tuple[int, bytes]], sender: str) -> None:
+        log, rx = self.logger, sender != "controller"
+        for fid, data in frames:
+            log(
+                can.Message(
+                    timestamp=stamp,
+                    arbitration_id=fid,
+                    data=data,
+                    is_extended_id=False,
+                    channel=sender,
+                    is_rx=rx,
                 )
-        self.frames += len(loop.sent_before_rig) + len(loop.received) + len(loop.sent_after_rig)
+            )
+        self.frames += len(frames)
 
     def close(self) -> None:
         self.logger.stop()
@@ -236,15 +244,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
     once the outputs are written, so the caller stops too."""
     if opts.mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {opts.mode!r}")
-    if opts.record is not None:
-        _check_output(opts.record, "record to")
-    if opts.can_log is not None:
-        _check_output(opts.can_log, "log CAN frames to")
-        if opts.can_log.suffix.lower() not in CAN_LOG_SUFFIXES:
-            raise RecorderError(
-                f"cannot log CAN frames to {opts.can_log}: unknown format {opts.can_log.suffix!r}; "
-                f"use one of {', '.join(CAN_LOG_SUFFIXES)}"
-            )
+    check_outputs(opts.record, opts.can_log)
     cfg = cfg.resolved()
     bus_settings = resolve_bus_settings(
         opts.bus, BusSettings(cfg.bus.interface, cfg.bus.channel, cfg.bus.bitrate)
@@ -260,16 +260,15 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
 
     with ExitStack() as stack:
         stop = stack.enter_context(stop_on_signals())  # from here on a signal is a clean stop
-        rig_bus = stack.enter_context(open_bus(bus_settings))
-        ctrl_bus = stack.enter_context(open_bus(bus_settings))
-        rig = stack.enter_context(build_rig(cfg, rig_bus, messages))
+        rig_handle = LateBus()  # the buses are opened last: everything slow is built by then
+        rig = stack.enter_context(build_rig(cfg, rig_handle, messages))
         rig.realtime = not lockstep
         firmware = build_firmware(cfg, messages, reference)
         real_bus = bus_settings.interface != "virtual"
         loop = HilLoop(
             firmware,
             rig,
-            ctrl_bus,
+            None,
             feedback_timeout=0.5 * cfg.robot.period if real_bus else 0.0,
             injector=injector,
         )
@@ -282,34 +281,43 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         dashboard = opts.dashboard(loop) if opts.dashboard else None
         if dashboard is not None:
             loop.observers.append(dashboard)
+        try:  # read from the moment they are open: the rig's power-on boot-ups go out with its own
+            loop.bus = stack.enter_context(open_bus(bus_settings))
+            rig_handle.attach(stack.enter_context(open_bus(bus_settings)))
+        except BaseException:
+            if dashboard is not None:
+                dashboard.close()
+            raise
 
-        lateness = LatenessHistogram(late_threshold=0.5 * cfg.robot.period)
+        lateness = loop.lateness
         ended_by = "completed"
         failed = False
         reraise = False
-        finished = _Finished(
+        finished = EndRule.for_rig(
             periods,
-            lambda: (
-                stop()
-                or bool(should_stop and should_stop())
-                or bool(getattr(dashboard, "quit_requested", False))
-            ),  # q on the dashboard
-            opts.stop_on_fault,
             cfg.rig,
             cfg.robot.period,
+            at_rest=loop.rig.axes_at_rest,  # in-process: the true axes at rest, not only the words
+            stop_on_fault=opts.stop_on_fault,
+            should_stop=lambda: (
+                stop()
+                or bool(should_stop and should_stop())
+                or bool(getattr(dashboard, "quit_requested", False))  # q on the dashboard
+            ),
         )
+        loop.should_stop = finished.should_stop
         wall0 = time.perf_counter()
         try:
-            if lockstep:
-                _lockstep(loop, finished)
-            else:
-                _realtime(loop, finished, lateness, opts.busy_wait)
+            loop.run_until(finished, None if lockstep else Pacer(loop.period, opts.busy_wait))
             if stop():
                 ended_by = "interrupted"
             elif loop.stopped:
                 ended_by = f"firmware stop: {firmware.status.stop_reason}"
             elif getattr(dashboard, "quit_requested", False):
                 ended_by = "quit"  # q on the live dashboard: a normal end, at a period boundary
+            ended = loop.end()  # NMT stop: the drives are told the run is over
+            if canlog is not None:
+                canlog.log_end(ended)
         except KeyboardInterrupt:
             if not stop():
                 stop.note(signal.SIGINT)
@@ -378,74 +386,3 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             final_tool_speed=math.hypot(rig.plant.state.vx, rig.plant.state.vy),
         )
     raise AssertionError("unreachable")  # pragma: no cover
-
-
-CAN_LOG_SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".trc")
-"""CAN log formats python-can writes and reads back (can.Logger / can.LogReader)."""
-
-
-def _check_output(path: Path, what: str) -> None:
-    """Refuse an output path before anything runs (RecorderError, one line)."""
-    if path.is_dir():
-        raise RecorderError(f"cannot {what} {path}: it is a directory")
-    check_writable(path)
-
-
-class _Finished:
-    """When a run ends: its periods done (counted from the start of the cyclic phase, in simulated
-    time: a stop does not stretch the run), asked to stop, or - with stop_on_fault - the firmware
-    stopped and the axes are at rest (`Rig.axes_at_rest`), or STOP_LIMIT has passed since (at least
-    the drives' watchdog time plus two periods: the time they need to get safe on their own)."""
-
-    def __init__(
-        self,
-        periods: int | None,
-        should_stop: Callable[[], bool] | None,
-        stop_on_fault: bool,
-        rig: Any,
-        period: float,
-    ) -> None:
-        self.periods = periods
-        self.should_stop = should_stop
-        self.stop_on_fault = stop_on_fault
-        self.grace = max(max(rig.rpdo_timeout, rig.sync_timeout) + 2, round(STOP_LIMIT / period))
-        self.stopped_at: int | None = None
-        self.started_at: int | None = None  # loop period in which the cyclic phase began
-
-    def __call__(self, loop: HilLoop) -> bool:
-        st = loop.firmware.status
-        if self.started_at is None and st.mode is Mode.RUNNING:
-            self.started_at = loop.n - st.k
-        if loop.stopped:
-            if self.stopped_at is None:
-                self.stopped_at = loop.n
-            if self.stop_on_fault:
-                return loop.rig.axes_at_rest() or loop.n - self.stopped_at >= self.grace
-        else:
-            self.stopped_at = None
-        if self.periods is not None and loop.n - (self.started_at or 0) >= self.periods:
-            return True
-        return bool(self.should_stop and self.should_stop())
-
-
-def _lockstep(loop: HilLoop, finished: Callable[[HilLoop], bool]) -> None:
-    """Simulated time only: one period after another, as fast as the machine allows."""
-    while not finished(loop):
-        loop.step()
-
-
-def _realtime(
-    loop: HilLoop, finished: Callable[[HilLoop], bool], lateness: LatenessHistogram, busy_wait: float | None
-) -> None:
-    """Periods paced by the wall clock (runners.pacer); the lateness of each period is kept."""
-    pacer = Pacer(loop.period, busy_wait)
-    half = 0.5 * loop.period
-    while not finished(loop):
-        late = pacer.wait(loop.n)
-        lateness.add(late)
-        loop.late = late > half
-        if loop.late:
-            loop.firmware.note_overrun()
-            loop.rig.deadline_missed = True
-        loop.step()
-        loop.late = False

@@ -22,6 +22,7 @@ from firmware_model.laws.base import ControlLaw, LawContext, Reference
 from firmware_model.laws.centralized import CentralizedPSD
 from firmware_model.laws.decentralized import DecentralizedPSD
 from firmware_model.mechanism import Mechanism
+from firmware_model.native import CFirmware
 
 from ..boot_config import boot_config
 from ..rig.drive import DriveConfig
@@ -43,6 +44,10 @@ class LapReference:
         if self.end is not None and k >= self.end:
             return self.trajectory.sample(k)  # past the end: the final, held sample
         return self.trajectory.sample_wrapped(k)
+
+    def table(self) -> tuple[np.ndarray, int]:
+        """One lap's positions and the period the laps end (0: lapped forever), for the C firmware."""
+        return self.trajectory.position, self.end or 0
 
     def preview(self, k: int, horizon: int) -> np.ndarray:
         traj = self.trajectory
@@ -154,12 +159,15 @@ def build_boot(cfg: RunConfig) -> BootConfig | None:
     return boot_config(cfg.boot, cfg.robot.period, cfg.rig, cfg.robot.drive, home_offsets(cfg))
 
 
-def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -> Firmware:
+def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -> Firmware | CFirmware:
+    """The controller of the configuration: the model's cycle, or the C firmware built on the same
+    objects (``[firmware] implementation``)."""
     counter = OverflowCounter()
     mechanism = cfg.robot.controller_mechanism()  # one model for the cycle, the estimator and the law
     law = build_law(cfg, counter, mechanism)
     fw_settings = replace(cfg.firmware, workspace_half_width=cfg.robot.workspace_half_width)
-    return Firmware(
+    cls = CFirmware if cfg.firmware.implementation == "c" else Firmware
+    return cls(
         messages,
         law,
         reference,
@@ -174,7 +182,49 @@ def build_firmware(cfg: RunConfig, messages: MessageSet, reference: Reference) -
     )
 
 
-def build_rig(cfg: RunConfig, bus: can.BusABC, messages: MessageSet) -> Rig:
+class LateBus:
+    """A party's bus handle before its bus is open: what the party sends until then (the rig's
+    power-on boot-ups) is kept and goes out in order once :meth:`attach` gives it the bus; reading
+    returns nothing until then.  So the slow parts of a party are built first and its bus is read
+    from the moment it is open: traffic of other nodes cannot fill the receive queue meanwhile."""
+
+    def __init__(self) -> None:
+        self.bus: can.BusABC | None = None
+        self._pending: list[can.Message] = []
+
+    @property
+    def channel_info(self) -> str:
+        return self.bus.channel_info if self.bus is not None else "not yet open"
+
+    def attach(self, bus: can.BusABC) -> None:
+        """Open for business: the pending frames go out, and from now on the handle's recv and send
+        (and the virtual bus's send_data, for frame_sender) are the bus's own, without a detour - the
+        send of a subclass that watches what is sent stays its own."""
+        self.bus = bus
+        pending, self._pending = self._pending, []
+        for msg in pending:
+            self.send(msg)
+        self.recv = bus.recv  # type: ignore[method-assign]
+        if type(self).send is LateBus.send:
+            self.send = bus.send  # type: ignore[method-assign]
+            if hasattr(bus, "send_data"):
+                self.send_data = bus.send_data
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.bus is None:
+            self._pending.append(msg)
+        else:
+            self.bus.send(msg, timeout)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        return self.bus.recv(timeout) if self.bus is not None else None
+
+    def shutdown(self) -> None:
+        if self.bus is not None:
+            self.bus.shutdown()
+
+
+def build_rig(cfg: RunConfig, bus: can.BusABC | LateBus, messages: MessageSet) -> Rig:
     """The four drives and the plant on `bus`, with the configuration's [rig] settings."""
     drive_config = DriveConfig(
         tpdo2_every=cfg.rig.tpdo2_divider,
@@ -187,7 +237,7 @@ def build_rig(cfg: RunConfig, bus: can.BusABC, messages: MessageSet) -> Rig:
         robot = replace(robot, friction=replace(fr, viscous=s * fr.viscous, coulomb=s * fr.coulomb))
     return Rig(
         robot,
-        bus,
+        bus,  # type: ignore[arg-type]  # a LateBus sends and receives as a bus does
         messages,
         drive_config=drive_config,
         telemetry_every=cfg.rig.telemetry_divider,

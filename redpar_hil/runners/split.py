@@ -1,16 +1,21 @@
 """`--role split`: the controller, the rig and the monitor as three OS processes on one shared bus.
 
 The bus: the one given (--interface/--channel, not `virtual`), else SocketCAN `vcan0` when it is
-up, else a python-can-remote bus server this command starts on 127.0.0.1 and a free port
-(redpar_hil.wire.remote) and stops at the end.  Start order: monitor and controller, then - once
-both are on the bus - the rig, whose boot-up the controller waits for (so SYNC 0 reaches it).
+up, else python-can's udp_multicast on an interface-local IPv6 group of its own (``ff11:…``: the
+datagrams never leave this machine; redpar_hil.wire.udp), else - where no interface can carry the
+group, or with ``--interface remote`` - a python-can-remote bus server this command starts on
+127.0.0.1 and a free port (redpar_hil.wire.remote) and stops at the end.  Start order: the monitor,
+then the rig (the drives power up first, as on a machine), then the controller: as NMT master it
+resets the drives and waits for their boot-ups (any order works: docs/HARDWARE.md).
 
 Each party runs `redpar-hil run --role R` with the same options, in its own process group, with
-SIGTERM sent to it should this command die in any way (PR_SET_PDEATHSIG), so none is left behind.
+SIGTERM sent to it should this command die in any way (PR_SET_PDEATHSIG), so none is left behind;
+the monitor runs at a lower priority (nice), so that drawing the dashboard never delays the rig.
 The monitor draws the dashboard on this terminal; the controller's and the rig's lines are shown
 at the end.  The run ends when the controller ends (its periods done, or a firmware stop, or a
 bus loss); then the rig and the monitor get SIGTERM, then the server.  Ctrl-C / SIGTERM / SIGHUP
-here stop the controller first (its recording is written), then the others.
+here stop the controller first (its recording is written), then the others.  Faults (--fault) go
+to both parties, and each applies those that act in it.
 
 A party that dies is reported by the others through the wire: the rig gone - the firmware's
 missing-TPDO1 quick stop (exit code FIRMWARE_STOP); the controller gone - the drives fault on
@@ -41,10 +46,12 @@ from rich.console import Console
 
 from .. import exit_codes
 from ..settings import RunConfig
-from ..wire.bus import BusSettings, resolve_bus_settings, socketcan_available
-from ..wire.remote import BusServer, BusServerError, die_with_parent
-from .recorder import Recorder, RecorderError, load_recording, running_rows
-from .roles import CAN_LOG_SUFFIXES, LOCKSTEP_SYNC_SILENCE, FrameList, RoleError, _check_output
+from ..wire.bus import BusOpenError, BusSettings, open_bus, resolve_bus_settings, socketcan_available
+from ..wire.remote import BusServer, BusServerError, die_with_parent, shutdown_quietly
+from ..wire.udp import interface_local_group
+from .pacer import SPLIT_RT_PRIORITY, fifo_permitted
+from .recorder import Recorder, check_outputs, load_recording, running_rows
+from .roles import LOCKSTEP_SYNC_SILENCE, FrameList, RoleError
 from .run import _CanLog
 from .signals import StopRequest, stop_on_signals
 
@@ -52,7 +59,8 @@ READY_TIMEOUT = 60.0  # s for a party to start and open the bus (imports on a bu
 STOP_TIMEOUT = 10.0  # s a party has to end after SIGTERM before it is killed
 BUS_LOSS_TIMEOUT = 10.0  # s the parties have to notice a dead bus server by themselves
 CONTROLLER_LOSS_WAIT = LOCKSTEP_SYNC_SILENCE + 0.5  # s the rig gets to react to a dead controller
-PARTIES = ("monitor", "controller", "rig")
+PARTIES = ("monitor", "rig", "controller")  # in the order they start
+MONITOR_NICE = 10  # the monitor (and its dashboard) yields the CPU to the controller and the rig
 
 
 class SplitError(RoleError):
@@ -101,24 +109,25 @@ class Party:
 
 
 def _forward(args: argparse.Namespace) -> list[str]:
-    """The options every party gets: the run's configuration, not its outputs or bus."""
+    """The options every party gets: the run's configuration, not its outputs, bus or faults
+    (--duration is the controller's: it ends the run)."""
     out: list[str] = []
     for flag, value in (
         ("--controller", args.controller),
         ("--arith", args.arith),
+        ("--firmware", args.firmware),
         ("--config", str(Path(args.config).resolve()) if args.config else None),
         ("--seed", args.seed),
         ("--mode", args.mode),
-        ("--duration", repr(args.duration) if args.duration else None),
         ("--busy-wait", repr(args.busy_wait) if args.busy_wait is not None else None),
         ("--bitrate", args.bitrate),
     ):
         if value is not None:
             out += [flag, str(value)]
+
     for flag, on in (
         ("--no-projection", args.no_projection),
         ("--ideal", args.ideal),
-        ("--repeat", args.repeat),
         ("--force", args.force),
     ):
         if on:
@@ -126,34 +135,58 @@ def _forward(args: argparse.Namespace) -> list[str]:
     return out
 
 
-def _shared_bus(bus: BusSettings, cfg: RunConfig) -> BusSettings | None:
+def _shared_bus(bus: BusSettings, cfg: RunConfig, console: Console) -> BusSettings | None:
     """The bus the parties share, or None: start a loopback bus server."""
     settings = resolve_bus_settings(bus, BusSettings(cfg.bus.interface, cfg.bus.channel, cfg.bus.bitrate))
-    if settings.interface != "virtual":
+    if bus.interface == "remote" and not bus.channel:
+        return None  # asked for the loopback server
+    if bus.interface == "udp_multicast" and not bus.channel:
+        settings = BusSettings("udp_multicast", interface_local_group(), settings.bitrate)
+    elif settings.interface != "virtual":
         return settings
-    if bus.interface == "virtual":
+    elif bus.interface == "virtual":
         raise SplitError(
             "--role split needs a bus shared between processes, not python-can's in-process virtual "
-            "bus; leave out --interface (SocketCAN vcan0 if present, else a loopback bus server)"
+            "bus; leave out --interface (SocketCAN vcan0 if present, else an interface-local "
+            "udp_multicast group, else a loopback bus server)"
         )
-    ok, _ = socketcan_available()
-    return BusSettings("socketcan", "vcan0", settings.bitrate) if ok else None
+    else:
+        ok, _ = socketcan_available()
+        if ok:
+            return BusSettings("socketcan", "vcan0", settings.bitrate)
+        settings = BusSettings("udp_multicast", interface_local_group(), settings.bitrate)
+    try:  # can this machine carry the group? (a host with loopback only cannot)
+        shutdown_quietly(open_bus(settings))
+    except BusOpenError as exc:
+        if bus.interface == "udp_multicast":
+            raise SplitError(str(exc)) from None
+        console.print(
+            f"split: no interface-local multicast here ({exc.__cause__ or exc}): "
+            "using a loopback bus server instead",
+            highlight=False,
+            soft_wrap=True,
+        )
+        return None
+    return settings
+
+
+def _rt_priority(args: argparse.Namespace) -> int | None:
+    """The SCHED_FIFO priority of the controller and the rig: --rt-priority (0: none), by default
+    SPLIT_RT_PRIORITY where this machine permits it.  Two hand-offs between processes a period: under
+    CFS each waits for the woken party's share of a busy machine (≈ 1.4 ms a period at load 10 on
+    this 2-CPU VM: lockstep 0.6× real time); under SCHED_FIFO none does (3.1-3.9× at the same load)."""
+    if args.rt_priority is not None:
+        return args.rt_priority or None
+    return SPLIT_RT_PRIORITY if fifo_permitted(SPLIT_RT_PRIORITY) else None
 
 
 def run_split(cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, console: Console) -> int:
     """Start the parties, supervise them, merge what they wrote; the exit code."""
     if args.plot:
         raise SplitError("--plot is not available with --role split: plot the --record file afterwards")
-    for path, what in ((args.record, "record to"), (args.can_log, "log CAN frames to")):
-        if path is not None:
-            _check_output(path, what)
-    if args.can_log is not None and args.can_log.suffix.lower() not in CAN_LOG_SUFFIXES:
-        raise RecorderError(
-            f"cannot log CAN frames to {args.can_log}: unknown format {args.can_log.suffix!r}; "
-            f"use one of {', '.join(CAN_LOG_SUFFIXES)}"
-        )
+    check_outputs(args.record, args.can_log)
     cfg = cfg.resolved()
-    shared = _shared_bus(bus, cfg)
+    shared = _shared_bus(bus, cfg, console)
     keep = getattr(args, "split_dir", None)
     work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="redpar-split-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -166,8 +199,10 @@ def run_split(cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, consol
             if shared is None:
                 server = BusServer(log=work / "bus-server.log").start()
                 shared = BusSettings("remote", server.channel, bus.bitrate or cfg.bus.bitrate)
-            console.print(f"split: {', '.join(PARTIES)} on {shared}", highlight=False, soft_wrap=True)
-            parties = _start(args, shared, work, server, stop)
+            priority = _rt_priority(args)
+            under = f"; controller and rig under SCHED_FIFO {priority}" if priority else ""
+            console.print(f"split: {', '.join(PARTIES)} on {shared}{under}", highlight=False, soft_wrap=True)
+            parties = _start(args, shared, work, server, stop, bool(cfg.faults), priority)
             code = _supervise(parties, server, console, stop)
         except KeyboardInterrupt:  # a second signal while a step did not come round
             code = stop.exit_code or exit_codes.interrupted(signal.SIGINT)
@@ -207,16 +242,25 @@ def run_split(cfg: RunConfig, bus: BusSettings, args: argparse.Namespace, consol
 
 
 def _start(
-    args: argparse.Namespace, shared: BusSettings, work: Path, server: BusServer | None, stop: StopRequest
+    args: argparse.Namespace,
+    shared: BusSettings,
+    work: Path,
+    server: BusServer | None,
+    stop: StopRequest,
+    configured_faults: bool,
+    rt_priority: int | None,
 ) -> dict[str, Party]:
     base = [sys.executable, "-m", "redpar_hil.cli", "run", *_forward(args)]
+    faults = [a for spec in args.fault or () for a in ("--fault", spec)]
+    if faults or configured_faults:
+        faults.append("--split-faults")  # the controller and the rig each apply the faults that act in it
     base += ["--interface", str(shared.interface), "--channel", str(shared.channel)]
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     parties: dict[str, Party] = {}
 
-    def spawn(role: str, extra: list[str], terminal: bool) -> Party:
+    def spawn(role: str, extra: list[str], terminal: bool, nice: int = 0) -> Party:
         ready = work / f"{role}.ready"
         ready.unlink(missing_ok=True)
         log = None if terminal else work / f"{role}.out"
@@ -229,28 +273,33 @@ def _start(
             stderr=out if out is not None else None,
             env=env,
             start_new_session=True,  # Ctrl-C reaches this command only; it stops the parties in order
-            preexec_fn=die_with_parent,
+            preexec_fn=(lambda: (die_with_parent(), os.nice(nice))) if nice else die_with_parent,
         )
         party = Party(role, proc, log, ready, _log_file=out)
         parties[role] = party
         return party
 
     dashboard = not args.no_dashboard
-    spawn("monitor", [] if dashboard else ["--no-dashboard"], terminal=dashboard)
-    ctrl = ["--no-dashboard", "--wait-boot"]
-    if args.record:
-        ctrl += ["--record", str(work / "controller.npz")]
-    if args.can_log:
-        ctrl += ["--frames-file", str(work / "controller-frames.npz")]
-    spawn("controller", ctrl, terminal=False)
-    _await_ready(parties, ("monitor", "controller"), server, stop)
-    rig = ["--no-dashboard"]
+    spawn("monitor", [] if dashboard else ["--no-dashboard"], terminal=dashboard, nice=MONITOR_NICE)
+    priority = ["--rt-priority", str(rt_priority)] if rt_priority else []
+    rig = ["--no-dashboard", *faults, *priority]
     if args.record:
         rig += ["--record", str(work / "rig.npz")]
     if args.can_log:
         rig += ["--frames-file", str(work / "rig-frames.npz")]
     spawn("rig", rig, terminal=False)
-    _await_ready(parties, ("rig",), server, stop)
+    _await_ready(parties, ("monitor", "rig"), server, stop)
+    ctrl = ["--no-dashboard", *faults, *priority]
+    if args.duration:
+        ctrl += ["--duration", repr(args.duration)]
+    if args.repeat:
+        ctrl.append("--repeat")
+    if args.record:
+        ctrl += ["--record", str(work / "controller.npz")]
+    if args.can_log:
+        ctrl += ["--frames-file", str(work / "controller-frames.npz")]
+    spawn("controller", ctrl, terminal=False)
+    _await_ready(parties, ("controller",), server, stop)
     (work / "parties.json").write_text(
         json.dumps(
             {
@@ -326,7 +375,7 @@ def _stop_all(parties: dict[str, Party], server: BusServer | None) -> None:
 def _merge(args: argparse.Namespace, work: Path, period: float) -> list[str]:
     written = []
     if args.record is not None and (work / "controller.npz").exists():
-        merge_recording(work / "controller.npz", work / "rig.npz", args.record)
+        merge_recording(work / "controller.npz", work / "rig.npz", args.record, period)
         written.append(str(args.record))
     if args.can_log is not None and (work / "controller-frames.npz").exists():
         rig_frames = work / "rig-frames.npz"
@@ -341,9 +390,11 @@ def _merge(args: argparse.Namespace, work: Path, period: float) -> list[str]:
     return written
 
 
-def merge_recording(controller: Path, rig: Path, out: Path) -> Path:
+def merge_recording(controller: Path, rig: Path, out: Path, period: float) -> Path:
     """The controller's rows with the rig's truth of the plant at each SYNC (x_true,
-    internal_torque: NaN where the rig had gone); metadata of both."""
+    internal_torque), matched by the SYNC's counter (period n sends counter n mod 240 + 1); NaN in
+    the periods the rig did not see (before it came, after it went, a SYNC lost or so late that the
+    rig had coasted that period); metadata of both."""
     arrays, meta = load_recording(controller)
     n = len(arrays["t"])
     x_true = np.full((n, 2), math.nan)
@@ -351,12 +402,19 @@ def merge_recording(controller: Path, rig: Path, out: Path) -> Path:
     if rig.exists():
         with np.load(rig, allow_pickle=False) as z:
             rig_meta = json.loads(str(z["meta"]))
-            m = min(n, len(z["t"]))
-            if not np.array_equal(z["t"][:m], arrays["t"][:m]):
-                raise RecorderError(f"cannot merge {rig} into {controller}: the SYNC times differ")
-            x_true[:m] = z["x_true"][:m]
-            internal[:m] = z["internal_torque"][:m]
-        for key in ("rig_rejected", "rig_rejections", "sync_timeouts", "drive_faults", "syncs"):
+            rows = _sync_rows(z["counter"], np.rint(z["t"] / period).astype(np.int64), n)
+            kept = np.flatnonzero(rows >= 0)
+            x_true[rows[kept]] = z["x_true"][kept]
+            internal[rows[kept]] = z["internal_torque"][kept]
+        for key in (
+            "rig_rejected",
+            "rig_rejections",
+            "sync_timeouts",
+            "drive_faults",
+            "syncs",
+            "cpu_per_period",
+            "faults",
+        ):
             if key in rig_meta:
                 meta[f"rig_{key}" if not key.startswith("rig_") else key] = rig_meta[key]
     arrays["x_true"] = x_true
@@ -365,6 +423,21 @@ def merge_recording(controller: Path, rig: Path, out: Path) -> Path:
     for name in rec.rows:
         rec.rows[name] = list(arrays[name])
     return rec.save()
+
+
+def _sync_rows(counters: np.ndarray, periods: np.ndarray, n: int) -> np.ndarray:
+    """The controller's period of each of the rig's SYNCs (-1: none of the run's): from the rig's
+    period count for the first, then the next period whose counter is the SYNC's (a SYNC the rig
+    never got skips counters; one it got late and coasted over does not)."""
+    rows = np.full(len(counters), -1, dtype=np.int64)
+    j = -1
+    for i, (c, p) in enumerate(zip(counters.tolist(), periods.tolist(), strict=True)):
+        start = p if j < 0 else j + 1
+        k = next((k for k in range(start, start + 240) if k % 240 + 1 == c), None)
+        if k is None or k >= n:
+            break
+        rows[i] = j = k
+    return rows
 
 
 class _Period:

@@ -14,6 +14,7 @@ import queue
 import socket
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,7 @@ __all__ = [
     "BusOpenError",
     "BusSettings",
     "data_frame",
+    "frame_sender",
     "open_bus",
     "python_can_settings",
     "resolve_bus_settings",
@@ -75,7 +77,8 @@ class _VirtualBus(VirtualBus):
     recv 17.3 µs (stock) → 9.2 (no deepcopy) → ≈ 3.5 µs (all three):
 
     - ``send`` builds each receiver's ``Message`` slot by slot instead of ``copy.deepcopy`` (same
-      fields, an independent data buffer);
+      fields, an independent data buffer); ``send_data(id, payload)`` does so for a classic data
+      frame without a sent ``Message`` at all (``frame_sender``: the HIL loop's and the rig's path);
     - the receive queue is a ``queue.SimpleQueue`` (C, no Python-level lock and condition: put + get
       0.34 vs 3.2 µs) when it is unbounded - python-can's default, and the only size ``open_bus`` uses;
     - ``recv`` without filters and without python-can's debug logging is one queue get (the general
@@ -91,12 +94,13 @@ class _VirtualBus(VirtualBus):
                 self.queue = fast  # type: ignore[assignment]
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
+        if not self._open:
+            self._check_if_open()  # python-can's error for a closed bus
+        q = self.queue
+        if timeout == 0.0 and q.empty():  # polling an empty bus: None with or without filters and
+            return None  # logging (no exception raised and caught, no logger asked)
         if self._filters is not None or _CAN_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
             return super().recv(timeout)
-        self._check_if_open()
-        q = self.queue
-        if timeout == 0.0 and q.empty():  # polling an empty bus: no exception raised and caught
-            return None
         try:
             return q.get(True, timeout)
         except queue.Empty:
@@ -130,6 +134,38 @@ class _VirtualBus(VirtualBus):
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
 
+    def send_data(self, arbitration_id: int, data: bytes | bytearray) -> None:
+        """``send(data_frame(arbitration_id, data))`` without the Message that is sent: each receiver's
+        copy is made from the two values (the loop of ``send`` with data_frame's constant fields; the
+        HIL loop's ~10 frames a period take this path, see frame_sender)."""
+        if not self._open:
+            self._check_if_open()  # python-can's error for a closed bus
+        timestamp = 0.0 if self.preserve_timestamps else time.time()  # data_frame's timestamp is 0.0
+        all_sent = True
+        own = self.queue
+        for bus_queue in self.channel:
+            if bus_queue is own and not self.receive_own_messages:
+                continue
+            copy = _new_message(_Message)
+            copy.timestamp = timestamp
+            copy.arbitration_id = arbitration_id
+            copy.is_extended_id = False
+            copy.is_remote_frame = False
+            copy.is_error_frame = False
+            copy.channel = self.channel_id
+            copy.dlc = len(data)
+            copy.data = bytearray(data)
+            copy.is_fd = False
+            copy.is_rx = bus_queue is not own
+            copy.bitrate_switch = False
+            copy.error_state_indicator = False
+            try:
+                bus_queue.put(copy)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
+
 
 _new_message = object.__new__
 _Message = can.Message
@@ -154,6 +190,18 @@ def data_frame(arbitration_id: int, data: bytes) -> can.Message:
     msg.bitrate_switch = False
     msg.error_state_indicator = False
     return msg
+
+
+def frame_sender(bus: can.BusABC) -> Callable[[int, bytes], None]:
+    """``send(arbitration_id, data)`` of a classic 11-bit data frame on ``bus``: open_bus's virtual
+    bus makes the receivers' copies from the two values (``send_data``), any other bus is sent
+    ``data_frame(arbitration_id, data)``.  Callers resolve it per batch of frames, so a ``send`` or
+    ``send_data`` wrapped after the bus was opened (the bench's timers) is the one called."""
+    send_data: Callable[[int, bytes], None] | None = getattr(bus, "send_data", None)
+    if send_data is not None:
+        return send_data
+    send = bus.send
+    return lambda arbitration_id, data: send(data_frame(arbitration_id, data))
 
 
 def _netdev_exists(channel: str) -> bool:
@@ -226,6 +274,10 @@ def _hint(settings: BusSettings) -> str:
         return _VCAN_HINT.format(channel=settings.channel)
     if settings.interface == "virtual":
         return "the virtual interface needs no setup; this is unexpected"
+    if settings.interface == "udp_multicast":
+        if ":" not in str(settings.channel):
+            return "the channel is an IPv6 multicast group: --channel ff11:7265:6470:6172::1"
+        return "the group needs a network interface that is up with multicast (`ip link`)"
     return f"is the {settings.interface} driver installed and the adapter connected?"
 
 
@@ -233,7 +285,9 @@ def open_bus(settings: BusSettings, *, receive_own_messages: bool = False) -> ca
     """Open the bus (resolving missing settings first); BusOpenError with one clear line on failure.
 
     The result is a python-can bus: a context manager whose ``shutdown()`` is idempotent.  On
-    ``virtual`` it is python-can's VirtualBus with a cheaper copy of each delivered frame.
+    ``virtual`` it is python-can's VirtualBus with a cheaper copy of each delivered frame; on
+    ``udp_multicast`` with an IPv6 group, :class:`redpar_hil.wire.udp.MulticastBus` (python-can's
+    datagrams, bound to the group, no echo of its own frames).
     """
     if settings.interface is None or settings.channel is None:
         settings = resolve_bus_settings(settings, None)
@@ -247,6 +301,10 @@ def open_bus(settings: BusSettings, *, receive_own_messages: bool = False) -> ca
     try:
         if settings.interface == "virtual":
             return _VirtualBus(settings.channel, **kwargs)
+        if settings.interface == "udp_multicast" and ":" in str(settings.channel):  # an IPv6 group
+            from .udp import MulticastBus
+
+            return MulticastBus(str(settings.channel), **kwargs)
         return can.Bus(interface=settings.interface, channel=settings.channel, ignore_config=True, **kwargs)
     except Exception as exc:  # drivers raise OSError, CanError, NameError, ... when hardware is absent
         reason = " ".join(f"{type(exc).__name__}: {exc}".split())
