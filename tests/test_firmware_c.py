@@ -704,6 +704,10 @@ def test_the_split_controller_runs_the_c_firmware_with_the_models_recording(tmp_
         assert a[name][:n].tobytes() == b[name][:n].tobytes(), name
 
 
+def shadow_mode(loop: HilLoop) -> Mode:
+    return loop.firmware.model.status.mode  # type: ignore[attr-defined,no-any-return]
+
+
 def test_a_tpdo1_missing_while_enabling_holds_that_drives_controlword() -> None:
     """A late bus during the enable sequence: the drive without a TPDO1 this period is sent its last
     controlword again (not SHUTDOWN, which would walk it back); the drives enable. Both firmwares."""
@@ -714,7 +718,12 @@ def test_a_tpdo1_missing_while_enabling_holds_that_drives_controlword() -> None:
     rpdo2 = MESSAGES.frame("RPDO1_DRIVE2")
     words: list[tuple[int, bool]] = []  # (controlword to drive 2, its TPDO1 in that period)
     tpdo2 = MESSAGES.frame("TPDO1_DRIVE2").frame_id
-    with _shadow_loop(CFG, ("drop:TPDO1_DRIVE2@39,for=1",)) as loop:
+    with _shadow_loop(CFG, ()) as loop:  # where the enable sequence begins (after the boot-up's SDOs)
+        while shadow_mode(loop) is not Mode.ENABLING and loop.n < 200:
+            loop.step()
+        enabling = loop.n - 1
+    # its fourth period: the drives answer from its second on; SWITCH_ON would go out then
+    with _shadow_loop(CFG, (f"drop:TPDO1_DRIVE2@{enabling + 3},for=1",)) as loop:
         shadow = loop.firmware
         while shadow.model.status.mode is not Mode.RUNNING and loop.n < 200:  # type: ignore[attr-defined]
             loop.step()
