@@ -8,8 +8,8 @@ the law's coefficients and constant factors, the nominal mechanism, the cycle se
 and C run on the same numbers; tests hold their frames, recordings and stage results equal bit for
 bit (tests/test_firmware_c.py).  The boot-up of the drives over SDO stays in Python (boot.py): during
 it the C decodes and supervises, the model's `BootMaster` talks SDO.  What the C does not have -
-the float64 reference arithmetic, the constrained (QP) GPC, a user's own law - is refused with one
-line (`unsupported`).
+the float64 reference arithmetic, the constrained (QP) GPC, the anti-backlash preload on a PSD law
+(antibacklash.Preloaded), a user's own law - is refused with one line (`unsupported`).
 """
 
 from __future__ import annotations
@@ -82,11 +82,22 @@ def available() -> str | None:
 
 
 def unsupported(
-    law: str, arithmetic: str, *, user_law: bool = False, gpc_qp: bool = False, horizon: int = 0
+    law: str,
+    arithmetic: str,
+    *,
+    user_law: bool = False,
+    gpc_qp: bool = False,
+    horizon: int = 0,
+    anti_backlash: bool = False,
 ) -> str | None:
     """Why a configuration cannot run on the C firmware (None: it can): what is in the model only."""
     if user_law:
         return f'the law {law!r} is a user\'s own law: it runs in the model only (implementation = "model")'
+    if anti_backlash:
+        return (
+            "the anti-backlash preload on a PSD law ([controller] anti_backlash_preload: "
+            "antibacklash.Preloaded, the null space of R1ᵀ by an SVD) runs in the model only"
+        )
     if arithmetic != "fixed":
         return (
             'the C firmware runs the target\'s datapath, arithmetic = "fixed" '
@@ -371,10 +382,13 @@ class CStatus:
 
 # ---------------------------------------------------------------------- the configuration
 def _unsupported_parts(law: Any, mechanism: Mechanism, precision: str, reference: Any) -> str | None:
+    from .antibacklash import Preloaded
     from .laws.centralized import CentralizedPSD
     from .laws.decentralized import DecentralizedPSD
     from .laws.gpc import GPCLaw
 
+    if isinstance(law, Preloaded):
+        return unsupported(law.name, "fixed", anti_backlash=True)
     if not isinstance(law, DecentralizedPSD | CentralizedPSD | GPCLaw):
         return unsupported(getattr(law, "name", "?"), "fixed", user_law=True)
     fixed = precision == "float32" and (

@@ -87,6 +87,7 @@ REPORT_COMMANDS = (
     ("plot", "recordings"),
     ("replay", "recordings"),
     ("sweep", "sweep_command"),
+    ("backlash", "backlash"),
     ("pil", "pil"),
 )
 

@@ -21,7 +21,7 @@ import numpy as np
 from rich.console import Console
 from rich.markup import escape
 
-from firmware_model.mechanism import GEOMETRY_PARAMETERS, geometry_vector
+from firmware_model.mechanism import geometry_vector
 
 from ..argtypes import bounded
 from ..calibration import (
@@ -30,17 +30,19 @@ from ..calibration import (
     Identification,
     Measurements,
     calibrated_config_text,
+    calibrated_offsets,
     calibration_run,
     identifiability_by_external,
     identify,
     measurements_from_recording,
+    model_error,
     tool_point_error,
 )
 from ..settings import RunConfig, load_run_config
 from .compare import CONTROLLERS, Case, CaseResult, _markdown, _rich, _wide, map_on_pool, run_cases
 from .plots import save_figure
 
-BOUND_SIGMAS = 4.0  # the stated bound: |seen error - predicted bias| <= 4 σ of the propagated quantisation
+BOUND_SIGMAS = 4.0  # the stated bound: |seen error| <= 4 σ of the propagated quantisation and tracker noise
 
 
 # ---------------------------------------------------------------------------- report of one identification
@@ -67,9 +69,16 @@ def summary_rows(ident: Identification, half_width: float) -> list[tuple[str, st
         rows.append(("kept at", "the nominal values (not identified: add external points)"))
     sv = ident.singular_values / ident.singular_values[0]
     rows.append(("singular values / largest", " ".join(f"{v:.2g}" for v in sv)))
+    for rel, parts in ident.weakest:
+        what = ", ".join(f"{name} {v:+.2f}" for name, v in parts)
+        rows.append((f"weak seen direction ({rel:.2g} of the largest)", what))
+    if ident.offsets is not None:
+        rows.append(("encoder zero offsets identified", "yes (4, with the geometry)"))
     if ident.true is not None:
-        before = tool_point_error(ident.nominal, ident.true, half_width)
-        after = tool_point_error(ident.estimate, ident.true, half_width)
+        true_offsets = ident.true_offsets if ident.true_offsets is not None else np.zeros(4)
+        before = tool_point_error(ident.nominal, ident.true, half_width, angle_error=tuple(true_offsets))
+        after = model_error(ident, half_width)
+        assert after is not None
         rows.append(
             (
                 "static tool-point error max / RMS, nominal → calibrated",
@@ -77,34 +86,35 @@ def summary_rows(ident: Identification, half_width: float) -> list[tuple[str, st
                 f"{after[0] * 1e6:.2f} / {after[1] * 1e6:.2f} µm",
             )
         )
-        ok = ident.within_bound(BOUND_SIGMAS)
-        rows.append(
-            (
-                f"seen parameters within bias ± {BOUND_SIGMAS:g}σ of the quantisation",
-                f"{int(ok.sum())} of {len(ok)}",
+        if ident.error is not None:
+            ok = ident.within_bound(BOUND_SIGMAS)
+            rows.append(
+                (
+                    f"seen parameters within {BOUND_SIGMAS:g}σ of the quantisation and tracker noise",
+                    f"{int(ok.sum())} of {len(ok)}",
+                )
             )
-        )
     return rows
 
 
 PARAMETER_HEADERS = (
     "parameter",
-    "nominal [mm]",
-    "calibrated [mm]",
-    "true − nominal [µm]",
-    "error [µm]",
-    "seen error [µm]",
-    "predicted bias [µm]",
-    "predicted σ [µm]",
+    "nominal [mm, mrad]",
+    "calibrated [mm, mrad]",
+    "true − nominal [µm, µrad]",
+    "error [µm, µrad]",
+    "seen error [µm, µrad]",
+    "predicted σ [µm, µrad]",
 )
 
 
 def parameter_rows(ident: Identification) -> list[tuple[str, ...]]:
-    nom, est = geometry_vector(ident.nominal), geometry_vector(ident.estimate)
-    true = geometry_vector(ident.true) if ident.true is not None else None
-    err, seen = ident.error, ident.seen_error
+    """One row per identified parameter: lengths in mm / µm, the encoder offsets in mrad / µrad."""
+    nom = np.concatenate([geometry_vector(ident.nominal), np.zeros(len(ident.names) - 16)])
+    est = ident.theta
+    true, err, seen = ident.true_theta, ident.error, ident.seen_error
     rows = []
-    for i, name in enumerate(GEOMETRY_PARAMETERS):
+    for i, name in enumerate(ident.names):
         rows.append(
             (
                 name,
@@ -113,7 +123,6 @@ def parameter_rows(ident: Identification) -> list[tuple[str, ...]]:
                 "" if true is None else f"{(true[i] - nom[i]) * 1e6:.1f}",
                 "" if err is None else f"{err[i] * 1e6:.2f}",
                 "" if seen is None else f"{seen[i] * 1e6:.2f}",
-                f"{ident.predicted_bias[i] * 1e6:.2f}",
                 f"{ident.predicted_std[i] * 1e6:.2f}",
             )
         )
@@ -129,15 +138,14 @@ IDENTIFIABILITY_HEADERS = (
 )
 
 
-def identifiability_rows(m: Measurements, half_width: float, counts: Sequence[int]) -> list[tuple[str, ...]]:
+def identifiability_rows(
+    m: Measurements, half_width: float, counts: Sequence[int], offsets: bool = True
+) -> list[tuple[str, ...]]:
     rows = []
-    for row in identifiability_by_external(m, tuple(counts)):
+    for row in identifiability_by_external(m, tuple(counts), offsets):
         ident: Identification = row["identification"]
-        tool = (
-            f"{tool_point_error(ident.estimate, ident.true, half_width)[0] * 1e6:.1f}"
-            if ident.true is not None
-            else ""
-        )
+        err = model_error(ident, half_width)
+        tool = "" if err is None else f"{err[0] * 1e6:.1f}"
         rows.append(
             (
                 str(row["external"]),
@@ -157,6 +165,7 @@ def print_identification(
     half_width: float,
     counts: Sequence[int],
     markdown: Path | None = None,
+    offsets: bool = True,
 ) -> None:
     """The three tables (summary, parameters, identifiability by external points); Markdown too."""
     tables = (
@@ -165,7 +174,7 @@ def print_identification(
         (
             "identifiability by external points",
             IDENTIFIABILITY_HEADERS,
-            identifiability_rows(m, half_width, counts),
+            identifiability_rows(m, half_width, counts, offsets),
             ("unseen directions",),
         ),
     )
@@ -185,14 +194,15 @@ class SeedCalibration:
     external: Identification
 
 
-def calibrate_seed(cfg: RunConfig, plan: CalibrationPlan, seed: int) -> SeedCalibration:
-    """The calibration run and both identifications for the robot of `seed` (runs in a worker)."""
+def calibrate_seed(cfg: RunConfig, plan: CalibrationPlan, seed: int, offsets: bool = True) -> SeedCalibration:
+    """The calibration run and both identifications for the robot of `seed` (runs in a worker);
+    `offsets`: the encoder zero offsets identified too."""
     robot = cfg.robot.with_inaccuracy(cfg.robot.inaccuracy.tolerance or 0.0005, seed)
     cfg = replace(cfg, robot=robot)
     with tempfile.TemporaryDirectory() as tmp:
         run_file = calibration_run(cfg, plan, Path(tmp) / "cal.npz")
         m = measurements_from_recording(run_file)
-    return SeedCalibration(seed, identify(m.with_external(0)), identify(m))
+    return SeedCalibration(seed, identify(m.with_external(0), offsets=offsets), identify(m, offsets=offsets))
 
 
 STUDY_HEADERS = (
@@ -250,24 +260,34 @@ def distribution_rows(results: Sequence[tuple[int, str, CaseResult]]) -> list[tu
 
 
 def run_study(
-    cfg: RunConfig, plan: CalibrationPlan, seeds: Sequence[int], jobs: int | None, console: Console
+    cfg: RunConfig,
+    plan: CalibrationPlan,
+    seeds: Sequence[int],
+    jobs: int | None,
+    console: Console,
+    offsets: bool = True,
 ) -> tuple[list[SeedCalibration], list[tuple[int, str, CaseResult]]]:
     """Calibrate each robot, then every law on the ideal robot, and on each robot with the nominal,
     the encoders-only and the encoders + K points model."""
-    cals = map_on_pool(calibrate_seed, [(cfg, plan, s) for s in seeds], jobs, "calibration runs", console)
+    cals = map_on_pool(
+        calibrate_seed, [(cfg, plan, s, offsets) for s in seeds], jobs, "calibration runs", console
+    )
     tol = cfg.robot.inaccuracy.tolerance or 0.0005
     labelled: list[tuple[int, str, Case]] = [(0, "ideal robot", Case(c, 0.0)) for c in CONTROLLERS]
     k = plan.external
+    lsb = cfg.robot.drive.rad_per_increment
+    prior = cfg.robot.calibrated_encoder_offsets
+
+    def model(ident: Identification) -> dict:
+        offsets = calibrated_offsets(ident, prior, lsb) if ident.offsets is not None else None
+        return {"calibrated": ident.estimate, "calibrated_offsets": offsets}
+
     for cal in cals:
         for c in CONTROLLERS:
             labelled += [
                 (cal.seed, "nominal", Case(c, tol, seed=cal.seed)),
-                (cal.seed, "encoders only", Case(c, tol, seed=cal.seed, calibrated=cal.encoders.estimate)),
-                (
-                    cal.seed,
-                    f"encoders + {k} points",
-                    Case(c, tol, seed=cal.seed, calibrated=cal.external.estimate),
-                ),
+                (cal.seed, "encoders only", Case(c, tol, seed=cal.seed, **model(cal.encoders))),
+                (cal.seed, f"encoders + {k} points", Case(c, tol, seed=cal.seed, **model(cal.external))),
             ]
     results = run_cases([case for _, _, case in labelled], jobs, keep_series=True, console=console)
     return cals, [(s, model, r) for (s, model, _), r in zip(labelled, results, strict=True)]
@@ -303,10 +323,99 @@ def write_singular_value_figure(cal: SeedCalibration, out_dir: Path) -> Path:
         (cal.external, f"+ {cal.external.n_external} points"),
     ):
         s = ident.singular_values / ident.singular_values[0]
-        ax.semilogy(range(1, 17), np.maximum(s, 1e-18), "o-", label=label)
+        ax.semilogy(range(1, len(s) + 1), np.maximum(s, 1e-18), "o-", label=label)
     ax.set(xlabel="index", ylabel="singular value / largest", title="identification Jacobian")
     ax.legend()
     return save_figure(fig, out_dir / "calibration_singular_values.png")
+
+
+# ---------------------------------------------------------------------------- a calibration sweep
+SWEEP_HEADERS = (
+    "robots",
+    "GPC max err median [µm]",
+    "p95 [µm]",
+    "p95 90 % CI [µm]",
+    "worst [µm]",
+    "within the target",
+    "model error median / p95 [µm]",
+    "offset error median / p95 [µrad]",
+)
+
+
+def sweep_rows(rows: Sequence[dict], target: float, fraction: float) -> list[tuple[str, ...]]:
+    """One line per law of a calibration sweep's rows (`redpar-hil sweep` with [calibration]): the
+    calibrated robots' max tracking error (median, the `fraction` quantile with its confidence
+    interval, worst), how many meet `target`, and how well the calibration itself did."""
+    from .sweep_answers import quantile, quantile_interval
+
+    out = []
+    for law in dict.fromkeys(r["law"] for r in rows):
+        mine = [r for r in rows if r["law"] == law]
+        err = [r["max_error"] for r in mine]
+        model = [r["cal_model_error"] for r in mine]
+        offsets = [r["cal_offset_error"] for r in mine]
+        lo, hi = quantile_interval(err, fraction)
+        met = sum(e <= target for e in err)
+        out.append(
+            (
+                str(len(mine)),
+                f"{np.median(err) * 1e6:.1f}",
+                f"{quantile(err, fraction) * 1e6:.2f}",
+                f"{lo * 1e6:.2f} – {hi * 1e6:.2f}",
+                f"{max(err) * 1e6:.2f}",
+                f"{met} of {len(mine)} ({100 * met / len(mine):.0f} %) ≤ {target * 1e6:g} µm",
+                f"{np.median(model) * 1e6:.2f} / {quantile(model, fraction) * 1e6:.2f}",
+                f"{np.median(offsets) * 1e6:.0f} / {quantile(offsets, fraction) * 1e6:.0f}",
+            )
+        )
+    return out
+
+
+def write_sweep_figure(rows: Sequence[dict], target: float, fraction: float, out_dir: Path) -> Path:
+    """The calibrated robots' max tracking error, sorted (the empirical distribution), with the
+    target and the `fraction` quantile."""
+    import matplotlib.pyplot as plt
+
+    from .sweep_answers import quantile
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    err = np.sort([r["max_error"] for r in rows]) * 1e6
+    model = np.sort([r["cal_model_error"] for r in rows]) * 1e6
+    share = np.arange(1, len(err) + 1) / len(err)
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    ax.step(err, share, where="post", label="GPC max tracking error, calibrated model")
+    ax.step(model, share, where="post", label="static error of the calibrated model (workspace)")
+    q = quantile(list(err), fraction)
+    ax.axvline(target * 1e6, color="k", ls="--", lw=1, label=f"target {target * 1e6:g} µm")
+    ax.axhline(fraction, color="grey", ls=":", lw=1)
+    ax.plot([q], [fraction], "ro", label=f"{fraction:.0%} quantile: {q:.2f} µm")
+    ax.set(
+        xlabel="µm",
+        ylabel="share of the robots",
+        title=f"{len(err)} robots (±0.5 mm, ±2 mrad encoder offsets), each calibrated",
+    )
+    ax.legend(fontsize=8, loc="lower right")
+    return save_figure(fig, out_dir / "calibration_sweep.png")
+
+
+def _sweep_report(args: argparse.Namespace, console: Console) -> int:
+    from .sweep_store import _pyarrow
+
+    rows = _pyarrow().parquet.read_table(args.sweep_rows).to_pylist()
+    if not rows or "cal_model_error" not in rows[0]:
+        from ..cli import UsageError
+
+        raise UsageError(
+            f"{args.sweep_rows}: not the rows of a sweep with [calibration] (no cal_model_error)"
+        )
+    table = sweep_rows(rows, args.target * 1e-6, 0.95)
+    console.print(_rich("calibrated robots", SWEEP_HEADERS, table, ()))
+    if args.plot:
+        console.print(f"figure: {write_sweep_figure(rows, args.target * 1e-6, 0.95, args.plot)}")
+    if args.markdown:
+        args.markdown.write_text(_markdown(SWEEP_HEADERS, table))
+        console.print(f"wrote {escape(str(args.markdown))}")
+    return 0
 
 
 # ---------------------------------------------------------------------------- CLI
@@ -337,6 +446,8 @@ def cmd_calibrate(args: argparse.Namespace, console: Console) -> int:
 
     console = _wide(console)
     try:
+        if args.sweep_rows:
+            return _sweep_report(args, console)
         if args.study:
             return _study(args, console)
         if (args.run is None) == (not args.run_poses):
@@ -358,9 +469,10 @@ def cmd_calibrate(args: argparse.Namespace, console: Console) -> int:
                 tracker_sigma=args.tracker_sigma * 1e-6,
                 tracker_seed=args.tracker_seed,
             )
-        ident = identify(m)
+        offsets = not args.no_offsets
+        ident = identify(m, offsets=offsets)
         half = float(m.meta.get("robot", {}).get("workspace_half_width", cfg.robot.workspace_half_width))
-        print_identification(console, m, ident, half, range(len(m.ext_rows) + 1), args.markdown)
+        print_identification(console, m, ident, half, range(len(m.ext_rows) + 1), args.markdown, offsets)
         if args.out:
             args.out.write_text(calibrated_config_text(ident, m.meta))
             console.print(
@@ -377,7 +489,7 @@ def _study(args: argparse.Namespace, console: Console) -> int:
     cfg = _config(args)
     plan = _plan(args)
     seeds = args.seeds or [cfg.robot.inaccuracy.seed]
-    cals, results = run_study(cfg, plan, seeds, args.workers, console)
+    cals, results = run_study(cfg, plan, seeds, args.workers, console, offsets=not args.no_offsets)
     hold = cfg.trajectory.hold
     rows = study_rows(results, hold)
     console.print(
@@ -453,6 +565,20 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
         "--tracker-seed", type=_count(0, 2**31), help="tracker noise seed (default: the robot's seed)"
     )
     p.add_argument("--study", action="store_true", help="every law on the nominal and the calibrated models")
+    p.add_argument(
+        "--no-offsets",
+        action="store_true",
+        help="identify the 16 geometric parameters only (encoders with a known zero; default: + 4 offsets)",
+    )
+    p.add_argument(
+        "--sweep-rows",
+        type=Path,
+        metavar="RUNS.parquet",
+        help="report the rows of a calibration sweep (redpar-hil sweep with [calibration]; CALIBRATION.md)",
+    )
+    p.add_argument(
+        "--target", type=_um, default=5.0, metavar="UM", help="--sweep-rows: target max error (µm)"
+    )
     p.add_argument("--seeds", type=_count(0, 2**31), nargs="+", metavar="SEED", help="--study: the robots")
     p.add_argument("--markdown", type=Path, metavar="FILE.md", help="also write the tables as Markdown")
     p.add_argument("--plot", type=Path, metavar="DIR", help="--study: write the figures")

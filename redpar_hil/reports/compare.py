@@ -58,6 +58,7 @@ class Case:
     seed: int | None = None  # None: the shipped seed
     periods: int | None = None  # None: the reference trajectory with its hold
     calibrated: Geometry | None = None  # the firmware's geometry instead of the nominal (calibrate)
+    calibrated_offsets: tuple[float, ...] | None = None  # and the encoder zero offsets it identified (rad)
     config: str | None = None  # a run file laid over the defaults (a user's own law: docs/LAWS.md)
 
     @property
@@ -109,7 +110,13 @@ def run_case(case: Case, keep_series: bool = False) -> CaseResult:
         raise ValueError(f"case {case.controller!r} is neither a shipped law nor the law of {case.config}")
     cfg = replace(cfg, arithmetic=case.arithmetic)
     robot = cfg.robot.ideal() if case.tolerance == 0 else cfg.robot.with_inaccuracy(case.tolerance, case.seed)
-    cfg = replace(cfg, robot=replace(robot, calibrated=case.calibrated or robot.calibrated))
+    offsets = case.calibrated_offsets or robot.calibrated_encoder_offsets
+    cfg = replace(
+        cfg,
+        robot=replace(
+            robot, calibrated=case.calibrated or robot.calibrated, calibrated_encoder_offsets=offsets
+        ),
+    )
     with tempfile.TemporaryDirectory() as tmp:
         rec = Path(tmp) / "case.npz"
         opts = RunOptions(
@@ -364,7 +371,8 @@ def write_results_markdown(results: Sequence[CaseResult], path: Path, command: s
         "geometry ±0.5 mm is the shipped inaccuracy draw (seed in the robot TOML).\n\n"
         + markdown_table(results)
     )
-    path.write_text(text)
+    kept = path.read_text().partition("\n## ")[2] if path.exists() else ""  # other commands' sections
+    path.write_text(text + ("\n## " + kept if kept else ""))
 
 
 # ---------------------------------------------------------------------------- figures

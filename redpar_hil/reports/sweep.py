@@ -23,6 +23,7 @@ import difflib
 import hashlib
 import itertools
 import json
+import math
 import os
 import socket
 import tempfile
@@ -65,6 +66,10 @@ METRICS: dict[str, str] = {
     "rms_torque_3": "float64",
     "rms_torque_4": "float64",
 }
+CALIBRATION_METRICS = {  # the rows of a sweep with [calibration]: how well each robot was calibrated
+    "cal_model_error": "float64",  # m, static tool-point error of the calibrated model over the workspace
+    "cal_offset_error": "float64",  # rad, largest |identified − true| encoder zero offset
+}
 ALWAYS = {  # every row has these, whatever [record] metrics says
     "ended_by": "string",  # completed, or firmware stop: ...
     "stop_reason": "string",  # the firmware's (empty: it did not stop)
@@ -83,6 +88,7 @@ RESERVED = {
     "bus": "nothing: sweeps run on the virtual bus",
 }
 LAW_TABLES = {"decentralized": "decentralized", "decentralized_no_projection": "decentralized"}
+CALIBRATION_LAWS = ("decentralized", "centralized", "gpc")  # what may move the robot through the stops
 
 
 class SweepError(ConfigError):
@@ -104,6 +110,9 @@ class RunSpec:
     base: str = "{}"  # the base configuration file's contents, as canonical JSON
     source: str = field(default="sweep", compare=False)  # where relative paths in it are from
     law_spec: str = ""  # a user's law as `run` names it (file.py:Class, module:Class, entry point)
+    # a kinematic calibration of the robot before the run (CalibrationPlan fields and the law of the
+    # calibration run, canonical JSON; "" = none): the run is on the calibrated model
+    calibration: str = ""
 
     @property
     def run_id(self) -> str:
@@ -112,6 +121,8 @@ class RunSpec:
         ident += [[list(kv) for kv in self.factors], list(self.faults), self.base]
         if self.law_spec:  # (the shipped laws' ids are those of the sweeps before user laws)
             ident.append(self.law_spec)
+        if self.calibration:  # (not in the ident of the runs without: their ids stay as they were)
+            ident.append(self.calibration)
         text = json.dumps(ident, sort_keys=True, separators=(",", ":"), default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
@@ -186,6 +197,9 @@ def run_one(spec: RunSpec, recordings: str | None = None, metrics: Sequence[str]
 
     t0 = time.perf_counter()
     cfg = spec.config()
+    calibration: dict[str, float] = {}
+    if spec.calibration:
+        cfg, calibration = _calibrated(cfg, spec.calibration)
     faults = tuple(parse_fault(s, cfg.robot.period) for s in spec.faults)
     with tempfile.TemporaryDirectory() as tmp:
         record = Path(recordings) / f"{spec.run_id}.npz" if recordings else Path(tmp) / "run.npz"
@@ -215,6 +229,7 @@ def run_one(spec: RunSpec, recordings: str | None = None, metrics: Sequence[str]
     }
     row = spec.cells()
     row.update({m: float(values[m]) for m in metrics})
+    row.update(calibration)
     row.update(
         ended_by=result.ended_by,
         stop_reason=result.stop_reason,
@@ -224,6 +239,29 @@ def run_one(spec: RunSpec, recordings: str | None = None, metrics: Sequence[str]
         version=__version__,
     )
     return row
+
+
+def _calibrated(cfg: Any, calibration: str) -> tuple[Any, dict[str, float]]:
+    """The run configuration on its robot's calibrated model (redpar_hil.calibration.calibrate) and
+    the calibration's figures for the row."""
+    from ..calibration import CalibrationPlan, calibrate, model_error
+
+    plan = dict(json.loads(calibration))
+    law = plan.pop("law")
+    cfg, ident = calibrate(cfg, CalibrationPlan(**plan), law)
+    static = model_error(ident, cfg.robot.workspace_half_width)
+    offsets = ident.offsets is not None and ident.true_offsets is not None
+    return cfg, {
+        "cal_model_error": static[0] if static else math.nan,
+        "cal_offset_error": float(abs(ident.offsets - ident.true_offsets).max()) if offsets else math.nan,
+    }
+
+
+def calibration_spec(plan: Any, law: str = "decentralized") -> str:
+    """A CalibrationPlan (and the law of its calibration run) as a RunSpec's `calibration`."""
+    from dataclasses import asdict
+
+    return json.dumps({**asdict(plan), "law": law}, sort_keys=True, separators=(",", ":"))
 
 
 # ---------------------------------------------------------------------------- the sweep as data
@@ -246,6 +284,7 @@ class SweepDefinition:
     fraction: float = 0.95
     out: Path = DEFAULT_OUT
     source: str = "command line"
+    calibration: str = ""  # `calibration_spec` of the plan every run calibrates its robot with ("": none)
 
     def factor_columns(self) -> list[str]:
         return [key for key, _ in self.factors]
@@ -296,6 +335,21 @@ def load_definition(path: Path) -> SweepDefinition:
     if r.has("recordings"):
         kw["recordings"] = here / _string(r, "recordings")
     r.finish()
+    if top.has("calibration"):  # every robot calibrated first, each run on its calibrated model
+        from ..calibration import CalibrationError, CalibrationPlan
+
+        c = top.table("calibration")
+        try:
+            plan = CalibrationPlan(
+                grid=c.number("grid", CalibrationPlan.grid, integer=True, low=2, high=30),
+                extent=c.number("extent", CalibrationPlan.extent, low=0.0, low_open=True, high=1.0),
+                external=c.number("external", CalibrationPlan.external, integer=True, low=0, high=1000),
+                tracker_sigma=c.number("tracker_sigma", CalibrationPlan.tracker_sigma, low=0.0, high=1e-3),
+            )
+        except CalibrationError as exc:
+            raise SweepError(f"{src}: [calibration]: {exc}") from None
+        kw["calibration"] = calibration_spec(plan, c.choice("law", CALIBRATION_LAWS, "decentralized"))
+        c.finish()
     a = top.table("answers", required=False)
     if a.has("targets"):
         kw["targets"] = _number_list(a, "targets", 0.0, 1.0, low_open=True)
@@ -437,7 +491,17 @@ def expand(defn: SweepDefinition) -> list[RunSpec]:
                     [None] if tol == 0 else range(defn.first_seed, defn.first_seed + defn.seeds)
                 )
                 probe = RunSpec(
-                    law, tol, seeds[0], arith, None, factors, faults, base_json, source, user_spec
+                    law,
+                    tol,
+                    seeds[0],
+                    arith,
+                    None,
+                    factors,
+                    faults,
+                    base_json,
+                    source,
+                    user_spec,
+                    calibration=defn.calibration,
                 )
                 cfg = _checked(probe)
                 build_trajectory(cfg)  # TrajectoryError here, once, not on every worker
@@ -482,6 +546,8 @@ def row_schema(defn: SweepDefinition) -> Any:
             t = pa.string()
         fields.append((key, t))
     fields += [(m, types[METRICS[m]]) for m in defn.metrics]
+    if defn.calibration:
+        fields += [(name, types[kind]) for name, kind in CALIBRATION_METRICS.items()]
     fields += [(name, types[kind]) for name, kind in ALWAYS.items()]
     return pa.schema(fields)
 

@@ -17,7 +17,15 @@ from ..argtypes import at_least, bounded
 from ..engine import add_engine_options, engine_from_args
 from ..exit_codes import COMPLETED, INTERNAL_ERROR, interrupted
 from .compare import CONTROLLERS
-from .sweep import DEFAULT_OUT, MAX_TOLERANCE, SweepDefinition, law_spec, load_definition, run_sweep
+from .sweep import (
+    DEFAULT_OUT,
+    MAX_TOLERANCE,
+    SweepDefinition,
+    calibration_spec,
+    law_spec,
+    load_definition,
+    run_sweep,
+)
 from .sweep_answers import print_answers, write_figure, write_markdown
 
 
@@ -39,6 +47,10 @@ def definition_from_args(args: argparse.Namespace) -> SweepDefinition:
         kw["fault_sets"] = (tuple(args.fault),)
     if args.target:
         kw["targets"] = tuple(dict.fromkeys(args.target))
+    if args.calibrate is not None:
+        from ..calibration import CalibrationPlan
+
+        kw["calibration"] = calibration_spec(CalibrationPlan(external=args.calibrate))
     return replace(defn, **kw)
 
 
@@ -101,6 +113,8 @@ def _command(args: argparse.Namespace) -> str:
         words += ["--fault", repr(spec)]
     for target in args.target or ():
         words += ["--target", f"{target:g}"]
+    if args.calibrate is not None:
+        words += ["--calibrate", str(args.calibrate)]
     if args.fraction is not None:
         words += ["--fraction", f"{args.fraction:g}"]
     if args.out is not None:
@@ -177,6 +191,13 @@ def register(sub: argparse._SubParsersAction, name: str) -> None:
         action="append",
         metavar="SPEC",
         help="inject this fault in every run (repeatable; see run --help)",
+    )
+    g.add_argument(
+        "--calibrate",
+        type=_count(0),
+        metavar="K",
+        help="calibrate each robot first (calibrate --run-poses: the 7 × 7 grid, the decentralized PSD, "
+        "K laser-tracker points of σ 5 µm) and run on its calibrated model (docs/CALIBRATION.md)",
     )
     g = p.add_argument_group("where")
     add_engine_options(g)

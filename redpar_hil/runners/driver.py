@@ -37,9 +37,15 @@ safely - but never hang the period.
 
 A run ends (``EndRule``) when its periods are done (counted from the start of the cyclic phase: a
 run whose drives never came up does not "complete"), on a stop request, or - after a firmware stop
-- once every drive reports on the wire that it holds no torque (statusword: a state without torque,
-or quick stop active with its target, zero, reached), at most the drives' watchdog time plus two
-periods later.  Then ``end()`` sends NMT stop to all nodes, as a CANopen master ending its run.
+- once the drives are done stopping: the quick stop reaches them at the next SYNC and each brakes
+its axis to standstill (0x605A), or their own watchdogs cut the torque.  Done is, from the wire,
+every drive reporting it (``cia402.done_stopping``: a state without torque, or quick stop active at
+standstill, statusword bit 10); in-process, where the plant is at hand, the axes at rest
+(``Rig.axes_at_rest``: every drive done and the true tool point slower than 1 mm/s).  At most
+``STOP_LIMIT`` after the stop (at least the drives' watchdog time plus two periods), and from the
+wire alone also once no drive has been heard for the drives' watchdog time plus two periods (they
+get safe on their own).  Then ``end()`` sends NMT stop to all nodes, as a CANopen master ending its
+run.
 """
 
 from __future__ import annotations
@@ -53,7 +59,7 @@ from typing import Any, Protocol
 
 import can
 
-from firmware_model.cia402 import NmtCommand, NmtState, PowerState, decode_statusword
+from firmware_model.cia402 import NmtCommand, NmtState, done_stopping
 from firmware_model.codec import MessageSet
 from firmware_model.cycle import Mode
 from firmware_model.sdo import SDO_REQUEST_BASE as SDO_REQUEST
@@ -71,16 +77,7 @@ LOCKSTEP_ANSWER_TIMEOUT = 5.0  # s of wall time a lockstep period waits for its 
 # rig answers in well under 1 ms; shorter, a rig descheduled that long on a busy machine stops the run)
 LOCKSTEP_QUIET_WAIT = 0.02  # s: after a timeout, until answers come again (a dead rig costs little)
 REALTIME_ANSWER_WINDOW = 0.6  # of Ts after the SYNC: the real-time deadline of the answers
-_ZERO_TORQUE = frozenset(
-    {
-        PowerState.NOT_READY_TO_SWITCH_ON,
-        PowerState.SWITCH_ON_DISABLED,
-        PowerState.READY_TO_SWITCH_ON,
-        PowerState.SWITCHED_ON,
-        PowerState.FAULT,
-    }
-)
-_SW_TARGET_REACHED = 1 << 10  # quick stop active: the torque is at zero (CiA 402 statusword bit 10)
+STOP_LIMIT = 2.0  # s of simulated time after a firmware stop: the run ends then even if not at rest
 # Mode members as module constants for the per-period checks (an enum class attribute costs ≈ 30× a
 # global in CPython 3.11: EnumType's attribute hook)
 _RUNNING, _STOPPED = Mode.RUNNING, (Mode.QUICK_STOP, Mode.FAULT)
@@ -457,22 +454,20 @@ class ControllerDriver:
         return out
 
     def reported_safe(self) -> bool:
-        """Every drive reported this period, on the wire, that it holds no torque."""
+        """Every drive reported this period, on the wire, that it is done stopping
+        (``cia402.done_stopping``: no torque, or quick stop active at standstill)."""
+        words = self.reported_statuswords()
+        return len(words) == len(self.expected.tpdo1) and all(done_stopping(w) for w in words.values())
+
+    def reported_statuswords(self) -> dict[int, int]:
+        """The statuswords of this period's well-formed TPDO1s the firmware got, by COB-ID."""
         exp = self.expected
         words: dict[int, int] = {}
         for fid, data in self.delivered:
             decode = exp.tpdo1_decode.get(fid)
             if decode is not None and len(data) == exp.tpdo1_length[fid]:
                 words[fid] = decode(data)[0]
-        if len(words) < len(exp.tpdo1):
-            return False
-        for sw in words.values():
-            state = decode_statusword(sw)
-            if state not in _ZERO_TORQUE and not (
-                state is PowerState.QUICK_STOP_ACTIVE and sw & _SW_TARGET_REACHED
-            ):
-                return False
-        return True
+        return words
 
     def cpu_per_period(self) -> float:
         """s of CPU time per period over the run (this process)."""
@@ -486,20 +481,30 @@ def _never() -> bool:
 @dataclass
 class EndRule:
     """When a run ends (the module docstring): ``periods`` cyclic periods (None: never by count),
-    ``grace`` periods after a stop at most, ``stop_on_fault`` (False: a stopped run goes on, e.g. for
-    an operator's fault reset), ``should_stop`` (signals, ``q``, a caller's request)."""
+    ``stop_on_fault`` (False: a stopped run goes on, e.g. for an operator's fault reset),
+    ``should_stop`` (signals, ``q``, a caller's request).  After a stop: done once ``at_rest()``
+    (in-process: ``Rig.axes_at_rest``) or, without it, once every drive reports on the wire that it
+    is done stopping; at the latest ``limit`` periods after the stop (None: ``grace``); without
+    ``at_rest`` also once no drive has been heard for ``grace`` periods (the drives' watchdog time
+    plus two: they get safe on their own - the controller does not see the tool's speed, so an axis
+    a drive let coast, 0x605A = 0, may still move when this ends)."""
 
     periods: int | None
     grace: int
     stop_on_fault: bool = True
     should_stop: Callable[[], bool] = _never
+    limit: int | None = None
+    at_rest: Callable[[], bool] | None = None
     started_at: int | None = field(default=None, init=False)  # the driver's period of the cyclic start
     stopped_at: int | None = field(default=None, init=False)
+    heard_at: int = field(default=0, init=False)  # the last period (after a stop) a drive's TPDO1 came
 
     @classmethod
-    def for_rig(cls, periods: int | None, rig: Any, **kw: Any) -> EndRule:
-        """The drives' watchdog time plus two periods as the grace after a stop."""
-        return cls(periods, max(rig.rpdo_timeout, rig.sync_timeout) + 2, **kw)
+    def for_rig(cls, periods: int | None, rig: Any, period: float, **kw: Any) -> EndRule:
+        """The drives' watchdog time plus two periods as the grace after a stop, STOP_LIMIT (at
+        least the grace) as its limit."""
+        grace = max(rig.rpdo_timeout, rig.sync_timeout) + 2
+        return cls(periods, grace, limit=max(grace, round(STOP_LIMIT / period)), **kw)
 
     def __call__(self, driver: ControllerDriver) -> bool:
         st = driver.firmware.status
@@ -507,8 +512,8 @@ class EndRule:
             self.started_at = driver.n - st.k
         if driver.stopped:
             if self.stopped_at is None:
-                self.stopped_at = driver.n
-            if self.stop_on_fault and (driver.reported_safe() or driver.n - self.stopped_at >= self.grace):
+                self.stopped_at = self.heard_at = driver.n
+            if self.stop_on_fault and self._stop_done(driver):
                 return True
         else:
             self.stopped_at = None
@@ -520,12 +525,28 @@ class EndRule:
             return True
         return self.should_stop()
 
+    def _stop_done(self, driver: ControllerDriver) -> bool:
+        """After a stop: the drives done stopping (the class docstring), or out of time."""
+        assert self.stopped_at is not None
+        since = driver.n - self.stopped_at
+        if since >= (self.grace if self.limit is None else self.limit):
+            return True
+        if self.at_rest is not None:
+            return self.at_rest()
+        words = driver.reported_statuswords()
+        if words:
+            self.heard_at = driver.n
+        if len(words) == len(driver.expected.tpdo1) and all(done_stopping(w) for w in words.values()):
+            return True
+        return driver.n - self.heard_at >= self.grace
+
 
 __all__ = [
     "LOCKSTEP_ANSWER_TIMEOUT",
     "LOCKSTEP_QUIET_WAIT",
     "READ_BUDGET",
     "REALTIME_ANSWER_WINDOW",
+    "STOP_LIMIT",
     "ControllerDriver",
     "DriverStats",
     "EndRule",

@@ -203,7 +203,7 @@ class ControllerRole(ControllerDriver):
         self.bus = bus
         console, fw = self.console, self.firmware
         ended_by, code = "completed", exit_codes.COMPLETED
-        finished = EndRule.for_rig(self.periods, self.cfg.rig, should_stop=stop)
+        finished = EndRule.for_rig(self.periods, self.cfg.rig, self.period, should_stop=stop)
         self.should_stop = stop
         wall0 = time.perf_counter()
         try:

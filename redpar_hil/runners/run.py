@@ -9,9 +9,11 @@ lateness samples are one number; RunResult.signal says which signal it was.
 
 Faults (RunOptions.faults after the configuration's [[fault]] tables) are applied by one
 FaultInjector inside the loop; what it did is in RunResult.faults and the recording's metadata.
-After a firmware stop (stop_on_fault) the run goes on until every drive holds zero torque - the
-quick stop reaches the drives at the next SYNC, or their own watchdogs cut the torque - or at most
-the drives' watchdog time plus two periods, so that the recording ends with the drives safe.
+After a firmware stop (stop_on_fault) the run goes on, recording, until the axes are at rest - the
+quick stop reaches the drives at the next SYNC and each brakes its axis to standstill, then
+disables (0x605A), or their own watchdogs cut the torque; the true tool point slower than 1 mm/s
+(`Rig.axes_at_rest`) - or at most STOP_LIMIT after the stop (at least the drives' watchdog time plus
+two periods), so that the recording ends with the mechanism at rest and the drives safe.
 """
 
 from __future__ import annotations
@@ -38,10 +40,11 @@ from .driver import EndRule
 from .loop import HilLoop, LoopStats
 from .pacer import LatenessHistogram, Pacer
 from .recorder import Recorder, check_outputs
-from .session import LateBus, build_firmware, build_reference, build_rig, configured_bus_load
+from .session import LateBus, build_firmware, build_reference, build_rig, configured_bus_load, home_offsets
 from .signals import stop_on_signals
 
 MODES = ("lockstep", "realtime")
+__all__ = ["MODES", "RunOptions", "RunResult", "run", "run_meta"]
 
 
 @dataclass(frozen=True)
@@ -141,6 +144,7 @@ def run_meta(cfg: RunConfig, opts: RunOptions, bus: BusSettings) -> dict[str, An
         "rig": asdict(cfg.rig),
         "trajectory": asdict(cfg.trajectory),
         "faults": [f.spec() for f in (*cfg.faults, *opts.faults)],
+        "home_offsets": home_offsets(cfg),  # 0x607C the boot-up wrote (increments; None: none)
         "python": platform.python_version(),
         **_custom_law_meta(cfg),
     }
@@ -252,6 +256,8 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
         finished = EndRule.for_rig(
             periods,
             cfg.rig,
+            cfg.robot.period,
+            at_rest=loop.rig.axes_at_rest,  # in-process: the true axes at rest, not only the words
             stop_on_fault=opts.stop_on_fault,
             should_stop=lambda: (
                 stop()
