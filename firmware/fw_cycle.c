@@ -76,20 +76,6 @@ static void put_scaled(uint64_t *word, const fw_scaled_t *s, double phys)
     put_field(word, s->field, saturated_raw(s, phys));
 }
 
-/* ---------------------------------------------------------------- reference */
-
-void fw_reference(const fw_state_t *st, uint32_t k, double *x, double *y)
-{
-    const fw_config_t *cfg = st->cfg;
-    uint32_t j = k;
-    if (cfg->ref_end != 0 && j > cfg->ref_end - 1) {
-        j = cfg->ref_end - 1; /* past the end: the last sample held */
-    }
-    j %= cfg->ref_samples; /* laps */
-    *x = st->ref_xy[2 * j];
-    *y = st->ref_xy[2 * j + 1];
-}
-
 /* ---------------------------------------------------------------- CiA 402 */
 
 int32_t fw_power_state(uint32_t sw)

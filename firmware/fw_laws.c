@@ -6,6 +6,21 @@
 #include "fw_internal.h"
 #include "fw_math.h"
 
+/* ---------------------------------------------------------------- reference */
+
+/* The reference tool position of period k: what the laws track (as Reference.sample / preview) */
+void fw_reference(const fw_state_t *st, uint32_t k, double *x, double *y)
+{
+    const fw_config_t *cfg = st->cfg;
+    uint32_t j = k;
+    if (cfg->ref_end != 0 && j > cfg->ref_end - 1) {
+        j = cfg->ref_end - 1; /* past the end: the last sample held */
+    }
+    j %= cfg->ref_samples; /* laps */
+    *x = st->ref_xy[2 * j];
+    *y = st->ref_xy[2 * j + 1];
+}
+
 void fw_law_reset(fw_state_t *st)
 {
     int i;
