@@ -86,5 +86,8 @@ if __name__ == "__main__":  # `make firmware`: build in build/cffi, then next to
     import shutil
 
     built = Path(builder(absolute=True).compile(tmpdir=str(HERE.parent / "build" / "cffi")))
-    shutil.copy2(built, HERE.parent / "firmware_model" / built.name)
-    print(f"built {HERE.parent / 'firmware_model' / built.name}")
+    target = HERE.parent / "firmware_model" / built.name
+    partial = target.with_name(target.name + ".partial")
+    shutil.copy2(built, partial)
+    partial.replace(target)  # a new file, not rewritten in place: a run that has the old one loaded goes on
+    print(f"built {target}")
