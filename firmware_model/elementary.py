@@ -132,31 +132,22 @@ _A1, _A2, _A3, _A4, _A5, _A6, _A7, _A8 = ATAN_COEF
 _INF = math.inf
 
 
-def _reduce(x: float) -> tuple[int, float]:
-    """(k mod 4, r) with x = k·π/2 + r, |r| <= π/4 (about; the rounding of k picks the side)."""
-    k = round(x * INV_PIO2)
-    r = ((x - k * PIO2_1) - k * PIO2_2) - k * PIO2_3
-    return k & 3, r
-
-
-def _sin_kernel(r: float, z: float) -> float:
-    return r + r * z * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * (_S6 + z * (_S7 + z * _S8)))))))
-
-
-def _cos_kernel(z: float) -> float:
-    hz = 0.5 * z
-    w = 1.0 - hz
-    q = _C2 + z * (_C3 + z * (_C4 + z * (_C5 + z * (_C6 + z * (_C7 + z * (_C8 + z * _C9))))))
-    return w + (((1.0 - w) - hz) + z * z * q)
-
-
 def sincos(x: float) -> tuple[float, float]:
-    """(sin x, cos x), x in rad; NaN for a non-finite x."""
+    """(sin x, cos x), x in rad; NaN for a non-finite x.  Written out in one function (the controller
+    calls it a dozen times a period), in the order of operations of fw_math.c's fw_sincos."""
     if not -_INF < x < _INF:
         return math.nan, math.nan
-    q, r = _reduce(x)
-    z = r * r
-    s, c = _sin_kernel(r, z), _cos_kernel(z)
+    k = round(x * INV_PIO2)  # x = k·π/2 + r, |r| <= π/4 (about; the rounding of k picks the side)
+    r = ((x - k * PIO2_1) - k * PIO2_2) - k * PIO2_3
+    q = k & 3
+    z = r * r  # sin r = r + r·z·S(z), cos r = 1 - z/2 + z²·C(z), the halves summed as fdlibm does
+    s = r + r * z * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * (_S6 + z * (_S7 + z * _S8)))))))
+    hz = 0.5 * z
+    w = 1.0 - hz
+    c = w + (
+        ((1.0 - w) - hz)
+        + z * z * (_C2 + z * (_C3 + z * (_C4 + z * (_C5 + z * (_C6 + z * (_C7 + z * (_C8 + z * _C9)))))))
+    )
     if q == 0:
         return s, c
     if q == 1:
@@ -188,6 +179,12 @@ def _atan01(t: float) -> float:
 
 def atan2(y: float, x: float) -> float:
     """The angle of (x, y) in (-π, π], as C99's atan2 (signed zeros and infinities included)."""
+    ay, ax = abs(y), abs(x)
+    if 0.0 < ay < _INF and 0.0 < ax < _INF:  # the common case first: the same operations as below
+        a = _atan01(ay / ax) if ay <= ax else PIO2_HI - (_atan01(ax / ay) - PIO2_LO)
+        if x < 0.0:
+            a = PI_HI - (a - PI_LO)
+        return -a if y < 0.0 else a
     if y != y or x != x:
         return math.nan
     ay, ax = abs(y), abs(x)

@@ -372,6 +372,8 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
             console.print(f"fault {escape(spec)}: {what}")
         if result.ended_by.startswith("firmware stop"):
             console.print(f"[yellow]the firmware stopped the drives: {escape(result.stop_reason)}[/]")
+            for who, losses in result.bus_losses.items():  # a cause the stop reason cannot see
+                console.print(f"[yellow]  kernel losses, {who}: {losses.describe()}[/]")
     code = result.exit_code
     if code == exit_codes.COMPLETED and stop():  # a signal after the run ended (e.g. while plotting)
         code = stop.exit_code or code

@@ -273,7 +273,9 @@ def test_the_can_log_of_a_run_is_what_candump_saw(tmp_path: Path, mode: str) -> 
 
 def test_the_split_can_log_is_what_candump_saw(tmp_path: Path) -> None:
     """Controller, rig and monitor as processes on vcan0 in lockstep: the controller's CAN log has
-    the wire's frames in the wire's order, the rig's power-on boot-up first."""
+    the wire's frames in the wire's order from the moment the controller is on the bus (the split
+    starts the rig first: only the drives' power-on boot-ups go by before, and the log has the
+    boot-ups after the controller's NMT reset)."""
     with candump(tmp_path / "candump.log") as dump:
         res = _run_cli(
             tmp_path, "--role", "split", "--mode", "lockstep", "--duration", "0.2", "--can-log", "split.log"
@@ -282,10 +284,10 @@ def test_the_split_can_log_is_what_candump_saw(tmp_path: Path) -> None:
     assert res.returncode == exit_codes.COMPLETED, res.stdout + res.stderr
     assert "socketcan:vcan0" in res.stdout
     logged = _logged(tmp_path / "split.log")
-    assert [f[1:] for f in logged] == [f[1:] for f in wire]
     boot_up = [(0x720, b"\x00"), *((0x700 + n, b"\x00") for n in range(1, 5))]
-    assert [f[1:] for f in logged[:5]] == boot_up  # the rig's power-on, before the controller's NMT reset
-    assert logged[5][1] == 0x000
+    assert [f[1:] for f in wire[:5]] == boot_up  # the rig's power-on, before the controller was there
+    assert [f[1:] for f in logged] == [f[1:] for f in wire[5:]]
+    assert logged[0][1] == 0x000  # the controller's NMT reset, then the boot-ups it asked for
 
 
 # ------------------------------------------------------------------ every role
@@ -306,6 +308,8 @@ def test_controller_rig_and_monitor_by_hand_on_vcan0(tmp_path: Path) -> None:
         "ctrl.npz",
         "--ready-file",
         str(ready),
+        "--config",
+        str(_long_boot(tmp_path)),
     )
     monitor = rig = None
     try:
@@ -330,8 +334,16 @@ def test_controller_rig_and_monitor_by_hand_on_vcan0(tmp_path: Path) -> None:
                 proc.wait()
     meta = _assert_recording_complete(tmp_path / "ctrl.npz")
     assert meta["ended_by"] == "completed"
-    with np.load(tmp_path / "rig.npz") as z:
-        assert len(z["t"]) >= int(meta["periods"])  # the rig saw every SYNC
+    with np.load(tmp_path / "rig.npz") as z:  # the controller's SYNC 0 went before the rig was up:
+        assert len(z["t"]) == int(meta["periods"]) - 1  # it saw every SYNC from SYNC 1 (its counter) on
+
+
+def _long_boot(tmp: Path) -> Path:
+    """A run file whose controller waits a minute for its drives' boot-up (CiA 302's boot time; the
+    default 2 s is shorter than a rig process takes to start inside UML)."""
+    path = tmp / "long_boot.toml"
+    path.write_text("[boot]\nboot_timeout = 60.0\n")
+    return path
 
 
 # ------------------------------------------------------------------ other nodes on the bus
@@ -384,6 +396,9 @@ def test_a_babbling_node_never_hangs_a_party(tmp_path: Path, role: str) -> None:
 
 @pytest.mark.parametrize("role", ["all", "split"])
 def test_sigterm_ends_a_run_within_a_period_while_a_node_babbles(tmp_path: Path, role: str) -> None:
+    """A run of 600 s under a babbler: SIGTERM ends it within a period - or, where the flood made
+    the kernel drop the boot-up's answers, the firmware has stopped it safely by itself already,
+    naming those losses.  Never a hang; the recording complete either way."""
     bus = ["--interface", "socketcan", "--channel", CHANNEL] if role == "all" else []
     with _babbling():
         proc = _start_cli(
@@ -391,16 +406,21 @@ def test_sigterm_ends_a_run_within_a_period_while_a_node_babbles(tmp_path: Path,
         )
         try:
             time.sleep(15 * TIME_SCALE)  # started and running (or stuck, which is the defect)
-            assert proc.poll() is None, proc.communicate()[0]
-            proc.send_signal(signal.SIGTERM)
+            ended_by_itself = proc.poll() is not None
+            if not ended_by_itself:
+                proc.send_signal(signal.SIGTERM)
             code, out = _finish(proc, STOP_WITHIN)
         finally:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-    assert code == exit_codes.interrupted(signal.SIGTERM), out
     assert "Traceback" not in out
-    _assert_recording_complete(tmp_path / "t.npz")
+    meta = _assert_recording_complete(tmp_path / "t.npz")
+    if ended_by_itself:
+        assert code == exit_codes.FIRMWARE_STOP and meta["ended_by"].startswith("firmware stop"), out
+        assert "dropped by the kernel" in out, out
+    else:
+        assert code == exit_codes.interrupted(signal.SIGTERM), out
 
 
 @pytest.mark.parametrize(
@@ -452,7 +472,18 @@ def test_the_rig_role_ends_by_itself_after_its_controller_is_gone(tmp_path: Path
     on their SYNC watchdog and the rig ends by itself (its recording written), no signal needed."""
     bus = ("--interface", "socketcan", "--channel", CHANNEL, "--mode", "lockstep")
     ready = tmp_path / "controller.ready"
-    ctrl = _start_cli(tmp_path, "--role", "controller", *bus, "--duration", "600", "--ready-file", str(ready))
+    ctrl = _start_cli(
+        tmp_path,
+        "--role",
+        "controller",
+        *bus,
+        "--duration",
+        "600",
+        "--ready-file",
+        str(ready),
+        "--config",
+        str(_long_boot(tmp_path)),
+    )
     rig = None
     try:
         deadline = time.monotonic() + RUN_TIMEOUT

@@ -42,6 +42,12 @@ pytestmark = (
 )  # and the whole file again inside User-Mode Linux, where vcan0 is up (tests/test_uml.py)
 
 ROOT = Path(__file__).resolve().parents[1]
+IN_UML = bool(os.environ.get("REDPAR_UML_REPORT"))  # the run inside User-Mode Linux (tests/test_uml.py)
+# what the run inside UML leaves out: real time (one CPU, slow system calls: it does not hold there,
+# docs/HARDWARE.md) and the loopback bus server (not SocketCAN, which is what the run there is for)
+not_in_uml = pytest.mark.skipif(
+    IN_UML, reason="inside User-Mode Linux: timing and the bus server run on the host"
+)
 # wall-clock bounds are multiplied by REDPAR_TIMEOUT_SCALE: tests/test_uml.py sets it for the run inside
 # User-Mode Linux (one CPU, slow system calls: an interpreter starts there in seconds)
 TIME_SCALE = float(os.environ.get("REDPAR_TIMEOUT_SCALE", "1"))
@@ -230,6 +236,7 @@ def test_split_lockstep_reference_trajectory_is_bit_identical_to_the_in_process_
 
 
 @pytest.mark.slow
+@not_in_uml
 def test_split_real_time_over_the_interface_local_bus_completes_10_s(tmp_path: Path) -> None:
     """Real time across processes at Ts = 2 ms, 10 s of the trajectory repeated: the controller
     sleeps before each boundary and waits for frames in the kernel, the monitor runs niced, so no
@@ -351,6 +358,7 @@ def test_killing_the_controller_faults_the_drives_on_their_sync_watchdog(tmp_pat
 
 @pytest.mark.slow
 @needs_server
+@not_in_uml
 def test_killing_the_bus_server_ends_every_party_with_one_line(tmp_path: Path) -> None:
     """The loopback bus server (`--interface remote` without a channel starts one) killed: every
     party says "CAN bus lost" once and writes its files."""
@@ -507,7 +515,7 @@ def _long_boot(tmp: Path, seconds: float = 60.0) -> Path:
 
 # ------------------------------------------------------------------------------ start order
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.parametrize("mode", ["lockstep", pytest.param("realtime", marks=not_in_uml)])
 @pytest.mark.parametrize("first", ["rig", "controller"])
 def test_the_roles_start_in_either_order(tmp_path: Path, mode: str, first: str) -> None:
     """Rig first (the order hardware powers up): the controller's NMT reset boots the drives that
@@ -673,6 +681,7 @@ def test_the_rigs_rows_are_matched_to_the_controllers_periods_by_the_sync_counte
 @pytest.mark.slow
 @needs_server
 @pytest.mark.skipif(not shutil.which("unshare") or not shutil.which("ip"), reason="needs unshare and ip")
+@pytest.mark.skipif(socketcan_available()[0], reason="vcan0 is up: the split takes it before any other bus")
 def test_a_host_with_loopback_only_falls_back_to_the_bus_server_in_one_line(tmp_path: Path) -> None:
     """In a network namespace of its own (loopback only, no interface that carries multicast) the
     split cannot join an interface-local group: it says so in one line and runs on the loopback

@@ -69,7 +69,9 @@ class LoopStats:
 
 class HilLoop(ControllerDriver):
     """The firmware and the rig, each on its own handle of one bus; ``feedback_timeout``: s to wait
-    for the answers after the rig has run (0 on `virtual`: the rig answers at once)."""
+    for the answers after the rig has run (0 on `virtual`: the rig answers at once).  On a bus with
+    a kernel or a network between the handles (``feedback_timeout`` > 0) the answers are matched to
+    their SYNC by counting, as across processes: another node's TPDO1 is then found and named."""
 
     def __init__(
         self,
@@ -84,6 +86,7 @@ class HilLoop(ControllerDriver):
             controller_bus,
             rig.message_set,
             answer_timeout=feedback_timeout or None,
+            count_answers=feedback_timeout > 0,
             injector=injector,
         )
         self.rig = rig

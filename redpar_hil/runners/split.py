@@ -54,7 +54,8 @@ from .recorder import Recorder, check_outputs, load_recording, running_rows
 from .roles import LOCKSTEP_SYNC_SILENCE, RoleError
 from .signals import StopRequest, stop_on_signals
 
-READY_TIMEOUT = 60.0  # s for a party to start and open the bus (imports on a busy machine)
+READY_TIMEOUT = 180.0  # s for a party to start and open the bus: a hang guard (imports on a busy
+# machine, 4x slower inside User-Mode Linux, a babbling node taking its share of the CPU)
 STOP_TIMEOUT = 10.0  # s a party has to end after SIGTERM before it is killed
 BUS_LOSS_TIMEOUT = 10.0  # s the parties have to notice a dead bus server by themselves
 CONTROLLER_LOSS_WAIT = LOCKSTEP_SYNC_SILENCE + 0.5  # s the rig gets to react to a dead controller
