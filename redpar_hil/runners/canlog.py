@@ -138,13 +138,15 @@ class CanLog:
         )
         self.frames += 1
 
-    def close(self) -> None:
-        """Write what is still on the way (stamped with the last period), then close the file."""
+    def close(self, last_sent: tuple[int, bytes] | None = None) -> None:
+        """Write what is still on the way (stamped with the last period) - up to the controller's
+        ``last_sent`` frame at least (the NMT stop that ends the run), waited for as a lockstep
+        period's last frame is - then close the file."""
         if self._closed:
             return
         self._closed = True
         try:
-            self._drain(None)
+            self._drain(last_sent)
             self.dropped = bus_counters(self.listener).rx_dropped
         finally:
             try:

@@ -181,6 +181,7 @@ class ControllerRole(ControllerDriver):
         self.meta["role"] = "controller"
         self.recorder = Recorder(outputs.record, self.meta) if outputs.record else None
         # the wire from a handle of its own, opened now: before this party or the rig sends
+        self._last_sent: tuple[int, bytes] | None = None  # the run's last frame (its NMT stop)
         self.canlog = (
             CanLog(outputs.can_log, settings, lockstep=lockstep, period=period, messages=messages)
             if outputs.can_log
@@ -214,7 +215,8 @@ class ControllerRole(ControllerDriver):
             elif self.stopped:
                 ended_by = f"firmware stop: {fw.status.stop_reason}"
                 code = exit_codes.FIRMWARE_STOP
-            self.end()  # NMT stop: the drives are told the run is over (the CAN log reads it at close)
+            ended = self.end()  # NMT stop: the drives are told the run is over
+            self._last_sent = ended[-1] if ended else None  # the CAN log waits for it at close
         except KeyboardInterrupt:  # a second signal: the loop did not come round in time
             if not stop():
                 stop.note(signal.SIGINT)
@@ -235,7 +237,7 @@ class ControllerRole(ControllerDriver):
         fw, ds = self.firmware, self.driver_stats
         written = []
         if self.canlog is not None:
-            self.canlog.close()
+            self.canlog.close(self._last_sent)
             written.append(str(self.outputs.can_log))
         if self.recorder is not None:
             self.recorder.save(

@@ -251,6 +251,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
 
         lateness = loop.lateness
         ended_by = "completed"
+        last_sent: tuple[int, bytes] | None = None  # the run's last frame: its NMT stop
         failed = False
         reraise = False
         finished = EndRule.for_rig(
@@ -275,7 +276,8 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
                 ended_by = f"firmware stop: {firmware.status.stop_reason}"
             elif getattr(dashboard, "quit_requested", False):
                 ended_by = "quit"  # q on the live dashboard: a normal end, at a period boundary
-            loop.end()  # NMT stop: the drives are told the run is over (the CAN log reads it at close)
+            ended = loop.end()  # NMT stop: the drives are told the run is over
+            last_sent = ended[-1] if ended else None  # the CAN log waits for it at close
         except KeyboardInterrupt:
             if not stop():
                 stop.note(signal.SIGINT)
@@ -290,7 +292,7 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             # what was recorded first, each on its own: one failing close must not lose the others
             closers: list[Callable[[], object]] = []
             if canlog is not None:
-                closers.append(canlog.close)
+                closers.append(lambda: canlog.close(last_sent))
             if recorder is not None:
                 closers.append(
                     lambda: recorder.save(

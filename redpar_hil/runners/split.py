@@ -174,9 +174,13 @@ def _rt_priority(args: argparse.Namespace) -> int | None:
     """The SCHED_FIFO priority of the controller and the rig: --rt-priority (0: none), by default
     SPLIT_RT_PRIORITY where this machine permits it.  Two hand-offs between processes a period: under
     CFS each waits for the woken party's share of a busy machine (≈ 1.4 ms a period at load 10 on
-    this 2-CPU VM: lockstep 0.6× real time); under SCHED_FIFO none does (3.1-3.9× at the same load)."""
+    this 2-CPU VM: lockstep 0.6× real time); under SCHED_FIFO none does (3.1-3.9× at the same load).
+    Not by default on a single CPU: there a FIFO party that is busy (reading a babbling node's flood)
+    keeps every other process - the other party, the monitor, the split itself - from running."""
     if args.rt_priority is not None:
         return args.rt_priority or None
+    if len(os.sched_getaffinity(0)) < 2:
+        return None
     return SPLIT_RT_PRIORITY if fifo_permitted(SPLIT_RT_PRIORITY) else None
 
 
@@ -298,16 +302,15 @@ def _start(
         ctrl += ["--can-log", str(args.can_log.resolve())]
     spawn("controller", ctrl, terminal=False)
     _await_ready(parties, ("controller",), server, stop)
-    (work / "parties.json").write_text(
-        json.dumps(
-            {
-                **{r: p.process.pid for r, p in parties.items()},
-                "server": server.process.pid if server and server.process else None,
-                "interface": shared.interface,
-                "channel": shared.channel,
-            }
-        )
-    )
+    info = {
+        **{r: p.process.pid for r, p in parties.items()},
+        "server": server.process.pid if server and server.process else None,
+        "interface": shared.interface,
+        "channel": shared.channel,
+    }
+    partial = work / "parties.json.partial"
+    partial.write_text(json.dumps(info))
+    partial.replace(work / "parties.json")  # whole or absent for whoever waits for it
     return parties
 
 
