@@ -41,6 +41,15 @@ CHANNEL = "vcan0"
 VCAN = BusSettings("socketcan", CHANNEL)
 TIME_SCALE = float(os.environ.get("REDPAR_TIMEOUT_SCALE", "1"))
 RUN_TIMEOUT = 60.0 * TIME_SCALE  # s for one short command (its interpreters' start-up included)
+# the split under a back-to-back babbler wants more than one CPU: on one (User-Mode Linux) the flood's
+# delivery to every socket leaves the three processes' start-up minutes; the same split under a babbler
+# runs on the host over udp_multicast (tests/test_foreign_traffic.py)
+SPLIT_UNDER_FLOOD = pytest.param(
+    "split",
+    marks=pytest.mark.skipif(
+        len(os.sched_getaffinity(0)) < 2, reason="one CPU: the split under a flood is tested on the host"
+    ),
+)
 STOP_WITHIN = 10.0 * TIME_SCALE  # s from SIGTERM to the end of a command: a period boundary, then files
 MARKER = 0x7F3  # a frame ID no node of the project uses: where candump's view of a run starts and ends
 FOREIGN = 0x7A5  # the ID of the other node's traffic (no CANopen function code, not in the DBC)
@@ -375,7 +384,7 @@ def _babbling() -> contextlib.AbstractContextManager[subprocess.Popen[bytes]]:
     return _cangen("-g", "0", "-I", "7FF", "-L", "8")
 
 
-@pytest.mark.parametrize("role", ["all", "split"])
+@pytest.mark.parametrize("role", ["all", SPLIT_UNDER_FLOOD])
 def test_a_babbling_node_never_hangs_a_party(tmp_path: Path, role: str) -> None:
     """Against a babbler each party's work per period is bounded: the run ends at its --duration (or
     in a safe stop), with its files complete, and the frames the kernel dropped from the full
@@ -394,7 +403,7 @@ def test_a_babbling_node_never_hangs_a_party(tmp_path: Path, role: str) -> None:
     assert meta["periods"] > 0
 
 
-@pytest.mark.parametrize("role", ["all", "split"])
+@pytest.mark.parametrize("role", ["all", SPLIT_UNDER_FLOOD])
 def test_sigterm_ends_a_run_within_a_period_while_a_node_babbles(tmp_path: Path, role: str) -> None:
     """A run of 600 s under a babbler: SIGTERM ends it within a period - or, where the flood made
     the kernel drop the boot-up's answers, the firmware has stopped it safely by itself already,
