@@ -198,17 +198,15 @@ class LateBus:
 
     def attach(self, bus: can.BusABC) -> None:
         """Open for business: the pending frames go out, and from now on the handle's recv and send
-        (and the virtual bus's send_data, for frame_sender) are the bus's own, without a detour - the
-        send of a subclass that watches what is sent stays its own."""
+        (and the virtual bus's send_data, for frame_sender) are the bus's own, without a detour."""
         self.bus = bus
         pending, self._pending = self._pending, []
         for msg in pending:
-            self.send(msg)
+            bus.send(msg)
         self.recv = bus.recv  # type: ignore[method-assign]
-        if type(self).send is LateBus.send:
-            self.send = bus.send  # type: ignore[method-assign]
-            if hasattr(bus, "send_data"):
-                self.send_data = bus.send_data
+        self.send = bus.send  # type: ignore[method-assign]
+        if hasattr(bus, "send_data"):
+            self.send_data = bus.send_data
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self.bus is None:
