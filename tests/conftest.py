@@ -62,3 +62,21 @@ def check_unclosed_virtual_channel() -> Iterator[None]:
 def message_set() -> MessageSet:
     """The project's DBC, loaded and compiled once per test session."""
     return MessageSet.load()
+
+
+@pytest.fixture
+def shared_bus() -> tuple[str, str]:
+    """(interface, channel) of the bus a split picks here: SocketCAN vcan0 where it is up, else an
+    interface-local udp_multicast group of its own; skipped where neither can be opened."""
+    from redpar_hil.wire.bus import BusOpenError, BusSettings, open_bus, socketcan_available
+    from redpar_hil.wire.remote import shutdown_quietly
+    from redpar_hil.wire.udp import interface_local_group
+
+    if socketcan_available()[0]:
+        return "socketcan", "vcan0"
+    settings = BusSettings("udp_multicast", interface_local_group(), 1_000_000)
+    try:
+        shutdown_quietly(open_bus(settings))
+    except BusOpenError as exc:
+        pytest.skip(f"no bus between processes here: {exc}")
+    return "udp_multicast", str(settings.channel)

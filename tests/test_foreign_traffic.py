@@ -23,9 +23,7 @@ import pytest
 from firmware_model.cycle import Mode
 from redpar_hil import exit_codes
 from redpar_hil.runners.recorder import load_recording
-from redpar_hil.wire.bus import BusOpenError, BusSettings, open_bus, socketcan_available
-from redpar_hil.wire.remote import shutdown_quietly
-from redpar_hil.wire.udp import interface_local_group
+from redpar_hil.wire.bus import BusSettings, open_bus
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT = 180.0  # s: a hang detector for a run on a busy machine, not a timing
@@ -54,16 +52,9 @@ while True:
 
 
 @pytest.fixture
-def bus() -> tuple[str, str]:
-    """The bus a split picks here: SocketCAN vcan0 where it is up, else an interface-local group."""
-    if socketcan_available()[0]:
-        return "socketcan", "vcan0"
-    settings = BusSettings("udp_multicast", interface_local_group(), 1_000_000)
-    try:
-        shutdown_quietly(open_bus(settings))
-    except BusOpenError as exc:
-        pytest.skip(f"no bus between processes here: {exc}")
-    return "udp_multicast", str(settings.channel)
+def bus(shared_bus: tuple[str, str]) -> tuple[str, str]:
+    """The bus a split picks here (conftest.shared_bus)."""
+    return shared_bus
 
 
 class Sender:

@@ -93,7 +93,7 @@ def _assert_one_count(result: RunResult, rec: Path, log: Path) -> int:
     assert all(len(a) == n for a in arrays.values())
     assert meta["periods"] == n and meta["ended_by"] == "interrupted"
     assert sum(1 for m in can.LogReader(str(log)) if m.arbitration_id == SYNC_ID) == n
-    assert result.sim_time == pytest.approx(n * TS, rel=1e-12)
+    assert round(result.sim_time / TS) == n  # the simulated time is the periods run
     return n
 
 

@@ -32,9 +32,8 @@ from redpar_hil.runners.pacer import SPLIT_RT_PRIORITY, fifo_permitted
 from redpar_hil.runners.recorder import load_recording
 from redpar_hil.runners.run import RunOptions, run
 from redpar_hil.settings import load_run_config
-from redpar_hil.wire.bus import BusOpenError, BusSettings, open_bus, socketcan_available
-from redpar_hil.wire.remote import BusServer, remote_available, shutdown_quietly
-from redpar_hil.wire.udp import interface_local_group
+from redpar_hil.wire.bus import BusSettings, open_bus, socketcan_available
+from redpar_hil.wire.remote import BusServer, remote_available
 
 needs_server = pytest.mark.skipif(not remote_available(), reason="python-can-remote is not installed")
 pytestmark = (
@@ -122,18 +121,6 @@ def _finish(proc: subprocess.Popen[str]) -> tuple[int, str]:
         out, _ = proc.communicate()
         pytest.fail(f"the split did not end in {RUN_TIMEOUT} s:\n{out}")
     return proc.returncode, out
-
-
-def _shared_bus() -> tuple[str, str]:
-    """The bus the split picks here: SocketCAN vcan0 where it is up, else an interface-local group."""
-    if socketcan_available()[0]:
-        return "socketcan", "vcan0"
-    settings = BusSettings("udp_multicast", interface_local_group(), 1_000_000)
-    try:
-        shutdown_quietly(open_bus(settings))
-    except BusOpenError as exc:
-        pytest.skip(f"no bus between processes here: {exc}")
-    return "udp_multicast", str(settings.channel)
 
 
 def _wait_for_periods(parts: Path, proc: subprocess.Popen[str], syncs: int = 100) -> None:
@@ -517,12 +504,14 @@ def _long_boot(tmp: Path, seconds: float = 60.0) -> Path:
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["lockstep", pytest.param("realtime", marks=not_in_uml)])
 @pytest.mark.parametrize("first", ["rig", "controller"])
-def test_the_roles_start_in_either_order(tmp_path: Path, mode: str, first: str) -> None:
+def test_the_roles_start_in_either_order(
+    tmp_path: Path, mode: str, first: str, shared_bus: tuple[str, str]
+) -> None:
     """Rig first (the order hardware powers up): the controller's NMT reset boots the drives that
     are already up.  Controller first: it resets the bus, waits its boot time for the boot-ups, and
     boots the drives when they come.  Either way the run completes, and in lockstep the rig saw
     every SYNC (its rows are the controller's periods)."""
-    bus = _shared_bus()
+    bus = shared_bus
     ready = {r: tmp_path / f"{r}.ready" for r in ("rig", "controller")}
     args = {
         "rig": ["--record", str(tmp_path / "rig.npz")],
@@ -555,10 +544,12 @@ def test_the_roles_start_in_either_order(tmp_path: Path, mode: str, first: str) 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
-def test_a_controller_whose_drives_never_come_says_so_in_one_line(tmp_path: Path, mode: str) -> None:
+def test_a_controller_whose_drives_never_come_says_so_in_one_line(
+    tmp_path: Path, mode: str, shared_bus: tuple[str, str]
+) -> None:
     """No rig on the bus: the controller waits its boot time (here 0.2 s) for the boot-ups, then
     stops with the firmware-stop code and one line naming the drive."""
-    bus = _shared_bus()
+    bus = shared_bus
     config = _long_boot(tmp_path, 0.2)
     ctrl = _role(tmp_path, "controller", bus, "--duration", "5", "--config", str(config), mode=mode)
     code, out = _finish(ctrl)
@@ -570,7 +561,9 @@ def test_a_controller_whose_drives_never_come_says_so_in_one_line(tmp_path: Path
 
 # ------------------------------------------------------------------------------ faults in every role
 @pytest.mark.slow
-def test_a_fault_given_to_the_rig_stops_a_separate_controller_as_in_the_all_role(tmp_path: Path) -> None:
+def test_a_fault_given_to_the_rig_stops_a_separate_controller_as_in_the_all_role(
+    tmp_path: Path, shared_bus: tuple[str, str]
+) -> None:
     """`--role rig --fault "emcy:drive3@1s,code=0x2310"` against a controller in another process:
     drive 3 faults at its 500th SYNC, and the controller stops on the EMCY in the same period and
     with the same reason as the in-process run with the same fault."""
@@ -580,7 +573,7 @@ def test_a_fault_given_to_the_rig_stops_a_separate_controller_as_in_the_all_role
         RunOptions(mode="lockstep", faults=(_fault(spec),), record=tmp_path / "all.npz"),
     )
     assert ref.ended_by == "firmware stop: drive 3 reported EMCY 0x2310"
-    bus = _shared_bus()
+    bus = shared_bus
     ready = tmp_path / "rig.ready"
     rig = _role(tmp_path, "rig", bus, "--fault", spec, "--ready-file", str(ready))
     _await_file(ready, rig)
