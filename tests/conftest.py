@@ -16,13 +16,20 @@ from collections.abc import Iterator
 
 import pytest
 from can.interfaces import virtual
-from hypothesis import settings
+from hypothesis import HealthCheck, settings
 
 from firmware_model.codec import MessageSet
 
 HYPOTHESIS_PROFILE_VARIABLE = "REDPAR_HIL_HYPOTHESIS"
-settings.register_profile("derandomized", derandomize=True, database=None, print_blob=True)
-settings.register_profile("explore", derandomize=False, print_blob=True)
+# Both profiles start from Hypothesis's own defaults, not from whatever profile is loaded: Hypothesis
+# loads its "ci" profile (no database) where a CI variable is set, and that must not change the suite.
+# No deadline and no too_slow check: an outcome never hangs on the wall clock.
+_NOT_TIMED = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow], "print_blob": True}
+_HYPOTHESIS_DEFAULTS = settings.get_profile("default")
+settings.register_profile(
+    "derandomized", _HYPOTHESIS_DEFAULTS, derandomize=True, database=None, **_NOT_TIMED
+)
+settings.register_profile("explore", _HYPOTHESIS_DEFAULTS, derandomize=False, **_NOT_TIMED)
 _PROFILE = os.environ.get(HYPOTHESIS_PROFILE_VARIABLE, "").strip() or "derandomized"
 _KNOWN = _PROFILE in ("derandomized", "explore")
 if _KNOWN:

@@ -39,7 +39,8 @@ def test_the_suite_draws_the_same_examples_every_time() -> None:
 
 def test_explore_draws_at_random_and_a_wrong_profile_is_one_line(tmp_path: Path) -> None:
     """REDPAR_HIL_HYPOTHESIS=explore loads random draws and the example database (which replays a
-    failure first); an unknown name is refused in one line."""
+    failure first), also where a CI variable is set (Hypothesis then loads its own "ci" profile, which
+    has no database); an unknown name is refused in one line."""
     probe = tmp_path / "test_probe.py"
     probe.write_text(
         "from hypothesis import settings\n"
@@ -50,7 +51,7 @@ def test_explore_draws_at_random_and_a_wrong_profile_is_one_line(tmp_path: Path)
     (tmp_path / "conftest.py").write_text(conftest.read_text())
 
     def pytest_in(value: str) -> subprocess.CompletedProcess[str]:
-        env = {**os.environ, "REDPAR_HIL_HYPOTHESIS": value}
+        env = {**os.environ, "REDPAR_HIL_HYPOTHESIS": value, "CI": "true"}
         return subprocess.run(
             [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(probe)],
             cwd=tmp_path,
