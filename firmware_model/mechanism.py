@@ -192,14 +192,15 @@ class Mechanism:
         )
 
     # ------------------------------------------------------------------ kinematics
-    def inverse(self, x: float, y: float, angles: bool = True) -> Pose:
+    def inverse(self, x: float, y: float, angles: bool = True, passive: bool = True) -> Pose:
         """Drive and passive angles for tool point (x, y) on the configured elbow branch.
 
         The sines and cosines come by rotation, with square roots only (as in `dynamics_terms`, the
         same operations): u(q1) is the unit vector B→P turned by the elbow angle (its cosine from the
         law of cosines), u(q2) = (P − E)/|P − E|.  The angles themselves (q1 = atan2(B→P) ± the elbow
         angle, q2 = atan2(P − E)) take the mechanism's `functions`; ``angles=False`` leaves them out
-        (empty) for a caller that needs only the Jacobians.
+        (empty) for a caller that needs only the Jacobians, ``passive=False`` only q2 (a caller that
+        needs the drive angles: the firmware's elementary functions cost time).
         Raises WorkspaceError naming the point, the arm and the margin if an arm cannot reach it or
         would be closer to its stretched/folded singularity than `min_sin_elbow`."""
         elbow = self.geometry.elbow
@@ -225,7 +226,8 @@ class Mechanism:
                 raise _too_singular(x, y, i, se, min_se)
             if angles:
                 q1s.append(atan2(dy, dx) + elbow * acos(ca))
-                q2s.append(atan2(ey, ex))
+                if passive:
+                    q2s.append(atan2(ey, ex))
             c1s.append(c1)
             s1s.append(s1)
             c2s.append(c2)

@@ -298,3 +298,37 @@ def test_socketcan_vcan0_exchange() -> None:
         msg = b.recv(timeout=1.0)
         assert msg is not None
         assert (msg.arbitration_id, bytes(msg.data)) == (0x201, bytes.fromhex("0f0018fc"))
+
+
+def test_udp_multicast_waits_to_the_microsecond_not_the_millisecond() -> None:
+    """The interface-local udp_multicast bus waits in select(), not in a socket timeout (poll():
+    whole milliseconds, rounded up): a real-time answer window of 1.2 ms must not last 2 ms - with
+    a drive silent, every period then took longer than Ts = 2 ms and the controller fell behind for
+    good.  A frame sent is received in the wait; the wait is never shorter than asked."""
+    import statistics
+    import time
+
+    from redpar_hil.wire.remote import shutdown_quietly
+    from redpar_hil.wire.udp import interface_local_group
+
+    settings = BusSettings("udp_multicast", interface_local_group(), DEFAULT_BITRATE)
+    try:
+        rx = open_bus(settings)
+    except BusOpenError as exc:
+        pytest.skip(f"no interface-local multicast here: {exc}")
+    tx = open_bus(settings)
+    try:
+        tx.send(data_frame(0x181, b"\x01\x02"))
+        got = rx.recv(1.0)
+        assert got is not None and got.arbitration_id == 0x181 and bytes(got.data) == b"\x01\x02"
+        waits = []
+        for _ in range(15):
+            t0 = time.perf_counter()
+            assert rx.recv(0.0012) is None
+            waits.append(time.perf_counter() - t0)
+        assert min(waits) >= 0.0012
+        assert statistics.median(waits) < 0.0019, waits  # poll()'s rounding made each one >= 2 ms
+        assert rx.recv(0.0) is None  # a poll returns at once
+    finally:
+        shutdown_quietly(tx)
+        shutdown_quietly(rx)

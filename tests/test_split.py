@@ -251,6 +251,32 @@ def test_split_real_time_over_the_interface_local_bus_completes_10_s(tmp_path: P
 
 
 @pytest.mark.slow
+@not_in_uml
+def test_split_real_time_holds_a_lost_tpdo1_and_runs_on(tmp_path: Path) -> None:
+    """One TPDO1 lost in real time (the rig drops drive 2's once): that period is held, the
+    answer is given up on at the window's end, and the next periods' answers are this period's
+    again - the run completes.  (Counted without giving up, a lost frame made every later answer
+    look a period old: all dropped as stale, and the firmware stopped on the missing TPDO1.)"""
+    record = tmp_path / "rt.npz"
+    res = _split(
+        tmp_path,
+        "--mode",
+        "realtime",
+        "--duration",
+        "3",
+        "--fault",
+        "drop:TPDO1_DRIVE2@1s+1",
+        "--record",
+        str(record),
+    )
+    assert res.returncode == exit_codes.COMPLETED, res.stdout + res.stderr
+    _, meta = load_recording(record)
+    assert meta["rig_faults"]["per_fault"][0] == {"dropped": 1}  # the drive's frame: the rig's part
+    assert meta["controller_feedback_timeouts"] >= 1
+    assert meta["controller_unsolicited_feedback"] == 0
+
+
+@pytest.mark.slow
 def test_split_real_time_runs_and_reports_lateness(tmp_path: Path) -> None:
     """The same over the loopback bus server, which is not a real-time bus (docs/HARDWARE.md): how
     late its frames come depends on the machine and its load, so whether the run completes, and
@@ -653,6 +679,45 @@ def test_a_tpdo1_answering_an_earlier_sync_is_never_used(message_set: MessageSet
         driver.expected.owed[fid] = 1  # the last SYNC's answer still owed, and this period's SYNC not
         driver._take(msg, frames, window=False)  # out yet: the TPDO1 is that late answer
         assert frames == [(fid, bytes(6))] and driver.driver_stats.stale_feedback == 2
+
+
+def test_an_answer_given_up_on_at_the_deadline_is_late_when_it_comes_not_foreign(
+    message_set: MessageSet,
+) -> None:
+    """Lost or late, the wire cannot tell: an answer not in by the deadline is owed no more (else a
+    lost frame would make every later answer look a period old), and when it comes after all it is
+    dropped as late; only a TPDO1 beyond what was given up on is another node's."""
+    from redpar_hil.runners.driver import LATE_ALLOWED, ControllerDriver
+    from redpar_hil.runners.session import build_firmware, build_reference
+
+    cfg = load_run_config(None).resolved()
+    _, reference = build_reference(cfg, None, False)
+    fw = build_firmware(cfg, message_set, reference)
+    with open_bus(BusSettings("virtual", "late-test", 1_000_000)) as bus:
+        driver = ControllerDriver(fw, bus, message_set, count_answers=True)
+        exp, st = driver.expected, driver.driver_stats
+        fid = message_set.frame("TPDO1_DRIVE2").frame_id
+        msg = can.Message(arbitration_id=fid, data=bytes(6), is_extended_id=False)
+        exp.operational = {2}
+        sync = message_set.frame("SYNC").frame_id
+        frames: list[tuple[int, bytes]] = []
+        for _ in range(LATE_ALLOWED + 1):  # three SYNCs whose answers the deadline gave up on
+            exp.sent(sync, b"\x01")
+            exp.forget()
+        assert exp.owed[fid] == 0 and exp.late[fid] == LATE_ALLOWED
+        exp.sent(sync, b"\x01")  # this period's SYNC: its answer comes and is used
+        driver._take(msg, frames, window=True)
+        assert frames == [(fid, bytes(6))]
+        for _ in range(LATE_ALLOWED):  # the late ones, after it: dropped, not foreign
+            driver._take(msg, frames, window=True)
+        assert len(frames) == 1 and st.stale_feedback == LATE_ALLOWED and st.unsolicited_feedback == 0
+        driver._take(msg, frames, window=True)  # one more: answers nothing, another node's
+        assert len(frames) == 1 and st.unsolicited_feedback == 1
+        exp.sent(sync, b"\x01")
+        exp.forget()
+        assert exp.late[fid] == 1
+        exp.took(message_set.frame("HEARTBEAT_DRIVE2").frame_id, b"\x00")  # a boot-up: owes nothing
+        assert exp.owed[fid] == exp.late[fid] == 0
 
 
 def test_the_rigs_rows_are_matched_to_the_controllers_periods_by_the_sync_counter() -> None:

@@ -97,7 +97,7 @@ class DecentralizedPSD:
 
     def step(self, inp: LawInput, reference: Reference) -> LawOutput:
         (xd, yd), _, _ = reference.sample(inp.k)
-        q_des = self.mechanism.inverse(xd, yd).q1
+        q_des = self.mechanism.inverse(xd, yd, passive=False).q1
         scaling = self.scaling
         first = self._first
         self._first = False

@@ -16,7 +16,9 @@ One period n:
 3. the answers are awaited (bounded in time and in frames): one TPDO1 from every drive the
    controller started (NMT start) for this SYNC, and the response to every SDO request sent; until
    a deadline (in-process: none - the rig answered already; lockstep: 5 s of wall time, 20 ms once
-   a wait has timed out; real time: 0.6 Ts after the SYNC went out).  In lockstep across processes the
+   a wait has timed out; real time: 0.6 Ts after the SYNC went out).  Across processes, what has
+   not come by the deadline is given up on; a TPDO1 that comes later is dropped as late, and only
+   a TPDO1 that answers no SYNC at all is another node's.  In lockstep across processes the
    period of the NMT reset also waits for the reset nodes' boot-ups, at most the configured boot
    time of wall time (CiA 302's boot time): a rig that starts after the controller still boots;
 4. ``finish_period(frames)``; its frames go on the wire; the observers see the period.
@@ -75,6 +77,7 @@ READ_BUDGET = 256  # frames per period the controller reads at most (what a babb
 STOP_SLICE = 0.05  # s: the longest a wait goes without looking at the stop request
 LOCKSTEP_ANSWER_TIMEOUT = 5.0  # s of wall time a lockstep period waits for its answers (a hang guard: the
 # rig answers in well under 1 ms; shorter, a rig descheduled that long on a busy machine stops the run)
+LATE_ALLOWED = 2  # per drive: answers given up on at a deadline that are still taken as late, not foreign
 LOCKSTEP_QUIET_WAIT = 0.02  # s: after a timeout, until answers come again (a dead rig costs little)
 REALTIME_ANSWER_WINDOW = 0.6  # of Ts after the SYNC: the real-time deadline of the answers
 STOP_LIMIT = 2.0  # s of simulated time after a firmware stop: the run ends then even if not at rest
@@ -133,6 +136,7 @@ class Expected:
         self.boot_owed: set[int] = set()
         self.sdo_owed: set[int] = set()  # response COB-IDs
         self.owed = dict.fromkeys(self.tpdo1.values(), 0)  # per TPDO1: SYNCs sent minus TPDO1 taken
+        self.late = dict.fromkeys(self.tpdo1.values(), 0)  # per TPDO1: answers given up on (forget)
 
     def sent(self, fid: int, data: bytes) -> None:
         """A frame the controller put on the wire."""
@@ -150,7 +154,7 @@ class Expected:
             elif command in (NmtCommand.STOP, NmtCommand.ENTER_PRE_OPERATIONAL):
                 self.operational -= targets
             for n in targets - self.operational:
-                self.owed[self.tpdo1[n]] = 0
+                self.owed[self.tpdo1[n]] = self.late[self.tpdo1[n]] = 0
         elif SDO_REQUEST < fid <= SDO_REQUEST + 0x7F and fid - SDO_REQUEST in self.nodes:
             self.sdo_owed.add(fid - SDO_REQUEST + SDO_RESPONSE)
 
@@ -160,16 +164,26 @@ class Expected:
         if node is not None and data[:1] == b"\x00" and len(data) == 1:  # a boot-up: pre-operational
             self.boot_owed.discard(node)
             self.operational.discard(node)
-            self.owed[self.tpdo1[node]] = 0
+            self.owed[self.tpdo1[node]] = self.late[self.tpdo1[node]] = 0
         elif fid in self.sdo_owed:
             self.sdo_owed.discard(fid)
 
     def forget(self) -> None:
-        """The answers that did not come by a timeout are lost: owed no more (a later one is taken
-        as an answer to a later SYNC, or dropped as stale before it)."""
-        for fid in self.owed:
+        """The answers that did not come by the deadline are given up on: owed no more.  Lost or
+        late, the wire cannot tell (a TPDO1 carries no SYNC count): up to `LATE_ALLOWED` per drive
+        are remembered, and a TPDO1 that then comes owed by no SYNC is one of them (late: dropped),
+        not another node's."""
+        for fid, owed in self.owed.items():
+            self.late[fid] = min(LATE_ALLOWED, self.late[fid] + owed)
             self.owed[fid] = 0
         self.sdo_owed.clear()
+
+    def take_late(self, fid: int) -> bool:
+        """A TPDO1 owed by no SYNC: whether it is an answer given up on earlier (then counted off)."""
+        if self.late[fid] == 0:
+            return False
+        self.late[fid] -= 1
+        return True
 
     def awaited(self) -> set[int]:
         """The COB-IDs of the answers this period still waits for."""
@@ -291,8 +305,9 @@ class ControllerDriver:
     def _take(self, msg: can.Message, into: list[Frame], window: bool) -> None:
         """Keep a frame for this period (``window``: the SYNC is out).  A TPDO1 outside the window
         answers an earlier SYNC (stale); counting, one that comes while an earlier SYNC's is still
-        owed is that one (stale), one owed by no SYNC is another node's (unsolicited); both are
-        dropped and counted, the firmware never uses them."""
+        owed is that one (stale), one owed by no SYNC is an answer given up on at a deadline (late,
+        stale: `Expected.forget`) or else another node's (unsolicited); all are dropped and counted,
+        the firmware never uses them."""
         fid, data = msg.arbitration_id, bytes(msg.data)
         exp = self.expected
         if fid in exp.owed:
@@ -303,6 +318,9 @@ class ControllerDriver:
             owed = exp.owed[fid]
             exp.owed[fid] = max(0, owed - 1)
             if self.count_answers and owed == 0 and exp.tpdo1_node[fid] in exp.operational:
+                if exp.take_late(fid):  # an answer the last deadline gave up on
+                    st.stale_feedback += 1
+                    return
                 st.unsolicited_feedback += 1
                 self._foreign.append(f"TPDO1 0x{fid:03X}")
                 return
@@ -384,9 +402,10 @@ class ControllerDriver:
             st.feedback_timeouts += 1
             if st.feedback_lost_at is None and fw.status.mode is _RUNNING:
                 st.feedback_lost_at = self.n
-            if self.answer_timeout is not None and self._budget > 0:
-                # a timed wait ran out: what did not come is lost (a spent read budget is not
-                # that: the answers may be in the queue behind the flood, still owed)
+            if self.count_answers and self._budget > 0:
+                # the deadline passed (the timeout in lockstep, the window in real time, as
+                # CANopen's synchronous window): what did not come is given up on (a spent read
+                # budget is not that: the answers may be in the queue behind the flood, still owed)
                 self.expected.forget()
         if self.answer_timeout is not None:  # lockstep: a dead rig must not cost 2 s every period
             self._deadline_wait = (

@@ -31,6 +31,7 @@ import errno
 import ipaddress
 import os
 import secrets
+import select
 import socket
 import struct
 import time
@@ -150,7 +151,9 @@ class MulticastBus(can.BusABC):
             self._rx.close()
             raise can.CanInitializationError(f"cannot send to {self.group}: {exc.strerror or exc}") from None
         self._dest = (self.group, self.port, 0, self.ifindex)
-        self._timeout: float | None = -1.0  # what the receiving socket is set to (-1: not yet)
+        # non-blocking, waits in select(): a socket timeout waits in poll(), whole milliseconds
+        # rounded up - a 1.2 ms answer window became 2 ms, a whole period at Ts = 2 ms
+        self._rx.setblocking(False)
         scope = "interface-local" if is_interface_local(self.group) else "multicast"
         self.channel_info = f"udp_multicast {self.group} port {self.port} ({scope}, via {self.interface})"
         self._can_protocol = CanProtocol.CAN_20
@@ -216,17 +219,21 @@ class MulticastBus(can.BusABC):
         deadline = None if timeout is None or timeout <= 0 else time.monotonic() + timeout
         rx, own, keep_own = self._rx, self._own, self.receive_own_messages
         while True:
-            if timeout is not None and timeout <= 0:
-                wait: float | None = 0.0  # a poll: the socket non-blocking (a timeout would make it wait)
-            else:
-                wait = None if deadline is None else max(0.0, deadline - time.monotonic())
-            if wait != self._timeout:
-                rx.settimeout(wait)
-                self._timeout = wait
             try:
                 data, sender = rx.recvfrom(_MAX_DATAGRAM)
-            except (BlockingIOError, TimeoutError):
-                return None, False
+            except BlockingIOError:  # nothing there: wait for it, to the microsecond
+                if timeout is not None and timeout <= 0:
+                    return None, False
+                wait = None if deadline is None else deadline - time.monotonic()
+                if wait is not None and wait <= 0:
+                    return None, False
+                try:
+                    ready, _, _ = select.select([rx], [], [], wait)
+                except (OSError, ValueError) as exc:  # the socket closed under the wait (shutdown)
+                    raise can.CanOperationError(f"cannot receive from {self.group}: {exc}") from exc
+                if not ready:
+                    return None, False
+                continue
             except OSError as exc:
                 raise can.CanOperationError(
                     f"cannot receive from {self.group}: {exc.strerror or exc}"
