@@ -234,9 +234,11 @@ ATANH_COEF_F = tuple(
 )
 _E2, _E3, _E4, _E5, _E6, _E7 = EXP_COEF_F
 _T1, _T2, _T3, _T4, _T5, _T6, _T7 = ATANH_COEF_F
-_ONE_F, _TWO_F, _ZERO_F = _f32(1.0), _f32(2.0), _f32(0.0)
+_ONE_F, _TWO_F, _ZERO_F, _MINUS_TWO_F = _f32(1.0), _f32(2.0), _f32(0.0), _f32(-2.0)
 _EXP_MIN_F = _f32(-87.0)  # below: 0 (e^-87 = 1.6e-38, the smallest normal float32 is 1.2e-38)
 _EXP_MAX_F = _f32(88.0)
+_POW2_F = tuple(_f32(2.0**k) for k in range(-126, 128))  # 2^k for expf's k, -126 .. 127 (numpy's
+# ldexp on a scalar costs as much as the rest of expf)
 
 
 def expf(x: Any) -> Any:
@@ -250,7 +252,7 @@ def expf(x: Any) -> Any:
     k = np.rint(x * LOG2E_F)
     r = (x - k * LN2_HI_F) - k * LN2_LO_F
     p = _ONE_F + r * (_ONE_F + r * (_E2 + r * (_E3 + r * (_E4 + r * (_E5 + r * (_E6 + r * _E7))))))
-    return np.ldexp(p, int(k))
+    return p * _POW2_F[int(k) + 126]  # = ldexpf(p, k), exact (p·2^k is normal over this range)
 
 
 def log1pf(u: Any) -> Any:
@@ -263,7 +265,7 @@ def log1pf(u: Any) -> Any:
 
 def tanhf(x: Any) -> Any:
     """tanh x in float32 (x a numpy.float32)."""
-    e = expf(_f32(-2.0) * abs(x))
+    e = expf(_MINUS_TWO_F * abs(x))
     t = (_ONE_F - e) / (_ONE_F + e)
     return -t if x < _ZERO_F else t
 

@@ -98,7 +98,8 @@ def test_elementary_functions_are_the_models_bit_for_bit() -> None:
     for x in [*rng.uniform(-1.0, 1.0, 20000), -1.0, 1.0, 0.0, 1.0000001, math.nan]:
         assert _same(lib.fw_acos(float(x)), elementary.acos(float(x))), x
     f32 = np.float32
-    for x in [*rng.uniform(-100.0, 1.0, 20000).astype(f32), f32(-87.0), f32(-86.99), f32(88.5), f32("nan")]:
+    exps = [*rng.uniform(-100.0, 1.0, 20000).astype(f32), *rng.uniform(1.0, 88.0, 2000).astype(f32)]
+    for x in [*exps, f32(-87.0), f32(-86.99), f32(87.99), f32(88.0), f32(88.5), f32("nan")]:
         assert _same32(lib.fw_expf(x), elementary.expf(x)), x
         assert _same32(lib.fw_tanhf(x), elementary.tanhf(x)), x
     for u in [*rng.uniform(0.0, 1.0, 20000).astype(f32), f32(0.0), f32(1.0)]:
