@@ -26,9 +26,7 @@ HYPOTHESIS_PROFILE_VARIABLE = "REDPAR_HIL_HYPOTHESIS"
 # No deadline and no too_slow check: an outcome never hangs on the wall clock.
 _NOT_TIMED = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow], "print_blob": True}
 _HYPOTHESIS_DEFAULTS = settings.get_profile("default")
-settings.register_profile(
-    "derandomized", _HYPOTHESIS_DEFAULTS, derandomize=True, database=None, **_NOT_TIMED
-)
+settings.register_profile("derandomized", _HYPOTHESIS_DEFAULTS, derandomize=True, database=None, **_NOT_TIMED)
 settings.register_profile("explore", _HYPOTHESIS_DEFAULTS, derandomize=False, **_NOT_TIMED)
 _PROFILE = os.environ.get(HYPOTHESIS_PROFILE_VARIABLE, "").strip() or "derandomized"
 _KNOWN = _PROFILE in ("derandomized", "explore")
