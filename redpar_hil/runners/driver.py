@@ -77,7 +77,8 @@ READ_BUDGET = 256  # frames per period the controller reads at most (what a babb
 STOP_SLICE = 0.05  # s: the longest a wait goes without looking at the stop request
 LOCKSTEP_ANSWER_TIMEOUT = 5.0  # s of wall time a lockstep period waits for its answers (a hang guard: the
 # rig answers in well under 1 ms; shorter, a rig descheduled that long on a busy machine stops the run)
-LATE_ALLOWED = 2  # per drive: answers given up on at a deadline that are still taken as late, not foreign
+LATE_ALLOWED = 8  # per drive: answers given up on at a deadline that are still taken as late, not foreign
+# (a flood can hold several back; another node sending with a drive's COB-ID is found 8 frames later)
 LOCKSTEP_QUIET_WAIT = 0.02  # s: after a timeout, until answers come again (a dead rig costs little)
 REALTIME_ANSWER_WINDOW = 0.6  # of Ts after the SYNC: the real-time deadline of the answers
 STOP_LIMIT = 2.0  # s of simulated time after a firmware stop: the run ends then even if not at rest
