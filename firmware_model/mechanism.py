@@ -199,8 +199,8 @@ class Mechanism:
         same operations): u(q1) is the unit vector B→P turned by the elbow angle (its cosine from the
         law of cosines), u(q2) = (P − E)/|P − E|.  The angles themselves (q1 = atan2(B→P) ± the elbow
         angle, q2 = atan2(P − E)) take the mechanism's `functions`; ``angles=False`` leaves them out
-        (empty) for a caller that needs only the Jacobians, ``passive=False`` only q2 (a caller that
-        needs the drive angles: the firmware's elementary functions cost time).
+        (empty) for a caller that needs only the Jacobians, ``passive=False`` leaves out q2 alone
+        (for a caller that needs the drive angles: the firmware's own atan2 costs time).
         Raises WorkspaceError naming the point, the arm and the margin if an arm cannot reach it or
         would be closer to its stretched/folded singularity than `min_sin_elbow`."""
         elbow = self.geometry.elbow
