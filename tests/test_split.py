@@ -646,6 +646,37 @@ def test_the_split_takes_faults_and_each_party_applies_its_own(tmp_path: Path) -
     assert meta["rig_faults"]["per_fault"][1] == {"emcy_sent": 1}  # the rig's
 
 
+@pytest.mark.slow
+def test_a_tpdo1_lost_in_a_lockstep_split_is_held_as_in_the_all_role(tmp_path: Path) -> None:
+    """The rig drops one TPDO1: the controller waits its answer timeout, holds that period and runs
+    on, as the in-process run does - bit for bit.  (The rig's watchdog on a silent controller once
+    ran out together with that wait: the drives faulted on their SYNC watchdog.)"""
+    spec = "drop:TPDO1_DRIVE2@1s+1"
+    res = _split(
+        tmp_path,
+        "--mode",
+        "lockstep",
+        "--duration",
+        "1.2",
+        "--fault",
+        spec,
+        "--record",
+        str(tmp_path / "s.npz"),
+    )
+    assert res.returncode == exit_codes.COMPLETED, res.stdout + res.stderr
+    ref = run(
+        load_run_config(None),
+        RunOptions(mode="lockstep", periods=600, faults=(_fault(spec),), record=tmp_path / "a.npz"),  # 1.2 s
+    )
+    a, _ = load_recording(tmp_path / "a.npz")
+    s, meta = load_recording(tmp_path / "s.npz")
+    assert meta["ended_by"] == ref.ended_by == "completed"
+    for name in a:
+        assert a[name].tobytes() == s[name].tobytes(), name
+    assert meta["rig_faults"]["per_fault"][0] == {"dropped": 1}
+    assert meta["controller_feedback_timeouts"] == 1
+
+
 def _fault(spec: str):  # type: ignore[no-untyped-def]
     from redpar_hil.faults import parse_fault
 

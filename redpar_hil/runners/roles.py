@@ -62,9 +62,10 @@ from .run import RunOptions, _recorder_observer, run_meta
 from .session import LateBus, build_firmware, build_reference, build_rig
 from .signals import StopRequest, stop_on_signals
 
-LOCKSTEP_SYNC_SILENCE = 5.0  # s of wall time without SYNC after which the lockstep rig's drives fault
-# (with 1.5 s, a live controller's SYNCs came that far apart on a 2-CPU machine at load 9: the rig moved
-# its clock on by the watchdog time, and its telemetry's sim_time was 10 ms ahead of the in-process run)
+LOCKSTEP_SYNC_SILENCE = LOCKSTEP_ANSWER_TIMEOUT + 5.0  # s of wall time without SYNC after which the
+# lockstep rig's drives fault.  Longer than the controller's wait for a TPDO1: a lost one holds the next
+# SYNC back by that wait (at 5 s, both timeouts ran out together and the drives faulted on their
+# watchdog).  With 1.5 s, a live controller's SYNCs came that far apart on a 2-CPU machine at load 9.
 RIG_GONE_AFTER = LOCKSTEP_SYNC_SILENCE + 1.0  # s of wall time after the last SYNC the rig role ends
 LOCKSTEP_HOLD = 1.0  # s of quiet after which a lockstep rig handles frames no SYNC followed
 
