@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from . import jit
 from .elementary import expf, log1pf, tanhf
 
 __all__ = ["FrictionModel"]
@@ -80,37 +81,57 @@ class _Evaluator:
     """`FrictionModel.mean_torque` with the constants converted once to the precision's scalars."""
 
     def __init__(self, model: FrictionModel, precision: str):
+        c = mean_constants(model, precision)
         if precision == "float64":
-            s: Callable[[Any], Any] = float
-            self._tanh, self._exp, self._log1p, self._abs = math.tanh, math.exp, math.log1p, abs
-        elif precision == "float32":  # the firmware's own functions: the C computes them alike
-            s = np.float32
-            self._tanh, self._exp, self._log1p, self._abs = tanhf, expf, log1pf, abs
+            self.mean: Callable[[Any, Any], Any] = lambda w0, w1: mean_torque(w0, w1, c)
+            return
+        compiled = jit.firmware_friction(_python_mean32) if jit.available() else None
+        if compiled is None:
+            self.mean = lambda w0, w1: _python_mean32(w0, w1, c)
         else:
-            raise ValueError(f"precision must be 'float64' or 'float32', got {precision!r}")
-        self._s = s
-        self._tc = s(model.coulomb)
-        self._inv_band = s(1.0 / model.velocity_band)
-        self._half_b = s(0.5 * model.viscous)
-        self._half = s(0.5)
-        self._two = s(2.0)
-        self._sat_rate = _SATURATED * model.velocity_band  # compared, not computed with
-        self._narrow = s(_NARROW)
+            f32 = np.float32  # numba's float32 comes back as a Python float: the same value
+            self.mean = lambda w0, w1: f32(compiled(w0, w1, c))
 
-    def mean(self, w0: Any, w1: Any) -> Any:
-        """Mean τ_f over the linear ramp w0 → w1; w0 and w1 must already be the precision's scalars
-        (a float32 conversion costs more than the saturated case's whole evaluation)."""
-        viscous = self._half_b * (w0 + w1)
-        sat = self._sat_rate
-        if w0 >= sat and w1 >= sat:
-            return viscous + self._tc
-        if w0 <= -sat and w1 <= -sat:
-            return viscous - self._tc
-        z0, z1 = w0 * self._inv_band, w1 * self._inv_band
-        dz = z1 - z0
-        if self._abs(dz) < self._narrow:
-            return viscous + self._tc * self._tanh(self._half * (z0 + z1))
-        a0, a1 = self._abs(z0), self._abs(z1)
-        l0 = a0 + self._log1p(self._exp(-self._two * a0))
-        l1 = a1 + self._log1p(self._exp(-self._two * a1))
-        return viscous + self._tc * (l1 - l0) / dz
+
+def mean_constants(model: FrictionModel, precision: str) -> tuple[Any, ...]:
+    """`mean_torque`'s constants in the precision's scalars: (b/2, τc, 1/β, 0.5, 2, the narrow
+    ramp's Δz, the saturated rate 20·β - compared with the rates in their precision)."""
+    if precision not in ("float64", "float32"):
+        raise ValueError(f"precision must be 'float64' or 'float32', got {precision!r}")
+    s: Callable[[Any], Any] = float if precision == "float64" else np.float32
+    band = model.velocity_band
+    return (
+        s(0.5 * model.viscous),
+        s(model.coulomb),
+        s(1.0 / band),
+        s(0.5),
+        s(2.0),
+        s(_NARROW),
+        s(_SATURATED * band),
+    )
+
+
+_tanh, _exp, _log1p = math.tanh, math.exp, math.log1p  # mean_torque's functions (float64)
+
+
+def mean_torque(w0: Any, w1: Any, constants: tuple[Any, ...]) -> Any:
+    """`FrictionModel.mean_torque`'s arithmetic in the precision of w0, w1 and ``constants`` (b/2,
+    τc, 1/β, 0.5, 2, the narrow ramp's Δz, the saturated rate): float64 with the C library's
+    functions here; float32 with the firmware's own in a copy (`_python_mean32`, numba's: jit.py)."""
+    half_b, tc, inv_band, half, two, narrow, sat = constants
+    viscous = half_b * (w0 + w1)
+    if w0 >= sat and w1 >= sat:
+        return viscous + tc
+    if w0 <= -sat and w1 <= -sat:
+        return viscous - tc
+    z0, z1 = w0 * inv_band, w1 * inv_band
+    dz = z1 - z0
+    if abs(dz) < narrow:
+        return viscous + tc * _tanh(half * (z0 + z1))
+    a0, a1 = abs(z0), abs(z1)
+    l0 = a0 + _log1p(_exp(-two * a0))
+    l1 = a1 + _log1p(_exp(-two * a1))
+    return viscous + tc * (l1 - l0) / dz
+
+
+_python_mean32 = jit.rebound(mean_torque, {"_tanh": tanhf, "_exp": expf, "_log1p": log1pf})

@@ -21,13 +21,15 @@ per control period.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
 
-from .elementary import LIBM, ElementaryFunctions
+from . import jit
+from .elementary import FIRMWARE, LIBM, ElementaryFunctions
 
 N_ARMS = 4
 
@@ -185,6 +187,7 @@ class Mechanism:
         self._model_terms: Any = None
         # per-arm constants of the hot paths: (bx, by, l1, l2, l1², l2², 2·l1) and (l1, l2, a, b, c)
         self._kin = tuple((bx, by, l1, l2, l1 * l1, l2 * l2, 2.0 * l1) for bx, by, l1, l2 in self._arms)
+        self._inverse_arms, self._forward_arms, self._forward_python = _kernels(functions)
         self._dyn = (
             tuple((l1, l2, *abc) for (_bx, _by, l1, l2), abc in zip(self._arms, self._coef, strict=True))
             if self._coef
@@ -203,36 +206,13 @@ class Mechanism:
         (for a caller that needs the drive angles: the firmware's own atan2 costs time).
         Raises WorkspaceError naming the point, the arm and the margin if an arm cannot reach it or
         would be closer to its stretched/folded singularity than `min_sin_elbow`."""
-        elbow = self.geometry.elbow
-        min_se = self.min_sin_elbow
-        sqrt = math.sqrt
-        atan2, acos = self.functions.atan2, self.functions.acos
-        q1s, q2s, c1s, s1s, c2s, s2s, ses = [], [], [], [], [], [], []
-        for i, (bx, by, l1, l2, l1sq, l2sq, l1x2) in enumerate(self._kin):
-            dx, dy = x - bx, y - by
-            r2 = dx * dx + dy * dy
-            r = sqrt(r2)
-            ca = (r2 + l1sq - l2sq) / (r * l1x2) if r > 0 else 2.0
-            if not -1.0 < ca < 1.0:
-                raise _out_of_reach(x, y, i, r, l1, l2)
-            sa = elbow * sqrt(1.0 - ca * ca)
-            ux, uy = dx / r, dy / r
-            c1, s1 = ux * ca - uy * sa, uy * ca + ux * sa
-            ex, ey = dx - l1 * c1, dy - l1 * s1  # P - E
-            d = sqrt(ex * ex + ey * ey)
-            c2, s2 = ex / d, ey / d
-            se = s2 * c1 - c2 * s1
-            if abs(se) < min_se:
-                raise _too_singular(x, y, i, se, min_se)
-            if angles:
-                q1s.append(atan2(dy, dx) + elbow * acos(ca))
-                if passive:
-                    q2s.append(atan2(ey, ex))
-            c1s.append(c1)
-            s1s.append(s1)
-            c2s.append(c2)
-            s2s.append(s2)
-            ses.append(se)
+        status, i, value, q1s, q2s, c1s, s1s, c2s, s2s, ses = self._inverse_arms(
+            x, y, self._kin, self.geometry.elbow, self.min_sin_elbow, angles, passive
+        )
+        if status == _REACH:
+            raise _out_of_reach(x, y, i, value, self._kin[i][2], self._kin[i][3])
+        if status == _SINGULAR:
+            raise _too_singular(x, y, i, value, self.min_sin_elbow)
         return Pose(x, y, tuple(q1s), tuple(q2s), tuple(c1s), tuple(s1s), tuple(c2s), tuple(s2s), tuple(ses))
 
     def r1(self, pose: Pose) -> tuple[tuple[float, float], ...]:
@@ -268,36 +248,10 @@ class Mechanism:
 
         Each drive angle puts its elbow E_i; the tool point should lie at distance l2 from every
         elbow.  Minimises Σ(|x - E_i| - l2_i)², started from `guess` (the last estimate in a loop)."""
-        sincos, sqrt = self.functions.sincos, math.sqrt
-        elbows = []
-        for (bx, by, l1, l2), q in zip(self._arms, q1, strict=True):
-            s, c = sincos(q)
-            elbows.append((bx + l1 * c, by + l1 * s, l2))
-        x, y = guess
-        it = 0
-        for it in range(1, max_iter + 1):  # noqa: B007 - the count is reported
-            a11 = a12 = a22 = g1 = g2 = 0.0
-            for ex, ey, l2 in elbows:
-                dx, dy = x - ex, y - ey
-                d = sqrt(dx * dx + dy * dy)
-                ux, uy = dx / d, dy / d
-                r = d - l2
-                a11 += ux * ux
-                a12 += ux * uy
-                a22 += uy * uy
-                g1 += ux * r
-                g2 += uy * r
-            det = a11 * a22 - a12 * a12
-            sx = (a22 * g1 - a12 * g2) / det
-            sy = (a11 * g2 - a12 * g1) / det
-            x -= sx
-            y -= sy
-            if sx * sx + sy * sy < tol * tol:
-                break
-        res = []
-        for ex, ey, l2 in elbows:
-            dx, dy = x - ex, y - ey
-            res.append(sqrt(dx * dx + dy * dy) - l2)
+        x, y, res, it = self._forward_arms(tuple(q1), guess[0], guess[1], self._arms, tol, max_iter)
+        if not (math.isfinite(x) and math.isfinite(y)) and self._forward_arms is not self._forward_python:
+            # a division by zero: numba's float result, where Python raises - as Python does
+            x, y, res, it = self._forward_python(tuple(q1), guess[0], guess[1], self._arms, tol, max_iter)
         return ForwardResult(x, y, tuple(res), it)
 
     def closure_jacobians(
@@ -504,6 +458,123 @@ def _out_of_reach(x: float, y: float, i: int, r: float, l1: float, l2: float) ->
 
 def _too_singular(x: float, y: float, i: int, se: float, min_se: float) -> WorkspaceError:
     return WorkspaceError("singular", x, y, i, se, (min_se,))
+
+
+# ---------------------------------------------------------------------- the per-call kernels
+# `Mechanism.inverse` and `Mechanism.forward` compute here, in functions numba compiles too (jit.py):
+# plain floats, lists made inside, a status instead of an exception.  Their transcendental functions
+# are the globals _atan2, _acos, _sincos - the C library's here; a Mechanism runs a copy that calls
+# its own `functions` (`_kernels`).
+_atan2, _acos, _sqrt = math.atan2, math.acos, math.sqrt
+_REACH, _SINGULAR = 1, 2  # inverse_arms' statuses (0: solved)
+
+
+def _sincos(q: float) -> tuple[float, float]:
+    return math.sin(q), math.cos(q)
+
+
+def inverse_arms(
+    x: float,
+    y: float,
+    kin: tuple[tuple[float, float, float, float, float, float, float], ...],
+    elbow: int,
+    min_se: float,
+    angles: bool,
+    passive: bool,
+) -> tuple[
+    int, int, float, list[float], list[float], list[float], list[float], list[float], list[float], list[float]
+]:
+    """`Mechanism.inverse`'s arithmetic: (status, arm, value, q1, q2, c1, s1, c2, s2, sin_elbow);
+    status `_REACH` (value = the arm's distance to P) or `_SINGULAR` (value = its sin_elbow) names
+    the first arm that fails, with what was solved before it."""
+    q1s, q2s, c1s, s1s, c2s, s2s, ses = [0.0], [0.0], [0.0], [0.0], [0.0], [0.0], [0.0]
+    for out in (q1s, q2s, c1s, s1s, c2s, s2s, ses):  # empty float lists (numba types them from [0.0])
+        out.pop()
+    for i in range(len(kin)):
+        bx, by, l1, _l2, l1sq, l2sq, l1x2 = kin[i]
+        dx, dy = x - bx, y - by
+        r2 = dx * dx + dy * dy
+        r = _sqrt(r2)
+        ca = (r2 + l1sq - l2sq) / (r * l1x2) if r > 0 else 2.0
+        if not -1.0 < ca < 1.0:
+            return _REACH, i, r, q1s, q2s, c1s, s1s, c2s, s2s, ses
+        sa = elbow * _sqrt(1.0 - ca * ca)
+        ux, uy = dx / r, dy / r
+        c1, s1 = ux * ca - uy * sa, uy * ca + ux * sa
+        ex, ey = dx - l1 * c1, dy - l1 * s1  # P - E
+        d = _sqrt(ex * ex + ey * ey)
+        c2, s2 = ex / d, ey / d
+        se = s2 * c1 - c2 * s1
+        if abs(se) < min_se:
+            return _SINGULAR, i, se, q1s, q2s, c1s, s1s, c2s, s2s, ses
+        if angles:
+            q1s.append(_atan2(dy, dx) + elbow * _acos(ca))
+            if passive:
+                q2s.append(_atan2(ey, ex))
+        c1s.append(c1)
+        s1s.append(s1)
+        c2s.append(c2)
+        s2s.append(s2)
+        ses.append(se)
+    return 0, 0, 0.0, q1s, q2s, c1s, s1s, c2s, s2s, ses
+
+
+def forward_arms(
+    q1: tuple[float, ...],
+    x: float,
+    y: float,
+    arms: tuple[tuple[float, float, float, float], ...],
+    tol: float,
+    max_iter: int,
+) -> tuple[float, float, list[float], int]:
+    """`Mechanism.forward`'s arithmetic, started at (x, y): (x, y, residual per arm, iterations)."""
+    elbows = []
+    for i in range(len(arms)):
+        bx, by, l1, l2 = arms[i]
+        s, c = _sincos(q1[i])
+        elbows.append((bx + l1 * c, by + l1 * s, l2))
+    it = 0
+    for it in range(1, max_iter + 1):  # noqa: B007 - the count is reported
+        a11 = a12 = a22 = g1 = g2 = 0.0
+        for ex, ey, l2 in elbows:
+            dx, dy = x - ex, y - ey
+            d = _sqrt(dx * dx + dy * dy)
+            ux, uy = dx / d, dy / d
+            r = d - l2
+            a11 += ux * ux
+            a12 += ux * uy
+            a22 += uy * uy
+            g1 += ux * r
+            g2 += uy * r
+        det = a11 * a22 - a12 * a12
+        sx = (a22 * g1 - a12 * g2) / det
+        sy = (a11 * g2 - a12 * g1) / det
+        x -= sx
+        y -= sy
+        if sx * sx + sy * sy < tol * tol:
+            break
+    res = []
+    for ex, ey, l2 in elbows:
+        dx, dy = x - ex, y - ey
+        res.append(_sqrt(dx * dx + dy * dy) - l2)
+    return x, y, res, it
+
+
+def _kernels(functions: ElementaryFunctions) -> tuple[Any, Any, Any]:
+    """(inverse_arms, forward_arms, forward_arms in Python) calling ``functions``: numba's, bit for
+    bit the same, for the firmware's own functions where numba is installed (jit.py)."""
+    if functions is FIRMWARE and jit.available():
+        compiled = jit.firmware_kernels(inverse_arms, forward_arms)
+        if compiled is not None:
+            return (*compiled, _python_kernels(functions)[1])
+    return _python_kernels(functions)
+
+
+@functools.cache
+def _python_kernels(functions: ElementaryFunctions) -> tuple[Any, Any, Any]:
+    names = {"_atan2": functions.atan2, "_acos": functions.acos, "_sincos": functions.sincos}
+    forward = jit.rebound(forward_arms, names)
+    return jit.rebound(inverse_arms, names), forward, forward
 
 
 def _reduced_terms(

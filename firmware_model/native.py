@@ -30,7 +30,7 @@ from .codec import FrameCodec, MessageSet
 from .cycle import Firmware, FirmwareSettings, Frame, Mode
 from .elementary import FIRMWARE
 from .fixed_point import OverflowCounter
-from .friction import FrictionModel
+from .friction import FrictionModel, mean_constants
 from .laws.base import ControlLaw, LawOutput, Reference
 from .mechanism import Mechanism, WorkspaceError
 from .stops import Stop, StopCode
@@ -558,13 +558,10 @@ def _fill_psd(c: Any, coef: Any) -> None:
 
 
 def _fill_friction(f: Any, friction: FrictionModel) -> None:
-    ev = friction.evaluator("float32").__self__  # the float32 evaluator's constants
-    f.coulomb, f.inv_band, f.half_viscous, f.narrow = (
-        float(v) for v in (ev._tc, ev._inv_band, ev._half_b, ev._narrow)
+    half_b, tc, inv_band, _half, _two, narrow, sat = mean_constants(friction, "float32")
+    f.coulomb, f.inv_band, f.half_viscous, f.narrow, f.sat_rate = (
+        float(v) for v in (tc, inv_band, half_b, narrow, sat)
     )
-    import numpy as np
-
-    f.sat_rate = float(np.float32(ev._sat_rate))  # compared in single precision (numpy's rule)
 
 
 def _fill_gpc(g: Any, law: Any) -> None:

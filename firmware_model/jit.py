@@ -1,0 +1,147 @@
+"""The firmware model's per-period arithmetic compiled by numba - optional, and the same bits.
+
+The controller's kinematics run with the firmware's own elementary functions (elementary.py),
+written as plain float arithmetic so that the model and the C firmware agree bit for bit; in
+CPython that costs a few µs per call, a dozen calls a period.  Here the *same* Python functions -
+their own code objects, not a second copy - are compiled by numba without fast-math (IEEE
+semantics: no reassociation, no contraction to a fused multiply-add), so they return the same bits.
+`rebound` makes the copy numba compiles: the function's code with the names it calls replaced by
+their compiled versions.
+
+Used only when numba is installed (the project's ``fast`` extra, which `make` installs) and
+``REDPAR_HIL_JIT`` is not ``0``; otherwise the same functions run in CPython and nothing else
+changes.  numba caches the machine code next to the sources; its cache does not notice an edit of a
+*called* function in another file, so every compiled function is checked against its Python self
+on fixed arguments when it is first loaded, and recompiled (uncached) if they disagree.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+import types
+import warnings
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import numpy as np
+
+ENV = "REDPAR_HIL_JIT"
+
+
+@functools.cache
+def numba_module() -> Any | None:
+    """numba if it is installed (imported on first need: the import alone takes ≈ 0.4 s)."""
+    try:
+        import numba
+    except ImportError:
+        return None
+    return numba
+
+
+def available() -> bool:
+    """Whether compiled functions are used here (numba installed, not switched off by REDPAR_HIL_JIT=0)."""
+    return os.environ.get(ENV, "1") != "0" and numba_module() is not None
+
+
+def rebound(fn: Callable[..., Any], names: dict[str, Any]) -> types.FunctionType:
+    """A copy of ``fn`` (its own code object) that finds the global ``names`` given here instead of
+    its module's: how a compiled function comes to call compiled functions."""
+    assert isinstance(fn, types.FunctionType)
+    scope = dict(fn.__globals__)
+    scope.update(names)
+    copy = types.FunctionType(fn.__code__, scope, fn.__name__, fn.__defaults__, fn.__closure__)
+    copy.__qualname__ = fn.__qualname__
+    return copy
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Bit for bit (NaN equals NaN, -0.0 is not 0.0), through tuples and lists."""
+    if isinstance(a, tuple | list) and isinstance(b, tuple | list):
+        return len(a) == len(b) and all(_same(u, v) for u, v in zip(a, b, strict=True))
+    if isinstance(a, float | np.floating) and isinstance(b, float | np.floating):  # numba: float32 as float
+        a, b = float(a), float(b)
+        return (a == b and math.copysign(1.0, a) == math.copysign(1.0, b)) or (a != a and b != b)
+    return bool(a == b) and type(a) is type(b)
+
+
+def compile_checked(
+    fn: Callable[..., Any], names: dict[str, Any], probes: Iterable[tuple[Any, ...]]
+) -> Callable[..., Any]:
+    """``fn`` compiled (machine code from numba's cache when it has it), calling ``names``; checked
+    to return what ``fn`` itself returns on each of ``probes`` (argument tuples) - recompiled
+    without the cache if not, and a RuntimeError if even that disagrees."""
+    numba = numba_module()
+    assert numba is not None
+    probes = list(probes)
+    for cache in (True, False):
+        compiled = numba.njit(cache=cache, fastmath=False, error_model="numpy")(rebound(fn, names))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # numba's notes on reflected lists and the like
+            if all(_same(compiled(*args), fn(*args)) for args in probes):
+                return compiled
+    raise RuntimeError(f"numba's {fn.__qualname__} does not compute what the Python one does; set {ENV}=0")
+
+
+# probes: the reference robot's arms (DESIGN.md §2), tool points in reach, out of reach and singular
+_PROBE_ARMS = tuple((bx, by, 0.3, 0.3) for bx, by in ((-0.3, -0.3), (0.3, -0.3), (0.3, 0.3), (-0.3, 0.3)))
+_PROBE_KIN = tuple((bx, by, l1, l2, l1 * l1, l2 * l2, 2.0 * l1) for bx, by, l1, l2 in _PROBE_ARMS)
+_PROBE_POINTS = ((0.0, 0.0), (0.013, -0.021), (-0.04, 0.035), (0.3, 0.3), (0.0, 0.55), (0.12, 0.12))
+_SPECIAL = (0.0, -0.0, math.inf, -math.inf, math.nan, 1.0, -1.0, 0.5, -2.0, 1e-300)
+
+
+@functools.cache
+def firmware_kernels(
+    inverse_arms: Callable[..., Any], forward_arms: Callable[..., Any]
+) -> tuple[Callable[..., Any], Callable[..., Any]] | None:
+    """mechanism.inverse_arms and forward_arms compiled, calling the firmware's elementary functions
+    compiled (None without numba).  Loaded once per process (≈ 0.3 s from numba's cache, ≈ 5 s to
+    compile the first time)."""
+    if not available():
+        return None
+    from . import elementary as el
+
+    def pairs(values: Iterable[float]) -> list[tuple[float, float]]:
+        values = list(values)
+        return [(a, b) for a in values for b in values]
+
+    atan01 = compile_checked(el._atan01, {}, [(t / 16.0,) for t in range(17)])
+    atan2 = compile_checked(el.atan2, {"_atan01": atan01}, pairs((*_SPECIAL, 0.3, -0.7)))
+    acos = compile_checked(el.acos, {"atan2": atan2}, [(v,) for v in (*_SPECIAL, 0.3, -0.999)])
+    sincos = compile_checked(el.sincos, {}, [(v,) for v in (*_SPECIAL, 0.785, 2.4, -7.0, 1000000.0)])
+    names = {"_atan2": atan2, "_acos": acos, "_sincos": sincos}
+    python = rebound(inverse_arms, {"_atan2": el.atan2, "_acos": el.acos})
+    inverse_probes = [
+        (x, y, _PROBE_KIN, 1, 0.2, angles, passive)
+        for x, y in _PROBE_POINTS
+        for angles, passive in ((True, True), (True, False), (False, True))
+    ]
+    inverse = compile_checked(python, names, inverse_probes)
+    forward_probes = [
+        (tuple(python(x, y, _PROBE_KIN, 1, 0.2, True, True)[3]), gx, gy, _PROBE_ARMS, 1e-13, 30)
+        for x, y in _PROBE_POINTS[:3]
+        for gx, gy in ((0.0, 0.0), (x + 1e-4, y - 2e-4))
+    ]
+    forward = compile_checked(rebound(forward_arms, {"_sincos": el.sincos}), names, forward_probes)
+    return inverse, forward
+
+
+@functools.cache
+def firmware_friction(mean32: Callable[..., Any]) -> Callable[..., Any] | None:
+    """friction's float32 mean torque compiled, calling the firmware's float32 exp, log1p and tanh
+    compiled (None without numba)."""
+    if not available():
+        return None
+    from . import elementary as el
+
+    f32 = np.float32
+    specials = [f32(v) for v in (*_SPECIAL, -87.5, 88.5, -10.0, -0.001, 3.0)]
+    expf = compile_checked(el.expf, {}, [(v,) for v in specials])
+    log1pf = compile_checked(el.log1pf, {}, [(f32(t / 8.0),) for t in range(9)])
+    tanhf = compile_checked(el.tanhf, {"expf": expf}, [(v,) for v in specials])
+    band = 0.01  # the reference robot's drives (DESIGN.md §2): b = 0.05 N·m·s/rad, τc = 0.3 N·m
+    constants = (f32(0.025), f32(0.3), f32(1.0 / band), f32(0.5), f32(2.0), f32(0.05), f32(20.0 * band))
+    rates = [f32(v) for v in (-0.5, -0.2, -0.01, -0.003, 0.0, 0.0004, 0.002, 0.015, 0.19, 0.21, 1.0)]
+    probes = [(w0, w1, constants) for w0 in rates for w1 in rates]
+    return compile_checked(mean32, {"_tanh": tanhf, "_exp": expf, "_log1p": log1pf}, probes)

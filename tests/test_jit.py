@@ -1,0 +1,173 @@
+"""The firmware model's compiled functions (numba, optional: firmware_model/jit.py) compute what the
+same functions compute in CPython, bit for bit, and a run with them records what a run without
+them records."""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_model import elementary as el
+from firmware_model import friction, jit, mechanism
+from firmware_model.mechanism import WorkspaceError
+from redpar_hil.config import load_robot
+from redpar_hil.runners.recorder import load_recording
+
+ROOT = Path(__file__).resolve().parents[1]
+needs_numba = pytest.mark.skipif(not jit.available(), reason="numba is not installed (extra 'fast')")
+ROBOT = load_robot()
+
+
+def bits(value: object) -> object:
+    """A value as comparable bits: floats (and numpy's) by their IEEE pattern, through sequences."""
+    if isinstance(value, tuple | list):
+        return tuple(bits(v) for v in value)
+    if isinstance(value, float | np.floating):
+        return float(value).hex()
+    return value
+
+
+def _kernels() -> tuple:
+    compiled = jit.firmware_kernels(mechanism.inverse_arms, mechanism.forward_arms)
+    assert compiled is not None
+    return compiled
+
+
+@needs_numba
+def test_the_controller_mechanism_runs_the_compiled_kinematics() -> None:
+    """What the firmware's Mechanism calls is numba's, where numba is installed - the plant's is not."""
+    inverse, forward = _kernels()
+    ctrl = ROBOT.controller_mechanism()
+    assert ctrl._inverse_arms is inverse and ctrl._forward_arms is forward
+    assert ROBOT.true_mechanism()._inverse_arms is not inverse
+
+
+@needs_numba
+def test_compiled_elementary_functions_give_the_same_bits() -> None:
+    """atan2, acos, sincos on 20 000 random arguments each (and the special values), expf, log1pf,
+    tanhf in float32: numba's equal CPython's, bit for bit."""
+    inverse, _ = _kernels()
+    scope = inverse.py_func.__globals__  # the compiled functions the compiled inverse calls
+    atan2, acos = scope["_atan2"], scope["_acos"]
+    sincos = _kernels()[1].py_func.__globals__["_sincos"]
+    rnd = random.Random(20)
+    special = [0.0, -0.0, math.inf, -math.inf, math.nan, 1.0, -1.0, 5e-324]
+    pairs = [(a, b) for a in special for b in special]
+    pairs += [(rnd.uniform(-4, 4), rnd.uniform(-4, 4)) for _ in range(20000)]
+    assert [bits(atan2(y, x)) for y, x in pairs] == [bits(el.atan2(y, x)) for y, x in pairs]
+    xs = [rnd.uniform(-1.0, 1.0) for _ in range(20000)] + special
+    assert [bits(acos(x)) for x in xs] == [bits(el.acos(x)) for x in xs]
+    angles = [rnd.uniform(-30.0, 30.0) for _ in range(20000)] + special
+    assert [bits(sincos(q)) for q in angles] == [bits(el.sincos(q)) for q in angles]
+
+    mean = jit.firmware_friction(friction._python_mean32)
+    scope = mean.py_func.__globals__
+    f32 = np.float32
+    args = [f32(rnd.uniform(-90.0, 90.0)) for _ in range(5000)] + [f32(v) for v in special]
+    assert [bits(scope["_exp"](v)) for v in args] == [bits(el.expf(v)) for v in args]
+    assert [bits(scope["_tanh"](v)) for v in args] == [bits(el.tanhf(v)) for v in args]
+    unit = [f32(rnd.uniform(0.0, 1.0)) for _ in range(5000)]
+    assert [bits(scope["_log1p"](u)) for u in unit] == [bits(el.log1pf(u)) for u in unit]
+
+
+@needs_numba
+def test_compiled_inverse_and_forward_give_the_same_bits() -> None:
+    """Mechanism.inverse (every combination of angles/passive) and forward through numba and through
+    CPython on 3000 random tool points over and beyond the workspace: the same Pose, the same
+    ForwardResult, the same WorkspaceError."""
+    compiled = ROBOT.controller_mechanism()
+    python = ROBOT.controller_mechanism()
+    python._inverse_arms, python._forward_arms, _ = mechanism._python_kernels(el.FIRMWARE)
+    assert compiled._inverse_arms is not python._inverse_arms
+    rnd = random.Random(21)
+    raised = 0
+    for _ in range(3000):
+        x, y = rnd.uniform(-0.35, 0.35), rnd.uniform(-0.35, 0.35)
+        for angles, passive in ((True, True), (True, False), (False, True)):
+            try:
+                want = python.inverse(x, y, angles, passive)
+            except WorkspaceError as exc:
+                raised += 1
+                with pytest.raises(WorkspaceError) as got:
+                    compiled.inverse(x, y, angles, passive)
+                assert (got.value.kind, got.value.arm, bits(got.value.value)) == (
+                    exc.kind,
+                    exc.arm,
+                    bits(exc.value),
+                )
+                continue
+            assert bits(compiled.inverse(x, y, angles, passive)) == bits(want)
+        if not -0.1 < x < 0.1 or not -0.1 < y < 0.1:
+            continue
+        q = python.inverse(x, y).q1
+        guess = (x + rnd.uniform(-1e-3, 1e-3), y + rnd.uniform(-1e-3, 1e-3))
+        got, want = compiled.forward(q, guess), python.forward(q, guess)
+        assert (bits(got.x), bits(got.y), bits(got.residual), got.iterations) == (
+            bits(want.x),
+            bits(want.y),
+            bits(want.residual),
+            want.iterations,
+        )
+    assert raised > 100  # the draw reached beyond the workspace
+
+
+@needs_numba
+def test_compiled_friction_mean_gives_the_same_bits() -> None:
+    """The float32 mean friction torque on 20 000 random rate ramps, saturated, narrow and wide:
+    numba's equals CPython's, and its result is a numpy.float32 as CPython's is."""
+    model = friction.FrictionModel(0.05, 0.3, 0.01)
+    compiled = model.evaluator("float32")
+    c = friction.mean_constants(model, "float32")
+    rnd = random.Random(22)
+    f32 = np.float32
+    for _ in range(20000):
+        w0 = f32(rnd.choice((0.3, 0.03, 0.003)) * rnd.uniform(-1, 1))
+        w1 = f32(w0 + rnd.choice((0.1, 0.001, 1e-5)) * rnd.uniform(-1, 1))
+        got = compiled(w0, w1)
+        assert type(got) is np.float32
+        assert bits(got) == bits(friction._python_mean32(w0, w1, c))
+
+
+def _lockstep_recording(law: str, env: dict[str, str], out: Path) -> tuple[dict[str, bytes], dict]:
+    code = (
+        "import sys;"
+        "from redpar_hil.settings import load_run_config;"
+        "from redpar_hil.runners.run import RunOptions, run;"
+        "from redpar_hil.wire.bus import BusSettings;"
+        f"cfg = load_run_config().with_law({law!r});"
+        "opts = RunOptions(mode='lockstep', periods=400, bus=BusSettings('virtual', 'jit'),"
+        f" record={str(out)!r}); run(cfg, opts)"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT, env=env, timeout=300)
+    columns, meta = load_recording(out)
+    return {name: column.tobytes() for name, column in columns.items()}, meta
+
+
+@needs_numba
+@pytest.mark.parametrize("law", ["decentralized", "gpc"])
+def test_a_run_with_the_compiled_functions_records_what_one_without_does(law: str, tmp_path: Path) -> None:
+    """The same lockstep run with REDPAR_HIL_JIT unset and =0 (the plant's kernel and the firmware's
+    switched off together): the recordings are the same bytes."""
+    env = dict(os.environ)
+    env.pop(jit.ENV, None)
+    with_jit = _lockstep_recording(law, env, tmp_path / "jit.npz")
+    without = _lockstep_recording(law, {**env, jit.ENV: "0"}, tmp_path / "python.npz")
+    assert with_jit[0] == without[0]
+    assert with_jit[1] == without[1]
+
+
+def test_without_numba_the_python_functions_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    """REDPAR_HIL_JIT=0: the firmware's Mechanism and friction run their CPython functions."""
+    monkeypatch.setenv(jit.ENV, "0")
+    mech = replace(ROBOT).controller_mechanism()
+    assert mech._inverse_arms is mechanism._python_kernels(el.FIRMWARE)[0]
+    mean = friction.FrictionModel(0.05, 0.3, 0.01).evaluator("float32")
+    assert type(mean(np.float32(0.001), np.float32(0.004))) is np.float32
