@@ -93,11 +93,11 @@ _SPECIAL = (0.0, -0.0, math.inf, -math.inf, math.nan, 1.0, -1.0, 0.5, -2.0, 1e-3
 
 @functools.cache
 def firmware_kernels(
-    inverse_arms: Callable[..., Any], forward_arms: Callable[..., Any]
-) -> tuple[Callable[..., Any], Callable[..., Any]] | None:
+    inverse_arms: Callable[..., Any], forward_arms: Callable[..., Any], reduced_terms: Callable[..., Any]
+) -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]] | None:
     """mechanism.inverse_arms and forward_arms compiled, calling the firmware's elementary functions
-    compiled (None without numba).  Loaded once per process (≈ 0.3 s from numba's cache, ≈ 5 s to
-    compile the first time)."""
+    compiled, and mechanism._reduced_terms (None without numba).  Loaded once per process (≈ 0.3 s
+    from numba's cache, ≈ 5 s to compile the first time)."""
     if not available():
         return None
     from . import elementary as el
@@ -124,7 +124,12 @@ def firmware_kernels(
         for gx, gy in ((0.0, 0.0), (x + 1e-4, y - 2e-4))
     ]
     forward = compile_checked(rebound(forward_arms, {"_sincos": el.sincos}), names, forward_probes)
-    return inverse, forward
+    reduced_probes = []
+    for x, y in _PROBE_POINTS[:3]:
+        _, _, _, _, _, c1, s1, c2, s2, se = python(x, y, _PROBE_KIN, 1, 0.2, False, False)
+        arms = tuple((0.3, 0.3, 0.1, 0.02, 0.01, *u) for u in zip(c1, s1, c2, s2, se, strict=True))
+        reduced_probes += [(2.0, arms, vx, vy) for vx, vy in ((0.0, 0.0), (0.1, -0.2), (-1.5, 0.7))]
+    return inverse, forward, compile_checked(reduced_terms, {}, reduced_probes)
 
 
 @functools.cache

@@ -187,7 +187,9 @@ class Mechanism:
         self._model_terms: Any = None
         # per-arm constants of the hot paths: (bx, by, l1, l2, l1², l2², 2·l1) and (l1, l2, a, b, c)
         self._kin = tuple((bx, by, l1, l2, l1 * l1, l2 * l2, 2.0 * l1) for bx, by, l1, l2 in self._arms)
-        self._inverse_arms, self._forward_arms, self._forward_python = _kernels(functions)
+        self._inverse_arms, self._forward_arms, self._forward_python, self._reduced_terms = _kernels(
+            functions
+        )
         self._dyn = (
             tuple((l1, l2, *abc) for (_bx, _by, l1, l2), abc in zip(self._arms, self._coef, strict=True))
             if self._coef
@@ -299,13 +301,13 @@ class Mechanism:
         """`_reduced_terms` at a Pose: (m11, m12, m22, n1, n2, R1[:, 0], R1[:, 1], q1')."""
         if self._dyn is None or self.masses is None:
             raise ValueError("reduced_dynamics needs the mechanism's MassModel")
-        arms = [
+        arms = tuple(
             (*d, c1, s1, c2, s2, se)
             for d, c1, s1, c2, s2, se in zip(
                 self._dyn, pose.c1, pose.s1, pose.c2, pose.s2, pose.sin_elbow, strict=True
             )
-        ]
-        return _reduced_terms(self.masses.end_effector_mass, arms, vx, vy)
+        )
+        return self._reduced_terms(self.masses.end_effector_mass, arms, vx, vy)
 
     def model_terms(
         self, x: float, y: float, vx: float, vy: float, angles: bool = True
@@ -560,21 +562,23 @@ def forward_arms(
     return x, y, res, it
 
 
-def _kernels(functions: ElementaryFunctions) -> tuple[Any, Any, Any]:
-    """(inverse_arms, forward_arms, forward_arms in Python) calling ``functions``: numba's, bit for
-    bit the same, for the firmware's own functions where numba is installed (jit.py)."""
+def _kernels(functions: ElementaryFunctions) -> tuple[Any, Any, Any, Any]:
+    """(inverse_arms, forward_arms, forward_arms in Python, _reduced_terms) calling ``functions``:
+    numba's, bit for bit the same, for the firmware's own functions where numba is installed (jit.py)."""
+    python = _python_kernels(functions)
     if functions is FIRMWARE and jit.available():
-        compiled = jit.firmware_kernels(inverse_arms, forward_arms)
+        compiled = jit.firmware_kernels(inverse_arms, forward_arms, _reduced_terms)
         if compiled is not None:
-            return (*compiled, _python_kernels(functions)[1])
-    return _python_kernels(functions)
+            inverse, forward, reduced = compiled
+            return inverse, forward, python[1], reduced
+    return python
 
 
 @functools.cache
-def _python_kernels(functions: ElementaryFunctions) -> tuple[Any, Any, Any]:
+def _python_kernels(functions: ElementaryFunctions) -> tuple[Any, Any, Any, Any]:
     names = {"_atan2": functions.atan2, "_acos": functions.acos, "_sincos": functions.sincos}
     forward = jit.rebound(forward_arms, names)
-    return jit.rebound(inverse_arms, names), forward, forward
+    return jit.rebound(inverse_arms, names), forward, forward, _reduced_terms
 
 
 def _reduced_terms(

@@ -36,7 +36,7 @@ def bits(value: object) -> object:
 
 
 def _kernels() -> tuple:
-    compiled = jit.firmware_kernels(mechanism.inverse_arms, mechanism.forward_arms)
+    compiled = jit.firmware_kernels(mechanism.inverse_arms, mechanism.forward_arms, mechanism._reduced_terms)
     assert compiled is not None
     return compiled
 
@@ -44,9 +44,9 @@ def _kernels() -> tuple:
 @needs_numba
 def test_the_controller_mechanism_runs_the_compiled_kinematics() -> None:
     """What the firmware's Mechanism calls is numba's, where numba is installed - the plant's is not."""
-    inverse, forward = _kernels()
+    inverse, forward, reduced = _kernels()
     ctrl = ROBOT.controller_mechanism()
-    assert ctrl._inverse_arms is inverse and ctrl._forward_arms is forward
+    assert (ctrl._inverse_arms, ctrl._forward_arms, ctrl._reduced_terms) == (inverse, forward, reduced)
     assert ROBOT.true_mechanism()._inverse_arms is not inverse
 
 
@@ -54,7 +54,7 @@ def test_the_controller_mechanism_runs_the_compiled_kinematics() -> None:
 def test_compiled_elementary_functions_give_the_same_bits() -> None:
     """atan2, acos, sincos on 20 000 random arguments each (and the special values), expf, log1pf,
     tanhf in float32: numba's equal CPython's, bit for bit."""
-    inverse, _ = _kernels()
+    inverse, _, _ = _kernels()
     scope = inverse.py_func.__globals__  # the compiled functions the compiled inverse calls
     atan2, acos = scope["_atan2"], scope["_acos"]
     sincos = _kernels()[1].py_func.__globals__["_sincos"]
@@ -79,13 +79,15 @@ def test_compiled_elementary_functions_give_the_same_bits() -> None:
 
 
 @needs_numba
-def test_compiled_inverse_and_forward_give_the_same_bits() -> None:
-    """Mechanism.inverse (every combination of angles/passive) and forward through numba and through
-    CPython on 3000 random tool points over and beyond the workspace: the same Pose, the same
-    ForwardResult, the same WorkspaceError."""
+def test_compiled_kinematics_and_dynamics_give_the_same_bits() -> None:
+    """Mechanism.inverse (every combination of angles/passive), forward and reduced_dynamics through
+    numba and through CPython on 3000 random tool points over and beyond the workspace: the same
+    Pose, ForwardResult, (Mr, n, q1') and WorkspaceError."""
     compiled = ROBOT.controller_mechanism()
     python = ROBOT.controller_mechanism()
-    python._inverse_arms, python._forward_arms, _ = mechanism._python_kernels(el.FIRMWARE)
+    python._inverse_arms, python._forward_arms, _, python._reduced_terms = mechanism._python_kernels(
+        el.FIRMWARE
+    )
     assert compiled._inverse_arms is not python._inverse_arms
     rnd = random.Random(21)
     raised = 0
@@ -107,7 +109,10 @@ def test_compiled_inverse_and_forward_give_the_same_bits() -> None:
             assert bits(compiled.inverse(x, y, angles, passive)) == bits(want)
         if not -0.1 < x < 0.1 or not -0.1 < y < 0.1:
             continue
-        q = python.inverse(x, y).q1
+        pose = python.inverse(x, y)
+        vx, vy = rnd.uniform(-1.0, 1.0), rnd.uniform(-1.0, 1.0)
+        assert bits(compiled.reduced_dynamics(pose, vx, vy)) == bits(python.reduced_dynamics(pose, vx, vy))
+        q = pose.q1
         guess = (x + rnd.uniform(-1e-3, 1e-3), y + rnd.uniform(-1e-3, 1e-3))
         got, want = compiled.forward(q, guess), python.forward(q, guess)
         assert (bits(got.x), bits(got.y), bits(got.residual), got.iterations) == (
