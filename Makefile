@@ -1,8 +1,8 @@
 # Two entry points for a fresh machine (Python >= 3.11): `make run` and `make test`.
 # Each creates or refreshes the project's virtual environment in .venv first, from the committed lock
 # (requirements/lock.txt: every package at the exact version and hash the suite passes with). Where the
-# optional compiled plant (numba, extra 'fast': same results, ~1.3x faster lockstep) has no wheel, the
-# same lock without numba/llvmlite (requirements/lock-pure.txt) is installed instead.
+# optional numba (extra 'fast': the plant and the firmware model's kinematics compiled, same bits) has
+# no wheel, the same lock without numba/llvmlite (requirements/lock-pure.txt) is installed instead.
 # `make lock` refreshes both lock files on purpose from pyproject.toml's ranges.
 PYTHON ?= python3
 VENV   := .venv

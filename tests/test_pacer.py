@@ -75,3 +75,18 @@ def test_histogram_memory_does_not_grow_with_the_run() -> None:
     for n in range(100_000):
         hist.add((n % 997) * 1e-6)
     assert hist._bins.buffer_info()[1] == size and len(hist) == 100_000
+
+
+def test_freeze_start_up_takes_what_exists_out_of_the_collectors_passes() -> None:
+    """What exists before a real-time loop is frozen (a full collection would walk it: ≈ 60 ms with
+    numba loaded); what is made after is collected as before."""
+    import gc
+
+    from redpar_hil.runners.pacer import freeze_start_up
+
+    made_before = [[i] for i in range(20000)]
+    try:
+        freeze_start_up()
+        assert gc.get_freeze_count() >= len(made_before)
+    finally:
+        gc.unfreeze()

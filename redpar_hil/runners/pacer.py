@@ -9,11 +9,21 @@ pacer alone met every 2 ms boundary within 0.6 ms (docs/PERFORMANCE.md, `redpar-
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import os
 import time
 from array import array
 from collections.abc import Iterator
+
+
+def freeze_start_up() -> None:
+    """Before a real-time loop: the objects of the start-up (numba's and LLVM's ≈ 90 000 among them)
+    out of the garbage collector's way.  A full collection walks every tracked object: ≈ 60 ms with
+    numba loaded, 30 periods at 2 ms, whenever the collector's thresholds say so.  What is frozen
+    stays alive (it would have anyway); what the loop makes is collected as before."""
+    gc.collect()
+    gc.freeze()
 
 
 class Pacer:

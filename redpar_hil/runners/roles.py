@@ -56,7 +56,7 @@ from ..wire.bus import BusCounters, BusSettings, bus_counters, data_frame, open_
 from ..wire.remote import BUS_ERRORS, describe_bus_error, no_delay, shutdown_quietly
 from .canlog import CanLog
 from .driver import LOCKSTEP_ANSWER_TIMEOUT, READ_BUDGET, REALTIME_ANSWER_WINDOW, ControllerDriver, EndRule
-from .pacer import ROLE_BUSY_WAIT, Pacer
+from .pacer import ROLE_BUSY_WAIT, Pacer, freeze_start_up
 from .recorder import Recorder, check_outputs
 from .run import RunOptions, _recorder_observer, run_meta
 from .session import LateBus, build_firmware, build_reference, build_rig
@@ -207,6 +207,8 @@ class ControllerRole(ControllerDriver):
         ended_by, code = "completed", exit_codes.COMPLETED
         finished = EndRule.for_rig(self.periods, self.cfg.rig, self.period, should_stop=stop)
         self.should_stop = stop
+        if not self.lockstep:
+            freeze_start_up()  # before the pacer's clock starts
         wall0 = time.perf_counter()
         try:
             pacer = None if self.lockstep else Pacer(self.period, self.busy_wait, start_delay=0.05)
@@ -393,6 +395,8 @@ class RigRole:
         last_sync = last_frame = time.monotonic()
         moved_on = False
         wait = 0.05 if self.lockstep else 0.001
+        if not self.lockstep:
+            freeze_start_up()
         try:
             while not stop():
                 msg = recv(wait)

@@ -38,7 +38,7 @@ from ..wire.bus import BusCounters, BusSettings, bus_counters, open_bus, resolve
 from .canlog import CanLog
 from .driver import EndRule
 from .loop import HilLoop, LoopStats
-from .pacer import LatenessHistogram, Pacer
+from .pacer import LatenessHistogram, Pacer, freeze_start_up
 from .recorder import Recorder, check_outputs
 from .session import LateBus, build_firmware, build_reference, build_rig, configured_bus_load, home_offsets
 from .signals import stop_on_signals
@@ -267,6 +267,8 @@ def run(cfg: RunConfig, opts: RunOptions, should_stop: Callable[[], bool] | None
             ),
         )
         loop.should_stop = finished.should_stop
+        if not lockstep:
+            freeze_start_up()  # before the pacer's clock starts
         wall0 = time.perf_counter()
         try:
             loop.run_until(finished, None if lockstep else Pacer(loop.period, opts.busy_wait))
