@@ -79,7 +79,9 @@ from typing import Any
 
 import numpy as np
 
-from .friction import FrictionModel
+from . import friction as _friction
+from . import jit
+from .friction import FrictionModel, mean_constants, mean_torque
 from .mechanism import Mechanism
 
 __all__ = ["PRECISIONS", "ToolStateEstimator", "default_noise", "kalman_gains", "scalar_type"]
@@ -186,6 +188,9 @@ class ToolStateEstimator:
         self._half_ts2 = s(0.5 * period * period)
         self.friction = friction
         self._friction_mean = friction.evaluator(precision) if friction is not None else None
+        self._friction_constants = mean_constants(friction, precision) if friction is not None else ()
+        self._kernels = _kernels(precision, friction is not None)
+        self._compiled = self._kernels[1] is not _python_kernels(precision)[1]
         self.reset((0.0, 0.0))
 
     def reset(self, x0: tuple[float, float], v0: tuple[float, float] = (0.0, 0.0)) -> None:
@@ -203,20 +208,11 @@ class ToolStateEstimator:
         self, tau: Sequence[float]
     ) -> tuple[Any, Any, Any, Any, Any, Any, list[tuple[Any, Any]]]:
         """The nominal model at the current estimate in the estimator's precision: (R1ᵀτ − n) as
-        (f1, f2), Mr as (a, b, c) with det = ac − b², and the rows of R1."""
-        s = self._s
+        (f1, f2), Mr as (a, b, c) with det = ac − b², and the rows of R1 (`model_forces`)."""
         _, (m11, m12, m22), (n1, n2), r1_rows = self.mechanism.model_terms(
             float(self.x), float(self.y), float(self.vx), float(self.vy), angles=False
         )
-        f1, f2 = -s(n1), -s(n2)
-        r1 = []
-        for (ra, rb), t in zip(r1_rows, tau, strict=True):
-            ra, rb, st = s(ra), s(rb), s(t)
-            f1 += ra * st
-            f2 += rb * st
-            r1.append((ra, rb))
-        a, b, c = s(m11), s(m12), s(m22)
-        return f1, f2, a, b, c, a * c - b * b, r1
+        return self._kernels[0](m11, m12, m22, n1, n2, r1_rows, tuple(tau))
 
     def model_acceleration(self, tau: Sequence[float]) -> tuple[Any, Any]:
         """Nominal ẍ = Mr⁻¹(R1ᵀτ − n) at the current estimate (without the bias), m/s²."""
@@ -240,35 +236,24 @@ class ToolStateEstimator:
         )
 
     def _predict_with_friction(self, tau_applied: Sequence[float]) -> tuple[Any, Any, Any, Any]:
-        """`predict` with the drives' friction subtracted from the torque that acted: τ − τ̄_f, τ̄_f the
-        mean friction over the period at the estimated joint rates, which go (linearly) from
-        q̇0 = R1·ẋ at the start to q̇1 = R1·ẋ⁻ at the end.  ẋ⁻ itself depends on τ̄_f: a predictor
-        with last period's friction force R1ᵀτ̄_f gives q̇1 (friction changes ẋ by ~1 mm/s per
-        period, a few ‰ rad/s at the joints).  R1 and Mr are those of the start pose."""
-        s = self._s
-        x, y, vx, vy = self.x, self.y, self.vx, self.vy
-        f1, f2, a, b, c, det, r1 = self._model_forces(tau_applied)
-        ia, ib, ic = c / det, -b / det, a / det  # Mr⁻¹
-        bx, by = self.bias
-        ts, h2 = self._ts, self._half_ts2
-        g1, g2 = self._friction_force
-        h1, h2_ = f1 - g1, f2 - g2
-        v1x = vx + ts * (ia * h1 + ib * h2_ + bx)  # predictor
-        v1y = vy + ts * (ib * h1 + ic * h2_ + by)
-        fmean = self._friction_mean
-        friction = []
-        g1 = g2 = s(0.0)
-        for ra, rb in r1:
-            tf = fmean(ra * vx + rb * vy, ra * v1x + rb * v1y)
-            g1 += ra * tf
-            g2 += rb * tf
-            friction.append(tf)
+        """`predict` with the drives' friction subtracted from the torque that acted
+        (`predict_with_friction`; R1 and Mr are those of the start pose)."""
+        _, (m11, m12, m22), (n1, n2), r1_rows = self.mechanism.model_terms(
+            float(self.x), float(self.y), float(self.vx), float(self.vy), angles=False
+        )
+        tau = tuple([float(t) for t in tau_applied])  # one type for the compiled function
+        (bx, by), (g1, g2) = self.bias, self._friction_force
+        x, y, vx, vy, friction, g1, g2 = self._kernels[1](
+            self.x, self.y, self.vx, self.vy, bx, by, g1, g2, m11, m12, m22, n1, n2, r1_rows, tau,
+            self._ts, self._half_ts2, self._friction_constants,
+        )  # fmt: skip
+        if self._compiled:  # numba gives float32 back as Python floats: the same values
+            f32 = np.float32
+            x, y, vx, vy, g1, g2 = f32(x), f32(y), f32(vx), f32(vy), f32(g1), f32(g2)
+            friction = [f32(t) for t in friction]
         self.last_friction = tuple(friction)
         self._friction_force = (g1, g2)
-        h1, h2_ = f1 - g1, f2 - g2
-        ax = ia * h1 + ib * h2_ + bx
-        ay = ib * h1 + ic * h2_ + by
-        return (x + ts * vx + h2 * ax, y + ts * vy + h2 * ay, vx + ts * ax, vy + ts * ay)
+        return x, y, vx, vy
 
     def update(
         self, x_meas: tuple[float, float], tau_applied: Sequence[float]
@@ -311,3 +296,106 @@ class ToolStateEstimator:
     def accel_bias(self) -> tuple[float, float]:
         """The estimated acceleration the nominal model misses (m/s²)."""
         return float(self.bias[0]), float(self.bias[1])
+
+
+# ---------------------------------------------------------------------- the prediction's arithmetic
+# In functions numba compiles too (jit.py); the precision is their globals': _s, the scalar type
+# (float or numpy.float32), and _mean, the friction's mean torque in it.  `_kernels` gives the
+# estimator its copies.
+_s: Callable[[Any], Any] = float
+_mean = mean_torque
+
+
+def model_forces(
+    m11: float,
+    m12: float,
+    m22: float,
+    n1: float,
+    n2: float,
+    r1_rows: tuple[tuple[float, float], ...],
+    tau: tuple[float, ...],
+) -> tuple[Any, Any, Any, Any, Any, Any, list[tuple[Any, Any]]]:
+    """Mr, n and R1 (float64, `Mechanism.model_terms`) under τ in the precision _s: (R1ᵀτ − n) as
+    (f1, f2), Mr as (a, b, c), det = ac − b², R1's rows."""
+    f1, f2 = -_s(n1), -_s(n2)
+    r1 = []
+    for i in range(len(r1_rows)):
+        ra, rb, st = _s(r1_rows[i][0]), _s(r1_rows[i][1]), _s(tau[i])
+        f1 += ra * st
+        f2 += rb * st
+        r1.append((ra, rb))
+    a, b, c = _s(m11), _s(m12), _s(m22)
+    return f1, f2, a, b, c, a * c - b * b, r1
+
+
+def predict_with_friction(
+    x: Any,
+    y: Any,
+    vx: Any,
+    vy: Any,
+    bx: Any,
+    by: Any,
+    g1: Any,
+    g2: Any,
+    m11: float,
+    m12: float,
+    m22: float,
+    n1: float,
+    n2: float,
+    r1_rows: tuple[tuple[float, float], ...],
+    tau: tuple[float, ...],
+    ts: Any,
+    h2: Any,
+    friction: tuple[Any, ...],
+) -> tuple[Any, Any, Any, Any, list[Any], Any, Any]:
+    """The a-priori state one period on with the drives' friction subtracted from the torque that
+    acted: τ − τ̄_f, τ̄_f the mean friction over the period at the estimated joint rates, which go
+    (linearly) from q̇0 = R1·ẋ at the start to q̇1 = R1·ẋ⁻ at the end.  ẋ⁻ itself depends on τ̄_f: a
+    predictor with last period's friction force (g1, g2) = R1ᵀτ̄_f gives q̇1 (friction changes ẋ by
+    ~1 mm/s per period, a few ‰ rad/s at the joints).  Returns (x⁻, y⁻, ẋ⁻, ẏ⁻, τ̄_f, R1ᵀτ̄_f);
+    (bx, by) is the bias, ``friction`` the mean torque's constants (`mean_constants`)."""
+    f1, f2, a, b, c, det, r1 = model_forces(m11, m12, m22, n1, n2, r1_rows, tau)
+    ia, ib, ic = c / det, -b / det, a / det  # Mr⁻¹
+    h1, h2_ = f1 - g1, f2 - g2
+    v1x = vx + ts * (ia * h1 + ib * h2_ + bx)  # predictor
+    v1y = vy + ts * (ib * h1 + ic * h2_ + by)
+    torques = []
+    g1 = g2 = _s(0.0)
+    for ra, rb in r1:
+        tf = _mean(ra * vx + rb * vy, ra * v1x + rb * v1y, friction)
+        g1 += ra * tf
+        g2 += rb * tf
+        torques.append(tf)
+    h1, h2_ = f1 - g1, f2 - g2
+    ax = ia * h1 + ib * h2_ + bx
+    ay = ib * h1 + ic * h2_ + by
+    return x + ts * vx + h2 * ax, y + ts * vy + h2 * ay, vx + ts * ax, vy + ts * ay, torques, g1, g2
+
+
+def _python_kernels(precision: str) -> tuple[Any, Any]:
+    """(model_forces, predict_with_friction) in ``precision``, run by CPython."""
+    return _PYTHON[precision]
+
+
+def _kernels(precision: str, friction: bool) -> tuple[Any, Any]:
+    """`_python_kernels`, or for float32 with a friction model numba's (the same bits) where it is
+    installed: model_forces from CPython (the prediction without friction model is not timed)."""
+    python = _python_kernels(precision)
+    if precision == "float32" and friction and jit.available():
+        compiled = jit.firmware_estimator(python[1], python[0], _friction._python_mean32)
+        if compiled is not None:
+            return python[0], compiled
+    return python
+
+
+_forces32 = jit.rebound(model_forces, {"_s": np.float32})
+_PYTHON = {
+    "float64": (model_forces, predict_with_friction),
+    "float32": (
+        _forces32,
+        jit.rebound(
+            predict_with_friction,
+            {"_s": np.float32, "_mean": _friction._python_mean32, "model_forces": _forces32},
+        ),
+    ),
+}

@@ -150,3 +150,24 @@ def firmware_friction(mean32: Callable[..., Any]) -> Callable[..., Any] | None:
     rates = [f32(v) for v in (-0.5, -0.2, -0.01, -0.003, 0.0, 0.0004, 0.002, 0.015, 0.19, 0.21, 1.0)]
     probes = [(w0, w1, constants) for w0 in rates for w1 in rates]
     return compile_checked(mean32, {"_tanh": tanhf, "_exp": expf, "_log1p": log1pf}, probes)
+
+
+@functools.cache
+def firmware_estimator(
+    predict32: Callable[..., Any], forces32: Callable[..., Any], mean32: Callable[..., Any]
+) -> Callable[..., Any] | None:
+    """estimator's float32 prediction with friction compiled, calling its model_forces and the
+    friction mean compiled (None without numba)."""
+    mean = firmware_friction(mean32)
+    if mean is None:
+        return None
+    f32 = np.float32
+    constants = (f32(0.025), f32(0.3), f32(100.0), f32(0.5), f32(2.0), f32(0.05), f32(0.2))
+    rows = ((3.3, -0.2), (0.1, 3.4), (-3.2, 0.3), (-0.2, -3.3))
+    probes = []
+    for v in (0.0, 0.004, -0.05, 0.3):
+        state = (f32(0.01), f32(-0.02), f32(v), f32(-0.5 * v), f32(0.1), f32(-0.2), f32(v), f32(0.0))
+        terms = (2.3, 0.01, 2.2, -0.3 * v, 0.2 * v, rows, (1.5, -0.25, 0.0, 3.0))
+        probes.append((*state, *terms, f32(0.002), f32(2e-6), constants))
+    forces = compile_checked(forces32, {}, [p[8:15] for p in probes])
+    return compile_checked(predict32, {"model_forces": forces, "_mean": mean}, probes)

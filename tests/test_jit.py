@@ -176,3 +176,32 @@ def test_without_numba_the_python_functions_run(monkeypatch: pytest.MonkeyPatch)
     assert mech._inverse_arms is mechanism._python_kernels(el.FIRMWARE)[0]
     mean = friction.FrictionModel(0.05, 0.3, 0.01).evaluator("float32")
     assert type(mean(np.float32(0.001), np.float32(0.004))) is np.float32
+
+
+@needs_numba
+def test_compiled_estimator_prediction_gives_the_same_bits() -> None:
+    """The estimator's float32 prediction with friction on 3000 random states, models and torques:
+    numba's equals CPython's, value for value."""
+    from firmware_model import estimator
+
+    python = estimator._python_kernels("float32")[1]
+    compiled = estimator._kernels("float32", True)[1]
+    assert compiled is not python
+    c = friction.mean_constants(friction.FrictionModel(0.05, 0.3, 0.01), "float32")
+    rnd = random.Random(23)
+    f32 = np.float32
+    for _ in range(3000):
+        state = [f32(rnd.uniform(-0.1, 0.1)) for _ in range(2)] + [
+            f32(rnd.uniform(-0.5, 0.5)) for _ in range(6)
+        ]
+        rows = tuple((rnd.uniform(-5, 5), rnd.uniform(-5, 5)) for _ in range(4))
+        terms = (
+            rnd.uniform(1, 3),
+            rnd.uniform(-0.1, 0.1),
+            rnd.uniform(1, 3),
+            rnd.uniform(-1, 1),
+            rnd.uniform(-1, 1),
+        )
+        tau = tuple(rnd.uniform(-20, 20) for _ in range(4))
+        args = (*state, *terms, rows, tau, f32(0.002), f32(2e-6), c)
+        assert bits(compiled(*args)) == bits(python(*args))
