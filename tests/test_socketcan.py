@@ -53,6 +53,9 @@ SPLIT_UNDER_FLOOD = pytest.param(
 STOP_WITHIN = 10.0 * TIME_SCALE  # s from SIGTERM to the end of a command: a period boundary, then files
 MARKER = 0x7F3  # a frame ID no node of the project uses: where candump's view of a run starts and ends
 FOREIGN = 0x7A5  # the ID of the other node's traffic (no CANopen function code, not in the DBC)
+# the other node's gap (ms): 1 ms on the host; inside UML, where one CPU runs everything TIME_SCALE
+# times slower, TIME_SCALE ms - the same traffic for what the program gets done meanwhile
+OTHER_NODE_GAP_MS = str(max(1, round(TIME_SCALE)))
 
 _OK, _WHY = socketcan_available(CHANNEL)
 pytestmark = [
@@ -357,11 +360,13 @@ def _long_boot(tmp: Path) -> Path:
 
 # ------------------------------------------------------------------ other nodes on the bus
 def test_a_run_boots_and_completes_while_another_node_sends_at_1khz(tmp_path: Path) -> None:
-    """`cangen -g 1`: a frame every millisecond from another node while the program starts and runs.
-    The receive queues must not drop the NMT reset or the boot-ups (the sockets are read from the
-    moment they are open): the drives boot, the run completes, in real time in one process ..."""
-    with _cangen("-g", "1", "-I", f"{FOREIGN:X}", "-L", "8", "-D", "i"):
-        result = _in_process(tmp_path, "traffic", mode="realtime", periods=500)
+    """`cangen -g 1`: a frame every millisecond from another node (every TIME_SCALE ms inside UML)
+    while the program starts and runs.  The receive queues must not drop the NMT reset or the
+    boot-ups (the sockets are read from the moment they are open): the drives boot, the run
+    completes, in one process (lockstep: UML is for function, not timing; the host's real-time runs
+    under foreign traffic are tests/test_foreign_traffic.py's) ..."""
+    with _cangen("-g", OTHER_NODE_GAP_MS, "-I", f"{FOREIGN:X}", "-L", "8", "-D", "i"):
+        result = _in_process(tmp_path, "traffic", periods=500)
     assert result.ended_by == "completed", result.stop_reason
     arrays, _ = load_recording(tmp_path / "traffic.npz")
     assert (arrays["mode"] == int(Mode.RUNNING)).any(), "the drives never booted"
@@ -369,7 +374,7 @@ def test_a_run_boots_and_completes_while_another_node_sends_at_1khz(tmp_path: Pa
 
 def test_a_split_boots_and_completes_while_another_node_sends_at_1khz(tmp_path: Path) -> None:
     """... and as three processes (each started while the traffic runs)."""
-    with _cangen("-g", "1", "-I", f"{FOREIGN:X}", "-L", "8", "-D", "i"):
+    with _cangen("-g", OTHER_NODE_GAP_MS, "-I", f"{FOREIGN:X}", "-L", "8", "-D", "i"):
         res = _run_cli(
             tmp_path, "--role", "split", "--mode", "lockstep", "--duration", "0.5", "--record", "s.npz"
         )
