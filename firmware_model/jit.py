@@ -67,16 +67,20 @@ def _same(a: Any, b: Any) -> bool:
 
 
 def compile_checked(
-    fn: Callable[..., Any], names: dict[str, Any], probes: Iterable[tuple[Any, ...]]
+    fn: Callable[..., Any], names: dict[str, Any], probes: Iterable[tuple[Any, ...]], tag: str = ""
 ) -> Callable[..., Any]:
     """``fn`` compiled (machine code from numba's cache when it has it), calling ``names``; checked
     to return what ``fn`` itself returns on each of ``probes`` (argument tuples) - recompiled
-    without the cache if not, and a RuntimeError if even that disagrees."""
+    without the cache if not, and a RuntimeError if even that disagrees.  ``tag`` names the copy in
+    numba's cache, which knows a function by its name: one per set of ``names`` of the same ``fn``."""
     numba = numba_module()
     assert numba is not None
     probes = list(probes)
+    copy = rebound(fn, names)
+    if tag:
+        copy.__qualname__ = f"{fn.__qualname__}_{tag}"
     for cache in (True, False):
-        compiled = numba.njit(cache=cache, fastmath=False, error_model="numpy")(rebound(fn, names))
+        compiled = numba.njit(cache=cache, fastmath=False, error_model="numpy")(copy)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # numba's notes on reflected lists and the like
             if all(_same(compiled(*args), fn(*args)) for args in probes):
@@ -92,14 +96,8 @@ _SPECIAL = (0.0, -0.0, math.inf, -math.inf, math.nan, 1.0, -1.0, 0.5, -2.0, 1e-3
 
 
 @functools.cache
-def firmware_kernels(
-    inverse_arms: Callable[..., Any], forward_arms: Callable[..., Any], reduced_terms: Callable[..., Any]
-) -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]] | None:
-    """mechanism.inverse_arms and forward_arms compiled, calling the firmware's elementary functions
-    compiled, and mechanism._reduced_terms (None without numba).  Loaded once per process (≈ 0.3 s
-    from numba's cache, ≈ 5 s to compile the first time)."""
-    if not available():
-        return None
+def _firmware_elementary() -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]]:
+    """The firmware's atan2, acos and sincos compiled."""
     from . import elementary as el
 
     def pairs(values: Iterable[float]) -> list[tuple[float, float]]:
@@ -110,26 +108,69 @@ def firmware_kernels(
     atan2 = compile_checked(el.atan2, {"_atan01": atan01}, pairs((*_SPECIAL, 0.3, -0.7)))
     acos = compile_checked(el.acos, {"atan2": atan2}, [(v,) for v in (*_SPECIAL, 0.3, -0.999)])
     sincos = compile_checked(el.sincos, {}, [(v,) for v in (*_SPECIAL, 0.785, 2.4, -7.0, 1000000.0)])
+    return atan2, acos, sincos
+
+
+def kinematics_kernels(
+    functions: Any,
+    inverse_arms: Callable[..., Any],
+    forward_arms: Callable[..., Any],
+    reduced_terms: Callable[..., Any],
+) -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]] | None:
+    """mechanism.inverse_arms and forward_arms compiled, calling ``functions`` (an
+    elementary.ElementaryFunctions: the firmware's own, compiled, or the C library's), and
+    mechanism._reduced_terms; None without numba, switched off, or for other functions.  Loaded
+    once per process (≈ 0.3 s from numba's cache, ≈ 5 s to compile the first time)."""
+    if not available():
+        return None
+    return _kinematics_kernels(functions, inverse_arms, forward_arms, reduced_terms)
+
+
+@functools.cache
+def _kinematics_kernels(
+    functions: Any,
+    inverse_arms: Callable[..., Any],
+    forward_arms: Callable[..., Any],
+    reduced_terms: Callable[..., Any],
+) -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]] | None:
+    from . import elementary as el
+
+    if functions is not el.FIRMWARE and functions is not el.LIBM:
+        return None
+    if functions is el.FIRMWARE:
+        atan2, acos, sincos = _firmware_elementary()
+    else:  # numba's math.atan2 and math.acos are the C library's, as CPython's are
+        angles = [
+            (v,) for v in (0.0, -0.0, 1.0, -1.0, 0.5, -2.0, 1e-300, 0.785, 2.4, -7.0)
+        ]  # finite: CPython raises
+        atan2, acos = math.atan2, math.acos
+        sincos = compile_checked(el.LIBM.sincos, {}, angles, "libm")
     names = {"_atan2": atan2, "_acos": acos, "_sincos": sincos}
-    python = rebound(inverse_arms, {"_atan2": el.atan2, "_acos": el.acos})
+    python_names = {"_atan2": functions.atan2, "_acos": functions.acos, "_sincos": functions.sincos}
+    python = rebound(inverse_arms, python_names)
     inverse_probes = [
         (x, y, _PROBE_KIN, 1, 0.2, angles, passive)
         for x, y in _PROBE_POINTS
         for angles, passive in ((True, True), (True, False), (False, True))
     ]
-    inverse = compile_checked(python, names, inverse_probes)
+    inverse = compile_checked(python, names, inverse_probes, functions.name)
     forward_probes = [
         (tuple(python(x, y, _PROBE_KIN, 1, 0.2, True, True)[3]), gx, gy, _PROBE_ARMS, 1e-13, 30)
         for x, y in _PROBE_POINTS[:3]
         for gx, gy in ((0.0, 0.0), (x + 1e-4, y - 2e-4))
     ]
-    forward = compile_checked(rebound(forward_arms, {"_sincos": el.sincos}), names, forward_probes)
+    forward = compile_checked(rebound(forward_arms, python_names), names, forward_probes, functions.name)
     reduced_probes = []
     for x, y in _PROBE_POINTS[:3]:
         _, _, _, _, _, c1, s1, c2, s2, se = python(x, y, _PROBE_KIN, 1, 0.2, False, False)
         arms = tuple((0.3, 0.3, 0.1, 0.02, 0.01, *u) for u in zip(c1, s1, c2, s2, se, strict=True))
         reduced_probes += [(2.0, arms, vx, vy) for vx, vy in ((0.0, 0.0), (0.1, -0.2), (-1.5, 0.7))]
-    return inverse, forward, compile_checked(reduced_terms, {}, reduced_probes)
+    return inverse, forward, _compiled_once(reduced_terms, tuple(reduced_probes))
+
+
+@functools.cache
+def _compiled_once(fn: Callable[..., Any], probes: tuple[tuple[Any, ...], ...]) -> Callable[..., Any]:
+    return compile_checked(fn, {}, probes)
 
 
 @functools.cache

@@ -29,7 +29,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from . import jit
-from .elementary import FIRMWARE, LIBM, ElementaryFunctions
+from .elementary import LIBM, ElementaryFunctions
 
 N_ARMS = 4
 
@@ -564,14 +564,14 @@ def forward_arms(
 
 def _kernels(functions: ElementaryFunctions) -> tuple[Any, Any, Any, Any]:
     """(inverse_arms, forward_arms, forward_arms in Python, _reduced_terms) calling ``functions``:
-    numba's, bit for bit the same, for the firmware's own functions where numba is installed (jit.py)."""
+    numba's, bit for bit the same, where it is installed (jit.py), for the firmware's own functions
+    (the controller) and the C library's (the plant)."""
     python = _python_kernels(functions)
-    if functions is FIRMWARE and jit.available():
-        compiled = jit.firmware_kernels(inverse_arms, forward_arms, _reduced_terms)
-        if compiled is not None:
-            inverse, forward, reduced = compiled
-            return inverse, forward, python[1], reduced
-    return python
+    compiled = jit.kinematics_kernels(functions, inverse_arms, forward_arms, _reduced_terms)
+    if compiled is None:
+        return python
+    inverse, forward, reduced = compiled
+    return inverse, forward, python[1], reduced
 
 
 @functools.cache

@@ -36,7 +36,9 @@ def bits(value: object) -> object:
 
 
 def _kernels() -> tuple:
-    compiled = jit.firmware_kernels(mechanism.inverse_arms, mechanism.forward_arms, mechanism._reduced_terms)
+    compiled = jit.kinematics_kernels(
+        el.FIRMWARE, mechanism.inverse_arms, mechanism.forward_arms, mechanism._reduced_terms
+    )
     assert compiled is not None
     return compiled
 
@@ -47,7 +49,8 @@ def test_the_controller_mechanism_runs_the_compiled_kinematics() -> None:
     inverse, forward, reduced = _kernels()
     ctrl = ROBOT.controller_mechanism()
     assert (ctrl._inverse_arms, ctrl._forward_arms, ctrl._reduced_terms) == (inverse, forward, reduced)
-    assert ROBOT.true_mechanism()._inverse_arms is not inverse
+    assert ROBOT.true_mechanism()._inverse_arms is not inverse  # the C library's atan2 and acos
+    assert type(ROBOT.true_mechanism()._inverse_arms) is type(inverse)  # compiled too
 
 
 @needs_numba
@@ -79,15 +82,16 @@ def test_compiled_elementary_functions_give_the_same_bits() -> None:
 
 
 @needs_numba
-def test_compiled_kinematics_and_dynamics_give_the_same_bits() -> None:
+@pytest.mark.parametrize("model", ["controller", "plant"])
+def test_compiled_kinematics_and_dynamics_give_the_same_bits(model: str) -> None:
     """Mechanism.inverse (every combination of angles/passive), forward and reduced_dynamics through
     numba and through CPython on 3000 random tool points over and beyond the workspace: the same
-    Pose, ForwardResult, (Mr, n, q1') and WorkspaceError."""
-    compiled = ROBOT.controller_mechanism()
-    python = ROBOT.controller_mechanism()
-    python._inverse_arms, python._forward_arms, _, python._reduced_terms = mechanism._python_kernels(
-        el.FIRMWARE
-    )
+    Pose, ForwardResult, (Mr, n, q1') and WorkspaceError - with the firmware's own functions (the
+    controller's nominal model) and with the C library's (the plant's true one)."""
+    build = ROBOT.controller_mechanism if model == "controller" else ROBOT.true_mechanism
+    compiled, python = build(), build()
+    kernels = mechanism._python_kernels(python.functions)
+    python._inverse_arms, python._forward_arms, _, python._reduced_terms = kernels
     assert compiled._inverse_arms is not python._inverse_arms
     rnd = random.Random(21)
     raised = 0
