@@ -57,7 +57,14 @@ def rebound(fn: Callable[..., Any], names: dict[str, Any]) -> types.FunctionType
 
 
 def _same(a: Any, b: Any) -> bool:
-    """Bit for bit (NaN equals NaN, -0.0 is not 0.0), through tuples and lists."""
+    """Bit for bit (NaN equals NaN, -0.0 is not 0.0), through tuples and lists; arrays by their bytes."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (
+            isinstance(a, np.ndarray)
+            and isinstance(b, np.ndarray)
+            and (a.dtype, a.shape) == (b.dtype, b.shape)
+            and a.tobytes() == b.tobytes()
+        )
     if isinstance(a, tuple | list) and isinstance(b, tuple | list):
         return len(a) == len(b) and all(_same(u, v) for u, v in zip(a, b, strict=True))
     if isinstance(a, float | np.floating) and isinstance(b, float | np.floating):  # numba: float32 as float
@@ -165,12 +172,17 @@ def _kinematics_kernels(
         _, _, _, _, _, c1, s1, c2, s2, se = python(x, y, _PROBE_KIN, 1, 0.2, False, False)
         arms = tuple((0.3, 0.3, 0.1, 0.02, 0.01, *u) for u in zip(c1, s1, c2, s2, se, strict=True))
         reduced_probes += [(2.0, arms, vx, vy) for vx, vy in ((0.0, 0.0), (0.1, -0.2), (-1.5, 0.7))]
-    return inverse, forward, _compiled_once(reduced_terms, tuple(reduced_probes))
+    return inverse, forward, compiled_function(reduced_terms, reduced_probes)
 
 
-@functools.cache
-def _compiled_once(fn: Callable[..., Any], probes: tuple[tuple[Any, ...], ...]) -> Callable[..., Any]:
-    return compile_checked(fn, {}, probes)
+_COMPILED: dict[Callable[..., Any], Callable[..., Any]] = {}
+
+
+def compiled_function(fn: Callable[..., Any], probes: Iterable[tuple[Any, ...]]) -> Callable[..., Any]:
+    """``fn`` (calling nothing of its own module's) compiled, once per process."""
+    if fn not in _COMPILED:
+        _COMPILED[fn] = compile_checked(fn, {}, probes)
+    return _COMPILED[fn]
 
 
 @functools.cache

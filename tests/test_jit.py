@@ -209,3 +209,21 @@ def test_compiled_estimator_prediction_gives_the_same_bits() -> None:
         tau = tuple(rnd.uniform(-20, 20) for _ in range(4))
         args = (*state, *terms, rows, tau, f32(0.002), f32(2e-6), c)
         assert bits(compiled(*args)) == bits(python(*args))
+
+
+def test_ordered_matmul_loops_are_the_numpy_form_bit_for_bit() -> None:
+    """The GPC's ordered products: the loops (CPython here, numba below) give the accumulate form's
+    bits, float32 and float64, for every horizon shape the law meets (N = 1 … 40) and views."""
+    from firmware_model.laws.gpc import compiled_ordered_matmul, ordered_matmul, ordered_matmul_loops
+
+    rng = np.random.default_rng(24)
+    forms = [ordered_matmul_loops] + ([compiled_ordered_matmul()] if jit.available() else [])
+    for n in (1, 2, 7, 20, 40):
+        for dt in (np.float32, np.float64):
+            p = rng.standard_normal((n, n)).astype(dt)
+            g = (rng.standard_normal((n, 2)) * 1e3).astype(dt)
+            buf = rng.standard_normal((n, 4)).astype(dt)
+            h = ordered_matmul(p, g)
+            for form in forms:
+                assert form(p, g).tobytes() == h.tobytes()
+                assert form(h.T, buf).tobytes() == ordered_matmul(h.T, buf).tobytes()

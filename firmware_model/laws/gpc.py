@@ -120,6 +120,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import jit
 from ..antibacklash import choose_sides, internal_preload
 from ..estimator import PRECISIONS, scalar_type
 from ..friction import FrictionModel
@@ -128,6 +129,40 @@ from ..qp import QPResult, QPSolver
 from .base import LawInput, LawOutput, Reference
 
 __all__ = ["GPC", "GPCSettings"]
+
+
+def ordered_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b (2-D) with each sum over the inner index taken in order, k = 0, 1, … (np.add.accumulate
+    is a sequential scan; each element-wise operation is exactly rounded): a defined order, where
+    BLAS has its own.  The C firmware's loops give the same bits, and so does `ordered_matmul_loops`."""
+    return np.add.accumulate(a[:, :, None] * b[None, :, :], axis=1)[:, -1, :]
+
+
+def ordered_matmul_loops(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`ordered_matmul` as loops - the same products, summed in the same order - which numba compiles
+    (jit.py: 13 µs of numpy temporaries at N = 20 become 1 µs)."""
+    n, m = a.shape
+    p = b.shape[1]
+    out = np.empty((n, p), dtype=a.dtype)
+    for i in range(n):
+        for j in range(p):
+            acc = a[i, 0] * b[0, j]
+            for k in range(1, m):
+                acc = acc + a[i, k] * b[k, j]
+            out[i, j] = acc
+    return out
+
+
+def compiled_ordered_matmul() -> Any:
+    """`ordered_matmul_loops` compiled (the same bits as `ordered_matmul`), or None without numba."""
+    if not jit.available():
+        return None
+    probes = []
+    rng = np.random.default_rng(7)
+    for dt in (np.float32, np.float64):
+        a, b = rng.standard_normal((5, 3)).astype(dt), rng.standard_normal((3, 4)).astype(dt)
+        probes += [(a, b), (a.T.copy().T, b), (b.T, a.T), (a, b.T.copy().T), (a[:, ::2], b[::2])]  # C, F, A
+    return jit.compiled_function(ordered_matmul_loops, probes)
 
 
 @dataclass(frozen=True)
@@ -226,6 +261,7 @@ class GPC:
         self._ts, self._half_ts2 = s(ts), s(0.5 * ts * ts)
         self.period_inverse = 1.0 / ts
         self._sqrt = np.sqrt if self._f32 else math.sqrt
+        self._ordered_matmul = compiled_ordered_matmul() or ordered_matmul
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -409,15 +445,15 @@ class GPC:
 
         # first row only: u_k = Σ_j c_j·(Yᵀ·B_c)_j,  c_j = h_jᵀ·(W − F)·Y_j,  h_j = P·(q0 ⊙ s/(s²σ_j² + λ));
         # W − F = W_rel − F_basis·[ẋ(k+1); d] with W_rel = W − x(k+1) (small float32 cancellation)
-        # The two products are sums over their inner index in order (np.add.accumulate is a sequential
-        # scan; each element-wise float32 operation is exactly rounded): the arithmetic is defined, and
-        # the C firmware does the same loops (no BLAS, whose order and FMA use are its own).
+        # The two products are sums over their inner index in order (`ordered_matmul`): the arithmetic
+        # is defined, and the C firmware does the same loops (no BLAS, whose order and FMA use are its own).
         self.last_qp = None
         buf = self._buf  # [W_rel | F_basis], N×4
         np.subtract(ref[1 : n + 1] if not self._f32 else ref[1 : n + 1].astype(dt), x1, out=buf[:, :2])
         g = self._q0s_col / (self._sv2_col * sig2 + self._lam)  # N×2
-        h = np.add.accumulate(self._pt_t[:, :, None] * g[None, :, :], axis=1)[:, -1, :]  # P·g, N×2
-        hb = np.add.accumulate(h[:, :, None] * buf[:, None, :], axis=0)[-1]  # hᵀ·buf, 2×4
+        matmul = self._ordered_matmul
+        h = matmul(self._pt_t, g)  # P·g, N×2
+        hb = matmul(h.T, buf)  # hᵀ·buf, 2×4
         (hw00, hw01, hf00, hf01), (hw10, hw11, hf10, hf11) = hb.tolist()
         vx1, vy1 = v1
         d0, d1 = d
