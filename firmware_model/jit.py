@@ -224,3 +224,20 @@ def firmware_estimator(
         probes.append((*state, *terms, f32(0.002), f32(2e-6), constants))
     forces = compile_checked(forces32, {}, [p[8:15] for p in probes])
     return compile_checked(predict32, {"model_forces": forces, "_mean": mean}, probes)
+
+
+@functools.cache
+def firmware_feedforward(
+    feedforward32: Callable[..., Any], mean32: Callable[..., Any]
+) -> Callable[..., Any] | None:
+    """gpc's float32 friction feedforward compiled, calling the friction mean compiled (None
+    without numba)."""
+    mean = firmware_friction(mean32)
+    if mean is None:
+        return None
+    f32 = np.float32
+    constants = (f32(0.025), f32(0.3), f32(100.0), f32(0.5), f32(2.0), f32(0.05), f32(0.2))
+    jac = ((f32(3.3), f32(-0.2)), (f32(0.1), f32(3.4)), (f32(-3.2), f32(0.3)), (f32(-0.2), f32(-3.3)))
+    velocities = ((0.0, 0.0, 0.0, 0.0), (0.001, -0.002, 0.0012, -0.0019), (0.05, 0.0, -0.05, 0.01))
+    probes = [(jac, *v, constants) for v in velocities]
+    return compile_checked(feedforward32, {"_mean": mean}, probes)

@@ -227,3 +227,20 @@ def test_ordered_matmul_loops_are_the_numpy_form_bit_for_bit() -> None:
             for form in forms:
                 assert form(p, g).tobytes() == h.tobytes()
                 assert form(h.T, buf).tobytes() == ordered_matmul(h.T, buf).tobytes()
+
+
+@needs_numba
+def test_compiled_friction_feedforward_gives_the_same_bits() -> None:
+    """The GPC's float32 friction feedforward on 3000 random R1 rows and tool velocities: numba's
+    equals CPython's (the Python floats taken to float32 as numpy does with them)."""
+    from firmware_model.laws import gpc
+
+    python = gpc._FEEDFORWARD["float32"]
+    compiled = jit.firmware_feedforward(python, friction._python_mean32)
+    c = friction.mean_constants(friction.FrictionModel(0.05, 0.3, 0.01), "float32")
+    rnd = random.Random(25)
+    f32 = np.float32
+    for _ in range(3000):
+        jac = tuple((f32(rnd.uniform(-5, 5)), f32(rnd.uniform(-5, 5))) for _ in range(4))
+        v = [rnd.choice((0.05, 0.005, 0.0005)) * rnd.uniform(-1, 1) for _ in range(4)]
+        assert bits(compiled(jac, *v, c)) == bits(python(jac, *v, c))

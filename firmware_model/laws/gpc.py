@@ -120,10 +120,11 @@ from typing import Any
 
 import numpy as np
 
+from .. import friction as _friction
 from .. import jit
 from ..antibacklash import choose_sides, internal_preload
 from ..estimator import PRECISIONS, scalar_type
-from ..friction import FrictionModel
+from ..friction import FrictionModel, mean_constants
 from ..mechanism import Mechanism
 from ..qp import QPResult, QPSolver
 from .base import LawInput, LawOutput, Reference
@@ -163,6 +164,34 @@ def compiled_ordered_matmul() -> Any:
         a, b = rng.standard_normal((5, 3)).astype(dt), rng.standard_normal((3, 4)).astype(dt)
         probes += [(a, b), (a.T.copy().T, b), (b.T, a.T), (a, b.T.copy().T), (a[:, ::2], b[::2])]  # C, F, A
     return jit.compiled_function(ordered_matmul_loops, probes)
+
+
+_s: Any = float  # friction_feedforward's precision and mean torque (its copies: _FEEDFORWARD)
+_mean = _friction.mean_torque
+
+
+def friction_feedforward(
+    jac: tuple[tuple[Any, Any], ...],
+    v0x: float,
+    v0y: float,
+    v1x: float,
+    v1y: float,
+    constants: tuple[Any, ...],
+) -> list[Any]:
+    """The mean friction torque per drive over a period whose tool velocity goes linearly from
+    (v0x, v0y) to (v1x, v1y) m/s: R1's rows ``jac`` (precision _s) map them to the joint rates."""
+    s0x, s0y, s1x, s1y = _s(v0x), _s(v0y), _s(v1x), _s(v1y)
+    torques = []
+    for i in range(len(jac)):
+        ra, rb = jac[i]
+        torques.append(_mean(ra * s0x + rb * s0y, ra * s1x + rb * s1y, constants))
+    return torques
+
+
+_FEEDFORWARD = {
+    "float64": friction_feedforward,
+    "float32": jit.rebound(friction_feedforward, {"_s": np.float32, "_mean": _friction._python_mean32}),
+}
 
 
 @dataclass(frozen=True)
@@ -232,6 +261,13 @@ class GPC:
         self.period = period
         self.friction = friction
         self._friction_mean = friction.evaluator(settings.precision) if friction is not None else None
+        self._friction_constants = (
+            mean_constants(friction, settings.precision) if friction is not None else ()
+        )
+        self._feedforward = _FEEDFORWARD[settings.precision]
+        if settings.precision == "float32" and friction is not None and jit.available():
+            self._feedforward = jit.firmware_feedforward(self._feedforward, _friction._python_mean32)
+        self._feedforward_compiled = self._feedforward is not _FEEDFORWARD[settings.precision]
         self.horizon = n = settings.horizon
         self._s = scalar_type(settings.precision)
         self._dtype = np.float64 if settings.precision == "float64" else np.float32
@@ -503,8 +539,10 @@ class GPC:
             vbx, vby = vax, vay
         v0x, v0y = 1.5 * vax - 0.5 * vbx, 1.5 * vay - 0.5 * vby  # at t_{k+1}
         v1x, v1y = 0.5 * (vax + vbx), 0.5 * (vay + vby)  # at t_{k+2}
-        fmean = self._friction_mean
-        return tuple(fmean(ra * v0x + rb * v0y, ra * v1x + rb * v1y) for ra, rb in jac)
+        torques = self._feedforward(tuple(jac), v0x, v0y, v1x, v1y, self._friction_constants)
+        if self._feedforward_compiled:  # numba gives float32 back as Python floats: the same values
+            return tuple([np.float32(t) for t in torques])
+        return tuple(torques)
 
     def _error_matrix(self) -> np.ndarray:
         """W − F (N×2) of the last step, formed relative to x(k+1) as in `step`."""
