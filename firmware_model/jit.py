@@ -241,3 +241,23 @@ def firmware_feedforward(
     velocities = ((0.0, 0.0, 0.0, 0.0), (0.001, -0.002, 0.0012, -0.0019), (0.05, 0.0, -0.05, 0.01))
     probes = [(jac, *v, constants) for v in velocities]
     return compile_checked(feedforward32, {"_mean": mean}, probes)
+
+
+@functools.cache
+def firmware_projection(
+    generic: tuple[Callable[..., Any], ...], round32: Callable[[float], float]
+) -> tuple[Callable[..., Any], Callable[..., Any]] | None:
+    """projection's generic path rounding to float32 (``generic``: its project, redistribute,
+    normal_solve, combine with struct's to_float32) compiled with ``round32`` (None without numba)."""
+    if not available():
+        return None
+    project, redistribute, normal_solve, combine = generic
+    rows = ((3.3, -0.21), (0.13, 3.4), (-3.2, 0.3), (-0.2, -3.31))
+    values = [(1.25, -2.5, 0.75, 3.0), (1e-3, 0.0, -0.0, 7.0), (30.0, -41.0, 0.5, -0.125)]
+    rnd = compile_checked(round32, {}, [(v,) for v in (0.1, -1e-30, 3.0, 1e-45, -7.123456789)], "f32")
+    names = {"_rnd": rnd}
+    names["_normal_solve_generic"] = compile_checked(normal_solve, names, [(rows, 1.5, -0.2)], "f32")
+    names["_combine_generic"] = compile_checked(combine, names, [(rows, 1.5, -0.2)], "f32")
+    project32 = compile_checked(project, names, [(rows, u) for u in values], "f32")
+    redistribute32 = compile_checked(redistribute, names, [(rows, u[0], u[1]) for u in values], "f32")
+    return project32, redistribute32

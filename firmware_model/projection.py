@@ -21,6 +21,11 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from . import jit
 
 Rows = Sequence[tuple[float, float]]
 Rounding = Callable[[float], float]
@@ -63,14 +68,7 @@ def _normal_solve(r1: Rows, b1: float, b2: float, rnd: Rounding) -> tuple[float,
         w, x, y, z = _unpack4(_pack4(a22 * b1, a12 * b2, a11 * b2, a12 * b1))
         e1, e2 = _unpack2(_pack2(w - x, y - z))
         return _unpack2(_pack2(e1 / det, e2 / det))
-    for r in r1:
-        a11 = rnd(a11 + rnd(r[0] * r[0]))
-        a12 = rnd(a12 + rnd(r[0] * r[1]))
-        a22 = rnd(a22 + rnd(r[1] * r[1]))
-    det = rnd(rnd(a11 * a22) - rnd(a12 * a12))
-    f1 = rnd(rnd(rnd(a22 * b1) - rnd(a12 * b2)) / det)
-    f2 = rnd(rnd(rnd(a11 * b2) - rnd(a12 * b1)) / det)
-    return f1, f2
+    return _generic(rnd)[2](r1, b1, b2)
 
 
 def _combine(r1: Rows, f1: float, f2: float, rnd: Rounding) -> list[float]:
@@ -81,7 +79,7 @@ def _combine(r1: Rows, f1: float, f2: float, rnd: Rounding) -> list[float]:
         (a0, a1), (b0, b1), (c0, c1), (d0, d1) = r1
         p = _unpack8(_pack8(a0 * f1, a1 * f2, b0 * f1, b1 * f2, c0 * f1, c1 * f2, d0 * f1, d1 * f2))
         return list(_unpack4(_pack4(p[0] + p[1], p[2] + p[3], p[4] + p[5], p[6] + p[7])))
-    return [rnd(rnd(r[0] * f1) + rnd(r[1] * f2)) for r in r1]
+    return _generic(rnd)[3](r1, f1, f2)
 
 
 def redistribute(r1: Rows, force: Sequence[float], rnd: Rounding = as_float64) -> list[float]:
@@ -102,11 +100,34 @@ def project(r1: Rows, u: Sequence[float], rnd: Rounding = as_float64) -> list[fl
             p1, p2 = _unpack2(_pack2(r[0] * v, r[1] * v))
             b1, b2 = _unpack2(_pack2(b1 + p1, b2 + p2))
     else:
-        for r, v in zip(r1, u, strict=True):
-            b1 = rnd(b1 + rnd(r[0] * v))
-            b2 = rnd(b2 + rnd(r[1] * v))
+        _check_lengths(r1, u)
+        return _generic(rnd)[0](r1, u)
     f1, f2 = _normal_solve(r1, b1, b2, rnd)
     return _combine(r1, f1, f2, rnd)
+
+
+def projector(rnd: Rounding) -> Callable[[Rows, Sequence[float]], list[float]]:
+    """``project`` with this rounding, as fast as it goes here: for to_float32 numba's compiled
+    generic path where it is installed (the same bits: jit.py), taken once, at a law's start."""
+    compiled = _compiled_generic() if rnd is to_float32 else None
+    if compiled is None:
+        return lambda r1, u: project(r1, u, rnd)
+    project32 = compiled[0]
+
+    def fast(r1: Rows, u: Sequence[float]) -> list[float]:
+        _check_lengths(r1, u)
+        return project32(tuple(r1), tuple(u))
+
+    return fast
+
+
+def redistributor(rnd: Rounding) -> Callable[[Rows, Sequence[float]], list[float]]:
+    """``redistribute`` with this rounding, as `projector` makes ``project``."""
+    compiled = _compiled_generic() if rnd is to_float32 else None
+    if compiled is None:
+        return lambda r1, force: redistribute(r1, force, rnd)
+    redistribute32 = compiled[1]
+    return lambda r1, force: redistribute32(tuple(r1), float(force[0]), float(force[1]))
 
 
 def unproductive(r1: Rows, u: Sequence[float], rnd: Rounding = as_float64) -> list[float]:
@@ -114,3 +135,79 @@ def unproductive(r1: Rows, u: Sequence[float], rnd: Rounding = as_float64) -> li
     if rnd is as_float64:
         return [v - p for v, p in zip(u, project(r1, u), strict=True)]
     return [rnd(v - p) for v, p in zip(u, project(r1, u, rnd), strict=True)]
+
+
+def _check_lengths(r1: Rows, u: Sequence[float]) -> None:
+    if len(r1) != len(u):
+        raise ValueError(f"R1 has {len(r1)} rows and u {len(u)} values: one per drive")
+
+
+# ---------------------------------------------------------------------- the generic path
+# Every intermediate result rounded by the global _rnd - the functions' copies with a given rounding
+# (`_generic`) are the reference the fast paths are held to, and what numba compiles for to_float32
+# (its _rnd: the float64 → float32 → float64 conversion, as struct's).
+_rnd: Rounding = as_float64
+
+
+def _project_generic(r1: Rows, u: Sequence[float]) -> list[float]:
+    b1 = b2 = 0.0
+    for i in range(len(r1)):
+        b1 = _rnd(b1 + _rnd(r1[i][0] * u[i]))
+        b2 = _rnd(b2 + _rnd(r1[i][1] * u[i]))
+    f1, f2 = _normal_solve_generic(r1, b1, b2)
+    return _combine_generic(r1, f1, f2)
+
+
+def _redistribute_generic(r1: Rows, force1: float, force2: float) -> list[float]:
+    f1, f2 = _normal_solve_generic(r1, force1, force2)
+    return _combine_generic(r1, f1, f2)
+
+
+def _normal_solve_generic(r1: Rows, b1: float, b2: float) -> tuple[float, float]:
+    a11 = a12 = a22 = 0.0
+    for i in range(len(r1)):
+        r0, r1_ = r1[i]
+        a11 = _rnd(a11 + _rnd(r0 * r0))
+        a12 = _rnd(a12 + _rnd(r0 * r1_))
+        a22 = _rnd(a22 + _rnd(r1_ * r1_))
+    det = _rnd(_rnd(a11 * a22) - _rnd(a12 * a12))
+    f1 = _rnd(_rnd(_rnd(a22 * b1) - _rnd(a12 * b2)) / det)
+    f2 = _rnd(_rnd(_rnd(a11 * b2) - _rnd(a12 * b1)) / det)
+    return f1, f2
+
+
+def _combine_generic(r1: Rows, f1: float, f2: float) -> list[float]:
+    out = []
+    for i in range(len(r1)):
+        out.append(_rnd(_rnd(r1[i][0] * f1) + _rnd(r1[i][1] * f2)))
+    return out
+
+
+_GENERIC: dict[Rounding, tuple[Callable[..., Any], ...]] = {}
+
+
+def _generic(rnd: Rounding) -> tuple[Callable[..., Any], ...]:
+    """(project, redistribute, normal_solve, combine) of the generic path rounding with ``rnd``."""
+    if rnd not in _GENERIC:
+        names: dict[str, Any] = {"_rnd": rnd}
+        names["_normal_solve_generic"] = jit.rebound(_normal_solve_generic, names)
+        names["_combine_generic"] = jit.rebound(_combine_generic, names)
+        _GENERIC[rnd] = (
+            jit.rebound(_project_generic, names),
+            jit.rebound(_redistribute_generic, names),
+            names["_normal_solve_generic"],
+            names["_combine_generic"],
+        )
+    return _GENERIC[rnd]
+
+
+def _compiled_generic() -> tuple[Callable[..., Any], Callable[..., Any]] | None:
+    """(project, redistribute) rounding to float32, compiled (None without numba)."""
+    if not jit.available():
+        return None
+    return jit.firmware_projection(_generic(to_float32), _round_float32)
+
+
+def _round_float32(value: float) -> float:
+    """to_float32 as numba compiles it (np.float32 and back; struct is not compiled)."""
+    return float(np.float32(value))

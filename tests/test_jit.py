@@ -244,3 +244,24 @@ def test_compiled_friction_feedforward_gives_the_same_bits() -> None:
         jac = tuple((f32(rnd.uniform(-5, 5)), f32(rnd.uniform(-5, 5))) for _ in range(4))
         v = [rnd.choice((0.05, 0.005, 0.0005)) * rnd.uniform(-1, 1) for _ in range(4)]
         assert bits(compiled(jac, *v, c)) == bits(python(jac, *v, c))
+
+
+@needs_numba
+def test_compiled_projection_and_redistribution_give_the_same_bits() -> None:
+    """Eq. (11) and eq. (18) rounding to float32 through numba (the laws' `projector` and
+    `redistributor`) and through CPython's struct-batched fast path, on 3000 random R1 and
+    vectors: the same values."""
+    from firmware_model import projection as pj
+
+    project32, redistribute32 = pj.projector(pj.to_float32), pj.redistributor(pj.to_float32)
+    assert pj._compiled_generic() is not None
+    rnd = random.Random(26)
+    for _ in range(3000):
+        x, y = rnd.uniform(-0.08, 0.08), rnd.uniform(-0.08, 0.08)
+        r1 = ROBOT.controller_mechanism().r1(ROBOT.controller_mechanism().inverse(x, y))
+        u = [rnd.uniform(-50, 50) * 10.0 ** rnd.randint(-3, 2) for _ in range(4)]
+        f = [rnd.uniform(-300, 300), rnd.uniform(-300, 300)]
+        assert bits(project32(r1, u)) == bits(pj.project(r1, u, pj.to_float32))
+        assert bits(redistribute32(r1, f)) == bits(pj.redistribute(r1, f, pj.to_float32))
+    with pytest.raises(ValueError, match="one per drive"):
+        project32(r1, u[:3])

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from ..fixed_point import OverflowCounter
 from ..mechanism import Mechanism
-from ..projection import as_float64, redistribute, to_float32, unproductive
+from ..projection import as_float64, redistributor, to_float32, unproductive
 from ..psd import PSDCoefficients, PSDGains, PSDState, PSDStateFloat, psd_step_fixed, psd_step_float
 from .base import LawInput, LawOutput, Reference
 
@@ -79,6 +79,7 @@ class CentralizedPSD:
         )
         self.coefficients = tuple(PSDCoefficients.from_gains(g) for g in self.gains)
         self._rnd = to_float32 if self.fixed else as_float64
+        self._redistribute = redistributor(self._rnd)
         self.states = [PSDState(), PSDState()]
         self.states_float = [PSDStateFloat(), PSDStateFloat()]
         self._first = True  # the next step starts the law (bumpless: D sees no step from zero)
@@ -110,8 +111,8 @@ class CentralizedPSD:
             force = [o.u for o in outs]
             force_s = [s.s_channel for s in self.states_float]
         r1 = self.mechanism.r1(inp.pose)
-        torque = redistribute(r1, force, self._rnd)
-        s_channel = redistribute(r1, force_s, self._rnd)
+        torque = self._redistribute(r1, force)
+        s_channel = self._redistribute(r1, force_s)
         removed_sq = 0.0  # |unproductive part|², summed in order (as the C firmware does)
         for v in unproductive(r1, s_channel):
             removed_sq += v * v

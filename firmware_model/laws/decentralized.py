@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 from ..fixed_point import OverflowCounter
 from ..mechanism import Mechanism
-from ..projection import as_float64, project, to_float32
+from ..projection import as_float64, projector, to_float32
 from ..psd import (
     PSDCoefficients,
     PSDGains,
@@ -78,6 +78,7 @@ class DecentralizedPSD:
         )
         self.coefficients = PSDCoefficients.from_gains(self.gains)
         self._rnd = to_float32 if self.fixed else as_float64
+        self._project = projector(self._rnd)
         self.states: list[PSDState] = [PSDState() for _ in range(4)]
         self.states_float: list[PSDStateFloat] = [PSDStateFloat() for _ in range(4)]
         self._first = True  # the next step starts the law (bumpless: D sees no step from zero)
@@ -119,7 +120,7 @@ class DecentralizedPSD:
         # eq. (11) on the S-channels, A = R1ᵀ of the nominal model at the measured configuration
         s = self.s_channels()
         r1 = self.mechanism.r1(inp.pose)
-        productive = project(r1, s, self._rnd)
+        productive = self._project(r1, s)
         removed_sq = 0.0  # |s − productive|², summed in order (as the C firmware does)
         for a, b in zip(s, productive, strict=True):
             removed_sq += (a - b) * (a - b)
