@@ -180,17 +180,39 @@ def main() -> None:
                     print(f"\r{case} run {r + 1}/{args.repeats}", end="", file=sys.stderr, flush=True)
         print(file=sys.stderr)
 
-    print(f"A = {args.base}, B = {args.head}; medians of {args.repeats} interleaved runs\n")
-    print(f"{'case':28} {'figure':10} {'A':>10} {'B':>10} {'B/A':>7}")
+    print(f"A = {args.base}, B = {args.head}; {args.repeats} interleaved runs each")
+    print(
+        "medians; best: the fastest run of each (a shared machine that runs some of them slowly -"
+        " whole spells at 2/3 speed seen here - slows no run down to faster than it is); paired: the"
+        " median of B/A over the runs made next to each other\n"
+    )
+    print(
+        f"{'case':24} {'figure':10} {'A':>9} {'B':>9} {'B/A':>6}"
+        f" {'best A':>9} {'best B':>9} {'B/A':>6} {'paired':>7}"
+    )
     summary = {}
     for case, by in runs.items():
         for key in by["A"][0]:
             if not isinstance(by["A"][0][key], (int, float)):
                 continue
-            a = statistics.median(x[key] for x in by["A"])
-            b = statistics.median(x[key] for x in by["B"])
-            summary[f"{case} {key}"] = {"A": a, "B": b, "ratio": b / a if a else float("nan")}
-            print(f"{case:28} {key:10} {a:10.3f} {b:10.3f} {b / a if a else float('nan'):7.2f}")
+            xa, xb = [x[key] for x in by["A"]], [x[key] for x in by["B"]]
+            a, b = statistics.median(xa), statistics.median(xb)
+            best = min if key == "us" else max  # µs: lower is faster; speeds: higher
+            ba, bb = best(xa), best(xb)
+            paired = statistics.median(vb / va for va, vb in zip(xa, xb, strict=True) if va)
+            summary[f"{case} {key}"] = {
+                "A": a,
+                "B": b,
+                "ratio": b / a if a else float("nan"),
+                "best A": ba,
+                "best B": bb,
+                "best ratio": bb / ba if ba else float("nan"),
+                "paired ratio": paired,
+            }
+            print(
+                f"{case:24} {key:10} {a:9.3f} {b:9.3f} {b / a if a else float('nan'):6.2f}"
+                f" {ba:9.3f} {bb:9.3f} {bb / ba if ba else float('nan'):6.2f} {paired:7.2f}"
+            )
     if args.json:
         args.json.write_text(
             json.dumps({"base": args.base, "head": args.head, "runs": runs, "summary": summary}, indent=2)
