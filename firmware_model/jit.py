@@ -1,12 +1,15 @@
 """The firmware model's per-period arithmetic compiled by numba - optional, and the same bits.
 
 The controller's kinematics run with the firmware's own elementary functions (elementary.py),
-written as plain float arithmetic so that the model and the C firmware agree bit for bit; in
-CPython that costs a few µs per call, a dozen calls a period.  Here the *same* Python functions -
-their own code objects, not a second copy - are compiled by numba without fast-math (IEEE
-semantics: no reassociation, no contraction to a fused multiply-add), so they return the same bits.
-`rebound` makes the copy numba compiles: the function's code with the names it calls replaced by
-their compiled versions.
+written as plain float arithmetic so that the model and the C firmware agree bit for bit, and its
+float32 parts as numpy scalars; in CPython that costs µs per call, dozens of calls a period.  Here the
+*same* Python functions - their own code objects, not a second copy - are compiled by numba without
+fast-math (IEEE semantics: no reassociation, no contraction to a fused multiply-add), so they return
+the same bits.  `rebound` makes the copy numba compiles: the function's code with the names it calls
+replaced by their compiled versions.  Compiled (each builder below says what it compiles): the
+kinematics and reduced dynamics (mechanism.py; the firmware's functions or the C library's), the
+float32 friction mean (friction.py), the estimator's prediction (estimator.py), the GPC's ordered
+products and friction feedforward (laws/gpc.py), the float32 projection (projection.py).
 
 Used only when numba is installed (the project's ``fast`` extra, which `make` installs) and
 ``REDPAR_HIL_JIT`` is not ``0``; otherwise the same functions run in CPython and nothing else

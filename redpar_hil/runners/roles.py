@@ -344,6 +344,8 @@ class RigRole:
     def run(self, bus: can.BusABC, stop: StopRequest) -> int:
         console, rig = self.console, self.rig
         ended_by, code, error = "interrupted", exit_codes.COMPLETED, None
+        if not self.lockstep:
+            freeze_start_up()  # before the boot-ups: a controller may be waiting to configure the drives
         try:
             self.bus.attach(bus)  # the drives power on: their boot-ups go out now
             console.print(
@@ -395,8 +397,6 @@ class RigRole:
         last_sync = last_frame = time.monotonic()
         moved_on = False
         wait = 0.05 if self.lockstep else 0.001
-        if not self.lockstep:
-            freeze_start_up()
         try:
             while not stop():
                 msg = recv(wait)
