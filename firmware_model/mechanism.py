@@ -467,12 +467,8 @@ def _too_singular(x: float, y: float, i: int, se: float, min_se: float) -> Works
 # plain floats, lists made inside, a status instead of an exception.  Their transcendental functions
 # are the globals _atan2, _acos, _sincos - the C library's here; a Mechanism runs a copy that calls
 # its own `functions` (`_kernels`).
-_atan2, _acos, _sqrt = math.atan2, math.acos, math.sqrt
+_atan2, _acos, _sincos, _sqrt = LIBM.atan2, LIBM.acos, LIBM.sincos, math.sqrt
 _REACH, _SINGULAR = 1, 2  # inverse_arms' statuses (0: solved)
-
-
-def _sincos(q: float) -> tuple[float, float]:
-    return math.sin(q), math.cos(q)
 
 
 def inverse_arms(
