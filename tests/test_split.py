@@ -175,6 +175,10 @@ def test_split_lockstep_reference_trajectory_is_bit_identical_to_the_in_process_
     # the controller ends the run as a CANopen master does (NMT stop): no watchdog takes it for a loss
     assert "rig: the run ended normally: the controller stopped drives 1, 2, 3, 4 (NMT stop)" in res.stdout
     assert "SYNC watchdog" not in res.stdout
+    # and its last line says so too: the split's SIGTERM after a completed run is no interruption
+    ended = r"rig: ended normally \(the controller's NMT stop, then SIGTERM\) after \d+ SYNCs"
+    assert re.search(ended, res.stdout), res.stdout
+    assert "rig: interrupted" not in res.stdout
 
     cfg = load_run_config(None)
     ref = run(

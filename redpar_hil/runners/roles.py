@@ -361,6 +361,8 @@ class RigRole:
                 stop.note(signal.SIGINT)
         except BUS_ERRORS as exc:
             ended_by, code, error = f"bus lost: {describe_bus_error(exc)}", exit_codes.BUS_LOST, exc
+        if ended_by == "interrupted" and self.ended_normally:  # the split stops its rig after the end
+            ended_by = f"ended normally (the controller's NMT stop, then {stop.name or 'a stop request'})"
         if error is None:
             code = stop.exit_code or code
         with stop.shield():
