@@ -228,7 +228,7 @@ def test_split_lockstep_reference_trajectory_is_bit_identical_to_the_in_process_
 
 @pytest.mark.slow
 @not_in_uml
-def test_split_real_time_over_the_interface_local_bus_completes_10_s(tmp_path: Path) -> None:
+def test_split_real_time_over_the_interface_local_bus_10_s(tmp_path: Path) -> None:
     """Real time across processes at Ts = 2 ms, 10 s of the trajectory repeated: the controller
     sleeps before each boundary and waits for frames in the kernel, the monitor runs niced, so no
     party starves another and the run completes - or, in a spell where the shared host did not
